@@ -1,0 +1,6 @@
+"""usdlattice: lattice-guided collision avoidance for baked UsdSkel animation.
+
+After M. Oshita, "Lattice-Guided Human Motion Deformation for Collision
+Avoidance", MiG 2017.
+"""
+__version__ = "0.1.0"

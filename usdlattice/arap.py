@@ -1,0 +1,85 @@
+"""As-rigid-as-possible deformation of the lattice.
+
+``precompute(V, T, fixed, solver=...)`` factors the problem for one set of fixed
+vertices; ``.solve(bc, U0)`` deforms. Two backends:
+
+- ``"igl"``: libigl's ``arap_precomputation`` / ``arap_solve`` on the tetrahedra
+  (the reference).
+- ``"ours"``: see :mod:`usdlattice.arap` ``OursArap`` (vectorised local step, cached
+  sparse factorisation) when available.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .constants import ARAP_ITERATIONS
+
+
+class IglArap:
+    """libigl reference backend.
+
+    Parameters
+    ----------
+    V : (n,3) float
+        Rest vertices.
+    T : (m,4) int
+        Tetrahedra.
+    fixed : (k,) int
+        Indices of constrained vertices.
+    iterations : int
+    """
+
+    def __init__(self, V, T, fixed, iterations=ARAP_ITERATIONS):
+        import igl
+
+        self.V = np.ascontiguousarray(V, dtype=np.float64)
+        self.T = np.ascontiguousarray(T, dtype=np.int64)
+        self.fixed = np.ascontiguousarray(np.asarray(fixed, dtype=np.int64))
+        self.data = igl.ARAPData()
+        self.data.max_iter = int(iterations)
+        igl.arap_precomputation(self.V, self.T, 3, self.fixed, self.data)
+
+    def solve(self, bc, U0=None):
+        """Deform.
+
+        Parameters
+        ----------
+        bc : (k,3) float
+            Positions of the fixed vertices.
+        U0 : (n,3) float, optional
+            Initial guess (defaults to the rest pose with ``bc`` applied).
+
+        Returns
+        -------
+        U : (n,3) float
+        """
+        import igl
+
+        U = self.V.copy() if U0 is None else np.array(U0, dtype=np.float64, copy=True)
+        bc = np.ascontiguousarray(bc, dtype=np.float64)
+        U[self.fixed] = bc
+        return np.asarray(igl.arap_solve(bc, self.data, U))
+
+
+def precompute(V, T, fixed, solver="igl", iterations=ARAP_ITERATIONS):
+    """Factor an ARAP problem for one set of fixed vertices.
+
+    Parameters
+    ----------
+    V : (n,3) float
+    T : (m,4) int
+    fixed : (k,) int
+    solver : {"igl", "ours"}
+    iterations : int
+
+    Returns
+    -------
+    An object with ``solve(bc, U0=None) -> (n,3) float``.
+    """
+    if solver == "igl":
+        return IglArap(V, T, fixed, iterations)
+    if solver == "ours":
+        from .arap_grid import GridArap  # noqa: WPS433
+
+        return GridArap(V, T, fixed, iterations)
+    raise ValueError(f"unknown ARAP solver {solver!r}")

@@ -1,0 +1,147 @@
+"""Small dataclasses passed between pipeline stages (NumPy only, no ``pxr``).
+
+Everything is in meters, in the stage's own axes (the up axis is ``up``:
+1 for Y-up, 2 for Z-up). Matrices are USD's row-vector convention
+(``p' = p @ M``; translation in ``M[3, :3]``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Motion:
+    """One skeleton's baked motion.
+
+    Attributes
+    ----------
+    skeleton, animation : str
+        Composed prim paths of the Skeleton and its bound SkelAnimation.
+    times : (F,) float
+        Stage time codes of the animation's samples.
+    joints : list of str
+        Joint tokens in Skeleton order.
+    parents : (J,) int
+        Parent index per joint (-1 for a root).
+    world : (F,J,4,4) float
+        Joint world transforms in meters.
+    skel_world : (F,4,4) float
+        The Skeleton prim's local-to-world transform in meters.
+    up : int
+        Up axis index.
+    """
+
+    skeleton: str
+    animation: str
+    times: np.ndarray
+    joints: list
+    parents: np.ndarray
+    world: np.ndarray
+    skel_world: np.ndarray
+    up: int = 1
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Joint world positions, ``(F,J,3) float``."""
+        return self.world[:, :, 3, :3]
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.world.shape[0])
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.world.shape[1])
+
+
+@dataclass
+class Obstacles:
+    """Sphere (and capsule) obstacles sampled at the motion's times.
+
+    Attributes
+    ----------
+    names : list of str
+        Prim path per sphere.
+    centers : (F,S,3) float
+        World centres, meters.
+    radii : (F,S) float
+        World radii, meters; 0 where the sphere is invisible at that time.
+    capsules : (F,C,2,3) float
+        Segment end points of capsule obstacles (other characters' bones), meters.
+    capsule_radii : (C,) float
+    capsule_names : list of str
+    """
+
+    names: list
+    centers: np.ndarray
+    radii: np.ndarray
+    capsules: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2, 3)))
+    capsule_radii: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    capsule_names: list = field(default_factory=list)
+
+    @property
+    def n_spheres(self) -> int:
+        return int(self.radii.shape[1]) if self.radii.ndim == 2 else 0
+
+    @property
+    def n_capsules(self) -> int:
+        return int(self.capsule_radii.shape[0])
+
+
+@dataclass
+class QAData:
+    """Everything a QA render or plot needs for one skeleton (meters).
+
+    Attributes
+    ----------
+    times : (F,) float
+        Stage time codes.
+    tcps : float
+        timeCodesPerSecond, for captions in seconds.
+    up : int
+        Up axis index.
+    parents : (J,) int
+    bones : (B,2) int
+        Joint index pairs (parent, child) of the body capsules.
+    body_radius : float
+    source : (F,J,3) float
+        Source joint positions.
+    result : (F,J,3) float
+        Deformed joint positions.
+    centers : (F,S,3) float
+    radii : (F,S) float
+    pen_before, pen_after : (F,) float
+        Deepest penetration per frame (meters).
+    ground : float
+        Ground height along ``up``.
+    lattice_shape : (3,) int
+        Vertex counts.
+    lattice_rest, lattice_deformed : (n,3) float
+    constraint_rest, constraint_target : (k,3) float
+        Constraint segments (rest vertex -> target).
+    pinned : (m,3) float
+    title : str
+    """
+
+    times: np.ndarray
+    tcps: float
+    up: int
+    parents: np.ndarray
+    bones: np.ndarray
+    body_radius: float
+    source: np.ndarray
+    result: np.ndarray
+    centers: np.ndarray
+    radii: np.ndarray
+    pen_before: np.ndarray
+    pen_after: np.ndarray
+    ground: float
+    lattice_shape: tuple
+    lattice_rest: np.ndarray
+    lattice_deformed: np.ndarray
+    constraint_rest: np.ndarray
+    constraint_target: np.ndarray
+    pinned: np.ndarray
+    title: str = ""
