@@ -1,0 +1,177 @@
+"""Avoid stage: lattice → constraints → ARAP → deform → pose, for one skeleton.
+
+Two methods:
+
+``paper``
+    The faithful single pass of Oshita (MiG 2017): one static lattice over the
+    whole clip, targets on the sphere surfaces along ``c - v``, bottom layer pinned.
+
+``default``
+    Goes beyond the paper (see :func:`deform_default`).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import constants as K
+from .arap import precompute
+from .body import frame_penetration, joint_classes, rigid_bones
+from .constraints import Targets, paper_targets
+from .lattice import Lattice, build, deform_points
+from .pose import refit
+from .types import Motion, Obstacles
+
+
+@dataclass
+class Settings:
+    """Effective settings for one skeleton (meters)."""
+
+    cell_size: float = K.CELL_SIZE
+    body_radius: float = K.BODY_RADIUS
+    margin: float = K.MARGIN
+    method: str = "default"
+    max_iterations: int = K.MAX_ITERATIONS
+    solver: str = "ours"
+    max_vertices: int = K.MAX_VERTICES
+    ground: float | None = None
+    ground_heights: object = None  # callable (x, z) -> height, for --ground meshes
+
+
+@dataclass
+class LatticeSolve:
+    """One solved lattice: rest grid, deformed vertices, constraints, frames it drives."""
+
+    lattice: Lattice
+    U: np.ndarray
+    targets: Targets
+    pinned: np.ndarray
+    frames: np.ndarray  # (F,) float weight in [0, 1] of this lattice per frame
+
+
+@dataclass
+class Deformation:
+    """Result of deforming one skeleton's motion."""
+
+    world: np.ndarray
+    Q: np.ndarray
+    bones: np.ndarray
+    nonrigid: list
+    chained: np.ndarray
+    in_body: np.ndarray
+    solves: list
+    pen_before: np.ndarray
+    pen_after: np.ndarray
+    ground: float
+    iterations: int = 1
+    notes: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+
+
+def _animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:
+    J = motion.n_joints
+    if anim_to_skel is None:
+        return np.ones(J, bool)
+    m = np.zeros(J, bool)
+    m[anim_to_skel[anim_to_skel >= 0]] = True
+    return m
+
+
+def _ground(P, in_body, up, settings: Settings) -> float:
+    if settings.ground is not None:
+        return float(settings.ground)
+    sel = P[:, in_body] if np.any(in_body) else P
+    return float(sel[..., up].min())
+
+
+def deform_paper(motion: Motion, obstacles: Obstacles, settings: Settings,
+                 anim_to_skel=None, progress=None) -> Deformation:
+    """The paper's single pass.
+
+    Parameters
+    ----------
+    motion : Motion
+    obstacles : Obstacles
+    settings : Settings
+    anim_to_skel : (A,) int, optional
+    progress : callable(stage: str, done: int, total: int), optional
+
+    Returns
+    -------
+    Deformation
+    """
+    tm = {}
+    t0 = time.perf_counter()
+    P = motion.positions
+    up = motion.up
+    bones, nonrigid = rigid_bones(P, motion.parents)
+    chained, in_body = joint_classes(P, motion.parents)
+    ground = _ground(P, in_body, up, settings)
+    pen_before = frame_penetration(P, bones, obstacles, settings.body_radius)
+    body_P = P[:, in_body] if np.any(in_body) else P
+    lo, hi = body_P.reshape(-1, 3).min(0), body_P.reshape(-1, 3).max(0)
+    lat = build(lo, hi, settings.cell_size, up, ground, pad=settings.body_radius,
+                max_vertices=settings.max_vertices)
+    tm["lattice"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    centers, radii = _sphere_like(obstacles)
+    center = body_P.reshape(-1, 3).mean(axis=0)
+    cb = None if progress is None else (lambda d: progress("constraints", d, motion.n_frames))
+    targets = paper_targets(lat, P, bones, centers, radii, settings.body_radius, center, cb)
+    tm["constraints"] = time.perf_counter() - t0
+
+    V = lat.vertices()
+    bottom = lat.bottom()
+    pinned = np.setdiff1d(bottom, targets.index)
+    t0 = time.perf_counter()
+    if targets.index.size == 0:
+        U = V.copy()
+    else:
+        fixed = np.concatenate([targets.index, pinned])
+        bc = np.concatenate([targets.position, V[pinned]])
+        solver = precompute(V, lat.tets(), fixed, solver=settings.solver)
+        U = solver.solve(bc)
+    tm["arap"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    Q = P.copy()
+    if targets.index.size:
+        Q[:, in_body] = deform_points(lat, U, P[:, in_body])
+    world = refit(motion.world, Q, motion.parents, chained, _animated_mask(motion, anim_to_skel)) \
+        if targets.index.size else motion.world.copy()
+    tm["pose"] = time.perf_counter() - t0
+    pen_after = frame_penetration(world[:, :, 3, :3], bones, obstacles, settings.body_radius)
+    solve = LatticeSolve(lattice=lat, U=U, targets=targets, pinned=pinned,
+                         frames=np.ones(motion.n_frames))
+    return Deformation(world=world, Q=Q, bones=bones, nonrigid=nonrigid, chained=chained,
+                       in_body=in_body, solves=[solve], pen_before=pen_before,
+                       pen_after=pen_after, ground=ground, timings=tm)
+
+
+def _sphere_like(obstacles: Obstacles):
+    """Spheres plus capsule obstacles approximated by spheres along each capsule."""
+    centers, radii = obstacles.centers, obstacles.radii
+    if obstacles.n_capsules:
+        ts = np.linspace(0.0, 1.0, 5)
+        caps = obstacles.capsules
+        cc = caps[:, :, None, 0, :] * (1 - ts)[None, None, :, None] + \
+            caps[:, :, None, 1, :] * ts[None, None, :, None]
+        F = caps.shape[0]
+        cc = cc.reshape(F, -1, 3)
+        rr = np.repeat(obstacles.capsule_radii, len(ts))[None, :].repeat(F, axis=0)
+        centers = np.concatenate([centers, cc], axis=1)
+        radii = np.concatenate([radii, rr], axis=1)
+    return centers, radii
+
+
+def deform(motion: Motion, obstacles: Obstacles, settings: Settings, anim_to_skel=None,
+           progress=None) -> Deformation:
+    """Deform with ``settings.method``."""
+    if settings.method == "paper":
+        return deform_paper(motion, obstacles, settings, anim_to_skel, progress)
+    from .avoid_default import deform_default
+
+    return deform_default(motion, obstacles, settings, anim_to_skel, progress)

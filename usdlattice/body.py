@@ -1,0 +1,179 @@
+"""Body stage: the capsules around rigid bones, and penetration into obstacles."""
+from __future__ import annotations
+
+import numpy as np
+
+from .constants import RIGID_ABS_TOL, RIGID_REL_TOL, ZERO_BONE
+
+
+def rigid_bones(P: np.ndarray, parents: np.ndarray):
+    """Bones whose length stays constant over the clip.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+        Joint positions (meters).
+    parents : (J,) int
+
+    Returns
+    -------
+    bones : (B,2) int
+        (parent, child) joint pairs of rigid bones longer than ``ZERO_BONE``.
+    nonrigid : list of (int, int, float, float)
+        (parent, child, min length, max length) of bones left out because their length varies.
+    """
+    bones, nonrigid = [], []
+    for j, p in enumerate(parents):
+        if p < 0:
+            continue
+        L = np.linalg.norm(P[:, j] - P[:, p], axis=-1)
+        mean = float(L.mean())
+        if mean <= ZERO_BONE:
+            continue
+        spread = float(L.max() - L.min())
+        if spread <= max(RIGID_REL_TOL * mean, RIGID_ABS_TOL):
+            bones.append((int(p), int(j)))
+        else:
+            nonrigid.append((int(p), int(j), float(L.min()), float(L.max())))
+    return np.array(bones, dtype=np.int64).reshape(-1, 2), nonrigid
+
+
+def joint_classes(P: np.ndarray, parents: np.ndarray):
+    """Classify joints for the pose refit.
+
+    Returns
+    -------
+    chained : (J,) bool
+        Joint hangs from its parent by a rigid (possibly zero-length) bone: its
+        position follows the parent's rotation.
+    in_body : (J,) bool
+        Joint is an end of a body capsule (or hangs rigidly from one).
+    """
+    J = len(parents)
+    chained = np.zeros(J, bool)
+    in_body = np.zeros(J, bool)
+    for j, p in enumerate(parents):
+        if p < 0:
+            continue
+        L = np.linalg.norm(P[:, j] - P[:, p], axis=-1)
+        mean = float(L.mean())
+        spread = float(L.max() - L.min())
+        if mean <= ZERO_BONE or spread <= max(RIGID_REL_TOL * mean, RIGID_ABS_TOL):
+            chained[j] = True
+            if mean > ZERO_BONE:
+                in_body[j] = in_body[p] = True
+    # zero-length chains hanging from body joints are body too
+    for j, p in enumerate(parents):
+        if p >= 0 and chained[j] and in_body[p]:
+            in_body[j] = True
+    return chained, in_body
+
+
+def segment_distance(X: np.ndarray, A: np.ndarray, B: np.ndarray):
+    """Distance from points to segments, and the closest parameter.
+
+    Parameters
+    ----------
+    X : (...,3) float
+    A, B : (...,3) float
+        Segment ends (broadcast against X).
+
+    Returns
+    -------
+    d : (...) float
+    s : (...) float
+        Parameter of the closest point in [0, 1].
+    """
+    AB = B - A
+    denom = np.maximum(np.einsum("...i,...i->...", AB, AB), 1e-18)
+    s = np.clip(np.einsum("...i,...i->...", X - A, AB) / denom, 0.0, 1.0)
+    C = A + s[..., None] * AB
+    return np.linalg.norm(X - C, axis=-1), s
+
+
+def capsule_penetration(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii: np.ndarray,
+                        body_radius: float):
+    """Penetration depth of every body capsule into every sphere.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+    bones : (B,2) int
+    centers : (F,S,3) float
+    radii : (F,S) float
+        0 means the sphere is absent at that frame.
+    body_radius : float
+
+    Returns
+    -------
+    depth : (F,B,S) float
+        ``max(0, r_s + r_b - dist(centre, bone))``.
+    closest : (F,B,S) float
+        Parameter along each bone of the closest point.
+    """
+    F = P.shape[0]
+    B, S = len(bones), centers.shape[1]
+    if B == 0 or S == 0:
+        return np.zeros((F, B, S)), np.zeros((F, B, S))
+    A = P[:, bones[:, 0]][:, :, None, :]
+    Bp = P[:, bones[:, 1]][:, :, None, :]
+    X = centers[:, None, :, :]
+    d, s = segment_distance(X, A, Bp)
+    depth = np.where(radii[:, None, :] > 0, np.maximum(0.0, radii[:, None, :] + body_radius - d), 0.0)
+    return depth, s
+
+
+def segment_segment_distance(A0, A1, B0, B1):
+    """Closest distance between segments (broadcast), ``(...) float``."""
+    d1, d2, r = A1 - A0, B1 - B0, A0 - B0
+    a = np.einsum("...i,...i->...", d1, d1)
+    e = np.einsum("...i,...i->...", d2, d2)
+    f = np.einsum("...i,...i->...", d2, r)
+    c = np.einsum("...i,...i->...", d1, r)
+    b = np.einsum("...i,...i->...", d1, d2)
+    denom = np.maximum(a * e - b * b, 1e-18)
+    s = np.clip(np.where(a * e - b * b > 1e-12, (b * f - c * e) / denom, 0.0), 0, 1)
+    t = (b * s + f) / np.maximum(e, 1e-18)
+    t = np.clip(t, 0, 1)
+    s = np.clip((b * t - c) / np.maximum(a, 1e-18), 0, 1)
+    diff = (A0 + s[..., None] * d1) - (B0 + t[..., None] * d2)
+    return np.linalg.norm(diff, axis=-1)
+
+
+def frame_penetration(P, bones, obstacles, body_radius):
+    """Deepest penetration per frame and per obstacle.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+    bones : (B,2) int
+    obstacles : Obstacles
+    body_radius : float
+
+    Returns
+    -------
+    per_obstacle : (F,S+C) float
+        Deepest bone penetration into each sphere, then each capsule obstacle.
+    """
+    depth, _ = capsule_penetration(P, bones, obstacles.centers, obstacles.radii, body_radius)
+    out = [depth.max(axis=1) if depth.size else np.zeros((P.shape[0], obstacles.n_spheres))]
+    if obstacles.n_capsules and len(bones):
+        A0 = P[:, bones[:, 0]][:, :, None, :]
+        A1 = P[:, bones[:, 1]][:, :, None, :]
+        B0 = obstacles.capsules[:, None, :, 0, :]
+        B1 = obstacles.capsules[:, None, :, 1, :]
+        d = segment_segment_distance(A0, A1, B0, B1)
+        cd = np.maximum(0.0, obstacles.capsule_radii[None, None, :] + body_radius - d)
+        out.append(cd.max(axis=1))
+    elif obstacles.n_capsules:
+        out.append(np.zeros((P.shape[0], obstacles.n_capsules)))
+    return np.concatenate(out, axis=1)
+
+
+def summarize(per_obstacle: np.ndarray, eps: float) -> dict:
+    """Penetration summary: sum over frames and obstacles of the deepest bone, max, frames > eps."""
+    if per_obstacle.size == 0:
+        return {"sum": 0.0, "max": 0.0, "frames": 0}
+    per_frame = per_obstacle.max(axis=1)
+    return {"sum": float(per_obstacle.sum()), "max": float(per_frame.max()),
+            "frames": int(np.count_nonzero(per_frame > eps))}

@@ -1,0 +1,268 @@
+"""usdlattice: lattice-guided collision avoidance for baked UsdSkel animation.
+
+Commands:
+  apply STAGE      deform the skeletons of STAGE so their bodies clear the obstacles,
+                   and write STEM.lattice.usda, STEM.anim.usda and STEM.deformed.usda
+  evaluate SOURCE RESULT
+                   compare a result stage against its source (penetration, foot slip,
+                   idle displacement, acceleration ratio, bone lengths), in meters
+  render STAGE     render a QA contact sheet of any stage usdlattice reads or wrote
+
+Exit status: 0 on success, 1 on a problem with the input (one line on stderr
+starting "usdlattice: error:"), 2 on a usage error.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+
+from . import __version__
+from . import constants as K
+from .errors import UsdLatticeError
+
+
+def _meters(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of meters") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of meters")
+    return v
+
+
+def _nonneg_meters(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of meters") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be zero or a positive number of meters")
+    return v
+
+
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must not be negative")
+    return v
+
+
+def _positive_count(text: str) -> int:
+    v = _count(text)
+    if v == 0:
+        raise argparse.ArgumentTypeError("must be at least 1")
+    return v
+
+
+APPLY_HELP = """\
+Deform every Skeleton with a bound SkelAnimation (or those named by --skeleton) so
+that its body - capsules of --body-radius around the rigid bones - clears every
+UsdGeom.Sphere on the stage (or those under --obstacles). Writes, in --out
+(default: the stage's folder), STEM.lattice.usda (the lattice, as guide meshes),
+STEM.anim.usda (over specs for each SkelAnimation) and STEM.deformed.usda (a root
+layer that sublayers both over the untouched source). The source is never written.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="usdlattice", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"usdlattice {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    a = sub.add_parser("apply", help="deform a stage's skeletons to clear its obstacles",
+                       description=APPLY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    a.add_argument("stage", metavar="STAGE", help="a .usda, .usdc or .usdz stage")
+    a.add_argument("--out", metavar="DIR", help="output folder (default: STAGE's folder)")
+    a.add_argument("--skeleton", metavar="PRIM_PATH", nargs="+", action="extend", dest="skeletons",
+                   help="Skeleton prims to deform (default: every Skeleton with a bound animation)")
+    a.add_argument("--obstacles", metavar="PRIM_PATH", nargs="+", action="extend",
+                   help="only spheres under these prims are obstacles (default: every Sphere)")
+    a.add_argument("--obstacle-skeleton", metavar="PRIM_PATH", nargs="+", action="extend",
+                   dest="obstacle_skeletons",
+                   help="other skeletons whose bones are moving capsule obstacles")
+    a.add_argument("--cell-size", metavar="METERS", type=_meters,
+                   help=f"lattice cell edge in meters (default {K.CELL_SIZE})")
+    a.add_argument("--body-radius", metavar="METERS", type=_meters,
+                   help=f"capsule radius around the bones in meters (default {K.BODY_RADIUS})")
+    a.add_argument("--margin", metavar="METERS", type=_nonneg_meters,
+                   help=f"extra clearance in meters (default {K.MARGIN}; default method only)")
+    a.add_argument("--method", choices=["default", "paper"],
+                   help="'paper': the single pass of Oshita 2017; 'default' (default): windowed, "
+                        "iterated until clear, feet kept")
+    a.add_argument("--max-iterations", metavar="N", type=_count,
+                   help=f"avoidance iterations of the default method (default {K.MAX_ITERATIONS})")
+    a.add_argument("--solver", choices=["ours", "igl"], default="ours",
+                   help="ARAP backend: our regular-grid solver (default) or libigl (reference)")
+    a.add_argument("--max-vertices", metavar="N", type=_positive_count, default=K.MAX_VERTICES,
+                   help=f"refuse lattices larger than this (default {K.MAX_VERTICES})")
+    a.add_argument("--ground", metavar="PRIM_PATH",
+                   help="a UsdGeom.Mesh used as the ground (default: the lowest joint height)")
+    a.add_argument("--report", metavar="FILE.json", help="write a JSON report")
+    a.add_argument("--render", action="store_true",
+                   help="also write STEM.qa.png (contact sheet) and STEM.penetration.png")
+    a.add_argument("--movie", metavar="FILE.gif", help="also write a before/after animation")
+    a.add_argument("--force", action="store_true",
+                   help="deform a stage that already contains usdlattice output")
+    a.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    a.add_argument("--debug", action="store_true", help="show tracebacks")
+
+    e = sub.add_parser("evaluate", help="compare a result stage against its source")
+    e.add_argument("source", metavar="SOURCE")
+    e.add_argument("result", metavar="RESULT")
+    e.add_argument("--skeleton", metavar="PRIM_PATH", nargs="+", action="extend", dest="skeletons")
+    e.add_argument("--obstacles", metavar="PRIM_PATH", nargs="+", action="extend")
+    e.add_argument("--body-radius", metavar="METERS", type=_meters, default=K.BODY_RADIUS)
+    e.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    e.add_argument("--debug", action="store_true", help="show tracebacks")
+
+    r = sub.add_parser("render", help="render a QA contact sheet of a stage")
+    r.add_argument("stage", metavar="STAGE_OR_DEFORMED")
+    r.add_argument("--out", metavar="FILE.png", required=True)
+    r.add_argument("--frame", metavar="T", type=float, nargs="+", action="extend", dest="frames")
+    r.add_argument("--skeleton", metavar="PRIM_PATH")
+    r.add_argument("--body-radius", metavar="METERS", type=_meters, default=K.BODY_RADIUS)
+    r.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+class _Progress:
+    """tqdm bars on a terminal; nothing otherwise."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+        self.stage = None
+
+    def __call__(self, stage, done, total):
+        if not self.enabled:
+            return
+        if stage != self.stage:
+            self.close()
+            from tqdm import tqdm
+
+            self.stage = stage
+            self.bar = tqdm(total=total, desc=stage, leave=False, file=sys.stderr,
+                            dynamic_ncols=True)
+        if self.bar is not None:
+            self.bar.n = done
+            self.bar.refresh()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+            self.stage = None
+
+
+def _err(msg: str) -> None:
+    msg = " ".join(str(msg).split())
+    sys.stderr.write(f"usdlattice: error: {msg}\n")
+
+
+def _cmd_apply(args) -> int:
+    from .apply import Options, run
+
+    opts = Options(stage=args.stage, out=args.out, skeletons=args.skeletons,
+                   obstacles=args.obstacles, obstacle_skeletons=args.obstacle_skeletons,
+                   cell_size=args.cell_size, body_radius=args.body_radius, margin=args.margin,
+                   method=args.method, max_iterations=args.max_iterations, solver=args.solver,
+                   max_vertices=args.max_vertices, ground=args.ground, report=args.report,
+                   force=args.force, render=args.render, movie=args.movie)
+    bar = _Progress(enabled=not args.quiet and sys.stderr.isatty())
+    warned = set()
+
+    def warn(msg):
+        if msg not in warned:
+            warned.add(msg)
+            bar.close()
+            sys.stderr.write(f"usdlattice: warning: {msg}\n")
+
+    def info(msg):
+        if not args.quiet:
+            bar.close()
+            sys.stderr.write(f"usdlattice: {msg}\n")
+
+    try:
+        report = run(opts, progress=bar, warn=warn, info_cb=info)
+    finally:
+        bar.close()
+    if not args.quiet:
+        o = report["outputs"]
+        sys.stdout.write(f"wrote {o['root']}\n      {o['anim']}\n      {o['lattice']}\n")
+        for skel, files in report.get("renders", {}).items():
+            for kind, path in sorted(files.items()):
+                sys.stdout.write(f"wrote {path}\n")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from .evaluate import evaluate_stages, format_table
+
+    result = evaluate_stages(args.source, args.result, args.skeletons, args.obstacles,
+                             args.body_radius)
+    if args.json:
+        sys.stdout.write(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    else:
+        sys.stdout.write(format_table(result))
+    return 0
+
+
+def _cmd_render(args) -> int:
+    from .evaluate import render_stage
+
+    render_stage(args.stage, args.out, args.frames, args.skeleton, args.body_radius)
+    sys.stdout.write(f"wrote {args.out}\n")
+    return 0
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``usdlattice`` command; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    debug = getattr(args, "debug", False) or os.environ.get("USDLATTICE_DEBUG") == "1"
+    try:
+        if args.command == "apply":
+            return _cmd_apply(args)
+        if args.command == "evaluate":
+            return _cmd_evaluate(args)
+        if args.command == "render":
+            return _cmd_render(args)
+    except UsdLatticeError as exc:
+        if debug:
+            raise
+        _err(exc)
+        return 1
+    except KeyboardInterrupt:
+        _err("interrupted; no output was changed")
+        return 130
+    except MemoryError:
+        if debug:
+            raise
+        _err("out of memory; use a larger --cell-size or a lower --max-vertices")
+        return 1
+    except OSError as exc:
+        if debug:
+            raise
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        _err(f"{where}{exc.strerror or exc}")
+        return 1
+    except Exception as exc:  # noqa: BLE001 - last resort: never a traceback on a farm
+        if debug:
+            raise
+        _err(f"internal error ({type(exc).__name__}: {exc}); rerun with --debug and report it")
+        return 1
+    parser.error("unknown command")
+    return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

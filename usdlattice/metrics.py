@@ -1,0 +1,151 @@
+"""Metrics stage: how well a result avoids, and what else it changed (meters).
+
+Used by ``apply --report`` and ``usdlattice evaluate``. Pure NumPy.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import constants as K
+from .body import capsule_penetration, frame_penetration, summarize
+
+
+def body_height(P: np.ndarray, up: int, ground: float) -> float:
+    """Tallest joint height above the ground over the clip (m)."""
+    return float(max(np.max(P[..., up]) - ground, 1e-3))
+
+
+def planted(P: np.ndarray, up: int, ground: float, dt: np.ndarray, joints=None):
+    """Foot plants of the source: near-ground, slow joints.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+    up : int
+    ground : float
+    dt : (F,) float
+        Seconds between samples (``dt[0]`` repeats ``dt[1]``).
+    joints : (J,) bool, optional
+        Candidate joints (default: all).
+
+    Returns
+    -------
+    feet : (J,) bool
+        Joints that ever come near the ground (feet and toes).
+    plant : (F,J) bool
+        Frames where each foot joint is planted.
+    """
+    F, J = P.shape[:2]
+    H = body_height(P, up, ground)
+    h = P[..., up] - ground
+    cand = np.ones(J, bool) if joints is None else joints.copy()
+    minh = h.min(axis=0)
+    feet = cand & (minh < K.PLANT_HEIGHT_FRAC * H)
+    if F < 2:
+        return feet, np.zeros((F, J), bool) | feet[None]
+    v = np.zeros((F, J))
+    d = np.linalg.norm(np.diff(P, axis=0), axis=-1) / np.maximum(dt[1:, None], 1e-9)
+    v[1:-1] = np.minimum(d[:-1], d[1:])
+    v[0], v[-1] = d[0], d[-1]
+    plant = feet[None] & (h - minh[None] < 0.5 * K.PLANT_HEIGHT_FRAC * H) & \
+        (v < K.PLANT_SPEED_FRAC * H)
+    return feet, plant
+
+
+def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcps,
+             in_body=None) -> dict:
+    """All metrics of a result against its source.
+
+    Parameters
+    ----------
+    src_P, res_P : (F,J,3) float
+    bones : (B,2) int
+        Body capsules (rigid bones of the source).
+    obstacles : Obstacles
+    body_radius : float
+    up : int
+    ground : float
+    times : (F,) float
+        Time codes.
+    tcps : float
+    in_body : (J,) bool, optional
+
+    Returns
+    -------
+    dict
+        ``penetration_m`` (before/after sum, max, frames), ``foot_slip_m`` (max, mean),
+        ``idle_displacement_m``, ``acceleration_ratio``, ``bone_length_change``
+        (max absolute m and relative).
+    """
+    F, J = src_P.shape[:2]
+    in_body = np.ones(J, bool) if in_body is None else in_body
+    before = frame_penetration(src_P, bones, obstacles, body_radius)
+    after = frame_penetration(res_P, bones, obstacles, body_radius)
+    out = {"penetration_m": {"before": summarize(before, K.PEN_FRAME_EPS),
+                             "after": summarize(after, K.PEN_FRAME_EPS)}}
+    secs = np.asarray(times, float) / float(tcps)
+    dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
+    feet, plant = planted(src_P, up, ground, dt, in_body)
+    disp = np.linalg.norm(res_P - src_P, axis=-1)
+    slip = disp[plant]
+    out["foot_slip_m"] = {"max": float(slip.max()) if slip.size else 0.0,
+                          "mean": float(slip.mean()) if slip.size else 0.0,
+                          "planted_samples": int(plant.sum())}
+    # idle frames: the source body is far from every obstacle
+    clear = distance_to_obstacles(src_P, bones, obstacles, body_radius)
+    idle = clear > K.IDLE_DISTANCE
+    sel = disp[idle][:, in_body] if np.any(idle) else np.zeros((0, 0))
+    out["idle_displacement_m"] = {"mean": float(sel.mean()) if sel.size else 0.0,
+                                  "max": float(sel.max()) if sel.size else 0.0,
+                                  "frames": int(idle.sum())}
+    out["acceleration_ratio"] = acceleration_ratio(src_P[:, in_body], res_P[:, in_body], dt)
+    if len(bones):
+        Ls = np.linalg.norm(src_P[:, bones[:, 1]] - src_P[:, bones[:, 0]], axis=-1)
+        Lr = np.linalg.norm(res_P[:, bones[:, 1]] - res_P[:, bones[:, 0]], axis=-1)
+        dL = np.abs(Lr - Ls)
+        out["bone_length_change"] = {"max_m": float(dL.max()),
+                                     "max_relative": float((dL / np.maximum(Ls, 1e-9)).max())}
+    else:
+        out["bone_length_change"] = {"max_m": 0.0, "max_relative": 0.0}
+    return out
+
+
+def distance_to_obstacles(P, bones, obstacles, body_radius) -> np.ndarray:
+    """Gap between the body surface and the nearest obstacle surface per frame, ``(F,)`` m
+    (negative when penetrating; +inf without obstacles)."""
+    F = P.shape[0]
+    gap = np.full(F, np.inf)
+    if len(bones) and obstacles.n_spheres:
+        # depth with an inflated body radius gives the gap: gap = -(depth) when >0
+        A = P[:, bones[:, 0]][:, :, None, :]
+        B = P[:, bones[:, 1]][:, :, None, :]
+        from .body import segment_distance
+
+        d, _ = segment_distance(obstacles.centers[:, None], A, B)
+        g = d - obstacles.radii[:, None, :] - body_radius
+        g = np.where(obstacles.radii[:, None, :] > 0, g, np.inf)
+        gap = np.minimum(gap, g.min(axis=(1, 2)))
+    if len(bones) and obstacles.n_capsules:
+        from .body import segment_segment_distance
+
+        A0 = P[:, bones[:, 0]][:, :, None, :]
+        A1 = P[:, bones[:, 1]][:, :, None, :]
+        d = segment_segment_distance(A0, A1, obstacles.capsules[:, None, :, 0],
+                                     obstacles.capsules[:, None, :, 1])
+        g = d - obstacles.capsule_radii[None, None, :] - body_radius
+        gap = np.minimum(gap, g.min(axis=(1, 2)))
+    return gap
+
+
+def acceleration_ratio(src: np.ndarray, res: np.ndarray, dt: np.ndarray) -> float:
+    """Mean joint acceleration of the result over the source's (1 = unchanged)."""
+    if src.shape[0] < 3:
+        return 1.0
+    h = np.maximum(dt[1:-1], 1e-9)[:, None, None] if dt.size > 2 else 1.0
+    a_s = np.linalg.norm((src[2:] - 2 * src[1:-1] + src[:-2]) / h ** 2, axis=-1).mean()
+    a_r = np.linalg.norm((res[2:] - 2 * res[1:-1] + res[:-2]) / h ** 2, axis=-1).mean()
+    return float(a_r / a_s) if a_s > 0 else 1.0
+
+
+__all__ = ["evaluate", "planted", "body_height", "distance_to_obstacles", "acceleration_ratio",
+           "capsule_penetration"]

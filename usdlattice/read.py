@@ -1,0 +1,580 @@
+"""Read stage: open a USD stage and turn skeletons and obstacles into arrays.
+
+This is one of the two modules (with :mod:`usdlattice.write`) that touch ``pxr``.
+All arrays it returns are in meters, in the stage's axes.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import AnimationError, ObstacleError, SkeletonError, StageError
+from .types import Motion, Obstacles
+
+
+@dataclass
+class StageInfo:
+    """Stage-level metadata that every written layer repeats."""
+
+    path: str
+    meters_per_unit: float
+    up_axis: str
+    up: int
+    tcps: float
+    fps: float
+    start: float | None
+    end: float | None
+    default_prim: str
+    layer_ids: list = field(default_factory=list)
+
+
+@dataclass
+class AnimSource:
+    """What the writer needs to author an override for one SkelAnimation.
+
+    Attributes
+    ----------
+    path : str
+        Composed prim path of the SkelAnimation.
+    joints : list of str
+        The animation's own joint order.
+    anim_to_skel : (A,) int
+        Skeleton joint index of each animation joint (-1 when the skeleton lacks it).
+    translations, rotations, scales : (F,A,3), (F,A,4), (F,A,3) float
+        Local components per sample time, in stage units; rotations as (w, x, y, z).
+    type_names : dict
+        USD value type name of each attribute (e.g. ``"float3[]"``).
+    """
+
+    path: str
+    joints: list
+    anim_to_skel: np.ndarray
+    translations: np.ndarray
+    rotations: np.ndarray
+    scales: np.ndarray
+    type_names: dict
+
+
+@dataclass
+class SkeletonData:
+    """One animated skeleton as read from the stage."""
+
+    motion: Motion
+    anim: AnimSource
+    rest_local: np.ndarray  # (J,4,4) stage units
+    meters_per_unit: float
+    settings_prim: object = None  # the Skeleton Usd.Prim (for authored settings)
+    instance_proxy: bool = False
+
+
+@contextlib.contextmanager
+def captured_diagnostics(sink: list):
+    """Redirect the process's stderr (fd 2) while USD runs, keep its lines in ``sink``."""
+    try:
+        fd = os.dup(2)
+    except OSError:  # pragma: no cover - no fd 2
+        yield
+        return
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(fd, 2)
+            os.close(fd)
+            tmp.seek(0)
+            text = tmp.read().decode("utf-8", "replace")
+            sink.extend(line for line in text.splitlines() if line.strip())
+
+
+def _first_diag(diags, fallback):
+    for line in diags:
+        line = line.strip()
+        if line and not line.startswith("----"):
+            return line.replace("\n", " ")[:300]
+    return fallback
+
+
+def open_stage(path: str, diagnostics: list | None = None):
+    """Open a stage read-only, turning USD failures into :class:`StageError`.
+
+    Parameters
+    ----------
+    path : str
+        .usda, .usdc or .usdz file.
+    diagnostics : list, optional
+        Receives USD's own warning and error lines.
+
+    Returns
+    -------
+    Usd.Stage
+    """
+    from pxr import Sdf, Tf, Usd
+
+    diags = [] if diagnostics is None else diagnostics
+    if not os.path.exists(path):
+        raise StageError(f"{path}: no such file")
+    if os.path.isdir(path):
+        raise StageError(f"{path}: is a directory, not a USD file")
+    if not os.access(path, os.R_OK):
+        raise StageError(f"{path}: cannot read the file (permission denied)")
+    try:
+        with open(path, "rb") as fh:
+            fh.read(1)
+    except OSError as exc:
+        raise StageError(f"{path}: cannot read the file ({exc.strerror})") from None
+    try:
+        with captured_diagnostics(diags):
+            layer = Sdf.Layer.FindOrOpen(path)
+            if layer is None:
+                raise StageError(f"{path}: not a readable USD layer")
+            stage = Usd.Stage.Open(layer, Usd.Stage.LoadAll)
+    except Tf.ErrorException as exc:
+        msg = str(exc).strip().splitlines()
+        detail = next((m.strip() for m in msg if "Error" in m or "error" in m or "syntax" in m),
+                      msg[-1].strip() if msg else "")
+        raise StageError(f"{path}: cannot open the stage ({_squash(detail)})") from None
+    if stage is None:
+        raise StageError(f"{path}: cannot open the stage ({_first_diag(diags, 'unknown error')})")
+    _check_composition(stage, path, diags)
+    return stage
+
+
+def _squash(text: str) -> str:
+    text = " ".join(str(text).split())
+    return text[:300]
+
+
+def _check_composition(stage, path, diags):
+    """Fail on missing or cyclic sublayers / references."""
+    from pxr import Sdf
+
+    problems = []
+    for line in diags:
+        low = line.lower()
+        if "cycle" in low or "cyclic" in low:
+            problems.append("a cyclic sublayer or reference")
+        elif "could not open" in low or "failed to open" in low or "unresolved" in low \
+                or "could not resolve" in low:
+            problems.append(_squash(line))
+    root = stage.GetRootLayer()
+    for sub in root.subLayerPaths:
+        if Sdf.Layer.FindOrOpenRelativeToLayer(root, sub) is None:
+            problems.append(f"missing sublayer @{sub}@")
+    errs = stage.GetCompositionErrors() if hasattr(stage, "GetCompositionErrors") else []
+    for err in errs:
+        text = str(err)
+        if "cycle" in text.lower():
+            problems.append("a cyclic sublayer or reference")
+        else:
+            problems.append(_squash(text))
+    if problems:
+        raise StageError(f"{path}: composition failed: {problems[0]}; fix or remove the arc")
+
+
+def stage_info(stage, path: str) -> StageInfo:
+    """Units, axes and time metadata of the stage's root layer."""
+    from pxr import UsdGeom
+
+    mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
+    if not (np.isfinite(mpu) and mpu > 0):
+        raise StageError(f"{path}: metersPerUnit {mpu} is not a positive number")
+    up_axis = str(UsdGeom.GetStageUpAxis(stage))
+    up = 2 if up_axis == "Z" else 1
+    root = stage.GetRootLayer()
+    start = stage.GetStartTimeCode() if root.HasStartTimeCode() else None
+    end = stage.GetEndTimeCode() if root.HasEndTimeCode() else None
+    dp = stage.GetDefaultPrim()
+    return StageInfo(path=path, meters_per_unit=mpu, up_axis=up_axis, up=up,
+                     tcps=float(stage.GetTimeCodesPerSecond()),
+                     fps=float(stage.GetFramesPerSecond()), start=start, end=end,
+                     default_prim=dp.GetName() if dp else "",
+                     layer_ids=[lyr.identifier for lyr in stage.GetLayerStack(includeSessionLayers=False)])
+
+
+def _predicate():
+    from pxr import Usd
+
+    return Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
+
+
+def find_skeletons(stage):
+    """All Skeleton prims, with their bound SkelAnimation (or None).
+
+    Returns
+    -------
+    list of (Usd.Prim skeleton, Usd.Prim or None animation)
+    """
+    from pxr import UsdSkel
+
+    out = []
+    for prim in stage.Traverse(_predicate()):
+        if prim.IsA(UsdSkel.Skeleton):
+            out.append((prim, _bound_animation(prim)))
+    return out
+
+
+def _bound_animation(skel_prim):
+    from pxr import UsdSkel
+
+    binding = UsdSkel.BindingAPI(skel_prim)
+    anim = binding.GetInheritedAnimationSource()
+    if not anim or not anim.IsValid():
+        # skel:animationSource authored on an ancestor SkelRoot
+        p = skel_prim.GetParent()
+        while p and not p.IsPseudoRoot():
+            rel = p.GetRelationship("skel:animationSource")
+            if rel and rel.GetTargets():
+                target = p.GetStage().GetPrimAtPath(rel.GetTargets()[0])
+                if target and target.IsValid():
+                    anim = target
+                break
+            p = p.GetParent()
+    if anim and anim.IsValid() and anim.IsA(UsdSkel.Animation):
+        return anim
+    return None
+
+
+def select_skeletons(stage, path: str, wanted=None):
+    """The skeletons to deform.
+
+    Parameters
+    ----------
+    wanted : list of str, optional
+        Prim paths from ``--skeleton``; default every Skeleton with a bound animation.
+
+    Returns
+    -------
+    list of (Usd.Prim, Usd.Prim)
+    """
+    found = find_skeletons(stage)
+    if not found:
+        raise SkeletonError(f"{path}: no Skeleton prim on the stage; nothing to deform")
+    names = ", ".join(str(p.GetPath()) for p, _ in found)
+    if wanted:
+        sel = []
+        for w in wanted:
+            match = [(p, a) for p, a in found if str(p.GetPath()) == w]
+            if not match:
+                raise SkeletonError(f"--skeleton {w}: no such Skeleton; skeletons found: {names}")
+            if match[0][1] is None:
+                raise SkeletonError(f"--skeleton {w}: the Skeleton has no bound SkelAnimation "
+                                    "(skel:animationSource)")
+            sel.append(match[0])
+    else:
+        sel = [(p, a) for p, a in found if a is not None]
+        if not sel:
+            raise SkeletonError(f"{path}: no Skeleton has a bound SkelAnimation "
+                                f"(skel:animationSource); skeletons found: {names}")
+    by_anim = {}
+    for p, a in sel:
+        by_anim.setdefault(str(a.GetPath()), []).append(str(p.GetPath()))
+    for a, skels in by_anim.items():
+        if len(skels) > 1:
+            raise SkeletonError(f"skeletons {' and '.join(skels)} share the SkelAnimation {a}; "
+                                "deform them one at a time with --skeleton, or give each its own "
+                                "animation")
+    return sel
+
+
+def _matrices(arr) -> np.ndarray:
+    return np.array(arr, dtype=np.float64).reshape(-1, 4, 4)
+
+
+def _to_meters(M: np.ndarray, mpu: float) -> np.ndarray:
+    out = np.array(M, dtype=np.float64, copy=True)
+    out[..., 3, :3] *= mpu
+    return out
+
+
+def _check_finite(name, arr, where):
+    arr = np.asarray(arr, dtype=np.float64)
+    if arr.size and not np.all(np.isfinite(arr)):
+        raise AnimationError(f"{where}: {name} contains NaN or inf; fix the animation data")
+
+
+def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -> SkeletonData:
+    """World-space motion of one skeleton at every sample time of its animation.
+
+    Parameters
+    ----------
+    stage : Usd.Stage
+    info : StageInfo
+    skel_prim, anim_prim : Usd.Prim
+    progress : callable, optional
+        Called with the number of frames read so far.
+
+    Returns
+    -------
+    SkeletonData
+    """
+    from pxr import Usd, UsdGeom, UsdSkel
+
+    spath = str(skel_prim.GetPath())
+    apath = str(anim_prim.GetPath())
+    skel = UsdSkel.Skeleton(skel_prim)
+    cache = UsdSkel.Cache()
+    root = UsdSkel.Root.Find(skel_prim)
+    if root:
+        cache.Populate(root, _predicate())
+    query = cache.GetSkelQuery(skel)
+    if not query:
+        raise SkeletonError(f"{spath}: invalid Skeleton (check joints, restTransforms and "
+                            "bindTransforms have one entry per joint)")
+    topo = query.GetTopology()
+    ok, why = topo.Validate()
+    if not ok:
+        raise SkeletonError(f"{spath}: invalid joint topology ({why})")
+    joints = [str(j) for j in query.GetJointOrder()]
+    J = len(joints)
+    parents = np.array([topo.GetParent(i) for i in range(J)], dtype=np.int64)
+    anim = UsdSkel.Animation(anim_prim)
+    anim_joints = [str(j) for j in anim.GetJointsAttr().Get() or []]
+    if not anim_joints:
+        raise AnimationError(f"{apath}: the SkelAnimation has no joints")
+    index = {j: i for i, j in enumerate(joints)}
+    anim_to_skel = np.array([index.get(j, -1) for j in anim_joints], dtype=np.int64)
+    if np.all(anim_to_skel < 0):
+        raise AnimationError(f"{apath}: none of the animation's joints are in {spath}")
+
+    tattr, rattr, sattr = anim.GetTranslationsAttr(), anim.GetRotationsAttr(), anim.GetScalesAttr()
+    anim_query = cache.GetAnimQuery(anim)
+    times = [float(t) for t in anim_query.GetJointTransformTimeSamples()]
+    if not times:
+        raise AnimationError(f"{apath}: the SkelAnimation has no time samples; nothing to deform")
+    times = np.array(sorted(set(times)), dtype=np.float64)
+    F, A = len(times), len(anim_joints)
+
+    mpu = info.meters_per_unit
+    world = np.empty((F, J, 4, 4))
+    skel_world = np.empty((F, 4, 4))
+    tr = np.empty((F, A, 3))
+    ro = np.empty((F, A, 4))
+    sc = np.empty((F, A, 3))
+    rest = _matrices(skel.GetRestTransformsAttr().Get() or [])
+    if rest.shape[0] != J:
+        raise SkeletonError(f"{spath}: restTransforms has {rest.shape[0]} entries for {J} joints")
+    rest_t, rest_r, rest_s = _decompose_rest(rest)
+    for f, t in enumerate(times):
+        tc = Usd.TimeCode(t)
+        vals = []
+        for name, attr, width, rest_v in (("translations", tattr, 3, rest_t),
+                                          ("rotations", rattr, 4, rest_r),
+                                          ("scales", sattr, 3, rest_s)):
+            v = attr.Get(tc) if attr and attr.HasValue() else None
+            if v is None:
+                arr = np.array([rest_v[i] if i >= 0 else _IDENT[width] for i in anim_to_skel])
+            else:
+                if width == 4:
+                    arr = np.array([[q.GetReal(), *q.GetImaginary()] for q in v], dtype=np.float64) \
+                        if len(v) else np.zeros((0, 4))
+                else:
+                    arr = np.array(v, dtype=np.float64).reshape(-1, 3)
+                if arr.shape[0] != A:
+                    raise AnimationError(
+                        f"{apath}: {name} has {arr.shape[0]} entries at time {t:g} for {A} "
+                        "joints; every array must match the animation's joints")
+            _check_finite(name, arr, f"{apath} at time {t:g}")
+            vals.append(arr)
+        tr[f], ro[f], sc[f] = vals
+        qn = np.linalg.norm(ro[f], axis=1)
+        if np.any(qn < 1e-6):
+            j = anim_joints[int(np.argmin(qn))]
+            raise AnimationError(f"{apath}: zero or denormal rotation quaternion for joint {j} at "
+                                 f"time {t:g}; fix the animation data")
+        xf = UsdGeom.XformCache(tc)
+        W = _matrices(query.ComputeJointWorldTransforms(xf))
+        S = np.array(xf.GetLocalToWorldTransform(skel_prim), dtype=np.float64)
+        if W.shape[0] != J:
+            raise AnimationError(f"{apath}: could not compute the pose at time {t:g}")
+        if not np.all(np.isfinite(W)) or not np.all(np.isfinite(S)):
+            raise AnimationError(f"{spath}: non-finite joint or prim transforms at time {t:g}")
+        world[f] = _to_meters(W, mpu)
+        skel_world[f] = _to_meters(S, mpu)
+        if progress is not None:
+            progress(f + 1)
+    motion = Motion(skeleton=spath, animation=apath, times=times, joints=joints, parents=parents,
+                    world=world, skel_world=skel_world, up=info.up)
+    type_names = {n: (str(a.GetTypeName()) if a else "") for n, a in
+                  (("translations", tattr), ("rotations", rattr), ("scales", sattr))}
+    src = AnimSource(path=apath, joints=anim_joints, anim_to_skel=anim_to_skel, translations=tr,
+                     rotations=ro, scales=sc, type_names=type_names)
+    return SkeletonData(motion=motion, anim=src, rest_local=rest, meters_per_unit=mpu,
+                        settings_prim=skel_prim,
+                        instance_proxy=bool(anim_prim.IsInstanceProxy() or anim_prim.IsInPrototype()))
+
+
+_IDENT = {3: np.zeros(3), 4: np.array([1.0, 0, 0, 0])}
+
+
+def _decompose_rest(M: np.ndarray):
+    """Translation, (w,x,y,z) rotation and scale of row-vector local matrices."""
+    from .pose import decompose
+
+    return decompose(M)
+
+
+def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=None,
+                   skip_prims=()) -> Obstacles:
+    """Sphere obstacles sampled at ``times``.
+
+    Parameters
+    ----------
+    times : (F,) float
+        Stage time codes.
+    roots : list of str, optional
+        Only spheres under these paths (``--obstacles``).
+    warn : callable, optional
+        Receives one-line warnings.
+    skip_prims : iterable of str
+        Paths to leave out (e.g. the character's own geometry).
+
+    Returns
+    -------
+    Obstacles
+    """
+    from pxr import Sdf, Usd, UsdGeom
+
+    try:
+        from .settings import obstacle_settings
+    except ImportError:  # pragma: no cover - settings module not built yet
+        def obstacle_settings(prim):
+            return True, 0.0
+
+    warn = warn or (lambda msg: None)
+    mpu = info.meters_per_unit
+    if roots:
+        for r in roots:
+            p = stage.GetPrimAtPath(r) if Sdf.Path.IsValidPathString(r) else None
+            if not p or not p.IsValid():
+                raise ObstacleError(f"--obstacles {r}: no such prim on the stage")
+    spheres = []
+    for prim in stage.Traverse(_predicate()):
+        if not prim.IsA(UsdGeom.Sphere):
+            continue
+        path = str(prim.GetPath())
+        if roots and not any(path == r or path.startswith(r.rstrip("/") + "/") for r in roots):
+            continue
+        if any(path == s or path.startswith(s + "/") for s in skip_prims):
+            continue
+        enabled, padding = obstacle_settings(prim)
+        if not enabled:
+            continue
+        spheres.append((prim, padding))
+    F, S = len(times), len(spheres)
+    centers = np.zeros((F, S, 3))
+    radii = np.zeros((F, S))
+    for s, (prim, padding) in enumerate(spheres):
+        path = str(prim.GetPath())
+        sphere = UsdGeom.Sphere(prim)
+        rattr = sphere.GetRadiusAttr()
+        varying = rattr.ValueMightBeTimeVarying() or _xform_might_vary(prim) or _vis_might_vary(prim)
+        sample_times = times if varying else times[:1]
+        warned = False
+        for f, t in enumerate(sample_times):
+            tc = Usd.TimeCode(t)
+            r = rattr.Get(tc)
+            r = 1.0 if r is None else float(r)
+            if not np.isfinite(r) or r <= 0:
+                raise ObstacleError(f"{path}: sphere radius {r:g} at time {t:g} must be a positive "
+                                    "finite number")
+            M = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc), dtype=np.float64)
+            if not np.all(np.isfinite(M)):
+                raise ObstacleError(f"{path}: non-finite transform at time {t:g}")
+            lin = M[:3, :3]
+            scales = np.linalg.norm(lin, axis=1)
+            if np.min(scales) <= 0:
+                raise ObstacleError(f"{path}: degenerate (zero) scale at time {t:g}")
+            if (np.max(scales) - np.min(scales)) > 1e-6 * np.max(scales) and not warned:
+                warn(f"{path}: non-uniform scale makes an ellipsoid; using its bounding sphere")
+                warned = True
+            visible = UsdGeom.Imageable(prim).ComputeVisibility(tc) != UsdGeom.Tokens.invisible
+            centers[f, s] = M[3, :3] * mpu
+            radii[f, s] = (r * float(np.max(scales)) * mpu + padding) if visible else 0.0
+        if not varying:
+            centers[:, s] = centers[0, s]
+            radii[:, s] = radii[0, s]
+    return Obstacles(names=[str(p.GetPath()) for p, _ in spheres], centers=centers, radii=radii)
+
+
+def _xform_might_vary(prim) -> bool:
+    from pxr import UsdGeom
+
+    p = prim
+    while p and not p.IsPseudoRoot():
+        x = UsdGeom.Xformable(p)
+        if x and x.TransformMightBeTimeVarying():
+            return True
+        p = p.GetParent()
+    return False
+
+
+def _vis_might_vary(prim) -> bool:
+    from pxr import UsdGeom
+
+    p = prim
+    while p and not p.IsPseudoRoot():
+        img = UsdGeom.Imageable(p)
+        if img:
+            a = img.GetVisibilityAttr()
+            if a and a.ValueMightBeTimeVarying():
+                return True
+        p = p.GetParent()
+    return False
+
+
+def read_capsule_obstacles(stage, info: StageInfo, times: np.ndarray, skel_paths, radius: float,
+                           warn=None):
+    """Another character's rigid bones as moving capsule obstacles.
+
+    Returns
+    -------
+    capsules : (F,C,2,3) float
+    names : list of str
+    """
+    from .body import rigid_bones
+
+    segs, names = [], []
+    found = {str(p.GetPath()): (p, a) for p, a in find_skeletons(stage)}
+    for sp in skel_paths:
+        if sp not in found:
+            raise SkeletonError(f"--obstacle-skeleton {sp}: no such Skeleton; skeletons found: "
+                                f"{', '.join(sorted(found)) or 'none'}")
+        prim, anim = found[sp]
+        W = _sample_world(stage, info, prim, times)
+        P = W[:, :, 3, :3]
+        parents = _parents(prim)
+        bones, _ = rigid_bones(P, parents)
+        for a, b in bones:
+            segs.append(np.stack([P[:, a], P[:, b]], axis=1))
+            names.append(f"{sp}:{a}-{b}")
+    caps = np.stack(segs, axis=1) if segs else np.zeros((len(times), 0, 2, 3))
+    return caps, names
+
+
+def _parents(skel_prim):
+    from pxr import UsdSkel
+
+    skel = UsdSkel.Skeleton(skel_prim)
+    topo = UsdSkel.Topology(skel.GetJointsAttr().Get())
+    return np.array([topo.GetParent(i) for i in range(topo.GetNumJoints())], dtype=np.int64)
+
+
+def _sample_world(stage, info, skel_prim, times):
+    from pxr import Usd, UsdGeom, UsdSkel
+
+    cache = UsdSkel.Cache()
+    root = UsdSkel.Root.Find(skel_prim)
+    if root:
+        cache.Populate(root, _predicate())
+    q = cache.GetSkelQuery(UsdSkel.Skeleton(skel_prim))
+    out = []
+    for t in times:
+        tc = Usd.TimeCode(float(t))
+        out.append(_to_meters(_matrices(q.ComputeJointWorldTransforms(UsdGeom.XformCache(tc))),
+                              info.meters_per_unit))
+    return np.stack(out)
