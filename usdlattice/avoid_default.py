@@ -1,6 +1,352 @@
-"""Placeholder: the default method falls back to the paper's pass until built."""
-from .avoid import deform_paper
+"""The default method: clear the obstacles, keep the feet, leave far frames alone.
+
+What it changes relative to the paper's single pass (:func:`usdlattice.avoid.deform_paper`):
+
+1. **Time windows.** Only frames where the body comes within the clearance
+   (sphere radius + body radius + margin) of an obstacle are deformed at full
+   strength; the deformation fades in and out over short smoothstep ramps, and
+   each contact episode gets its own lattice (over the joints of that episode
+   only). Frames far from every obstacle are left exactly as they were, which
+   removes the paper's "unneeded motion" of a static lattice (its §6).
+2. **Clearance targets.** For each penetrating bone, the lattice cells holding
+   its closest point to the obstacle and its two joints are moved along the
+   obstacle's normal by the missing clearance, so the capsule *surface* clears.
+3. **Iterate until clear.** After each solve the pose is refit and the feet are
+   fixed, the remaining penetration is measured on the result, and the missing
+   clearance is added to the targets of the cells involved. It stops when no
+   capsule is deeper than the margin, or after ``max_iterations``. A solver is
+   cached per fixed-vertex set, so its factorisation is reused whenever an
+   iteration only changes target positions, and solves warm-start.
+4. **Feet.** Foot plants are detected in the source (near-ground, slow joints);
+   two-bone leg IK puts planted ankles and feet back where they were, with short
+   blends around each plant.
+
+Everything is deterministic: no random numbers, fixed iteration order.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import constants as K
+from .arap import precompute
+from .avoid import Deformation, LatticeSolve, _animated_mask, _ground, _sphere_like
+from .body import capsule_penetration, frame_penetration, joint_classes, rigid_bones
+from .constraints import Targets
+from .ik import foot_ik, leg_chains
+from .lattice import build, deform_points
+from .metrics import planted
+from .pose import refit
+from .types import Motion, Obstacles
+
+#: Ramp of the temporal blend, seconds (min, max).
+RAMP_S = (0.2, 0.5)
+#: Blend of foot plants in and out, seconds.
+PLANT_BLEND_S = 0.1
 
 
-def deform_default(motion, obstacles, settings, anim_to_skel=None, progress=None):
-    return deform_paper(motion, obstacles, settings, anim_to_skel, progress)
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> np.ndarray:
+    """Per-frame blend weight of the deformation.
+
+    1 on active frames; outside them a smoothstep ramp whose length is the time
+    until the body is farther than ``IDLE_DISTANCE`` from every obstacle, clamped
+    to ``RAMP_S``.
+
+    Parameters
+    ----------
+    active : (F,) bool
+    gap : (F,) float
+        Body-to-obstacle gap of the source (m).
+    secs : (F,) float
+        Sample times in seconds.
+
+    Returns
+    -------
+    w : (F,) float
+    """
+    F = len(active)
+    w = active.astype(float)
+    if not np.any(active):
+        return w
+    idx = np.flatnonzero(active)
+    # edges of active runs
+    starts = idx[np.r_[True, np.diff(idx) > 1]]
+    ends = idx[np.r_[np.diff(idx) > 1, True]]
+    for s, e in zip(starts, ends):
+        for edge, step in ((s, -1), (e, 1)):
+            # ramp length: until the gap exceeds IDLE_DISTANCE, within RAMP_S
+            j = edge
+            while 0 <= j + step < F and gap[j + step] < K.IDLE_DISTANCE:
+                j += step
+            t_far = abs(secs[j] - secs[edge])
+            ramp = float(np.clip(t_far, *RAMP_S))
+            k = edge + step
+            while 0 <= k < F:
+                dtk = abs(secs[k] - secs[edge])
+                if dtk >= ramp:
+                    break
+                w[k] = max(w[k], _smoothstep(1.0 - dtk / ramp))
+                k += step
+    return w
+
+
+def _runs(mask: np.ndarray):
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return []
+    starts = idx[np.r_[True, np.diff(idx) > 1]]
+    ends = idx[np.r_[np.diff(idx) > 1, True]]
+    return [np.arange(s, e + 1) for s, e in zip(starts, ends)]
+
+
+def _source_gap(P, bones, centers, radii, body_radius):
+    from .body import segment_distance
+
+    F = P.shape[0]
+    if len(bones) == 0 or centers.shape[1] == 0:
+        return np.full(F, np.inf)
+    A = P[:, bones[:, 0]][:, :, None, :]
+    B = P[:, bones[:, 1]][:, :, None, :]
+    d, _ = segment_distance(centers[:, None], A, B)
+    g = d - radii[:, None, :] - body_radius
+    g = np.where(radii[:, None, :] > 0, g, np.inf)
+    return g.min(axis=(1, 2))
+
+
+class _Window:
+    """One contact episode: its frames, lattice, targets and cached solvers."""
+
+    def __init__(self, frames, P, in_body, settings, up, ground):
+        self.frames = frames
+        sel = P[frames][:, in_body]
+        lo, hi = sel.reshape(-1, 3).min(0), sel.reshape(-1, 3).max(0)
+        pad = settings.body_radius + 2 * settings.cell_size
+        self.lat = build(lo, hi, settings.cell_size, up, ground, pad=pad,
+                         max_vertices=settings.max_vertices)
+        self.V = self.lat.vertices()
+        self.T = None
+        self.disp = {}          # vertex -> accumulated displacement (3,)
+        self.solvers = {}       # frozenset(fixed) -> solver
+        self.U = self.V.copy()
+        self.settings = settings
+        self.factorisations = 0
+
+    def add(self, corners, vec):
+        """Add ``vec`` to the targets of ``corners`` (farthest wins within one call)."""
+        for c in corners:
+            c = int(c)
+            self._pending.setdefault(c, []).append(vec)
+
+    def begin(self):
+        self._pending = {}
+
+    def commit(self):
+        changed = bool(self._pending)
+        for c, vecs in self._pending.items():
+            vecs = np.asarray(vecs)
+            best = vecs[np.argmax(np.linalg.norm(vecs, axis=1))]
+            self.disp[c] = self.disp.get(c, np.zeros(3)) + best
+        self._pending = {}
+        return changed
+
+    def solve(self):
+        if not self.disp:
+            self.U = self.V.copy()
+            return
+        idx = np.array(sorted(self.disp), dtype=np.int64)
+        bottom = self.lat.bottom()
+        pinned = np.setdiff1d(bottom, idx)
+        fixed = np.concatenate([idx, pinned])
+        key = fixed.tobytes()
+        if key not in self.solvers:
+            if self.T is None:
+                self.T = self.lat.tets()
+            self.solvers = {key: precompute(self.V, self.T, fixed, solver=self.settings.solver)}
+            self.factorisations += 1
+        solver = self.solvers[key]
+        tgt = self.V[idx] + np.array([self.disp[i] for i in idx])
+        # keep targets on or above the ground plane
+        up = self.lat.up
+        tgt[:, up] = np.maximum(tgt[:, up], self.lat.origin[up])
+        bc = np.concatenate([tgt, self.V[pinned]])
+        U0 = self.U.copy()
+        U0[fixed] = bc
+        self.U = solver.solve(bc, U0)
+        self.idx, self.pinned, self.tgt = idx, pinned, tgt
+
+
+def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None,
+                   progress=None) -> Deformation:
+    """Deform with the default method (see the module docstring).
+
+    Parameters
+    ----------
+    motion : Motion
+    obstacles : Obstacles
+    settings : usdlattice.avoid.Settings
+    anim_to_skel : (A,) int, optional
+    progress : callable(stage, done, total), optional
+
+    Returns
+    -------
+    Deformation
+    """
+    tm = {"lattice": 0.0, "constraints": 0.0, "arap": 0.0, "pose": 0.0, "feet": 0.0}
+    t0 = time.perf_counter()
+    P = motion.positions
+    F = motion.n_frames
+    up = motion.up
+    rb, mg = settings.body_radius, settings.margin
+    bones, nonrigid = rigid_bones(P, motion.parents)
+    chained, in_body = joint_classes(P, motion.parents)
+    ground = _ground(P, in_body, up, settings)
+    centers, radii = _sphere_like(obstacles)
+    pen_before = frame_penetration(P, bones, obstacles, rb)
+    animated = _animated_mask(motion, anim_to_skel)
+    notes = []
+
+    # source gap to the obstacles; active frames need clearance
+    gap = _source_gap(P, bones, centers, radii, rb)
+    active = gap < mg
+    if not np.any(active) or len(bones) == 0:
+        lat = build(P[:, in_body].reshape(-1, 3).min(0) if np.any(in_body) else P.reshape(-1, 3).min(0),
+                    P[:, in_body].reshape(-1, 3).max(0) if np.any(in_body) else P.reshape(-1, 3).max(0),
+                    settings.cell_size, up, ground, pad=rb, max_vertices=settings.max_vertices)
+        solve = LatticeSolve(lattice=lat, U=lat.vertices(), targets=Targets.empty(),
+                             pinned=np.zeros(0, np.int64), frames=np.zeros(F))
+        return Deformation(world=motion.world.copy(), Q=P.copy(), bones=bones, nonrigid=nonrigid,
+                           chained=chained, in_body=in_body, solves=[solve], pen_before=pen_before,
+                           pen_after=pen_before.copy(), ground=ground, iterations=0, notes=notes,
+                           timings=tm)
+    secs = motion.times / float(motion.tcps)
+    w = temporal_weights(active, gap, secs)
+    windows = [_Window(fr, P, in_body, settings, up, ground) for fr in _runs(w > 0)]
+    tm["lattice"] += time.perf_counter() - t0
+
+    # feet
+    dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
+    feet, plant = planted(P, up, ground, dt, in_body)
+    chains = leg_chains(motion.parents, P, feet)
+    beta = np.zeros((F, len(chains)))
+    for c, (h, k, a) in enumerate(chains):
+        from .ik import subtree
+
+        sub = subtree(motion.parents, a)
+        pl = plant[:, sub].any(axis=1).astype(float)
+        beta[:, c] = _blend_plants(pl, secs)
+
+    body_pts = np.flatnonzero(in_body)
+    world = motion.world.copy()
+    Q = P.copy()
+    R_clear = radii + rb + mg          # clearance radius per (F,S)
+    iterations = 0
+    max_it = max(int(settings.max_iterations), 1)
+    cur = P
+    for it in range(max_it + 1):
+        t0 = time.perf_counter()
+        depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
+        # depth here already includes the margin (clearance)
+        actual = depth - mg
+        if it > 0 and (actual.size == 0 or actual.max() <= 0.0):
+            tm["constraints"] += time.perf_counter() - t0
+            break
+        if it == max_it:
+            tm["constraints"] += time.perf_counter() - t0
+            break
+        iterations = it + 1
+        any_change = False
+        for win in windows:
+            win.begin()
+            fr = win.frames
+            sub_depth = depth[fr]
+            ff, bb, ss = np.nonzero(sub_depth > 1e-4)
+            for f_local, b, s in zip(ff, bb, ss):
+                f = fr[f_local]
+                if w[f] < 1.0 - 1e-9:
+                    continue
+                a_j, b_j = bones[b]
+                A, B = cur[f, a_j], cur[f, b_j]
+                par = sparam[f, b, s]
+                x = A + par * (B - A)
+                c = centers[f, s]
+                n = x - c
+                nn = np.linalg.norm(n)
+                if nn < 1e-9:
+                    n = np.eye(3)[up]
+                else:
+                    n = n / nn
+                delta = sub_depth[f_local, b, s] * n
+                # rest-space points whose cells are moved: the closest point and the bone's joints
+                As, Bs = P[f, a_j], P[f, b_j]
+                xs = As + par * (Bs - As)
+                pts = np.stack([xs, As, Bs])
+                corners, _ = win.lat.locate(pts)
+                win.add(np.unique(corners.ravel()), delta)
+            any_change |= win.commit()
+        tm["constraints"] += time.perf_counter() - t0
+        if not any_change:
+            break
+        t0 = time.perf_counter()
+        for win in windows:
+            win.solve()
+        tm["arap"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        Q = P.copy()
+        for win in windows:
+            fr = win.frames
+            D = deform_points(win.lat, win.U, P[fr][:, body_pts])
+            Q[fr[:, None], body_pts[None, :]] = P[fr][:, body_pts] + \
+                w[fr][:, None, None] * (D - P[fr][:, body_pts])
+        world = refit(motion.world, Q, motion.parents, chained, animated)
+        tm["pose"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if chains:
+            b = beta * (w > 0)[:, None]
+            world = foot_ik(world, motion.world, motion.parents, chains, b)
+        tm["feet"] += time.perf_counter() - t0
+        cur = world[:, :, 3, :3]
+        if progress is not None:
+            progress("iterations", it + 1, max_it)
+
+    pen_after = frame_penetration(cur, bones, obstacles, rb)
+    if pen_after.size and pen_after.max() > mg:
+        f = int(np.argmax(pen_after.max(axis=1)))
+        notes.append(f"best effort: {pen_after.max() * 100:.1f} cm of penetration remains (deepest "
+                     f"at time {motion.times[f]:g}) after {iterations} iterations; the obstacle may "
+                     "sit over a planted foot or be unreachable by the lattice")
+    solves = []
+    for win in windows:
+        wt = np.zeros(F)
+        wt[win.frames] = w[win.frames]
+        if win.disp:
+            tg = Targets(index=win.idx, position=win.tgt, frame=np.zeros(len(win.idx), np.int64))
+            pinned = win.pinned
+        else:
+            tg, pinned = Targets.empty(), win.lat.bottom()
+        solves.append(LatticeSolve(lattice=win.lat, U=win.U, targets=tg, pinned=pinned, frames=wt))
+    tm["factorisations"] = float(sum(win.factorisations for win in windows))
+    return Deformation(world=world, Q=Q, bones=bones, nonrigid=nonrigid, chained=chained,
+                       in_body=in_body, solves=solves, pen_before=pen_before, pen_after=pen_after,
+                       ground=ground, iterations=iterations, notes=notes, timings=tm)
+
+
+def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:
+    """Plant mask (F,) → blend weight with short smoothstep ramps around each plant."""
+    out = pl.copy()
+    F = len(pl)
+    idx = np.flatnonzero(pl > 0)
+    if idx.size == 0:
+        return out
+    for i in range(F):
+        if pl[i] > 0:
+            continue
+        d = np.min(np.abs(secs[idx] - secs[i]))
+        if d < PLANT_BLEND_S:
+            out[i] = _smoothstep(1.0 - d / PLANT_BLEND_S)
+    return out

@@ -31,6 +31,8 @@ class Motion:
         The Skeleton prim's local-to-world transform in meters.
     up : int
         Up axis index.
+    tcps : float
+        The stage's timeCodesPerSecond (``times / tcps`` are seconds).
     """
 
     skeleton: str
@@ -41,6 +43,7 @@ class Motion:
     world: np.ndarray
     skel_world: np.ndarray
     up: int = 1
+    tcps: float = 24.0
 
     @property
     def positions(self) -> np.ndarray:

@@ -1,0 +1,155 @@
+"""Foot stage: two-bone leg IK that puts planted feet back where the source had them.
+
+Works on world matrices (meters, row-vector), vectorised over frames; loops are
+over legs only. Rotations are applied to whole sub-trees about a joint, so bone
+lengths and scales are kept exactly.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .constants import ZERO_BONE
+from .pose import polar, swing
+
+
+def subtree(parents: np.ndarray, j: int) -> np.ndarray:
+    """Indices of ``j`` and all its descendants, ``(k,) int``."""
+    inside = np.zeros(len(parents), bool)
+    inside[j] = True
+    for c in range(j + 1, len(parents)):
+        p = parents[c]
+        if p >= 0 and inside[p]:
+            inside[c] = True
+    return np.flatnonzero(inside)
+
+
+def rotate_subtree(W: np.ndarray, joints: np.ndarray, R: np.ndarray, pivot: np.ndarray) -> None:
+    """Rotate joints' world matrices in place about a pivot.
+
+    Parameters
+    ----------
+    W : (F,J,4,4) float
+    joints : (k,) int
+    R : (F,3,3) float
+        World rotations (column convention).
+    pivot : (F,3) float
+    """
+    Rt = np.swapaxes(R, -1, -2)
+    sub = W[:, joints]
+    sub[:, :, :3, :3] = sub[:, :, :3, :3] @ Rt[:, None]
+    p = sub[:, :, 3, :3] - pivot[:, None]
+    sub[:, :, 3, :3] = np.einsum("fij,fkj->fki", R, p) + pivot[:, None]
+    W[:, joints] = sub
+
+
+def scale_rotation(R: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    """``R ** beta`` per frame (slerp from the identity), ``(F,3,3)``."""
+    rv = Rotation.from_matrix(R).as_rotvec()
+    return Rotation.from_rotvec(rv * beta[:, None]).as_matrix()
+
+
+def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray):
+    """Two-bone chains (hip, knee, ankle) ending at the topmost foot joint of each leg.
+
+    Parameters
+    ----------
+    parents : (J,) int
+    P : (F,J,3) float
+    feet : (J,) bool
+        Joints that come near the ground.
+
+    Returns
+    -------
+    list of (hip, knee, ankle) int triples
+    """
+    def up_nonzero(j):
+        # parent of j through zero-length bones (so the bone above j has length)
+        p = parents[j]
+        while p >= 0 and np.linalg.norm(P[:, j] - P[:, p], axis=-1).mean() <= ZERO_BONE:
+            p = parents[p]
+        return p
+
+    chains = []
+    for a in np.flatnonzero(feet):
+        p = parents[a]
+        if p >= 0 and feet[p]:
+            continue  # not the topmost foot joint of its chain
+        k = up_nonzero(a)
+        if k < 0:
+            continue
+        h = up_nonzero(k)
+        if h < 0:
+            continue
+        # both bones must be rigid
+        L1 = np.linalg.norm(P[:, k] - P[:, h], axis=-1)
+        L2 = np.linalg.norm(P[:, a] - P[:, k], axis=-1)
+        if np.ptp(L1) > 1e-3 * L1.mean() or np.ptp(L2) > 1e-3 * L2.mean():
+            continue
+        chains.append((int(h), int(k), int(a)))
+    return chains
+
+
+def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta: np.ndarray):
+    """Pull ankles (and the feet below them) back to the source on planted frames.
+
+    Parameters
+    ----------
+    W : (F,J,4,4) float
+        Refit world matrices (modified copy returned).
+    W_src : (F,J,4,4) float
+        Source world matrices.
+    parents : (J,) int
+    chains : list of (hip, knee, ankle)
+    beta : (F,C) float
+        Blend weight per frame and chain: 1 = foot exactly at the source, 0 = untouched.
+
+    Returns
+    -------
+    W : (F,J,4,4) float
+    """
+    W = W.copy()
+    F = W.shape[0]
+    for c, (h, k, a) in enumerate(chains):
+        b = beta[:, c]
+        sel = np.flatnonzero(b > 0)
+        if sel.size == 0:
+            continue
+        Ws = W[sel]
+        bs = b[sel]
+        H = Ws[:, h, 3, :3]
+        Kc = Ws[:, k, 3, :3]
+        Ac = Ws[:, a, 3, :3]
+        T = (1 - bs)[:, None] * Ac + bs[:, None] * W_src[sel, a, 3, :3]
+        l1 = np.linalg.norm(W_src[sel, k, 3, :3] - W_src[sel, h, 3, :3], axis=-1)
+        l2 = np.linalg.norm(W_src[sel, a, 3, :3] - W_src[sel, k, 3, :3], axis=-1)
+        d_vec = T - H
+        d = np.linalg.norm(d_vec, axis=-1)
+        d = np.clip(d, np.abs(l1 - l2) + 1e-6, l1 + l2 - 1e-6)
+        e = d_vec / np.maximum(np.linalg.norm(d_vec, axis=-1, keepdims=True), 1e-12)
+        pole = Kc - H
+        pole = pole - np.einsum("fi,fi->f", pole, e)[:, None] * e
+        pn = np.linalg.norm(pole, axis=-1, keepdims=True)
+        # a straight leg has no bend plane: use the source knee's
+        src_pole = W_src[sel, k, 3, :3] - W_src[sel, h, 3, :3]
+        src_pole = src_pole - np.einsum("fi,fi->f", src_pole, e)[:, None] * e
+        pole = np.where(pn > 1e-6, pole / np.maximum(pn, 1e-12),
+                        src_pole / np.maximum(np.linalg.norm(src_pole, axis=-1, keepdims=True), 1e-12))
+        cos_a = np.clip((l1 ** 2 + d ** 2 - l2 ** 2) / (2 * l1 * d), -1, 1)
+        sin_a = np.sqrt(1 - cos_a ** 2)
+        Knew = H + l1[:, None] * (cos_a[:, None] * e + sin_a[:, None] * pole)
+        # hip: aim the thigh at the new knee
+        R1 = swing(Kc - H, Knew - H)
+        rotate_subtree(Ws, subtree(parents, h), R1, H)
+        # knee: aim the shin at the target
+        Ac = Ws[:, a, 3, :3]
+        R2 = swing(Ac - Knew, T - Knew)
+        rotate_subtree(Ws, subtree(parents, k), R2, Knew)
+        # ankle: blend the world orientation back to the source
+        A_cur = np.swapaxes(Ws[:, a, :3, :3], -1, -2)
+        A_src = np.swapaxes(W_src[sel, a, :3, :3], -1, -2)
+        R3 = polar(A_src @ np.linalg.inv(A_cur))
+        R3 = scale_rotation(R3, bs)
+        rotate_subtree(Ws, subtree(parents, a), R3, Ws[:, a, 3, :3].copy())
+        W[sel] = Ws
+    return W
