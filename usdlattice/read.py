@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 from dataclasses import dataclass, field
 
@@ -73,17 +74,47 @@ class SkeletonData:
 
 @contextlib.contextmanager
 def captured_diagnostics(sink: list):
-    """Redirect the process's stderr (fd 2) while USD runs, keep its lines in ``sink``."""
+    """Redirect the process's stderr (fd 2) while USD runs, keep its lines in ``sink``.
+
+    Python's own ``sys.stderr`` (our warnings, the progress bar) keeps going to the
+    real stderr while fd 2 is captured. Nested uses are fine.
+    """
+    import io
+    import sys
+
     try:
         fd = os.dup(2)
     except OSError:  # pragma: no cover - no fd 2
         yield
         return
+    py_err = sys.stderr
+    try:
+        swap = py_err is not None and py_err.fileno() == 2
+    except (AttributeError, OSError, ValueError):  # capsys, closed or fd-less streams
+        swap = False
     with tempfile.TemporaryFile(mode="w+b") as tmp:
+        if py_err is not None:
+            try:
+                py_err.flush()
+            except (OSError, ValueError):
+                pass
         os.dup2(tmp.fileno(), 2)
+        wrapper = None
+        if swap:
+            wrapper = io.TextIOWrapper(os.fdopen(fd, "wb", closefd=False),
+                                       encoding=getattr(py_err, "encoding", None) or "utf-8",
+                                       errors="backslashreplace", line_buffering=True)
+            sys.stderr = wrapper
         try:
             yield
         finally:
+            if wrapper is not None:
+                if sys.stderr is wrapper:
+                    sys.stderr = py_err
+                try:
+                    wrapper.close()  # later writes through a stale reference fail loudly
+                except (OSError, ValueError):
+                    pass
             os.dup2(fd, 2)
             os.close(fd)
             tmp.seek(0)
@@ -95,7 +126,7 @@ def _first_diag(diags, fallback):
     for line in diags:
         line = line.strip()
         if line and not line.startswith("----"):
-            return line.replace("\n", " ")[:300]
+            return _squash(line)
     return fallback
 
 
@@ -117,63 +148,92 @@ def open_stage(path: str, diagnostics: list | None = None):
 
     diags = [] if diagnostics is None else diagnostics
     if not os.path.exists(path):
-        raise StageError(f"{path}: no such file")
+        raise StageError(f"{path}: no such file; check the path")
     if os.path.isdir(path):
         raise StageError(f"{path}: is a directory, not a USD file")
     if not os.access(path, os.R_OK):
-        raise StageError(f"{path}: cannot read the file (permission denied)")
+        raise StageError(f"{path}: cannot read the file (permission denied); check its "
+                         "permissions")
     try:
         with open(path, "rb") as fh:
             fh.read(1)
     except OSError as exc:
-        raise StageError(f"{path}: cannot read the file ({exc.strerror})") from None
+        raise StageError(f"{path}: cannot read the file ({exc.strerror or exc}); check its "
+                         "permissions") from None
     try:
         with captured_diagnostics(diags):
             layer = Sdf.Layer.FindOrOpen(path)
             if layer is None:
-                raise StageError(f"{path}: not a readable USD layer")
+                raise StageError(f"{path}: not a readable USD layer; check it is a .usda, .usdc "
+                                 "or .usdz file")
             stage = Usd.Stage.Open(layer, Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
-        msg = str(exc).strip().splitlines()
-        detail = next((m.strip() for m in msg if "Error" in m or "error" in m or "syntax" in m),
-                      msg[-1].strip() if msg else "")
-        raise StageError(f"{path}: cannot open the stage ({_squash(detail)})") from None
+        raise StageError(f"{path}: cannot open the stage ({_squash(_tf_detail(exc))}); check it "
+                         "is a complete .usda, .usdc or .usdz file") from None
     if stage is None:
-        raise StageError(f"{path}: cannot open the stage ({_first_diag(diags, 'unknown error')})")
+        raise StageError(f"{path}: cannot open the stage ({_first_diag(diags, 'unknown error')}); "
+                         "check it is a complete .usda, .usdc or .usdz file")
     _check_composition(stage, path, diags)
     return stage
 
 
+_USD_NS = re.compile(r"pxrInternal_v[0-9_]+?__pxrReserved__::")
+_USD_WHERE = re.compile(r"(?:(?:Coding |Runtime |Fatal )?Error|Warning|Status)\s*:?\s*in\s+'?[^']*?'?"
+                        r"\s+at line \d+\s+(?:in file|of)\s+\S+\s*(?::|--)\s*")
+_USD_STAGE = re.compile(r"\s*\(instantiating stage on stage @[^@]*@ <0x[0-9a-fA-F]+>\)")
+
+
 def _squash(text: str) -> str:
+    """One short line from a USD diagnostic: no C++ namespaces, source locations or quotes."""
     text = " ".join(str(text).split())
-    return text[:300]
+    text = _USD_NS.sub("", text)
+    text = _USD_WHERE.sub("", text)
+    text = _USD_STAGE.sub("", text)
+    text = text.replace("; skipping.", "").strip().strip("'").strip()
+    if len(text) > 300:
+        text = text[:297] + "..."
+    return text
 
 
 def _check_composition(stage, path, diags):
-    """Fail on missing or cyclic sublayers / references."""
-    from pxr import Sdf
+    """Fail on missing, unreadable or cyclic sublayers / references."""
+    from pxr import Sdf, Tf
 
     problems = []
-    for line in diags:
-        low = line.lower()
-        if "cycle" in low or "cyclic" in low:
-            problems.append("a cyclic sublayer or reference")
-        elif "could not open" in low or "failed to open" in low or "unresolved" in low \
-                or "could not resolve" in low:
-            problems.append(_squash(line))
-    root = stage.GetRootLayer()
-    for sub in root.subLayerPaths:
-        if Sdf.Layer.FindOrOpenRelativeToLayer(root, sub) is None:
-            problems.append(f"missing sublayer @{sub}@")
     errs = stage.GetCompositionErrors() if hasattr(stage, "GetCompositionErrors") else []
     for err in errs:
         text = str(err)
         if "cycle" in text.lower():
-            problems.append("a cyclic sublayer or reference")
+            problems.append(f"a cyclic sublayer or reference ({_squash(text)})")
         else:
             problems.append(_squash(text))
+    for line in diags:
+        low = line.lower()
+        if "cycle" in low or "cyclic" in low:
+            problems.append(f"a cyclic sublayer or reference ({_squash(line)})")
+        elif "could not open" in low or "failed to open" in low or "unresolved" in low \
+                or "could not resolve" in low or "could not load" in low:
+            problems.append(_squash(line))
+    root = stage.GetRootLayer()
+    for sub in root.subLayerPaths:
+        try:
+            with captured_diagnostics(diags):
+                found = Sdf.Layer.FindOrOpenRelativeToLayer(root, sub)
+        except Tf.ErrorException as exc:
+            problems.append(f"cannot read sublayer @{sub}@ ({_squash(_tf_detail(exc))})")
+            continue
+        if found is None:
+            problems.append(f"missing sublayer @{sub}@")
     if problems:
-        raise StageError(f"{path}: composition failed: {problems[0]}; fix or remove the arc")
+        raise StageError(f"{path}: composition failed: {problems[0].rstrip('.')}; fix the layer "
+                         "or remove the arc")
+
+
+def _tf_detail(exc) -> str:
+    """The most telling line of a ``Tf.ErrorException``."""
+    msg = [m.strip() for m in str(exc).strip().splitlines() if m.strip()]
+    return next((m for m in msg if "Error" in m or "error" in m or "syntax" in m),
+                msg[-1] if msg else "unknown error")
 
 
 def stage_info(stage, path: str) -> StageInfo:
@@ -398,7 +458,7 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
         if progress is not None:
             progress(f + 1)
     motion = Motion(skeleton=spath, animation=apath, times=times, joints=joints, parents=parents,
-                    world=world, skel_world=skel_world, up=info.up)
+                    world=world, skel_world=skel_world, up=info.up, tcps=info.tcps)
     type_names = {n: (str(a.GetTypeName()) if a else "") for n, a in
                   (("translations", tattr), ("rotations", rattr), ("scales", sattr))}
     src = AnimSource(path=apath, joints=anim_joints, anim_to_skel=anim_to_skel, translations=tr,

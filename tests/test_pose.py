@@ -1,0 +1,133 @@
+"""Invariants of the deform and pose stages (no USD)."""
+import numpy as np
+import pytest
+
+from usdlattice.body import joint_classes
+from usdlattice.lattice import build, deform_points
+from usdlattice.pose import (compose, decompose, kabsch, local_from_world, matrix_to_quat,
+                             quat_to_matrix, refit, swing)
+
+
+def _chain_world(F=12, seed=0):
+    """A small branching skeleton moving over F frames: world matrices (meters)."""
+    rng = np.random.default_rng(seed)
+    parents = np.array([-1, 0, 1, 2, 1, 4, 0, 6, 7])
+    offsets = np.array([[0, 0.9, 0], [0, 0.3, 0], [0.2, 0.1, 0], [0.3, 0, 0], [-0.2, 0.1, 0],
+                        [-0.3, 0, 0], [0.1, -0.1, 0], [0, -0.4, 0.02], [0, -0.4, 0]], float)
+    J = len(parents)
+    W = np.zeros((F, J, 4, 4))
+    for f in range(F):
+        for j in range(J):
+            ax = rng.normal(size=3)
+            ax /= np.linalg.norm(ax)
+            ang = 0.3 * np.sin(0.4 * f + j)
+            q = np.r_[np.cos(ang / 2), np.sin(ang / 2) * ax]
+            t = offsets[j] + (np.array([0.05 * f, 0, 0]) if j == 0 else 0)
+            L = compose(t[None], q[None], np.ones((1, 3)))[0]
+            W[f, j] = L if parents[j] < 0 else L @ W[f, parents[j]]
+    return W, parents
+
+
+def _bone_lengths(P, parents):
+    return np.stack([np.linalg.norm(P[:, j] - P[:, p], axis=-1)
+                     for j, p in enumerate(parents) if p >= 0], axis=1)
+
+
+def test_quaternion_round_trip():
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(200, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q2 = matrix_to_quat(quat_to_matrix(q))
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", q, q2)), 1.0, atol=1e-12)
+
+
+def test_decompose_compose_round_trip_with_negative_scale():
+    rng = np.random.default_rng(2)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    s = rng.uniform(0.5, 2.0, size=(50, 3))
+    s[::3, 0] *= -1
+    t = rng.normal(size=(50, 3))
+    M = compose(t, q, s)
+    t2, q2, s2 = decompose(M)
+    assert np.allclose(compose(t2, q2, s2), M, atol=1e-12)
+
+
+def test_identity_deformation_leaves_every_pose_unchanged():
+    W, parents = _chain_world()
+    P = W[:, :, 3, :3]
+    chained, _ = joint_classes(P, parents)
+    W2 = refit(W, P.copy(), parents, chained)
+    assert np.abs(W2 - W).max() < 1e-12
+
+
+def test_identity_lattice_maps_points_to_themselves():
+    W, _ = _chain_world()
+    P = W[:, :, 3, :3]
+    lat = build(P.reshape(-1, 3).min(0), P.reshape(-1, 3).max(0), 0.1, 1, P[..., 1].min(), 0.08)
+    Q = deform_points(lat, lat.vertices(), P)
+    assert np.abs(Q - P).max() < 1e-12
+
+
+def test_rigid_lattice_translation_translates_root_and_keeps_pose():
+    W, parents = _chain_world()
+    P = W[:, :, 3, :3]
+    lat = build(P.reshape(-1, 3).min(0), P.reshape(-1, 3).max(0), 0.1, 1, P[..., 1].min(), 0.08)
+    shift = np.array([0.12, -0.03, 0.07])
+    Q = deform_points(lat, lat.vertices() + shift, P)
+    chained, _ = joint_classes(P, parents)
+    W2 = refit(W, Q, parents, chained)
+    assert np.allclose(W2[:, 0, 3, :3], P[:, 0] + shift, atol=1e-12)
+    assert np.allclose(W2[:, :, 3, :3], P + shift, atol=1e-10)
+    assert np.allclose(W2[:, :, :3, :3], W[:, :, :3, :3], atol=1e-10)
+
+
+def test_bone_lengths_are_preserved_under_random_targets():
+    W, parents = _chain_world()
+    P = W[:, :, 3, :3]
+    rng = np.random.default_rng(3)
+    Q = P + rng.normal(scale=0.05, size=P.shape)
+    chained, _ = joint_classes(P, parents)
+    W2 = refit(W, Q, parents, chained)
+    assert np.abs(_bone_lengths(W2[:, :, 3, :3], parents) - _bone_lengths(P, parents)).max() < 1e-12
+    # the rotations stay rotations (times the original unit scales)
+    R = W2[:, :, :3, :3]
+    assert np.allclose(R @ np.swapaxes(R, -1, -2), np.eye(3), atol=1e-10)
+
+
+def test_refit_reproduces_reachable_target_directions():
+    """Targets made by rotating each bone (reachable): the refit hits every joint."""
+    W, parents = _chain_world()
+    P = W[:, :, 3, :3]
+    chained, _ = joint_classes(P, parents)
+    # a reachable pose: another frame set of the same skeleton, translated
+    W_other, _ = _chain_world(seed=7)
+    Q = W_other[:, :, 3, :3]
+    W2 = refit(W, Q, parents, chained)
+    assert np.abs(W2[:, :, 3, :3] - Q).max() < 1e-9
+
+
+def test_swing_and_kabsch_hit_their_targets():
+    rng = np.random.default_rng(4)
+    u = rng.normal(size=(100, 3))
+    w = rng.normal(size=(100, 3))
+    R = swing(u, w)
+    out = np.einsum("fij,fj->fi", R, u)
+    assert np.allclose(out / np.linalg.norm(out, axis=1, keepdims=True),
+                       w / np.linalg.norm(w, axis=1, keepdims=True), atol=1e-10)
+    # opposite vectors
+    R = swing(u, -u)
+    assert np.allclose(np.einsum("fij,fj->fi", R, u), -u, atol=1e-9)
+    Rt = quat_to_matrix(np.tile([np.cos(0.4), 0, np.sin(0.4), 0], (5, 1)))
+    U = rng.normal(size=(5, 4, 3))
+    Wv = np.einsum("fij,fnj->fni", Rt, U)
+    assert np.allclose(kabsch(U, Wv), Rt, atol=1e-10)
+
+
+def test_local_from_world_inverts_forward_kinematics():
+    W, parents = _chain_world()
+    L = local_from_world(W, np.broadcast_to(np.eye(4), (W.shape[0], 4, 4)), parents)
+    W2 = np.empty_like(W)
+    for j, p in enumerate(parents):
+        W2[:, j] = L[:, j] if p < 0 else L[:, j] @ W2[:, p]
+    assert np.abs(W2 - W).max() < 1e-12

@@ -1,0 +1,172 @@
+"""The ``evaluate`` and ``render`` jobs: measure or picture any stage pair.
+
+``evaluate_stages(SOURCE, RESULT)`` reads the same skeletons from both stages and
+returns :func:`usdlattice.metrics.evaluate` per skeleton, in meters. Obstacles
+are read from the source stage; bones, feet and the ground come from the source
+motion.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .body import joint_classes, rigid_bones
+from .errors import SkeletonError
+from .metrics import evaluate
+
+
+def _load(path, skeletons=None):
+    from . import read
+
+    diags = []
+    stage = read.open_stage(os.path.abspath(path), diags)
+    info = read.stage_info(stage, path)
+    return stage, info, read.select_skeletons(stage, path, skeletons)
+
+
+def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
+                    body_radius: float = 0.08) -> dict:
+    """Metrics of ``result`` against ``source``.
+
+    Returns
+    -------
+    dict
+        ``{"source", "result", "body_radius_m", "skeletons": [{"skeleton", "frames", ...metrics}]}``
+    """
+    from . import read
+
+    s_stage, s_info, s_sel = _load(source, skeletons)
+    r_stage, r_info, _ = _load(result, None)
+    out = {"source": source, "result": result, "body_radius_m": body_radius, "skeletons": []}
+    for skel_prim, anim_prim in s_sel:
+        sd = read.read_skeleton(s_stage, s_info, skel_prim, anim_prim)
+        path = sd.motion.skeleton
+        r_skel = r_stage.GetPrimAtPath(path)
+        r_anim = r_stage.GetPrimAtPath(sd.anim.path)
+        if not r_skel or not r_anim:
+            raise SkeletonError(f"{result}: has no {path} (or its animation {sd.anim.path}) to "
+                                "compare with the source")
+        rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim)
+        if rd.motion.n_frames != sd.motion.n_frames or \
+                not np.allclose(rd.motion.times, sd.motion.times):
+            # compare at the source's times
+            rd = _resample(r_stage, r_info, r_skel, sd.motion.times)
+        obst = read.read_obstacles(s_stage, s_info, sd.motion.times, obstacles)
+        P = sd.motion.positions
+        bones, _ = rigid_bones(P, sd.motion.parents)
+        _, in_body = joint_classes(P, sd.motion.parents)
+        ground = float(P[:, in_body][..., sd.motion.up].min()) if np.any(in_body) else 0.0
+        m = evaluate(P, rd.motion.positions if hasattr(rd, "motion") else rd, bones, obst,
+                     body_radius, sd.motion.up, ground, sd.motion.times, s_info.tcps, in_body)
+        m.update({"skeleton": path, "frames": sd.motion.n_frames})
+        out["skeletons"].append(m)
+    return out
+
+
+def _resample(stage, info, skel_prim, times):
+    from .read import _sample_world
+
+    return _sample_world(stage, info, skel_prim, times)[:, :, 3, :3]
+
+
+def format_table(result: dict) -> str:
+    """Human-readable table of :func:`evaluate_stages`' result."""
+    lines = [f"source {result['source']}", f"result {result['result']}",
+             f"body radius {result['body_radius_m']:.3f} m", ""]
+    for s in result["skeletons"]:
+        b, a = s["penetration_m"]["before"], s["penetration_m"]["after"]
+        lines += [
+            f"{s['skeleton']} ({s['frames']} frames)",
+            f"  {'metric':<28}{'source':>12}{'result':>12}",
+            f"  {'penetration sum (m)':<28}{b['sum']:>12.4f}{a['sum']:>12.4f}",
+            f"  {'penetration max (m)':<28}{b['max']:>12.4f}{a['max']:>12.4f}",
+            f"  {'frames > 5 mm':<28}{b['frames']:>12d}{a['frames']:>12d}",
+            f"  {'foot slip max (m)':<28}{'':>12}{s['foot_slip_m']['max']:>12.4f}",
+            f"  {'idle displacement (m)':<28}{'':>12}{s['idle_displacement_m']['mean']:>12.4f}",
+            f"  {'acceleration ratio':<28}{'':>12}{s['acceleration_ratio']:>12.3f}",
+            f"  {'bone length change (rel)':<28}{'':>12}{s['bone_length_change']['max_relative']:>12.2e}",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def _lattice_from_stage(stage, mpu, skel_name):
+    """Rest/deformed lattice, constraints and pins written by ``apply``, or None."""
+    from pxr import UsdGeom
+
+    base = stage.GetPrimAtPath(f"/UsdLattice/{skel_name}")
+    if not base:
+        return None
+    groups = [base] if base.GetChild("Rest") else [c for c in base.GetChildren() if c.GetChild("Rest")]
+    if not groups:
+        return None
+    g = groups[0]
+    rest = np.array(UsdGeom.Mesh(g.GetChild("Rest")).GetPointsAttr().Get(), float) * mpu
+    deformed = np.array(UsdGeom.Mesh(g.GetChild("Deformed")).GetPointsAttr().Get(), float) * mpu
+    cons = g.GetChild("Constraints")
+    seg = np.array(UsdGeom.BasisCurves(cons).GetPointsAttr().Get() or [], float).reshape(-1, 2, 3) * mpu \
+        if cons else np.zeros((0, 2, 3))
+    pins = g.GetChild("Pinned")
+    pinned = np.array(UsdGeom.Points(pins).GetPointsAttr().Get() or [], float).reshape(-1, 3) * mpu \
+        if pins else np.zeros((0, 3))
+    lo = rest.min(0)
+    h = float(np.min(np.diff(np.unique(np.round(rest[:, 0], 6))))) if len(rest) > 1 else 1.0
+    shape = tuple(int(round((rest[:, a].max() - lo[a]) / h)) + 1 for a in range(3))
+    return rest, deformed, seg, pinned, shape
+
+
+def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: float = 0.08):
+    """QA contact sheet of a stage, or of a ``STEM.deformed.usda`` against its source."""
+    from . import read
+    from .types import QAData
+    from .write import MARKER
+
+    stage, info, sel = _load(path, [skeleton] if skeleton else None)
+    skel_prim, anim_prim = sel[0]
+    sd = read.read_skeleton(stage, info, skel_prim, anim_prim)
+    source_P = sd.motion.positions
+    root = stage.GetRootLayer()
+    if MARKER in (root.customLayerData or {}) and root.subLayerPaths:
+        from pxr import Sdf
+
+        src_layer = Sdf.Layer.FindOrOpenRelativeToLayer(root, root.subLayerPaths[-1])
+        if src_layer is not None:
+            s_stage = read.open_stage(src_layer.realPath)
+            s_info = read.stage_info(s_stage, src_layer.realPath)
+            s_skel = s_stage.GetPrimAtPath(sd.motion.skeleton)
+            s_anim = s_stage.GetPrimAtPath(sd.anim.path)
+            if s_skel and s_anim:
+                source_P = read.read_skeleton(s_stage, s_info, s_skel, s_anim).motion.positions
+    obst = read.read_obstacles(stage, info, sd.motion.times)
+    bones, _ = rigid_bones(source_P, sd.motion.parents)
+    _, in_body = joint_classes(source_P, sd.motion.parents)
+    from .body import frame_penetration
+
+    pb = frame_penetration(source_P, bones, obst, body_radius)
+    pa = frame_penetration(sd.motion.positions, bones, obst, body_radius)
+    ground = float(source_P[:, in_body][..., sd.motion.up].min()) if np.any(in_body) else 0.0
+    lat = _lattice_from_stage(stage, info.meters_per_unit, skel_prim.GetName())
+    if lat is None:
+        from .lattice import build
+
+        sel_P = source_P[:, in_body] if np.any(in_body) else source_P
+        L = build(sel_P.reshape(-1, 3).min(0), sel_P.reshape(-1, 3).max(0), 0.1, sd.motion.up,
+                  ground, pad=body_radius, max_vertices=2_000_000)
+        V = L.vertices()
+        lat = (V, V, np.zeros((0, 2, 3)), np.zeros((0, 3)), L.shape)
+    rest, deformed, seg, pinned, shape = lat
+    F = sd.motion.n_frames
+    qa = QAData(times=sd.motion.times, tcps=info.tcps, up=sd.motion.up, parents=sd.motion.parents,
+                bones=bones, body_radius=body_radius, source=source_P,
+                result=sd.motion.positions, centers=obst.centers, radii=obst.radii,
+                pen_before=pb.max(axis=1) if pb.size else np.zeros(F),
+                pen_after=pa.max(axis=1) if pa.size else np.zeros(F), ground=ground,
+                lattice_shape=shape, lattice_rest=rest, lattice_deformed=deformed,
+                constraint_rest=seg[:, 0], constraint_target=seg[:, 1], pinned=pinned,
+                title=os.path.basename(path))
+    from . import render
+
+    d = os.path.dirname(os.path.abspath(out))
+    os.makedirs(d, exist_ok=True)
+    return render.contact_sheet(qa, out, frames=frames)
