@@ -80,10 +80,25 @@ def _animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarra
 
 
 def _ground(P, in_body, up, settings: Settings) -> float:
+    """Height of the lattice's bottom layer: the lowest body joint, or the lowest point of
+    the ``--ground`` mesh under the body."""
     if settings.ground is not None:
         return float(settings.ground)
     sel = P[:, in_body] if np.any(in_body) else P
+    if settings.ground_heights is not None:
+        pts = sel.reshape(-1, 3)
+        return float(min(settings.ground_heights.height(pts).min(), pts[:, up].min()))
     return float(sel[..., up].min())
+
+
+def pinned_vertices(lat: Lattice, settings: Settings) -> np.ndarray:
+    """Lattice vertices glued to the ground: the bottom layer, or with a ``--ground`` mesh
+    every vertex at or below it, ``(k,) int``."""
+    if settings.ground_heights is None:
+        return lat.bottom()
+    V = lat.vertices()
+    h = settings.ground_heights.height(V)
+    return np.union1d(lat.bottom(), np.flatnonzero(V[:, lat.up] <= h + 1e-9))
 
 
 def deform_paper(motion: Motion, obstacles: Obstacles, settings: Settings,
@@ -124,7 +139,7 @@ def deform_paper(motion: Motion, obstacles: Obstacles, settings: Settings,
     tm["constraints"] = time.perf_counter() - t0
 
     V = lat.vertices()
-    bottom = lat.bottom()
+    bottom = pinned_vertices(lat, settings)
     pinned = np.setdiff1d(bottom, targets.index)
     t0 = time.perf_counter()
     if targets.index.size == 0:

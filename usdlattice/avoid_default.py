@@ -31,7 +31,8 @@ import numpy as np
 
 from . import constants as K
 from .arap import precompute
-from .avoid import Deformation, LatticeSolve, _animated_mask, _ground, _sphere_like
+from .avoid import (Deformation, LatticeSolve, _animated_mask, _ground, _sphere_like,
+                    pinned_vertices)
 from .body import capsule_penetration, frame_penetration, joint_classes, rigid_bones
 from .constraints import Targets
 from .ik import foot_ik, leg_chains
@@ -136,6 +137,7 @@ class _Window:
         self.U = self.V.copy()
         self.settings = settings
         self.factorisations = 0
+        self.ground_pins = None
 
     def add(self, corners, vec):
         """Add ``vec`` to the targets of ``corners`` (farthest wins within one call)."""
@@ -160,7 +162,9 @@ class _Window:
             self.U = self.V.copy()
             return
         idx = np.array(sorted(self.disp), dtype=np.int64)
-        bottom = self.lat.bottom()
+        if self.ground_pins is None:
+            self.ground_pins = pinned_vertices(self.lat, self.settings)
+        bottom = self.ground_pins
         pinned = np.setdiff1d(bottom, idx)
         fixed = np.concatenate([idx, pinned])
         key = fixed.tobytes()
@@ -171,9 +175,11 @@ class _Window:
             self.factorisations += 1
         solver = self.solvers[key]
         tgt = self.V[idx] + np.array([self.disp[i] for i in idx])
-        # keep targets on or above the ground plane
+        # keep targets on or above the ground
         up = self.lat.up
-        tgt[:, up] = np.maximum(tgt[:, up], self.lat.origin[up])
+        floor = self.lat.origin[up] if self.settings.ground_heights is None else \
+            self.settings.ground_heights.height(tgt)
+        tgt[:, up] = np.maximum(tgt[:, up], floor)
         bc = np.concatenate([tgt, self.V[pinned]])
         U0 = self.U.copy()
         U0[fixed] = bc
@@ -231,7 +237,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
 
     # feet
     dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
-    feet, plant = planted(P, up, ground, dt, in_body)
+    feet, plant = planted(P, up, settings.ground_heights or ground, dt, in_body)
     chains = leg_chains(motion.parents, P, feet)
     beta = np.zeros((F, len(chains)))
     for c, (h, k, a) in enumerate(chains):
@@ -328,7 +334,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             tg = Targets(index=win.idx, position=win.tgt, frame=np.zeros(len(win.idx), np.int64))
             pinned = win.pinned
         else:
-            tg, pinned = Targets.empty(), win.lat.bottom()
+            tg, pinned = Targets.empty(), pinned_vertices(win.lat, settings)
         solves.append(LatticeSolve(lattice=win.lat, U=win.U, targets=tg, pinned=pinned, frames=wt))
     tm["factorisations"] = float(sum(win.factorisations for win in windows))
     return Deformation(world=world, Q=Q, bones=bones, nonrigid=nonrigid, chained=chained,

@@ -22,7 +22,7 @@ def planted(P: np.ndarray, up: int, ground: float, dt: np.ndarray, joints=None):
     ----------
     P : (F,J,3) float
     up : int
-    ground : float
+    ground : float or usdlattice.read.GroundMesh
     dt : (F,) float
         Seconds between samples (``dt[0]`` repeats ``dt[1]``).
     joints : (J,) bool, optional
@@ -36,8 +36,13 @@ def planted(P: np.ndarray, up: int, ground: float, dt: np.ndarray, joints=None):
         Frames where each foot joint is planted.
     """
     F, J = P.shape[:2]
-    H = body_height(P, up, ground)
-    h = P[..., up] - ground
+    if hasattr(ground, "height"):  # a ground mesh: heights under each joint
+        base = ground.height(P.reshape(-1, 3)).reshape(F, J)
+        H = body_height(P, up, float(base.min()))
+    else:
+        base = float(ground)
+        H = body_height(P, up, base)
+    h = P[..., up] - base
     cand = np.ones(J, bool) if joints is None else joints.copy()
     minh = h.min(axis=0)
     feet = cand & (minh < K.PLANT_HEIGHT_FRAC * H)
