@@ -47,6 +47,40 @@ RAMP_S = (0.2, 0.5)
 PLANT_BLEND_S = 0.1
 
 
+#: Standard deviation of the temporal low-pass on joint displacements, seconds.
+SMOOTH_S = float(__import__("os").environ.get("USDLATTICE_SMOOTH_S", "0.04"))
+
+
+def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
+    """Gaussian low-pass of joint displacements along time (truncated at 3 sigma).
+
+    Parameters
+    ----------
+    disp : (F,J,3) float
+    secs : (F,) float
+
+    Returns
+    -------
+    (F,J,3) float
+        Exactly zero on frames farther than 3 sigma from any displaced frame.
+    """
+    F = disp.shape[0]
+    if F < 3 or SMOOTH_S <= 0:
+        return disp
+    dt = float(np.median(np.diff(secs))) if F > 1 else 1.0
+    sigma = SMOOTH_S / max(dt, 1e-9)
+    if sigma < 0.3:
+        return disp
+    from scipy.ndimage import gaussian_filter1d
+
+    out = gaussian_filter1d(disp, sigma, axis=0, mode="constant", truncate=3.0)
+    radius = int(3.0 * sigma + 0.5)
+    moved = np.any(disp != 0, axis=(1, 2)).astype(float)
+    near = np.convolve(moved, np.ones(2 * radius + 1), mode="same") > 0
+    out[~near] = 0.0
+    return out
+
+
 def _smoothstep(x):
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3 - 2 * x)
@@ -303,17 +337,17 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             win.solve()
         tm["arap"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        Q = P.copy()
+        disp = np.zeros_like(P)
         for win in windows:
             fr = win.frames
             D = deform_points(win.lat, win.U, P[fr][:, body_pts])
-            Q[fr[:, None], body_pts[None, :]] = P[fr][:, body_pts] + \
-                w[fr][:, None, None] * (D - P[fr][:, body_pts])
+            disp[fr[:, None], body_pts[None, :]] = w[fr][:, None, None] * (D - P[fr][:, body_pts])
+        Q = P + smooth_in_time(disp, secs)
         world = refit(motion.world, Q, motion.parents, chained, animated)
         tm["pose"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         if chains:
-            b = beta * (w > 0)[:, None]
+            b = beta * np.any(Q != P, axis=(1, 2))[:, None]
             world = foot_ik(world, motion.world, motion.parents, chains, b)
         tm["feet"] += time.perf_counter() - t0
         cur = world[:, :, 3, :3]

@@ -29,3 +29,5 @@ UNTOUCHED_EPS = 1e-7
 PLANT_HEIGHT_FRAC = 0.06
 #: Foot plant detection: speed, in body heights per second.
 PLANT_SPEED_FRAC = 0.35
+#: Floor of the source's mean joint acceleration in the acceleration ratio (m/s^2).
+ACCEL_FLOOR = 1.0

@@ -103,7 +103,9 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     out["idle_displacement_m"] = {"mean": float(sel.mean()) if sel.size else 0.0,
                                   "max": float(sel.max()) if sel.size else 0.0,
                                   "frames": int(idle.sum())}
-    out["acceleration_ratio"] = acceleration_ratio(src_P[:, in_body], res_P[:, in_body], dt)
+    out["acceleration_ratio"] = acceleration_ratio(src_P[:, in_body], res_P[:, in_body], secs)
+    out["mean_acceleration_m_s2"] = {"source": mean_acceleration(src_P[:, in_body], secs),
+                                     "result": mean_acceleration(res_P[:, in_body], secs)}
     if len(bones):
         Ls = np.linalg.norm(src_P[:, bones[:, 1]] - src_P[:, bones[:, 0]], axis=-1)
         Lr = np.linalg.norm(res_P[:, bones[:, 1]] - res_P[:, bones[:, 0]], axis=-1)
@@ -142,14 +144,27 @@ def distance_to_obstacles(P, bones, obstacles, body_radius) -> np.ndarray:
     return gap
 
 
-def acceleration_ratio(src: np.ndarray, res: np.ndarray, dt: np.ndarray) -> float:
-    """Mean joint acceleration of the result over the source's (1 = unchanged)."""
+def mean_acceleration(P: np.ndarray, secs: np.ndarray) -> float:
+    """Mean joint acceleration magnitude (m/s^2) by central differences on uneven samples."""
+    if P.shape[0] < 3:
+        return 0.0
+    h0 = np.maximum(np.diff(secs)[:-1], 1e-9)[:, None, None]
+    h1 = np.maximum(np.diff(secs)[1:], 1e-9)[:, None, None]
+    a = 2 * ((P[2:] - P[1:-1]) / h1 - (P[1:-1] - P[:-2]) / h0) / (h0 + h1)
+    return float(np.linalg.norm(a, axis=-1).mean())
+
+
+def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray) -> float:
+    """Mean joint acceleration of the result over the source's (1 = unchanged).
+
+    The source's mean is floored at ``ACCEL_FLOOR`` (m/s^2) so that a character
+    standing still (a defender, an idle) does not make the ratio meaningless.
+    """
     if src.shape[0] < 3:
         return 1.0
-    h = np.maximum(dt[1:-1], 1e-9)[:, None, None] if dt.size > 2 else 1.0
-    a_s = np.linalg.norm((src[2:] - 2 * src[1:-1] + src[:-2]) / h ** 2, axis=-1).mean()
-    a_r = np.linalg.norm((res[2:] - 2 * res[1:-1] + res[:-2]) / h ** 2, axis=-1).mean()
-    return float(a_r / a_s) if a_s > 0 else 1.0
+    a_s = mean_acceleration(src, secs)
+    a_r = mean_acceleration(res, secs)
+    return float(a_r / max(a_s, K.ACCEL_FLOOR))
 
 
 __all__ = ["evaluate", "planted", "body_height", "distance_to_obstacles", "acceleration_ratio",
