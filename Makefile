@@ -19,7 +19,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench.py
+	$(BIN)/python benchmarks/bench.py $(BENCH_ARGS)
 
 fuzz: $(STAMP)
 	USDLATTICE_FUZZ_CASES=5000 $(BIN)/python -m pytest -q tests/test_fuzz.py

@@ -75,8 +75,10 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
 
     out = gaussian_filter1d(disp, sigma, axis=0, mode="constant", truncate=3.0)
     radius = int(3.0 * sigma + 0.5)
-    moved = np.any(disp != 0, axis=(1, 2)).astype(float)
-    near = np.convolve(moved, np.ones(2 * radius + 1), mode="same") > 0
+    from scipy.ndimage import maximum_filter1d
+
+    moved = np.any(disp != 0, axis=(1, 2))
+    near = maximum_filter1d(moved.astype(np.uint8), size=2 * radius + 1, mode="constant") > 0
     out[~near] = 0.0
     return out
 

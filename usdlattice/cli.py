@@ -14,10 +14,13 @@ starting "usdlattice: error:"), 2 on a usage error.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
+import signal
 import sys
+import warnings
 
 from . import __version__
 from . import constants as K
@@ -112,7 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--movie", metavar="FILE.gif", help="also write a before/after animation")
     a.add_argument("--force", action="store_true",
                    help="deform a stage that already contains usdlattice output")
-    a.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    a.add_argument("--quiet", action="store_true",
+                   help="no progress bar and no list of written files; one summary line per "
+                        "skeleton, warnings and errors still print")
     a.add_argument("--debug", action="store_true", help="show tracebacks")
 
     e = sub.add_parser("evaluate", help="compare a result stage against its source")
@@ -186,15 +191,19 @@ def _cmd_apply(args) -> int:
             bar.close()
             sys.stderr.write(f"usdlattice: warning: {msg}\n")
 
+    summaries = []
+
     def info(msg):
-        if not args.quiet:
-            bar.close()
-            sys.stderr.write(f"usdlattice: {msg}\n")
+        # one summary line per skeleton, printed once the layers are written (also with
+        # --quiet: it replaces the bar); a failed run prints only its error line
+        summaries.append(msg)
 
     try:
         report = run(opts, progress=bar, warn=warn, info_cb=info)
     finally:
         bar.close()
+    for msg in summaries:
+        sys.stderr.write(f"usdlattice: {msg}\n")
     if not args.quiet:
         o = report["outputs"]
         sys.stdout.write(f"wrote {o['root']}\n      {o['anim']}\n      {o['lattice']}\n")
@@ -229,21 +238,28 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = getattr(args, "debug", False) or os.environ.get("USDLATTICE_DEBUG") == "1"
+    commands = {"apply": _cmd_apply, "evaluate": _cmd_evaluate, "render": _cmd_render}
+    if args.command not in commands:
+        parser.error("unknown command")
+    usd_diags = []
     try:
-        if args.command == "apply":
-            return _cmd_apply(args)
-        if args.command == "evaluate":
-            return _cmd_evaluate(args)
-        if args.command == "render":
-            return _cmd_render(args)
+        with _guarded(debug, usd_diags):
+            code = commands[args.command](args)
+        if usd_diags and not debug:
+            from .read import _squash
+
+            sys.stderr.write(f"usdlattice: warning: USD reported {len(usd_diags)} diagnostic "
+                             f"line(s), the first: {_squash(usd_diags[0])}; rerun with --debug "
+                             "to see them\n")
+        return code
     except UsdLatticeError as exc:
         if debug:
             raise
         _err(exc)
         return 1
-    except KeyboardInterrupt:
-        _err("interrupted; no output was changed")
-        return 130
+    except KeyboardInterrupt as exc:
+        _err(str(exc) or "interrupted; no output was changed")
+        return 128 + int(getattr(exc, "signum", signal.SIGINT))
     except MemoryError:
         if debug:
             raise
@@ -260,8 +276,39 @@ def main(argv=None) -> int:
             raise
         _err(f"internal error ({type(exc).__name__}: {exc}); rerun with --debug and report it")
         return 1
-    parser.error("unknown command")
-    return 2
+
+
+def _on_sigterm(signum, frame):
+    exc = KeyboardInterrupt("interrupted by SIGTERM; no output was changed")
+    exc.signum = int(signum)
+    raise exc
+
+
+@contextlib.contextmanager
+def _guarded(debug: bool, usd_diags: list):
+    """Run a command with USD's fd-2 diagnostics captured into ``usd_diags`` (unless
+    ``debug``), Python warnings silenced (unless ``debug``) and SIGTERM turned into a
+    clean interruption."""
+    from .read import captured_diagnostics
+
+    old = None
+    try:
+        if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+            old = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread
+        old = None
+    try:
+        with warnings.catch_warnings():
+            if not debug:
+                warnings.simplefilter("ignore")
+            if debug:
+                yield
+            else:
+                with captured_diagnostics(usd_diags):
+                    yield
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
 
 
 if __name__ == "__main__":  # pragma: no cover

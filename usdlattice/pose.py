@@ -90,14 +90,18 @@ def compose(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
     return M
 
 
-def polar(M: np.ndarray) -> np.ndarray:
-    """Nearest rotation to each 3x3 matrix (SVD, reflection removed), ``(...,3,3)``."""
-    U, _, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U @ Vt))
+def polar(M: np.ndarray, return_singular_values: bool = False):
+    """Nearest rotation to each 3x3 matrix (SVD, reflection removed), ``(...,3,3)``.
+
+    With ``return_singular_values`` also returns the singular values ``(...,3)``.
+    """
+    U, S, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
     d = np.where(d == 0, 1.0, d)
     U = U.copy()
     U[..., :, 2] *= d[..., None]
-    return U @ Vt
+    R = U @ Vt
+    return (R, S) if return_singular_values else R
 
 
 def rotation_from_local(M: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -151,31 +155,28 @@ def swing(u: np.ndarray, w: np.ndarray) -> np.ndarray:
     -------
     R : (F,3,3) float
     """
-    nu = np.linalg.norm(u, axis=-1, keepdims=True)
-    nw = np.linalg.norm(w, axis=-1, keepdims=True)
-    ok = (nu[:, 0] > 1e-12) & (nw[:, 0] > 1e-12)
-    a = u / np.where(nu > 1e-12, nu, 1.0)
-    b = w / np.where(nw > 1e-12, nw, 1.0)
-    v = np.cross(a, b)
-    c = np.einsum("fi,fi->f", a, b)
-    R = np.broadcast_to(np.eye(3), (len(u), 3, 3)).copy()
-    # Rodrigues in the stable form R = I + [v]x + [v]x^2 / (1 + c), for c > -1 + eps
-    near_opp = c < -1 + 1e-9
-    K = np.zeros((len(u), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    denom = np.where(near_opp, 1.0, 1.0 + c)
-    Rr = np.eye(3) + K + (K @ K) / denom[:, None, None]
-    if np.any(near_opp):
-        # 180 degrees about any axis perpendicular to a
+    nu = np.sqrt(np.einsum("fi,fi->f", u, u))
+    nw = np.sqrt(np.einsum("fi,fi->f", w, w))
+    s = nu * nw
+    c = np.einsum("fi,fi->f", u, w)
+    v = np.cross(u, w)
+    # half-way quaternion: q = (|u||w| + u.w, u x w), normalised
+    q = np.empty((len(u), 4))
+    q[:, 0] = s + c
+    q[:, 1:] = v
+    bad = (nu <= 1e-12) | (nw <= 1e-12)
+    opp = ~bad & (q[:, 0] <= 1e-9 * np.maximum(s, 1e-300))
+    if np.any(bad):
+        q[bad] = (1.0, 0.0, 0.0, 0.0)
+    if np.any(opp):
+        # 180 degrees about an axis perpendicular to u
+        a = u[opp] / nu[opp, None]
         ax = np.cross(a, np.array([1.0, 0, 0]))
         small = np.linalg.norm(ax, axis=-1) < 1e-6
         ax[small] = np.cross(a[small], np.array([0, 1.0, 0]))
-        ax /= np.linalg.norm(ax, axis=-1, keepdims=True)
-        Rflip = 2 * ax[:, :, None] * ax[:, None, :] - np.eye(3)
-        Rr = np.where(near_opp[:, None, None], Rflip, Rr)
-    R[ok] = Rr[ok]
-    return R
+        q[opp, 0] = 0.0
+        q[opp, 1:] = ax
+    return quat_to_matrix(q)
 
 
 def kabsch(U: np.ndarray, W: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
@@ -197,8 +198,97 @@ def kabsch(U: np.ndarray, W: np.ndarray, weights: np.ndarray | None = None) -> n
     return polar(H)
 
 
+class RefitPlan:
+    """Precomputed structure of the refit for one skeleton (joint levels, aims).
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+        Source joint positions.
+    parents : (J,) int
+        Parents come before children.
+    chained : (J,) bool
+    animated : (J,) bool, optional
+    """
+
+    def __init__(self, P, parents, chained, animated=None):
+        J = len(parents)
+        self.parents = np.asarray(parents)
+        self.chained = np.asarray(chained, bool)
+        self.animated = np.ones(J, bool) if animated is None else np.asarray(animated, bool)
+        depth = np.zeros(J, np.int64)
+        for j, p in enumerate(parents):
+            depth[j] = depth[p] + 1 if p >= 0 else 0
+        children = [[] for _ in range(J)]
+        for j, p in enumerate(parents):
+            if p >= 0:
+                children[p].append(j)
+        self.levels = []
+        for d in range(int(depth.max()) + 1 if J else 0):
+            js = np.flatnonzero(depth == d)
+            aims = {j: [c for c in children[j] if self.chained[c]
+                        and np.linalg.norm(P[:, c] - P[:, j], axis=-1).mean() > ZERO_BONE]
+                    for j in js}
+            single = np.array([j for j in js if self.animated[j] and len(aims[j]) == 1], np.int64)
+            single_c = np.array([aims[j][0] for j in single], np.int64)
+            multi = [j for j in js if self.animated[j] and len(aims[j]) > 1]
+            inherit = np.array([j for j in js if not (self.animated[j] and aims[j])], np.int64)
+            n = max((len(aims[j]) for j in multi), default=0)
+            multi_c = np.zeros((len(multi), n), np.int64)
+            multi_w = np.zeros((len(multi), n))
+            for i, j in enumerate(multi):
+                cs = aims[j]
+                multi_c[i, :len(cs)] = cs
+                L = np.array([np.linalg.norm(P[:, c] - P[:, j], axis=-1).mean() for c in cs])
+                multi_w[i, :len(cs)] = 1.0 / np.maximum(L, ZERO_BONE)
+            ch = js[self.chained[js] & (self.parents[js] >= 0)]
+            free = js[~(self.chained[js] & (self.parents[js] >= 0))]
+            self.levels.append((ch, free, single, single_c, np.array(multi, np.int64), multi_c,
+                                multi_w, inherit))
+
+    def solve(self, world, Q):
+        """Refit; see :func:`refit`."""
+        F, J = world.shape[:2]
+        P = world[:, :, 3, :3]
+        par = np.where(self.parents >= 0, self.parents, J)   # slot J holds the identity
+        dR = np.empty((F, J + 1, 3, 3))
+        dR[:, J] = np.eye(3)
+        newP = np.empty((F, J, 3))
+        for ch, free, single, single_c, multi, multi_c, multi_w, inherit in self.levels:
+            if ch.size:
+                pp = par[ch]
+                newP[:, ch] = newP[:, pp] + np.einsum("fnij,fnj->fni", dR[:, pp], P[:, ch] - P[:, pp])
+            if free.size:
+                newP[:, free] = Q[:, free]
+            if inherit.size:
+                dR[:, inherit] = dR[:, par[inherit]]
+            if single.size:
+                Rp = dR[:, par[single]]
+                u = np.einsum("fnij,fnj->fni", Rp, P[:, single_c] - P[:, single])
+                w = Q[:, single_c] - newP[:, single]
+                Rs = swing(u.reshape(-1, 3), w.reshape(-1, 3)).reshape(F, len(single), 3, 3)
+                dR[:, single] = Rs @ Rp
+            if multi.size:
+                Rp = dR[:, par[multi]]
+                U = (P[:, multi_c] - P[:, multi][:, :, None]) @ np.swapaxes(Rp, -1, -2)
+                Wv = Q[:, multi_c] - newP[:, multi][:, :, None]
+                H = np.swapaxes(Wv * multi_w[None, :, :, None], -1, -2) @ U
+                Rk, sv = polar(H, return_singular_values=True)
+                degenerate = sv[..., 1] < 1e-6 * np.maximum(sv[..., 0], 1e-12)
+                if np.any(degenerate):
+                    n = len(multi)
+                    Rs = swing((U * (multi_w > 0)[None, :, :, None]).sum(2).reshape(-1, 3),
+                               (Wv * (multi_w > 0)[None, :, :, None]).sum(2).reshape(-1, 3))
+                    Rk = np.where(degenerate[..., None, None], Rs.reshape(F, n, 3, 3), Rk)
+                dR[:, multi] = Rk @ Rp
+        W = world.copy()
+        W[:, :, :3, :3] = world[:, :, :3, :3] @ np.swapaxes(dR[:, :J], -1, -2)
+        W[:, :, 3, :3] = newP
+        return W
+
+
 def refit(world: np.ndarray, Q: np.ndarray, parents: np.ndarray, chained: np.ndarray,
-          animated: np.ndarray | None = None) -> np.ndarray:
+          animated: np.ndarray | None = None, plan: RefitPlan | None = None) -> np.ndarray:
     """Refit world joint transforms to moved joint positions.
 
     Root to leaf: a free joint (a root, or a joint whose distance to its parent
@@ -206,7 +296,9 @@ def refit(world: np.ndarray, Q: np.ndarray, parents: np.ndarray, chained: np.nda
     with its source bone vector, so bone lengths stay exact. Each joint is then
     rotated so its child bones aim at the moved children: the minimal swing on top
     of the parent's rotation for one child (eq. 3), a best-fit rotation for several
-    (eq. 4-6). Scales, including negative ones, are kept.
+    (eq. 4-6, orthonormalised by SVD). Scales, including negative ones, are kept.
+    Joints the animation does not drive keep their local rotation. Work is
+    vectorised over frames and over the joints of one tree level.
 
     Parameters
     ----------
@@ -220,55 +312,16 @@ def refit(world: np.ndarray, Q: np.ndarray, parents: np.ndarray, chained: np.nda
         See :func:`usdlattice.body.joint_classes`.
     animated : (J,) bool, optional
         Joints the animation drives; others keep their local rotation.
+    plan : RefitPlan, optional
+        Reuse a precomputed plan (same skeleton and source).
 
     Returns
     -------
     W : (F,J,4,4) float
     """
-    F, J = world.shape[:2]
-    P = world[:, :, 3, :3]
-    if animated is None:
-        animated = np.ones(J, bool)
-    children = [[] for _ in range(J)]
-    for j, p in enumerate(parents):
-        if p >= 0:
-            children[p].append(j)
-    dR = np.empty((F, J, 3, 3))
-    newP = np.empty((F, J, 3))
-    eye = np.broadcast_to(np.eye(3), (F, 3, 3))
-    for j in range(J):
-        p = parents[j]
-        Rp = dR[:, p] if p >= 0 else eye
-        if p >= 0 and chained[j]:
-            newP[:, j] = newP[:, p] + np.einsum("fij,fj->fi", Rp, P[:, j] - P[:, p])
-        else:
-            newP[:, j] = Q[:, j]
-        aims = [c for c in children[j] if chained[c]
-                and np.linalg.norm(P[:, c] - P[:, j], axis=-1).mean() > ZERO_BONE]
-        if not animated[j] or not aims:
-            dR[:, j] = Rp
-            continue
-        Uv = np.stack([P[:, c] - P[:, j] for c in aims], axis=1)        # (F,n,3)
-        Wv = np.stack([Q[:, c] - newP[:, j] for c in aims], axis=1)
-        Uvp = np.einsum("fij,fnj->fni", Rp, Uv)
-        if len(aims) == 1:
-            dR[:, j] = swing(Uvp[:, 0], Wv[:, 0]) @ Rp
-        else:
-            # best fit; fall back to a swing of the summed direction when the child
-            # bones are (nearly) collinear and the fit is ill-posed
-            lengths = np.linalg.norm(Uv, axis=-1).mean(axis=0)
-            R = kabsch(Uvp, Wv, 1.0 / np.maximum(lengths, ZERO_BONE))
-            H = np.einsum("fni,fnj->fij", Wv, Uvp)
-            sv = np.linalg.svd(H, compute_uv=False)
-            degenerate = sv[:, 1] < 1e-6 * np.maximum(sv[:, 0], 1e-12)
-            if np.any(degenerate):
-                Rs = swing(Uvp.sum(axis=1), Wv.sum(axis=1))
-                R = np.where(degenerate[:, None, None], Rs, R)
-            dR[:, j] = R @ Rp
-    W = world.copy()
-    W[:, :, :3, :3] = world[:, :, :3, :3] @ np.swapaxes(dR, -1, -2)
-    W[:, :, 3, :3] = newP
-    return W
+    if plan is None:
+        plan = RefitPlan(world[:, :, 3, :3], parents, chained, animated)
+    return plan.solve(world, Q)
 
 
 def decompose(M: np.ndarray):

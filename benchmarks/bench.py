@@ -1,0 +1,138 @@
+"""usdlattice benchmarks (``make bench``): one run, printed tables.
+
+1. ARAP, ours vs libigl, on the paper's lattice sizes and 30x60x40
+   (``benchmarks/bench_arap.py``; ``--quick`` skips libigl on the big lattice).
+2. Pose refit time per frame (22 joints, the Bandai layout), vectorised over frames.
+3. Whole ``usdlattice apply`` on each shared shot: wall time of the command in a
+   fresh process (process start included) and the per-stage timings of ``--report``;
+   also with ``--cell-size 0.05``.
+
+Figures are measured on the machine that runs this; nothing is hard-coded.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SHOTS = ROOT / ".." / "shared" / "data" / "shots"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def bench_pose(repeats: int = 7):
+    """Median refit time per frame on a real 22-joint clip (or a synthetic one)."""
+    from usdlattice.body import joint_classes
+    from usdlattice.pose import refit
+
+    W = None
+    kick = SHOTS / "kick_two_spheres.usda"
+    if kick.is_file():
+        from usdlattice import read
+
+        st = read.open_stage(str(kick))
+        info = read.stage_info(st, str(kick))
+        (sk, an), = read.select_skeletons(st, str(kick))
+        sd = read.read_skeleton(st, info, sk, an)
+        W, parents = sd.motion.world, sd.motion.parents
+    else:
+        from usdlattice.samples import clip
+
+        c = clip("walk")
+        W, parents = c.world_transforms(), c.parents
+    P = W[:, :, 3, :3]
+    rng = np.random.default_rng(0)
+    Q = P + rng.normal(scale=0.02, size=P.shape)
+    chained, _ = joint_classes(P, parents)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        refit(W, Q, parents, chained)
+        times.append(time.perf_counter() - t0)
+    t = float(np.median(times))
+    return {"frames": int(W.shape[0]), "joints": int(W.shape[1]), "total_s": t,
+            "per_frame_us": 1e6 * t / W.shape[0]}
+
+
+def bench_apply(shot: Path, out: Path, extra=()):
+    report = out / f"{shot.stem}.json"
+    cmd = [sys.executable, "-m", "usdlattice", "apply", str(shot), "--out", str(out),
+           "--report", str(report), "--quiet", *extra]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        return {"shot": shot.stem, "error": r.stderr.strip()}
+    rep = json.loads(report.read_text())
+    sk = rep["skeletons"][0]
+    return {"shot": shot.stem, "wall_s": wall, "frames": sk["frames"],
+            "vertices": sk["lattice"]["vertices"], "iterations": sk["iterations"],
+            "stages": sk["timings_s"], "total_s": rep["timings_s"]["total"]}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--quick", action="store_true", help="skip libigl on 30x60x40")
+    p.add_argument("--skip-arap", action="store_true")
+    a = p.parse_args(argv)
+    print(f"machine: {machine()}\n")
+    if not a.skip_arap:
+        try:
+            import bench_arap
+        except ImportError:
+            print("(benchmarks/bench_arap.py missing: ARAP table skipped)\n")
+        else:
+            bench_arap.main(["--quick"] if a.quick else [])
+            print()
+    pose = bench_pose()
+    print("## Pose refit\n")
+    print("| frames | joints | total (ms) | per frame (µs) | paper (i7-6700, per frame) |")
+    print("|---|---|---|---|---|")
+    print(f"| {pose['frames']} | {pose['joints']} | {1000 * pose['total_s']:.2f} | "
+          f"{pose['per_frame_us']:.1f} | 120 µs mean, 380 µs max |\n")
+    shots = sorted(SHOTS.glob("*.usda"))
+    if not shots:
+        print("(../shared/data/shots absent: apply table skipped)")
+        return 0
+    print("## Whole `usdlattice apply` (fresh process, process start included)\n")
+    print("| shot | cell (m) | frames | lattice vertices | iterations | wall (s) | read | "
+          "constraints | arap | pose | feet | write+report total (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for cell in ("0.1", "0.05"):
+            for shot in shots:
+                r = bench_apply(shot, Path(tmp) / cell, ["--cell-size", cell])
+                if "error" in r:
+                    print(f"| {shot.stem} | {cell} | error: {r['error']} |")
+                    continue
+                s = r["stages"]
+                print(f"| {r['shot']} | {cell} | {r['frames']} | {r['vertices']} | "
+                      f"{r['iterations']} | {r['wall_s']:.2f} | {s.get('read', 0):.3f} | "
+                      f"{s.get('constraints', 0):.3f} | {s.get('arap', 0):.3f} | "
+                      f"{s.get('pose', 0):.3f} | {s.get('feet', 0):.3f} | {r['total_s']:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
