@@ -1,0 +1,288 @@
+"""Contact sheet, movie and penetration plot on a synthetic QAData (no USD).
+
+Image regression
+----------------
+The sheet and the plot are compared with cached PNGs in ``tests/images/``. A
+missing cached image fails; to (re)write them, run::
+
+    USDLATTICE_UPDATE_IMAGES=1 .venv/bin/python -m pytest -q tests/test_render.py
+
+and look at the new PNGs before committing them.
+
+Tolerance: the images must be the same size, the mean absolute difference over
+all pixels and RGB channels must be at most ``MEAN_TOL`` = 0.5 (of 255), and at
+most ``PIXEL_FRAC`` = 0.2 % of the pixels may differ by more than ``PIXEL_TOL`` =
+48 in some channel. On one machine the output is bit-identical (a separate test
+checks that two renders are equal); the slack is for anti-aliasing and font
+hinting differences between Mesa/FreeType builds, which stay along edges. Measured
+on the test sheet: one hand moved 3 cm in one panel gives (0.009, 0.004 %) and one
+letter of the title (0.02, 0.009 %), which pass; a changed penetration caption
+(0.27, 0.22 %), the body radius +5 mm (0.79, 0.19 %) and the result body moved
+5 cm (1.3, 0.93 %) fail.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from usdlattice.lattice import Lattice
+from usdlattice.types import QAData
+
+IMAGES = Path(__file__).parent / "images"
+UPDATE = os.environ.get("USDLATTICE_UPDATE_IMAGES") == "1"
+MEAN_TOL = 0.5
+PIXEL_TOL = 48
+PIXEL_FRAC = 0.002
+
+# stick figure: 10 joints, Y-up
+JOINTS = ["hips", "chest", "head", "l_hand", "r_hand", "l_knee", "l_foot", "r_knee",
+          "r_foot", "head_end"]
+PARENTS = np.array([-1, 0, 1, 1, 1, 0, 5, 0, 7, 2])
+BONES = np.array([[0, 1], [1, 2], [1, 3], [1, 4], [0, 5], [5, 6], [0, 7], [7, 8]])
+REST = np.array([[0.0, 1.0, 0.0], [0.0, 1.45, 0.0], [0.0, 1.7, 0.0], [0.0, 1.05, 0.25],
+                 [0.0, 1.05, -0.25], [0.0, 0.5, 0.1], [0.0, 0.05, 0.1], [0.0, 0.5, -0.1],
+                 [0.0, 0.05, -0.1], [0.0, 1.85, 0.0]])
+
+
+def make_qa(n_frames: int = 20) -> QAData:
+    """A stick figure walking 1.6 m along +X past a sphere at chest height.
+
+    The "result" is the source pushed away from the sphere along -Z around the
+    contact; the 4x5x3 lattice has a matching bump. Everything is deterministic.
+    """
+    from usdlattice.render import bone_penetration
+
+    F = n_frames
+    s = np.linspace(0.0, 1.0, F)
+    src = np.repeat(REST[None], F, axis=0)
+    src[:, :, 0] += 1.6 * s[:, None]
+    swing = 0.18 * np.sin(2 * np.pi * 2 * s)
+    src[:, [5, 6], 0] += swing[:, None] * np.array([0.5, 1.0])
+    src[:, [7, 8], 0] -= swing[:, None] * np.array([0.5, 1.0])
+    src[:, 3, 0] -= 0.7 * swing
+    src[:, 4, 0] += 0.7 * swing
+    center = np.array([0.95, 1.3, 0.32])
+    centers = np.repeat(center[None, None], F, axis=0)
+    radii = np.full((F, 1), 0.2)
+    radii[-2:, 0] = 0.0                      # invisible at the last two frames
+    w = np.exp(-((src[:, 0, 0] - center[0]) / 0.3) ** 2)
+    res = src.copy()
+    res[:, :, 2] -= 0.22 * w[:, None] * np.exp(-((src[:, :, 1] - center[1]) / 0.6) ** 2)
+    r = 0.08
+    pen_b = bone_penetration(src, BONES, r, centers, radii).max(axis=1)
+    pen_a = bone_penetration(res, BONES, r, centers, radii).max(axis=1)
+    lat = Lattice(origin=np.array([-0.3, 0.0, -0.5]), h=0.7, shape=(4, 5, 3), up=1)
+    V = lat.vertices()
+    d = np.linalg.norm((V - center) / np.array([0.5, 0.6, 0.8]), axis=1)
+    U = V.copy()
+    U[:, 2] -= 0.2 * np.exp(-d ** 2)
+    moved = np.argsort(-np.linalg.norm(U - V, axis=1))[:3]
+    return QAData(times=np.arange(1001, 1001 + F, dtype=float), tcps=24.0, up=1,
+                  parents=PARENTS, bones=BONES, body_radius=r, source=src, result=res,
+                  centers=centers, radii=radii, pen_before=pen_b, pen_after=pen_a,
+                  ground=0.0, lattice_shape=lat.shape, lattice_rest=V, lattice_deformed=U,
+                  constraint_rest=V[moved], constraint_target=U[moved],
+                  pinned=V[lat.bottom()], title="synthetic walk past a sphere")
+
+
+def read_png(path) -> np.ndarray:
+    import imageio.v3 as iio
+
+    return np.asarray(iio.imread(path))[..., :3]
+
+
+def image_difference(a: np.ndarray, b: np.ndarray):
+    """Mean absolute difference (0..255) and the fraction of pixels off by > PIXEL_TOL."""
+    d = np.abs(a.astype(np.int16) - b.astype(np.int16))
+    return float(d.mean()), float((d.max(axis=-1) > PIXEL_TOL).mean())
+
+
+def check_image(path: Path, name: str):
+    cached = IMAGES / name
+    if UPDATE:
+        IMAGES.mkdir(exist_ok=True)
+        cached.write_bytes(path.read_bytes())
+        return
+    assert cached.exists(), (
+        f"cached image {cached} is missing; regenerate with "
+        f"USDLATTICE_UPDATE_IMAGES=1 .venv/bin/python -m pytest -q tests/test_render.py "
+        f"and check it by eye")
+    new, old = read_png(path), read_png(cached)
+    assert new.shape == old.shape, f"{name}: size {new.shape} != cached {old.shape}"
+    mean, frac = image_difference(new, old)
+    assert mean <= MEAN_TOL and frac <= PIXEL_FRAC, (
+        f"{name} differs from the cached image: mean |diff| {mean:.3f} (tol {MEAN_TOL}), "
+        f"{100 * frac:.3f} % pixels off by > {PIXEL_TOL} (tol {100 * PIXEL_FRAC:.2f} %); "
+        f"new image at {path}; if the change is intended, regenerate with "
+        f"USDLATTICE_UPDATE_IMAGES=1")
+
+
+def assert_not_blank(img: np.ndarray, min_std=20.0, min_colors=200):
+    assert img.std() > min_std, f"image looks blank (std {img.std():.1f})"
+    n = len(np.unique(img.reshape(-1, 3), axis=0))
+    assert n > min_colors, f"image has only {n} distinct colours"
+
+
+@pytest.fixture
+def headless(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+
+
+@pytest.fixture(scope="module")
+def qa():
+    return make_qa()
+
+
+def test_geometry_depths():
+    from usdlattice.render import bone_penetration, segment_distance
+
+    assert segment_distance([0, 1, 0], [-1, 0, 0], [1, 0, 0]) == pytest.approx(1.0)
+    assert segment_distance([3, 0, 0], [-1, 0, 0], [1, 0, 0]) == pytest.approx(2.0)
+    assert segment_distance([0, 1, 0], [0, 0, 0], [0, 0, 0]) == pytest.approx(1.0)
+    pts = np.array([[[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    d = bone_penetration(pts, np.array([[0, 1]]), 0.1, np.array([[[0.25, 0.5, 0.0]]]),
+                         np.array([[0.2]]))
+    assert d.shape == (1, 1) and d[0, 0] == pytest.approx(0.05)
+    d0 = bone_penetration(pts, np.array([[0, 1]]), 0.1, np.array([[[0.25, 0.5, 0.0]]]),
+                          np.array([[0.0]]))
+    assert d0[0, 0] == 0.0
+
+
+def test_key_frames(qa):
+    from usdlattice.render import key_frames
+
+    picks = key_frames(qa)
+    frames = [f for f, _ in picks]
+    assert 3 <= len(picks) <= 4
+    assert int(np.argmax(qa.pen_before)) in frames
+    assert frames == sorted(frames)
+    assert any("idle" in lab for _, lab in picks)
+
+
+def test_view_faces_travel(qa):
+    from usdlattice.render import view_basis
+
+    right, up, fwd = view_basis(qa)
+    assert right @ np.array([1.0, 0, 0]) > 0.99     # travel +X goes to screen right
+    assert up[1] > 0.9                              # Y up stays up
+    assert abs(fwd[2]) > 0.9                        # looking along Z, across the walk
+
+
+def test_contact_sheet(qa, tmp_path, headless):
+    from usdlattice.render import contact_sheet
+
+    out = tmp_path / "sheet.png"
+    shown = contact_sheet(qa, out)
+    assert out.exists()
+    img = read_png(out)
+    assert img.shape[1] >= 1600 and img.shape[0] >= 900
+    assert_not_blank(img)
+    assert float(qa.times[int(np.argmax(qa.pen_before))]) in shown
+    assert all(t in list(qa.times) for t in shown)
+    check_image(out, "contact_sheet.png")
+
+
+def test_contact_sheet_deterministic_and_frames(qa, tmp_path, headless):
+    from usdlattice.render import contact_sheet
+
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    times = [1001.0, 1010.2, 1019.0]
+    assert contact_sheet(qa, a, frames=times) == [1001.0, 1010.0, 1019.0]
+    contact_sheet(qa, b, frames=times)
+    assert np.array_equal(read_png(a), read_png(b))
+
+
+def test_contact_sheet_z_up_no_lattice(tmp_path, headless):
+    """Z-up stage, no lattice, no penetration: still a readable sheet."""
+    from usdlattice.render import contact_sheet, view_basis
+
+    q = make_qa(12)
+    swap = np.array([0, 2, 1])
+    for name in ("source", "result", "centers", "lattice_rest", "lattice_deformed"):
+        setattr(q, name, np.asarray(getattr(q, name))[..., swap] * np.array([1, -1, 1]))
+    q.up = 2
+    q.centers = q.centers + np.array([0.0, 0.0, 5.0])            # far above: no contact
+    q.pen_before = np.zeros(12)
+    q.pen_after = np.zeros(12)
+    q.lattice_shape = (0, 0, 0)
+    q.lattice_rest = q.lattice_deformed = np.zeros((0, 3))
+    right, up, _ = view_basis(q)
+    assert up[2] > 0.9 and right[0] > 0.99
+    out = tmp_path / "z.png"
+    shown = contact_sheet(q, out, size=(1600, 900))
+    assert len(shown) >= 3
+    img = read_png(out)
+    assert img.shape[:2] == (900, 1600)
+    assert_not_blank(img)
+
+
+def test_penetration_plot(qa, tmp_path):
+    from usdlattice.plot import active_intervals, penetration_plot
+
+    runs = active_intervals(qa)
+    assert len(runs) == 1 and runs[0]
+    f0, f1 = runs[0][0]
+    assert f0 <= int(np.argmax(qa.pen_before)) <= f1
+    assert f1 < len(qa.times) - 2                    # invisible at the last frames
+    out = tmp_path / "pen.png"
+    penetration_plot(qa, out)
+    img = read_png(out)
+    assert_not_blank(img, min_std=10.0, min_colors=50)
+    out2 = tmp_path / "pen2.png"
+    penetration_plot(qa, out2)
+    assert out.read_bytes() == out2.read_bytes()
+    check_image(out, "penetration_plot.png")
+
+
+def test_movie_gif(qa, tmp_path, headless):
+    import imageio.v3 as iio
+
+    from usdlattice.render import movie
+
+    out = tmp_path / "m.gif"
+    n = movie(qa, out, size=(480, 240))
+    frames = iio.imread(out, index=None)
+    assert n == len(qa.times) and frames.shape[0] == n
+    assert frames.shape[1:3] == (240, 480)
+    assert frames[n // 2].std() > 10
+
+
+def test_movie_errors(qa, tmp_path):
+    from usdlattice.errors import OutputError
+    from usdlattice.render import movie
+
+    with pytest.raises(OutputError, match="gif or .mp4"):
+        movie(qa, tmp_path / "m.avi")
+    with pytest.raises(OutputError, match="does not exist"):
+        movie(qa, tmp_path / "nowhere" / "m.gif")
+
+
+def test_imports_stay_light():
+    code = ("import sys, usdlattice.lattice, usdlattice.types, usdlattice.render, "
+            "usdlattice.plot; heavy = [m for m in ('vtkmodules', 'pyvista', 'matplotlib') "
+            "if m in sys.modules]; assert not heavy, heavy")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_movie_mp4(qa, tmp_path, headless):
+    pytest.importorskip("imageio_ffmpeg")
+    from usdlattice.render import movie
+
+    out = tmp_path / "m.mp4"
+    assert movie(qa, out, size=(320, 192)) == len(qa.times)
+    assert out.stat().st_size > 1000
+
+
+def test_movie_mp4_without_ffmpeg(qa, tmp_path, monkeypatch):
+    from usdlattice.errors import OutputError
+    from usdlattice.render import movie
+
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)    # import fails
+    with pytest.raises(OutputError, match="imageio-ffmpeg"):
+        movie(qa, tmp_path / "m.mp4")

@@ -1,0 +1,165 @@
+"""Penetration depth over time, before vs after (matplotlib, Agg, imported lazily).
+
+Importing this module imports neither matplotlib nor VTK. Figures are drawn on a
+:class:`matplotlib.figure.Figure` with the Agg canvas (pyplot's global state and
+the user's matplotlibrc style are not used), and PNGs are saved without the
+``Software`` stamp, so the same data gives the same bytes.
+
+Obstacle activity
+-----------------
+A sphere is *active* at a frame when it is visible (radius > 0) and within
+``r_s + body_radius + IDLE_DISTANCE`` (0.25 m beyond contact) of some bone
+segment of the **source** body. Each sphere's runs of active frames are shaded in
+its own colour, half a frame wide on either side.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .constants import IDLE_DISTANCE, PEN_FRAME_EPS
+from .errors import OutputError
+
+#: Shading colours of the obstacles' active intervals, in sphere order (cycled).
+INTERVAL_COLORS = ("#d3f9d8", "#e5dbff", "#fff3bf", "#c5f6fa", "#e9ecef", "#f3d9fa")
+#: Spheres beyond this many are shaded but not listed in the legend.
+LEGEND_SPHERES = 6
+
+
+def active_intervals(qa) -> list:
+    """Runs of frames where each sphere is near the source body.
+
+    Parameters
+    ----------
+    qa : QAData
+
+    Returns
+    -------
+    runs : list of list of (int, int)
+        Per sphere, inclusive ``(first, last)`` frame index pairs, in time order.
+    """
+    from .render import sphere_gaps
+
+    gap = sphere_gaps(qa.source, qa.bones, qa.body_radius, qa.centers, qa.radii)
+    if gap.shape[1] == 0:
+        return [[] for _ in range(gap.shape[2])]
+    near = gap.min(axis=1) < IDLE_DISTANCE           # (F,S); invisible spheres are +inf
+    out = []
+    for s in range(near.shape[1]):
+        a = np.concatenate([[False], near[:, s], [False]]).astype(np.int8)
+        d = np.diff(a)
+        starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+        out.append([(int(i), int(j)) for i, j in zip(starts, ends)])
+    return out
+
+
+def draw_penetration(ax, qa, marks=None, legend_fontsize=10, compact=False):
+    """Draw the penetration curves on a matplotlib Axes.
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+    qa : QAData
+    marks : sequence of int, optional
+        Frame indices to mark with dotted vertical lines (the contact sheet's key
+        frames).
+    legend_fontsize : float
+    compact : bool
+        Smaller labels, for a panel of the contact sheet.
+    """
+    from .render import RESULT_COLOR, SOURCE_COLOR, seconds
+
+    t = seconds(qa)
+    before = 100.0 * np.asarray(qa.pen_before, dtype=float)
+    after = 100.0 * np.asarray(qa.pen_after, dtype=float)
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / max(float(qa.tcps or 24), 1e-9)
+    handles = []
+    runs_all = active_intervals(qa)
+    n_legend = 3 if compact else LEGEND_SPHERES
+    for s, runs in enumerate(runs_all):
+        col = INTERVAL_COLORS[s % len(INTERVAL_COLORS)]
+        for k, (i, j) in enumerate(runs):
+            h = ax.axvspan(t[i] - dt / 2, t[j] + dt / 2, color=col, alpha=0.75, lw=0, zorder=0,
+                           label=f"near S{s}" if k == 0 else None)
+            if k == 0 and s < n_legend:
+                handles.append(h)
+    lb, = ax.plot(t, before, color=SOURCE_COLOR, lw=2.0, zorder=3,
+                  label="before" if compact else "before (source)")
+    la, = ax.plot(t, after, color=RESULT_COLOR, lw=2.0, zorder=4,
+                  label="after" if compact else "after (result)")
+    lt = ax.axhline(100 * PEN_FRAME_EPS, color="#868e96", lw=1.0, ls="--", zorder=2,
+                    label=f"{100 * PEN_FRAME_EPS:g} cm threshold")
+    if marks:
+        for k, f in enumerate(marks):
+            ax.axvline(t[f], color="#495057", lw=1.0, ls=":", zorder=2)
+            ax.text(t[f], 0.985, f" {k + 1}", transform=ax.get_xaxis_transform(), ha="left",
+                    va="top", fontsize=10, weight="bold", color="#343a40")
+    top = max(1.0, float(np.nanmax(before)) if before.size else 0.0,
+              float(np.nanmax(after)) if after.size else 0.0)
+    ax.set_ylim(-0.02 * top, top * (1.15 if compact else 1.22))
+    ax.set_xlim(t[0] - dt / 2, t[-1] + dt / 2)
+    fs = 11 if compact else 12
+    ax.set_xlabel("time (s)", fontsize=fs)
+    ax.set_ylabel("penetration (cm)", fontsize=fs)
+    ax.tick_params(labelsize=fs - 1.5)
+    ax.grid(True, color="#e9ecef", lw=0.8, zorder=1)
+    ax.set_axisbelow(True)
+    extra = sum(1 for r in runs_all if r) - len(handles)
+    labels = [h.get_label() for h in [lb, la, lt] + handles]
+    hs = [lb, la, lt] + handles
+    if extra > 0:
+        from matplotlib.patches import Patch
+
+        hs.append(Patch(color="#e9ecef", label=f"+{extra} more spheres"))
+        labels.append(f"+{extra} more spheres")
+    if compact:     # above the axes, leaving the plot area to the curves
+        ax.legend(hs, labels, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False,
+                  fontsize=legend_fontsize, ncol=len(hs), borderaxespad=0.1,
+                  handlelength=1.5, columnspacing=1.0, handletextpad=0.4)
+    else:
+        ax.legend(hs, labels, loc="upper center", fontsize=legend_fontsize, framealpha=0.92,
+                  ncol=min(len(hs), 5), borderaxespad=0.3, handlelength=1.6, columnspacing=1.2)
+
+
+def penetration_plot(qa, path, size=(1200, 520)) -> None:
+    """Write a PNG of penetration depth over time, before vs after.
+
+    The x axis is stage time in seconds (time codes on the top axis), the y axis
+    the deepest penetration of the body into any sphere at that frame (cm),
+    ``qa.pen_before`` vs ``qa.pen_after``. Each sphere's active intervals (see
+    the module docstring) are shaded.
+
+    Parameters
+    ----------
+    qa : QAData
+    path : str or Path
+        Output ``.png``.
+    size : (2,) int
+        Width and height in pixels.
+    """
+    import matplotlib
+    import matplotlib.style
+    from matplotlib.figure import Figure
+
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise OutputError(f"cannot write {path}: folder {path.parent} does not exist")
+    tcps = float(qa.tcps) if qa.tcps and qa.tcps > 0 else 24.0
+    with matplotlib.style.context("default"), matplotlib.rc_context({"font.family": "DejaVu Sans"}):
+        fig = Figure(figsize=(size[0] / 100.0, size[1] / 100.0), dpi=100, facecolor="white")
+        ax = fig.add_axes([0.07, 0.11, 0.9, 0.66])
+        draw_penetration(ax, qa)
+        top = ax.secondary_xaxis("top", functions=(lambda s: s * tcps, lambda c: c / tcps))
+        top.set_xlabel("time code", fontsize=11)
+        top.tick_params(labelsize=10)
+        title = (qa.title + ": " if qa.title else "") + "penetration depth per frame"
+        fig.text(0.07, 0.965, title, ha="left", va="top", fontsize=15, weight="bold")
+        fig.text(0.07, 0.90, f"deepest penetration {100 * np.max(qa.pen_before):.1f} cm before, "
+                 f"{100 * np.max(qa.pen_after):.1f} cm after  ·  shaded: a sphere within "
+                 f"{100 * IDLE_DISTANCE:g} cm of the source body", ha="left", va="top",
+                 fontsize=11.5, color="#333333")
+        try:
+            fig.savefig(path, dpi=100, metadata={"Software": None})
+        except OSError as e:
+            raise OutputError(f"cannot write {path}: {e}") from e
