@@ -1,0 +1,148 @@
+"""Benchmark the lattice ARAP backends: ours (usdlattice.arap_grid) against libigl.
+
+Run ``python benchmarks/bench_arap.py`` (``--quick`` skips libigl on the large
+lattice, which takes about a minute). Prints a markdown table: median wall time
+of precompute and of one solve (10 local/global iterations), the speed-up, the
+largest deviation from libigl as a fraction of the lattice diagonal, and the peak
+RSS of a separate process that runs only our solver on the lattice.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from usdlattice.arap import precompute  # noqa: E402
+from usdlattice.lattice import Lattice  # noqa: E402
+
+ITERATIONS = 10
+SHAPES = [(7, 29, 19), (10, 10, 18), (9, 14, 18), (30, 60, 40)]
+#: Lattice used for the memory target (~100k vertices), ours only.
+MEMORY_SHAPE = (40, 60, 42)
+BIG = 20_000  # vertex count above which fewer repetitions are used
+
+
+def setup(shape, n_pull=6, pull=0.2, seed=0):
+    """Lattice with the bottom layer pinned and a few interior vertices pulled.
+
+    Returns
+    -------
+    V : (n,3) float
+    T : (m,4) int
+    fixed : (k,) int
+    bc : (k,3) float
+    """
+    lat = Lattice(origin=np.zeros(3), h=0.1, shape=tuple(shape), up=1)
+    V = lat.vertices()
+    T = lat.tets()
+    rng = np.random.default_rng(seed)
+    ijk = np.stack(np.meshgrid(*[np.arange(s) for s in lat.shape], indexing="ij"),
+                   axis=-1).reshape(-1, 3)
+    lo = np.asarray(lat.shape) // 4
+    hi = np.asarray(lat.shape) - lo - 1
+    inner = np.flatnonzero(np.all((ijk >= np.maximum(lo, 1)) & (ijk <= hi), axis=1))
+    pulled = rng.choice(inner, n_pull, replace=False)
+    d = rng.normal(size=(n_pull, 3))
+    d *= pull / np.linalg.norm(d, axis=1)[:, None]
+    bottom = lat.bottom()
+    fixed = np.concatenate([bottom, pulled])
+    bc = np.concatenate([V[bottom], V[pulled] + d])
+    return V, T, fixed, bc
+
+
+def measure(solver, shape, repeats):
+    """Median precompute and solve times (s) and the last result."""
+    V, T, fixed, bc = setup(shape)
+    pre, sol = [], []
+    U = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        s = precompute(V, T, fixed, solver=solver, iterations=ITERATIONS)
+        t1 = time.perf_counter()
+        U = s.solve(bc)
+        t2 = time.perf_counter()
+        pre.append(t1 - t0)
+        sol.append(t2 - t1)
+        del s
+    return statistics.median(pre), statistics.median(sol), U, V
+
+
+def child(shape):
+    """Run ours once on ``shape`` and print timings and peak RSS (JSON)."""
+    V, T, fixed, bc = setup(shape)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    s = precompute(V, T, fixed, solver="ours", iterations=ITERATIONS)
+    t1 = time.perf_counter()
+    s.solve(bc)
+    t2 = time.perf_counter()
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(json.dumps({"pre": t1 - t0, "solve": t2 - t1, "rss_mb": peak / 1024.0,
+                      "rss_before_mb": base / 1024.0}))
+
+
+def isolated(shape):
+    """Peak RSS (MB) of a fresh process running ours on ``shape``."""
+    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--child",
+                          "x".join(map(str, shape))], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def fmt(x, digits=3):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="skip libigl on 30x60x40")
+    ap.add_argument("--repeats", type=int, default=5, help="runs per small case")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        child(tuple(int(v) for v in args.child.split("x")))
+        return 0
+
+    rows = []
+    for shape in SHAPES:
+        n = int(np.prod(shape))
+        big = n > BIG
+        po, so, Uo, V = measure("ours", shape, 3 if big else args.repeats)
+        pi = si = dev = None
+        if not (big and args.quick):
+            pi, si, Ui, _ = measure("igl", shape, 1 if big else args.repeats)
+            dev = float(np.linalg.norm(Uo - Ui, axis=1).max()
+                        / np.linalg.norm(V.max(0) - V.min(0)))
+        rss = isolated(shape)["rss_mb"] if big else None
+        rows.append((shape, n, po, so, pi, si, dev, rss))
+        print(f"done {shape}", file=sys.stderr, flush=True)
+    mem = isolated(MEMORY_SHAPE)
+
+    print(f"ARAP, {ITERATIONS} iterations, bottom layer pinned + 6 interior vertices "
+          f"pulled 0.2 m; h = 0.1 m; median wall seconds; {os.cpu_count()} cores")
+    print()
+    print("| lattice | vertices | ours pre | ours solve | ours total | igl pre | igl solve "
+          "| igl total | speed-up (total) | max dev / diag | ours peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for shape, n, po, so, pi, si, dev, rss in rows:
+        it = None if pi is None else pi + si
+        ratio = None if it is None else it / (po + so)
+        print(f"| {'x'.join(map(str, shape))} | {n} | {fmt(po)} | {fmt(so)} | {fmt(po + so)} "
+              f"| {fmt(pi)} | {fmt(si)} | {fmt(it)} | {fmt(ratio, 1)} "
+              f"| {'-' if dev is None else f'{dev:.1e}'} | {fmt(rss, 0)} |")
+    print(f"| {'x'.join(map(str, MEMORY_SHAPE))} | {int(np.prod(MEMORY_SHAPE))} "
+          f"| {fmt(mem['pre'])} | {fmt(mem['solve'])} | {fmt(mem['pre'] + mem['solve'])} "
+          f"| - | - | - | - | - | {fmt(mem['rss_mb'], 0)} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
