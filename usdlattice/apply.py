@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -113,6 +114,12 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     from . import read, write
 
     warn = warn or (lambda m: None)
+    warned = set()
+
+    def warn_once(msg):  # obstacles are read once per skeleton: say each thing once
+        if msg not in warned:
+            warned.add(msg)
+            warn(msg)
     info_cb = info_cb or (lambda m: None)
     t_start = time.perf_counter()
     timings = {}
@@ -120,6 +127,9 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     t0 = time.perf_counter()
     stage_path = os.path.abspath(opts.stage)
     stage = read.open_stage(stage_path, diags)
+    if diags:
+        warn(f"USD reported {len(diags)} diagnostic line(s) opening {opts.stage}, the first: "
+             f"{read._squash(diags[0])}")
     mine = _own_layers(stage)
     if mine and not opts.force:
         raise AlreadyDeformedError(
@@ -133,9 +143,18 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
         rp = os.path.realpath(p)
         if any(rp == os.path.realpath(s) for s in sources):
             raise OutputError(f"{p}: would overwrite a source layer; choose another --out")
-        if ".usdz" in os.path.dirname(os.path.realpath(p)).lower():
-            raise OutputError(f"--out {out_dir}: cannot write inside a .usdz package")
-    selected = read.select_skeletons(stage, stage_path, opts.skeletons)
+        pkg = _enclosing_package(os.path.dirname(os.path.realpath(p)))
+        if pkg:
+            raise OutputError(f"--out {out_dir}: cannot write inside the .usdz package {pkg}; "
+                              "choose a folder for --out")
+    # fail before the long part, without creating anything
+    write.precheck_out_dir(out_dir)
+    if hasattr(write, "check_overwrite"):
+        write.check_overwrite(paths.all(), opts.force)
+    if opts.report:
+        _check_report_path(opts.report, sources)
+    selected = read.select_skeletons(stage, stage_path, opts.skeletons,
+                                     exclude=opts.obstacle_skeletons or ())
     timings["open"] = time.perf_counter() - t0
 
     skeletons, results, reports, digests, effective = [], [], [], {}, {}
@@ -147,25 +166,35 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
         sd = read.read_skeleton(stage, info, skel_prim, anim_prim, cb)
         ts["read"] = time.perf_counter() - t0
         settings, eff, enabled = _settings_for(sd, opts, warn)
+        _warn_coarse_lattice(sd.motion, settings, warn)
         t0 = time.perf_counter()
-        obst = read.read_obstacles(stage, info, sd.motion.times, opts.obstacles, warn)
+        obst = read.read_obstacles(stage, info, sd.motion.times, opts.obstacles, warn_once)
         if opts.obstacle_skeletons:
             caps, names = read.read_capsule_obstacles(stage, info, sd.motion.times,
                                                       opts.obstacle_skeletons,
                                                       settings.body_radius, warn)
             obst.capsules, obst.capsule_names = caps, names
             obst.capsule_radii = np.full(caps.shape[1], settings.body_radius)
-        if settings.ground is None and eff.get("ground"):
-            settings.ground, settings.ground_heights = read.read_ground(
-                stage, info, eff["ground"], sd.motion.times) if hasattr(read, "read_ground") \
-                else (None, None)
+        if eff.get("ground"):
+            settings.ground_heights = read.read_ground(stage, info, eff["ground"],
+                                                       sd.motion.times)
         ts["obstacles"] = time.perf_counter() - t0
         if not enabled:
             warn(f"{sd.motion.skeleton}: usdlattice:enabled is false; motion left unchanged")
             settings.method = "paper"
             obst = type(obst)(names=[], centers=np.zeros((sd.motion.n_frames, 0, 3)),
                               radii=np.zeros((sd.motion.n_frames, 0)))
-        res = deform(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
+        res = _deform_canonical(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
+        res.world, undriven = _realizable_world(sd, res.world)
+        if undriven:
+            from .body import frame_penetration
+
+            res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
+                                              settings.body_radius)
+            warn(f"{sd.motion.skeleton}: joint(s) "
+                 f"{', '.join(sd.motion.joints[j].split('/')[-1] for j in undriven[:5])} are not "
+                 f"in the animation {sd.anim.path}, so they keep their rest transforms "
+                 "(an override cannot move them)")
         for p, c, lo, hi in res.nonrigid:
             if p >= 0 and c >= 0:
                 warn(f"{sd.motion.skeleton}: bone {sd.motion.joints[p].split('/')[-1]} -> "
@@ -243,6 +272,190 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     return report
 
 
+def _warn_coarse_lattice(motion, settings, warn):
+    """Warn when the body spans fewer than 3 lattice cells along its longest axis, i.e. the
+    character is tiny for the cell size (and suggest a cell size from the body height)."""
+    from .body import joint_classes
+
+    P = motion.positions
+    if P.size == 0:
+        return
+    _, in_body = joint_classes(P, motion.parents)
+    sel = P[:, in_body] if np.count_nonzero(in_body) >= 2 else P
+    ext = (sel.max(axis=1) - sel.min(axis=1)).max(axis=0)  # largest per-frame extent, per axis
+    if not np.all(np.isfinite(ext)):
+        return
+    a = int(np.argmax(ext))  # the body's height for a standing character
+    h = settings.cell_size
+    cells = (ext[a] + 2.0 * settings.body_radius) / h
+    if cells >= 3:
+        return
+    length = float(ext[a])
+    what = "height" if a == motion.up else f"length along {'xyz'[a]}"
+    msg = (f"{motion.skeleton}: the body spans only {cells:.1f} lattice cells along "
+           f"{'xyz'[a]} (body {what} {length:.3g} m, --cell-size {h:g} m), too coarse to bend "
+           "around obstacles")
+    suggest = _round_down(length / 15.0)
+    if suggest > 0:
+        msg += f"; use --cell-size {suggest:g} or smaller (about 1/15 of the body {what})"
+        radius = _round_down(length / 20.0)
+        if settings.body_radius > 0.25 * length and radius > 0:  # the default radius is huge too
+            msg += f" with --body-radius {radius:g}"
+    warn(msg)
+
+
+def _round_down(x: float) -> float:
+    """``x`` rounded down to two significant digits (0 for non-positive ``x``)."""
+    if not (np.isfinite(x) and x > 0):
+        return 0.0
+    e = 10.0 ** (np.floor(np.log10(x)) - 1)
+    return float(np.floor(x / e * (1 + 1e-12)) * e)
+
+
+def _check_report_path(path, sources):
+    """``--report`` must be a writable file path that is not a source layer."""
+    rp = os.path.realpath(path)
+    if any(rp == os.path.realpath(s) for s in sources):
+        raise OutputError(f"--report {path}: would overwrite a source layer; choose another path")
+    if os.path.isdir(path):
+        raise OutputError(f"--report {path}: is a folder; give a file name such as report.json")
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent) and os.path.dirname(parent) != parent:
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise OutputError(f"--report {path}: cannot create its folder ({parent} is a file, not a "
+                          "folder); choose another path")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"--report {path}: the folder {parent} is not writable; choose another "
+                          "path")
+
+
+#: Column-convention rotation from the internal (Y-up) frame to a Z-up stage: +90 degrees
+#: about X, (x, y, z) -> (x, -z, y), the usual Y-up <-> Z-up conversion.
+_Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def _deform_canonical(motion, obst, settings, anim_to_skel, progress):
+    """``deform`` in one internal frame for every up axis.
+
+    The lattice is axis-aligned and its cubes are split into tetrahedra along one
+    diagonal, so its result depends on which way the axes point. A Z-up stage is
+    therefore deformed in the Y-up frame it converts to (+90 degrees about X), and the
+    result mapped back: the same motion authored Y-up or Z-up deforms the same.
+    """
+    if motion.up != 2:
+        return deform(motion, obst, settings, anim_to_skel, progress)
+    from dataclasses import replace
+
+    R = _Y_TO_Z
+    R4 = np.eye(4)
+    R4[:3, :3] = R          # row vectors: p_internal = p_stage @ R
+    m_int = replace(motion, world=motion.world @ R4, skel_world=motion.skel_world @ R4, up=1)
+    o_int = replace(obst, centers=np.asarray(obst.centers) @ R,
+                    capsules=np.asarray(obst.capsules) @ R if np.size(obst.capsules)
+                    else obst.capsules)
+    ground_heights = settings.ground_heights
+    if ground_heights is not None:
+        settings.ground_heights = type(ground_heights)(ground_heights.tris @ R, 1)
+    try:
+        res = deform(m_int, o_int, settings, anim_to_skel, progress)
+    finally:
+        settings.ground_heights = ground_heights
+    res.world = res.world @ R4.T
+    res.Q = np.asarray(res.Q) @ R.T
+    res.solves = [_solve_to_stage(sol, R) for sol in res.solves]
+    return res
+
+
+def _solve_to_stage(sol, R):
+    """A lattice solve of the internal frame as the same grid in stage axes (``R`` a signed
+    permutation): vertices renumbered in the stage grid's own C order."""
+    from dataclasses import replace
+
+    from .lattice import Lattice
+
+    lat = sol.lattice
+    shp = np.asarray(lat.shape)
+    n = int(np.prod(shp))
+    perm = [int(np.flatnonzero(R[a])[0]) for a in range(3)]     # internal axis of stage axis a
+    sign = [float(R[a, perm[a]]) for a in range(3)]
+    origin = np.empty(3)
+    for a in range(3):
+        b = perm[a]
+        far = lat.origin[b] + lat.h * (shp[b] - 1)
+        origin[a] = lat.origin[b] if sign[a] > 0 else -far
+    G = np.arange(n).reshape(tuple(shp)).transpose(perm)
+    for a in range(3):
+        if sign[a] < 0:
+            G = np.flip(G, axis=a)
+    order = G.ravel()                         # internal index of each stage vertex
+    inv = np.empty(n, dtype=np.int64)
+    inv[order] = np.arange(n)
+    up = perm.index(lat.up)
+    lat_s = Lattice(origin=origin, h=lat.h, shape=tuple(int(shp[b]) for b in perm), up=up)
+    tg = sol.targets
+    idx = inv[np.asarray(tg.index, dtype=np.int64)]
+    srt = np.argsort(idx, kind="stable")
+    targets = replace(tg, index=idx[srt], position=(np.asarray(tg.position) @ R.T)[srt],
+                      frame=np.asarray(tg.frame)[srt])
+    return replace(sol, lattice=lat_s, U=(np.asarray(sol.U) @ R.T)[order], targets=targets,
+                   pinned=np.sort(inv[np.asarray(sol.pinned, dtype=np.int64)]))
+
+
+def _enclosing_package(folder):
+    """The .usdz file (an existing file, not a folder) at or above ``folder``, or None."""
+    p = os.path.abspath(folder)
+    while True:
+        if os.path.isfile(p) and p.lower().endswith(".usdz"):
+            return p
+        up = os.path.dirname(p)
+        if up == p:
+            return None
+        p = up
+
+
+def _realizable_world(sd, world):
+    """The pose an override of the animation can express.
+
+    Joints the SkelAnimation does not drive take the Skeleton's rest transforms
+    (UsdSkel.AnimMapper), so they keep their source local transforms; driven joints keep
+    the solver's world transforms (their locals are re-expressed against the parents).
+
+    Returns
+    -------
+    W : (F,J,4,4) float
+    moved : list of int
+        Undriven joints the solver had moved (now put back).
+    """
+    from .pose import local_from_world
+
+    m = sd.motion
+    a2s = sd.anim.anim_to_skel
+    driven = np.zeros(m.n_joints, bool)
+    driven[a2s[a2s >= 0]] = True
+    if driven.all():
+        return world, []
+    from .body import joint_classes
+
+    L_src = local_from_world(m.world, m.skel_world, m.parents)
+    L_sol = local_from_world(world, m.skel_world, m.parents)
+    chained, _ = joint_classes(m.positions, m.parents)
+    W = np.array(world, copy=True)
+    moved = []
+    for j, p in enumerate(m.parents):  # UsdSkel topology: parents before children
+        if driven[j]:
+            if p >= 0 and chained[j] and np.abs(W[:, p] - world[:, p]).max() > 1e-12:
+                # the parent was put back: hang from it with the solver's local transform so
+                # the rigid bone keeps its length (found by tests/test_fuzz.py)
+                W[:, j] = L_sol[:, j] @ W[:, p]
+            continue
+        Wj = L_src[:, j] @ (m.skel_world if p < 0 else W[:, p])
+        if np.abs(Wj - world[:, j]).max() > 1e-9:
+            moved.append(j)
+        W[:, j] = Wj
+    return W, moved
+
+
 def _rel_ids(ids, out_dir):
     out = []
     for i in ids:
@@ -258,15 +471,26 @@ def _rel_ids(ids, out_dir):
 
 def _write_report(path, report):
     d = os.path.dirname(os.path.abspath(path))
+    tmp = None
     try:
         os.makedirs(d, exist_ok=True)
-        tmp = path + ".tmp"
-        with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(report, fh, indent=2, sort_keys=True)
-            fh.write("\n")
+        text = json.dumps(report, indent=2, sort_keys=True) + "\n"
+        fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp",
+                                   dir=d)
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
+        tmp = None
     except OSError as exc:
-        raise OutputError(f"--report {path}: cannot write ({exc.strerror})") from None
+        raise OutputError(f"--report {path}: cannot write ({exc.strerror or exc}); choose "
+                          "another path") from None
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
 
 
 def qa_data(sd, res, obstacles_centers, obstacles_radii, settings_body_radius, tcps, title=""):

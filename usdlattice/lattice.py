@@ -167,7 +167,17 @@ def build(lo: np.ndarray, hi: np.ndarray, h: float, up: int, ground: float,
     hi = np.asarray(hi, dtype=float) + pad
     lo[up] = min(ground, lo[up] + pad)
     ext = np.maximum(hi - lo, h)
-    n = np.ceil(ext / h - 1e-9).astype(np.int64) + 1
+    n_f = np.ceil(ext / h - 1e-9) + 1
+    if not (np.all(np.isfinite(n_f)) and np.isfinite(ground)):
+        raise SettingsError("the motion's bounding box is not finite; check the stage's units "
+                            "and the animation data")
+    if max_vertices is not None and float(np.prod(n_f)) > max_vertices and \
+            float(np.prod(n_f)) > 2.0 ** 62:  # too big to even count in integers
+        raise SettingsError(
+            f"the lattice would have {float(np.prod(n_f)):.3g} vertices, more than "
+            f"--max-vertices {max_vertices}; the motion spans {float(np.max(hi - lo)):.3g} m: "
+            "check the stage's units (metersPerUnit) or use a much larger --cell-size")
+    n = n_f.astype(np.int64)
     # centre the grid on the box horizontally so rounding is symmetric
     origin = lo.copy()
     for a in range(3):
@@ -175,12 +185,34 @@ def build(lo: np.ndarray, hi: np.ndarray, h: float, up: int, ground: float,
             origin[a] -= 0.5 * ((n[a] - 1) * h - ext[a])
     count = int(np.prod(n))
     if max_vertices is not None and count > max_vertices:
-        vol = float(np.prod(ext))
-        suggest = (vol / max_vertices) ** (1.0 / 3.0) * 1.1
-        raise SettingsError(
-            f"the lattice would have {count} vertices ({n[0]}x{n[1]}x{n[2]}), more than "
-            f"--max-vertices {max_vertices}; use --cell-size {suggest:.3g} or larger")
+        what = f"the lattice would have {count} vertices ({n[0]}x{n[1]}x{n[2]}), more than " \
+               f"--max-vertices {max_vertices}"
+        suggest = _fitting_cell_size(hi - lo, h, max_vertices)
+        if suggest is None:
+            raise SettingsError(f"{what}; a lattice needs at least 8 vertices, raise "
+                                "--max-vertices")
+        raise SettingsError(f"{what}; use --cell-size {suggest:g} or larger")
     return Lattice(origin=origin, h=float(h), shape=tuple(int(v) for v in n), up=int(up))
+
+
+def _fitting_cell_size(size: np.ndarray, h: float, max_vertices: int):
+    """The smallest "round" cell size (3 significant digits, >= ``h``) whose lattice over a box
+    of ``size`` has at most ``max_vertices`` vertices (None when no cell size can)."""
+    if max_vertices < 8:
+        return None
+    size = np.maximum(np.asarray(size, dtype=float), 0.0)
+
+    def count(c):
+        return float(np.prod(np.ceil(np.maximum(size, c) / c - 1e-9) + 1))
+
+    c = max(h, (float(np.prod(np.maximum(size, h))) / max_vertices) ** (1.0 / 3.0))
+    for _ in range(2000):
+        e = 10.0 ** (np.floor(np.log10(c)) - 2)
+        r = float(np.ceil(c / e - 1e-9) * e)  # round up to 3 significant digits
+        if count(r) <= max_vertices:
+            return float(f"{r:.3g}")
+        c *= 1.01
+    return None
 
 
 def deform_points(lat: Lattice, U: np.ndarray, P: np.ndarray) -> np.ndarray:

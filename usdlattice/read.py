@@ -177,7 +177,7 @@ def open_stage(path: str, diagnostics: list | None = None):
     return stage
 
 
-_USD_NS = re.compile(r"pxrInternal_v[0-9_]+?__pxrReserved__::")
+_USD_NS = re.compile(r"pxrInternal_v[0-9_]+?__pxrReserved__(?:_\w+?)?::")
 _USD_WHERE = re.compile(r"(?:(?:Coding |Runtime |Fatal )?Error|Warning|Status)\s*:?\s*in\s+'?[^']*?'?"
                         r"\s+at line \d+\s+(?:in file|of)\s+\S+\s*(?::|--)\s*")
 _USD_STAGE = re.compile(r"\s*\(instantiating stage on stage @[^@]*@ <0x[0-9a-fA-F]+>\)")
@@ -186,12 +186,15 @@ _USD_STAGE = re.compile(r"\s*\(instantiating stage on stage @[^@]*@ <0x[0-9a-fA-
 def _squash(text: str) -> str:
     """One short line from a USD diagnostic: no C++ namespaces, source locations or quotes."""
     text = " ".join(str(text).split())
+    text = re.sub(r"parse error matching \S.*? at '", "parse error at '", text)
     text = _USD_NS.sub("", text)
     text = _USD_WHERE.sub("", text)
     text = _USD_STAGE.sub("", text)
     text = text.replace("; skipping.", "").strip().strip("'").strip()
-    if len(text) > 300:
-        text = text[:297] + "..."
+    if text.endswith(".") and not text.endswith(".."):
+        text = text[:-1]
+    if len(text) > 400:
+        text = text[:397] + "..."
     return text
 
 
@@ -206,7 +209,7 @@ def _check_composition(stage, path, diags):
         if "cycle" in text.lower():
             problems.append(f"a cyclic sublayer or reference ({_squash(text)})")
         else:
-            problems.append(_squash(text))
+            problems.append(_squash(_shorten_sublayer_error(text, path)))
     for line in diags:
         low = line.lower()
         if "cycle" in low or "cyclic" in low:
@@ -229,6 +232,26 @@ def _check_composition(stage, path, diags):
                          "or remove the arc")
 
 
+def _shorten_sublayer_error(text: str, root_path: str) -> str:
+    """``Could not load sublayer @X@ of layer @ROOT@ -- X:12:34: parse error ...`` →
+    ``cannot load sublayer @X@ (line 12, column 34: parse error ...)``."""
+    m = re.match(r"\s*Could not load sublayer @([^@]+)@ of layer @([^@]+)@(?: -- (.*))?$",
+                 text.strip().replace("; skipping.", ""), re.S)
+    if not m:
+        return text
+    sub, layer, detail = m.group(1), m.group(2), (m.group(3) or "").strip()
+    out = f"cannot load sublayer @{sub}@"
+    if os.path.realpath(layer) != os.path.realpath(root_path):
+        out += f" of @{layer}@"
+    detail = re.sub(re.escape(sub) + r":(\d+):(\d+):\s*", r"line \1, column \2: ", detail)
+    detail = detail.replace("; skipping.", "").strip().rstrip(";").strip()
+    if detail:
+        out += f" ({detail})"
+    else:
+        out += " (missing or unreadable)"
+    return out
+
+
 def _tf_detail(exc) -> str:
     """The most telling line of a ``Tf.ErrorException``."""
     msg = [m.strip() for m in str(exc).strip().splitlines() if m.strip()]
@@ -242,9 +265,16 @@ def stage_info(stage, path: str) -> StageInfo:
 
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
     if not (np.isfinite(mpu) and mpu > 0):
-        raise StageError(f"{path}: metersPerUnit {mpu} is not a positive number")
+        raise StageError(f"{path}: metersPerUnit {mpu} is not a positive number; fix the "
+                         "stage's metersPerUnit")
     up_axis = str(UsdGeom.GetStageUpAxis(stage))
+    if up_axis not in ("Y", "Z"):
+        raise StageError(f'{path}: upAxis "{up_axis}" is not "Y" or "Z"; fix the stage\'s upAxis')
     up = 2 if up_axis == "Z" else 1
+    tcps = float(stage.GetTimeCodesPerSecond())
+    if not (np.isfinite(tcps) and tcps > 0):
+        raise StageError(f"{path}: timeCodesPerSecond {tcps:g} is not a positive number; fix "
+                         "the stage's timeCodesPerSecond")
     root = stage.GetRootLayer()
     start = stage.GetStartTimeCode() if root.HasStartTimeCode() else None
     end = stage.GetEndTimeCode() if root.HasEndTimeCode() else None
@@ -252,7 +282,8 @@ def stage_info(stage, path: str) -> StageInfo:
     return StageInfo(path=path, meters_per_unit=mpu, up_axis=up_axis, up=up,
                      tcps=float(stage.GetTimeCodesPerSecond()),
                      fps=float(stage.GetFramesPerSecond()), start=start, end=end,
-                     default_prim=dp.GetName() if dp else "",
+                     default_prim=(root.defaultPrim if root.HasDefaultPrim() else "") or
+                     (dp.GetName() if dp else ""),
                      layer_ids=[lyr.identifier for lyr in stage.GetLayerStack(includeSessionLayers=False)])
 
 
@@ -299,13 +330,16 @@ def _bound_animation(skel_prim):
     return None
 
 
-def select_skeletons(stage, path: str, wanted=None):
+def select_skeletons(stage, path: str, wanted=None, exclude=()):
     """The skeletons to deform.
 
     Parameters
     ----------
     wanted : list of str, optional
         Prim paths from ``--skeleton``; default every Skeleton with a bound animation.
+    exclude : iterable of str
+        Skeletons left out of the default selection (``--obstacle-skeleton``: obstacles,
+        not deformed); naming one in ``wanted`` too is an error.
 
     Returns
     -------
@@ -315,7 +349,13 @@ def select_skeletons(stage, path: str, wanted=None):
     if not found:
         raise SkeletonError(f"{path}: no Skeleton prim on the stage; nothing to deform")
     names = ", ".join(str(p.GetPath()) for p, _ in found)
+    exclude = {str(e) for e in (exclude or ())}
     if wanted:
+        wanted = list(dict.fromkeys(str(w) for w in wanted))
+        both = [w for w in wanted if w in exclude]
+        if both:
+            raise SkeletonError(f"{both[0]}: given both as --skeleton and --obstacle-skeleton; "
+                                "a skeleton cannot avoid itself")
         sel = []
         for w in wanted:
             match = [(p, a) for p, a in found if str(p.GetPath()) == w]
@@ -326,18 +366,22 @@ def select_skeletons(stage, path: str, wanted=None):
                                     "(skel:animationSource)")
             sel.append(match[0])
     else:
-        sel = [(p, a) for p, a in found if a is not None]
+        sel = [(p, a) for p, a in found if a is not None and str(p.GetPath()) not in exclude]
         if not sel:
             raise SkeletonError(f"{path}: no Skeleton has a bound SkelAnimation "
-                                f"(skel:animationSource); skeletons found: {names}")
+                                f"(skel:animationSource) to deform; skeletons found: {names}")
+    # an override of a shared animation would move every skeleton bound to it, so check
+    # against all skeletons on the stage, not only the selected ones
     by_anim = {}
+    for p, a in found:
+        if a is not None:
+            by_anim.setdefault(str(a.GetPath()), []).append(str(p.GetPath()))
     for p, a in sel:
-        by_anim.setdefault(str(a.GetPath()), []).append(str(p.GetPath()))
-    for a, skels in by_anim.items():
+        skels = by_anim[str(a.GetPath())]
         if len(skels) > 1:
-            raise SkeletonError(f"skeletons {' and '.join(skels)} share the SkelAnimation {a}; "
-                                "deform them one at a time with --skeleton, or give each its own "
-                                "animation")
+            raise SkeletonError(f"skeletons {' and '.join(skels)} share the SkelAnimation "
+                                f"{a.GetPath()}; an override would move them all; give each "
+                                "Skeleton its own SkelAnimation")
     return sel
 
 
@@ -385,6 +429,16 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
     if not query:
         raise SkeletonError(f"{spath}: invalid Skeleton (check joints, restTransforms and "
                             "bindTransforms have one entry per joint)")
+    if anim_prim.IsInstanceProxy() or anim_prim.IsInPrototype():
+        raise SkeletonError(
+            f"{apath}: the SkelAnimation is inside an instance (instance proxy) and cannot take "
+            "an override; make the instance editable (instanceable = false) or move the "
+            "animation out of the instance")
+    bound_q = query.GetAnimQuery()
+    if not bound_q or bound_q.GetPrim().GetPath() != anim_prim.GetPath():
+        got = str(bound_q.GetPrim().GetPath()) if bound_q else "none"
+        raise SkeletonError(f"{spath}: UsdSkel binds the animation {got}, not {apath}; "
+                            "check skel:animationSource on the Skeleton and its SkelRoot")
     topo = query.GetTopology()
     ok, why = topo.Validate()
     if not ok:
@@ -402,6 +456,13 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
         raise AnimationError(f"{apath}: none of the animation's joints are in {spath}")
 
     tattr, rattr, sattr = anim.GetTranslationsAttr(), anim.GetRotationsAttr(), anim.GetScalesAttr()
+    missing = [n for n, a in (("translations", tattr), ("rotations", rattr), ("scales", sattr))
+               if not (a and a.HasValue())]
+    if missing:
+        # UsdSkel needs all three; without one it ignores the animation (rest pose)
+        raise AnimationError(f"{apath}: the SkelAnimation has no {' or '.join(missing)}; UsdSkel "
+                             "then ignores it and shows the rest pose; author translations, "
+                             "rotations and scales")
     anim_query = cache.GetAnimQuery(anim)
     times = [float(t) for t in anim_query.GetJointTransformTimeSamples()]
     if not times:
@@ -418,6 +479,10 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
     rest = _matrices(skel.GetRestTransformsAttr().Get() or [])
     if rest.shape[0] != J:
         raise SkeletonError(f"{spath}: restTransforms has {rest.shape[0]} entries for {J} joints")
+    if not np.all(np.isfinite(rest)):
+        j = joints[int(np.flatnonzero(~np.isfinite(rest).all(axis=(1, 2)))[0])]
+        raise SkeletonError(f"{spath}: restTransforms contains NaN or inf (joint {j}); fix the "
+                            "Skeleton's restTransforms")
     rest_t, rest_r, rest_s = _decompose_rest(rest)
     for f, t in enumerate(times):
         tc = Usd.TimeCode(t)
@@ -446,15 +511,27 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
             j = anim_joints[int(np.argmin(qn))]
             raise AnimationError(f"{apath}: zero or denormal rotation quaternion for joint {j} at "
                                  f"time {t:g}; fix the animation data")
+        _check_anim_values(anim_query, tc, tr[f], ro[f], sc[f], apath, t)
         xf = UsdGeom.XformCache(tc)
-        W = _matrices(query.ComputeJointWorldTransforms(xf))
-        S = np.array(xf.GetLocalToWorldTransform(skel_prim), dtype=np.float64)
+        # skeleton space times the Skeleton prim's own local-to-world: unlike
+        # ComputeJointWorldTransforms this is also right for a Skeleton in an instance
+        W = _matrices(query.ComputeJointSkelTransforms(tc))
+        try:
+            S = np.array(xf.GetLocalToWorldTransform(skel_prim), dtype=np.float64)
+        except Exception as exc:  # noqa: BLE001 - Tf.ErrorException: e.g. a bad xformOpOrder
+            raise AnimationError(f"{spath}: USD cannot compute the Skeleton's transform at time "
+                                 f"{t:g} ({_squash(_tf_detail(exc))}); fix the xformOps of the "
+                                 "Skeleton and its ancestors") from None
         if W.shape[0] != J:
             raise AnimationError(f"{apath}: could not compute the pose at time {t:g}")
+        W = W @ S
         if not np.all(np.isfinite(W)) or not np.all(np.isfinite(S)):
-            raise AnimationError(f"{spath}: non-finite joint or prim transforms at time {t:g}")
+            raise AnimationError(f"{spath}: non-finite (NaN or inf) joint or prim transforms at "
+                                 f"time {t:g}; fix the Skeleton's restTransforms or the xformOps "
+                                 "above it")
         world[f] = _to_meters(W, mpu)
         skel_world[f] = _to_meters(S, mpu)
+        _check_pose(world[f], skel_world[f], joints, spath, t, mpu)
         if progress is not None:
             progress(f + 1)
     motion = Motion(skeleton=spath, animation=apath, times=times, joints=joints, parents=parents,
@@ -468,7 +545,58 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
                         instance_proxy=bool(anim_prim.IsInstanceProxy() or anim_prim.IsInPrototype()))
 
 
+#: Joints farther than this from the origin (m) mean wrong units or broken data.
+_FAR = 1.0e7
+
+
+def _check_pose(world, skel_world, joints, spath, t, mpu):
+    """Meters that make sense: finite, within ``_FAR`` of the origin, invertible joints."""
+    where = f"{spath} at time {t:g}"
+    if not (np.all(np.isfinite(world)) and np.all(np.isfinite(skel_world))):
+        raise AnimationError(f"{where}: joint positions overflow in meters (metersPerUnit "
+                             f"{mpu:g}); check the stage's metersPerUnit and the animation's "
+                             "units")
+    far = np.abs(world[:, 3, :3]).max(axis=-1) if world.size else np.zeros(0)
+    if far.size and far.max() > _FAR:
+        j = joints[int(np.argmax(far))]
+        raise AnimationError(f"{where}: joint {j} is {far.max():.3g} m from the origin "
+                             f"(metersPerUnit {mpu:g}); check the stage's metersPerUnit and the "
+                             "animation's units")
+    lin = world[:, :3, :3]
+    size = np.abs(lin).max(axis=(1, 2))
+    det = np.abs(np.linalg.det(lin)) if lin.size else np.zeros(0)
+    bad = ~(det > 1e-12 * np.maximum(size, 1e-300) ** 3)
+    if np.any(bad):
+        j = joints[int(np.flatnonzero(bad)[0])]
+        raise AnimationError(f"{where}: joint {j} has a zero (degenerate) scale; a joint "
+                             "transform must be invertible; fix the animation's scales or the "
+                             "restTransforms")
+    d = abs(float(np.linalg.det(skel_world[:3, :3])))
+    if not d > 1e-12 * max(float(np.abs(skel_world[:3, :3]).max()), 1e-300) ** 3:
+        raise AnimationError(f"{where}: the Skeleton prim's transform has a zero scale; fix the "
+                             "xformOps of the Skeleton and its ancestors")
+
+
 _IDENT = {3: np.zeros(3), 4: np.array([1.0, 0, 0, 0])}
+
+
+def _check_anim_values(anim_query, tc, t, q, s, apath, time):
+    """The components read must be what UsdSkel composes (else an override would differ)."""
+    from .pose import compose
+
+    L = _matrices(anim_query.ComputeJointLocalTransforms(tc))
+    if L.shape[0] != t.shape[0]:
+        raise AnimationError(f"{apath}: UsdSkel cannot compute the animation at time {time:g} "
+                             "(translations float3[], rotations quatf[], scales half3[] "
+                             "expected); fix the attribute types")
+    M = compose(t, q, s)
+    tol = 1e-5 * max(1.0, float(np.abs(L[:, 3, :3]).max(initial=0.0)))
+    if not np.allclose(M, L, rtol=0.0, atol=tol):
+        qn = np.abs(np.linalg.norm(q, axis=1) - 1.0)
+        why = "rotations are not unit quaternions" if qn.max(initial=0.0) > 1e-4 else \
+            "check the attribute types"
+        raise AnimationError(f"{apath}: the animation values at time {time:g} do not compose to "
+                             f"UsdSkel's joint transforms ({why}); fix the animation data")
 
 
 def _decompose_rest(M: np.ndarray):
@@ -513,6 +641,7 @@ def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=N
             if not p or not p.IsValid():
                 raise ObstacleError(f"--obstacles {r}: no such prim on the stage")
     spheres = []
+    skin_caches = {}
     for prim in stage.Traverse(_predicate()):
         if not prim.IsA(UsdGeom.Sphere):
             continue
@@ -520,6 +649,9 @@ def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=N
         if roots and not any(path == r or path.startswith(r.rstrip("/") + "/") for r in roots):
             continue
         if any(path == s or path.startswith(s + "/") for s in skip_prims):
+            continue
+        if _is_skinned(prim, skin_caches):
+            warn(f"{path}: skinned by a skeleton (part of a character), not an obstacle")
             continue
         enabled, padding = obstacle_settings(prim)
         if not enabled:
@@ -538,27 +670,64 @@ def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=N
         for f, t in enumerate(sample_times):
             tc = Usd.TimeCode(t)
             r = rattr.Get(tc)
-            r = 1.0 if r is None else float(r)
+            try:
+                r = 1.0 if r is None else float(r)
+            except (TypeError, ValueError):
+                raise ObstacleError(f"{path}: sphere radius {r!r} at time {t:g} is not a number; "
+                                    "fix the radius or leave the sphere out with --obstacles") \
+                    from None
             if not np.isfinite(r) or r <= 0:
                 raise ObstacleError(f"{path}: sphere radius {r:g} at time {t:g} must be a positive "
-                                    "finite number")
-            M = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc), dtype=np.float64)
+                                    "finite number; fix the radius or leave the sphere out with "
+                                    "--obstacles")
+            try:
+                M = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc),
+                             dtype=np.float64)
+            except Exception as exc:  # noqa: BLE001 - Tf.ErrorException: e.g. a bad xformOpOrder
+                raise ObstacleError(f"{path}: USD cannot compute the sphere's transform at time "
+                                    f"{t:g} ({_squash(_tf_detail(exc))}); fix its xformOps or "
+                                    "leave the sphere out with --obstacles") from None
             if not np.all(np.isfinite(M)):
-                raise ObstacleError(f"{path}: non-finite transform at time {t:g}")
-            lin = M[:3, :3]
-            scales = np.linalg.norm(lin, axis=1)
-            if np.min(scales) <= 0:
-                raise ObstacleError(f"{path}: degenerate (zero) scale at time {t:g}")
+                raise ObstacleError(f"{path}: non-finite (NaN or inf) transform at time {t:g}; fix "
+                                    "its xformOps or leave the sphere out with --obstacles")
+            # singular values: the ellipsoid's semi-axes per unit radius, also under shear
+            # (a non-uniform parent scale of a rotated sphere)
+            scales = np.linalg.svd(M[:3, :3], compute_uv=False)
+            if np.min(scales) <= 1e-12 * max(float(np.max(scales)), 1e-300):
+                raise ObstacleError(f"{path}: degenerate (zero) scale at time {t:g}; fix its "
+                                    "xformOps or leave the sphere out with --obstacles")
             if (np.max(scales) - np.min(scales)) > 1e-6 * np.max(scales) and not warned:
                 warn(f"{path}: non-uniform scale makes an ellipsoid; using its bounding sphere")
                 warned = True
             visible = UsdGeom.Imageable(prim).ComputeVisibility(tc) != UsdGeom.Tokens.invisible
             centers[f, s] = M[3, :3] * mpu
             radii[f, s] = (r * float(np.max(scales)) * mpu + padding) if visible else 0.0
+            if not (np.all(np.isfinite(centers[f, s])) and np.isfinite(radii[f, s])) \
+                    or np.abs(centers[f, s]).max() > _FAR or radii[f, s] > _FAR:
+                raise ObstacleError(f"{path}: the sphere at time {t:g} is {radii[f, s]:.3g} m "
+                                    f"wide at {np.abs(centers[f, s]).max():.3g} m from the "
+                                    f"origin (metersPerUnit {mpu:g}); check metersPerUnit, the "
+                                    "radius and the xformOps")
         if not varying:
             centers[:, s] = centers[0, s]
             radii[:, s] = radii[0, s]
     return Obstacles(names=[str(p.GetPath()) for p, _ in spheres], centers=centers, radii=radii)
+
+
+def _is_skinned(prim, caches: dict) -> bool:
+    """A gprim UsdSkel skins (moves with a skeleton), as UsdSkel's own skinning query says."""
+    from pxr import UsdSkel
+
+    root = UsdSkel.Root.Find(prim)
+    if not root:
+        return False
+    key = str(root.GetPrim().GetPath())
+    if key not in caches:
+        cache = UsdSkel.Cache()
+        cache.Populate(root, _predicate())
+        caches[key] = cache
+    q = caches[key].GetSkinningQuery(prim)
+    return bool(q) and bool(q.HasJointInfluences())
 
 
 def _xform_might_vary(prim) -> bool:
@@ -632,9 +801,104 @@ def _sample_world(stage, info, skel_prim, times):
     if root:
         cache.Populate(root, _predicate())
     q = cache.GetSkelQuery(UsdSkel.Skeleton(skel_prim))
+    if not q:
+        raise SkeletonError(f"{skel_prim.GetPath()}: invalid Skeleton (check joints, "
+                            "restTransforms and bindTransforms have one entry per joint)")
     out = []
     for t in times:
         tc = Usd.TimeCode(float(t))
-        out.append(_to_meters(_matrices(q.ComputeJointWorldTransforms(UsdGeom.XformCache(tc))),
-                              info.meters_per_unit))
+        # skeleton space times the prim's local-to-world (right inside instances too)
+        W = _matrices(q.ComputeJointSkelTransforms(tc)) @ \
+            np.array(UsdGeom.XformCache(tc).GetLocalToWorldTransform(skel_prim), dtype=np.float64)
+        out.append(_to_meters(W, info.meters_per_unit))
     return np.stack(out)
+
+
+class GroundMesh:
+    """A ground given as a mesh: height along the up axis under horizontal points.
+
+    Parameters
+    ----------
+    tris : (T,3,3) float
+        World triangles, meters.
+    up : int
+    """
+
+    def __init__(self, tris: np.ndarray, up: int):
+        self.tris = tris
+        self.up = up
+        self.h_axes = [a for a in range(3) if a != up]
+        self.min_height = float(tris[..., up].min())
+
+    def height(self, X: np.ndarray) -> np.ndarray:
+        """Highest ground height under each point (``min_height`` where no triangle is below).
+
+        Parameters
+        ----------
+        X : (n,3) float
+
+        Returns
+        -------
+        h : (n,) float
+        """
+        X = np.asarray(X, float).reshape(-1, 3)
+        a0, a1 = self.h_axes
+        T2 = self.tris[:, :, [a0, a1]]
+        lo, hi = T2.min(axis=1), T2.max(axis=1)
+        out = np.full(len(X), -np.inf)
+        p = X[:, [a0, a1]]
+        v0 = T2[:, 1] - T2[:, 0]
+        v1 = T2[:, 2] - T2[:, 0]
+        den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
+        ok = np.abs(den) > 1e-15
+        for s in range(0, len(X), 1024):
+            q = p[s:s + 1024]
+            inbox = (q[:, None, 0] >= lo[None, :, 0] - 1e-9) & (q[:, None, 0] <= hi[None, :, 0] + 1e-9) \
+                & (q[:, None, 1] >= lo[None, :, 1] - 1e-9) & (q[:, None, 1] <= hi[None, :, 1] + 1e-9) \
+                & ok[None, :]
+            ii, tt = np.nonzero(inbox)
+            if ii.size == 0:
+                continue
+            d = q[ii] - T2[tt, 0]
+            u = (d[:, 0] * v1[tt, 1] - v1[tt, 0] * d[:, 1]) / den[tt]
+            v = (v0[tt, 0] * d[:, 1] - d[:, 0] * v0[tt, 1]) / den[tt]
+            hit = (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1 + 1e-9)
+            z = self.tris[tt, 0, self.up] + u * (self.tris[tt, 1, self.up] - self.tris[tt, 0, self.up]) \
+                + v * (self.tris[tt, 2, self.up] - self.tris[tt, 0, self.up])
+            z = np.where(hit, z, -np.inf)
+            np.maximum.at(out, s + ii, z)
+        return np.where(np.isfinite(out), out, self.min_height)
+
+
+def read_ground(stage, info: StageInfo, path: str, times) -> GroundMesh:
+    """The ``--ground`` mesh, triangulated in world space (meters) at the first sample time."""
+    from pxr import Sdf, Usd, UsdGeom
+
+    from .errors import SettingsError
+
+    prim = stage.GetPrimAtPath(path) if Sdf.Path.IsValidPathString(path) else None
+    if not prim or not prim.IsValid():
+        raise SettingsError(f"--ground {path}: no such prim on the stage")
+    if not prim.IsA(UsdGeom.Mesh):
+        raise SettingsError(f"--ground {path}: is a {prim.GetTypeName() or 'typeless prim'}, "
+                            "not a UsdGeom.Mesh")
+    tc = Usd.TimeCode(float(times[0]) if len(times) else Usd.TimeCode.Default())
+    mesh = UsdGeom.Mesh(prim)
+    pts = np.array(mesh.GetPointsAttr().Get(tc) or [], float).reshape(-1, 3)
+    counts = np.array(mesh.GetFaceVertexCountsAttr().Get(tc) or [], int)
+    idx = np.array(mesh.GetFaceVertexIndicesAttr().Get(tc) or [], int)
+    if len(pts) < 3 or counts.size == 0 or counts.sum() != idx.size or \
+            (idx.size and (idx.min() < 0 or idx.max() >= len(pts))) or not np.all(np.isfinite(pts)):
+        raise SettingsError(f"--ground {path}: the mesh has no valid faces")
+    M = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc), float)
+    W = (np.c_[pts, np.ones(len(pts))] @ M)[:, :3] * info.meters_per_unit
+    tris = []
+    start = 0
+    for n in counts:
+        face = idx[start:start + n]
+        for k in range(1, n - 1):
+            tris.append([face[0], face[k], face[k + 1]])
+        start += n
+    if not tris:
+        raise SettingsError(f"--ground {path}: the mesh has no triangles")
+    return GroundMesh(W[np.array(tris)], info.up)

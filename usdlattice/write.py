@@ -303,14 +303,34 @@ def build_root_layer(info, paths: OutputPaths, custom):
 
 def check_out_dir(out_dir: str, sources):
     """Create ``out_dir`` if needed and check it is writable."""
-    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise OutputError(f"--out {out_dir}: exists and is not a directory")
+    precheck_out_dir(out_dir)
     try:
         os.makedirs(out_dir, exist_ok=True)
     except OSError as exc:
-        raise OutputError(f"--out {out_dir}: cannot create the folder ({exc.strerror})") from None
+        raise OutputError(f"--out {out_dir}: cannot create the folder ({exc.strerror or exc}); "
+                          f"{_out_advice(exc)}") from None
     if not os.access(out_dir, os.W_OK | os.X_OK):
-        raise OutputError(f"--out {out_dir}: the folder is not writable")
+        raise OutputError(f"--out {out_dir}: the folder is not writable; check its permissions "
+                          "or choose another --out")
+
+
+def precheck_out_dir(out_dir: str):
+    """Fail early, without creating anything, when ``out_dir`` cannot become a writable folder."""
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise OutputError(f"--out {out_dir}: exists and is not a folder; choose another --out")
+    parent = os.path.abspath(out_dir)
+    while not os.path.exists(parent):
+        up = os.path.dirname(parent)
+        if up == parent:
+            break
+        parent = up
+    if not os.path.isdir(parent):
+        raise OutputError(f"--out {out_dir}: cannot create the folder ({parent} is a file, not a "
+                          "folder); choose another --out")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        what = "folder" if parent == os.path.abspath(out_dir) else f"parent folder {parent}"
+        raise OutputError(f"--out {out_dir}: the {what} is not writable; check its permissions "
+                          "or choose another --out")
 
 
 def commit_layers(layers_by_path: dict, sources=()):
@@ -341,10 +361,14 @@ def commit_layers(layers_by_path: dict, sources=()):
     try:
         for final, layer in layers_by_path.items():
             d = os.path.dirname(os.path.abspath(final))
-            fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(final) + ".",
-                                       suffix=".tmp.usda", dir=d)
-            os.close(fd)
-            temps[final] = tmp
+            try:
+                fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(final) + ".",
+                                           suffix=".tmp.usda", dir=d)
+                temps[final] = tmp
+                os.close(fd)
+            except OSError as exc:
+                raise OutputError(f"{final}: cannot create a file in {d} "
+                                  f"({exc.strerror or exc}); {_out_advice(exc)}") from None
             text = layer.ExportToString()
             try:
                 with open(tmp, "w", encoding="utf-8") as fh:
@@ -352,15 +376,26 @@ def commit_layers(layers_by_path: dict, sources=()):
                     fh.flush()
                     os.fsync(fh.fileno())
             except OSError as exc:
-                raise OutputError(f"{final}: cannot write ({exc.strerror})") from None
+                raise OutputError(f"{final}: cannot write ({exc.strerror or exc}); "
+                                  f"{_out_advice(exc)}; earlier outputs were left as they "
+                                  "were") from None
             if interrupted:
-                raise KeyboardInterrupt
+                raise _interrupt(interrupted[0], "no output was changed")
         umask = os.umask(0)
         os.umask(umask)
-        for final, tmp in temps.items():
-            os.chmod(tmp, 0o666 & ~umask)
-            os.replace(tmp, final)
-        temps.clear()
+        try:
+            for tmp in temps.values():
+                os.chmod(tmp, 0o666 & ~umask)
+        except OSError as exc:
+            raise OutputError(f"{tmp}: cannot set permissions ({exc.strerror or exc}); "
+                              f"{_out_advice(exc)}") from None
+        for final in list(temps):
+            try:
+                os.replace(temps[final], final)
+            except OSError as exc:
+                raise OutputError(f"{final}: cannot replace ({exc.strerror or exc}); "
+                                  f"{_out_advice(exc)}") from None
+            del temps[final]
     finally:
         for tmp in temps.values():
             try:
@@ -369,5 +404,52 @@ def commit_layers(layers_by_path: dict, sources=()):
                 pass
         for sig, h in old.items():
             signal.signal(sig, h)
-    if interrupted:
-        raise KeyboardInterrupt
+    if interrupted:  # the new outputs are complete and in place; stop now as asked
+        raise _interrupt(interrupted[0], "the new outputs were complete and in place")
+
+
+def _interrupt(signum, state: str) -> KeyboardInterrupt:
+    """A KeyboardInterrupt saying which signal arrived (``.signum``) and what was left."""
+    try:
+        name = signal.Signals(signum).name
+    except ValueError:  # pragma: no cover
+        name = f"signal {signum}"
+    exc = KeyboardInterrupt(f"interrupted by {name}; {state}")
+    exc.signum = int(signum)
+    return exc
+
+
+def _out_advice(exc) -> str:
+    """What to do about an OSError while writing outputs."""
+    import errno
+
+    if getattr(exc, "errno", None) in (errno.ENOSPC, errno.EDQUOT):
+        return "free some disk space or choose another --out"
+    if getattr(exc, "errno", None) in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return "check the folder's permissions or choose another --out"
+    return "choose another --out"
+
+
+def check_overwrite(paths, force: bool = False):
+    """Refuse to replace existing files at the output paths that usdlattice did not write.
+
+    Our layers carry ``customLayerData`` ``usdlattice`` in their header; anything else at
+    ``STEM.lattice.usda`` / ``STEM.anim.usda`` / ``STEM.deformed.usda`` is someone's work.
+    """
+    if force:
+        return
+    for p in paths:
+        if not os.path.lexists(p):
+            continue
+        if os.path.isdir(p):
+            raise OutputError(f"{p}: an output path is a folder; move it away or choose another "
+                              "--out")
+        try:
+            with open(p, "rb") as fh:
+                head = fh.read(8192)
+        except OSError as exc:
+            raise OutputError(f"{p}: cannot read the existing output ({exc.strerror or exc}); "
+                              "choose another --out") from None
+        if b"dictionary " + MARKER.encode() not in head:
+            raise OutputError(f"{p}: exists and was not written by usdlattice; move it away, "
+                              "choose another --out, or pass --force to replace it")
