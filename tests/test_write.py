@@ -377,12 +377,7 @@ def test_real_shots_with_non_body_joints(tmp_path, monkeypatch, shot):
 
 
 @sb.need_shared(*CESIUM_SHOT)
-@pytest.mark.parametrize("method", [
-    "paper",
-    pytest.param("default", marks=pytest.mark.xfail(
-        strict=False, reason="the default method clears the arm fully but drags the torso: "
-                             "root moves 3.9 cm (avoid_default.py, not the reader/writer)")),
-])
+@pytest.mark.parametrize("method", ["paper", "default"])
 def test_cesiumman_arm_sphere(tmp_path, monkeypatch, method):
     """Deforms the arm without moving the character as a whole; round trip; validators."""
     src = sb.shared(*CESIUM_SHOT)

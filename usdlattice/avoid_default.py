@@ -20,6 +20,12 @@ What it changes relative to the paper's single pass (:func:`usdlattice.avoid.def
 4. **Feet.** Foot plants are detected in the source (near-ground, slow joints);
    two-bone leg IK puts planted ankles and feet back where they were, with short
    blends around each plant.
+5. **Anchors.** Within a window, the lattice cells holding body joints that are
+   farther than ``ANCHOR_GAP`` (0.2 m) from every obstacle surface at that frame
+   are pinned at rest (unless they carry a target), so the deformation stays
+   local: the arm that hits the sphere moves, the character as a whole does not.
+6. **Smoothing.** Joint displacements are low-passed in time (Gaussian, sigma
+   ``SMOOTH_S`` = 0.04 s) before the refit, so the result adds no jitter.
 
 Everything is deterministic: no random numbers, fixed iteration order.
 """
@@ -81,6 +87,21 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
     near = maximum_filter1d(moved.astype(np.uint8), size=2 * radius + 1, mode="constant") > 0
     out[~near] = 0.0
     return out
+
+
+#: Body joints farther than this from every obstacle surface (m) anchor their lattice
+#: cells at rest, so the deformation stays local (negative: off).
+ANCHOR_GAP = float(__import__("os").environ.get("USDLATTICE_ANCHOR", "0.2"))
+
+
+def _joint_gap(P, centers, radii, body_radius):
+    """Gap between each joint's body surface and the nearest obstacle, ``(F,J)`` m."""
+    if centers.shape[1] == 0:
+        return np.full(P.shape[:2], np.inf)
+    d = np.linalg.norm(P[:, :, None, :] - centers[:, None, :, :], axis=-1)
+    g = d - radii[:, None, :] - body_radius
+    g = np.where(radii[:, None, :] > 0, g, np.inf)
+    return g.min(axis=2)
 
 
 def _smoothstep(x):
@@ -174,6 +195,13 @@ class _Window:
         self.settings = settings
         self.factorisations = 0
         self.ground_pins = None
+        self.anchors = np.zeros(0, np.int64)
+
+    def set_anchors(self, pts):
+        """Pin (at rest) the cells holding these rest-space points, unless targeted."""
+        if len(pts):
+            corners, _ = self.lat.locate(np.asarray(pts).reshape(-1, 3))
+            self.anchors = np.unique(corners.ravel())
 
     def add(self, corners, vec):
         """Add ``vec`` to the targets of ``corners`` (farthest wins within one call)."""
@@ -199,7 +227,7 @@ class _Window:
             return
         idx = np.array(sorted(self.disp), dtype=np.int64)
         if self.ground_pins is None:
-            self.ground_pins = pinned_vertices(self.lat, self.settings)
+            self.ground_pins = np.union1d(pinned_vertices(self.lat, self.settings), self.anchors)
         bottom = self.ground_pins
         pinned = np.setdiff1d(bottom, idx)
         fixed = np.concatenate([idx, pinned])
@@ -269,6 +297,12 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     secs = motion.times / float(motion.tcps)
     w = temporal_weights(active, gap, secs)
     windows = [_Window(fr, P, in_body, settings, up, ground) for fr in _runs(w > 0)]
+    if ANCHOR_GAP >= 0:
+        jgap = _joint_gap(P, centers, radii, rb)
+        for win in windows:
+            fr = win.frames
+            far = (jgap[fr] > ANCHOR_GAP) & in_body[None, :]
+            win.set_anchors(P[fr][far])
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
