@@ -76,18 +76,33 @@ def measure(solver, shape, repeats):
     return statistics.median(pre), statistics.median(sol), U, V
 
 
+def peak_rss_mb():
+    """Peak resident set of this process (MB).
+
+    ``VmHWM`` from /proc (a fresh count after exec); ``ru_maxrss`` elsewhere,
+    which on Linux can include the parent's size at fork time.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def child(shape):
     """Run ours once on ``shape`` and print timings and peak RSS (JSON)."""
     V, T, fixed, bc = setup(shape)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base = peak_rss_mb()
     t0 = time.perf_counter()
     s = precompute(V, T, fixed, solver="ours", iterations=ITERATIONS)
     t1 = time.perf_counter()
     s.solve(bc)
     t2 = time.perf_counter()
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"pre": t1 - t0, "solve": t2 - t1, "rss_mb": peak / 1024.0,
-                      "rss_before_mb": base / 1024.0}))
+    print(json.dumps({"pre": t1 - t0, "solve": t2 - t1, "rss_mb": peak_rss_mb(),
+                      "rss_before_mb": base}))
 
 
 def isolated(shape):

@@ -131,10 +131,15 @@ def test_polar_matches_svd_with_reflections():
                                atol=1e-12)
     # maximiser of trace(R^T F) over rotations: R^T F is symmetric with the
     # smallest eigenvalue carrying the sign of det F
+    # (single precision, like libigl's fit_rotations)
     S = R.transpose(0, 2, 1) @ F
-    np.testing.assert_allclose(S, S.transpose(0, 2, 1), atol=1e-9)
+    np.testing.assert_allclose(S, S.transpose(0, 2, 1), atol=1e-5)
     ev = np.linalg.eigvalsh(0.5 * (S + S.transpose(0, 2, 1)))
-    assert np.all(ev[:, 1:] >= -1e-9)
+    assert np.all(ev[:, 1:] >= -1e-5)
+    U, _, Vt = np.linalg.svd(F)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    np.testing.assert_allclose(R, U @ Vt, atol=1e-5)
 
 
 def test_non_grid_mesh_falls_back():

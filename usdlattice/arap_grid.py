@@ -38,7 +38,10 @@ _EDGES = np.array([[1, 2], [2, 0], [0, 1], [3, 0], [3, 1], [3, 2]], dtype=np.int
 _ZERO_WEIGHT = 1e-12
 # Polar decomposition: Newton iterations, stopping tolerance, chunk length.
 _POLAR_ITERS = 12
-_POLAR_TOL = 1e-7  # on the step; Newton is quadratic, so the result is ~1e-14
+# the single-precision phase stops when a step moves entries less than this
+_POLAR_TOL32 = 3e-4
+# det(F) / |F|^3 below this: left to the SVD (flipped, or too close to singular)
+_POLAR_MIN_DET = 1e-5
 _POLAR_CHUNK = 16384
 # BLAS threads inside the solver (oversubscribed OpenBLAS threads are very slow).
 _BLAS_THREADS = 1
@@ -216,8 +219,9 @@ def polar(F):
     For each ``F`` returns the rotation ``R`` (det +1) maximising
     ``trace(R^T F)``, i.e. ``U diag(1, 1, det(U V^T)) V^T`` from ``F = U S V^T``
     (the reflection-corrected factor used by ARAP). Newton's iteration with
-    determinant scaling is used for matrices with positive determinant; flipped
-    or nearly singular ones go through a batched SVD.
+    determinant scaling is used for matrices with positive determinant (single
+    precision, then one double-precision step: rotations exact to ~1e-12,
+    accurate to ~1e-7); flipped or nearly singular ones go through a batched SVD.
 
     Parameters
     ----------
@@ -236,64 +240,87 @@ def polar(F):
 def _polar_soa(P):
     """In-place :func:`polar` of matrices stored as ``P[r, c, t]`` (3,3,m)."""
     m = P.shape[2]
-    bad = []
-    for s in range(0, m, _POLAR_CHUNK):
-        e = min(m, s + _POLAR_CHUNK)
-        x = P[:, :, s:e]
-        orig = x.copy()
-        fail = _newton_polar(x)
-        if fail is not None:
-            idx = np.flatnonzero(fail)
-            R = _svd_rotation(orig[:, :, idx].transpose(2, 0, 1))
-            x[:, :, idx] = R.transpose(1, 2, 0)
-            bad.append(idx + s)
-    return bad
+    nchunk = max(1, -(-m // _POLAR_CHUNK))
+    size = -(-m // nchunk)
+    buf32 = np.empty((2, 3, 3, size), dtype=np.float32)
+    for s in range(0, m, size):
+        e = min(m, s + size)
+        _polar_chunk(P[:, :, s:e], buf32[:, :, :, :e - s])
 
 
-def _newton_polar(x):
-    """Newton polar iteration in place on ``x`` (3,3,c).
+def _polar_chunk(x, buf):
+    """Polar factor of ``x`` (3,3,c) float64 in place; ``buf`` (2,3,3,c) float32 scratch.
 
-    Returns None, or a (c,) bool mask of matrices left to the SVD (flipped,
-    nearly singular or not converged), which are set to the identity here.
+    Newton's iteration ``X <- (g X + X^-T / g) / 2`` with determinant scaling
+    ``g = det(X)^(-1/3)`` runs in single precision until it has converged, then
+    one double-precision step makes the result orthogonal to double precision.
+    The rotation itself is accurate to single precision (~1e-7), like libigl's
+    ``fit_rotations(..., single_precision=true)``; an exact rotation or the
+    identity is reproduced exactly. Flipped or nearly singular matrices, and any
+    that do not converge, are left to the SVD (double precision).
+    """
+    det = (x[0, 0] * (x[1, 1] * x[2, 2] - x[1, 2] * x[2, 1])
+           + x[0, 1] * (x[1, 2] * x[2, 0] - x[1, 0] * x[2, 2])
+           + x[0, 2] * (x[1, 0] * x[2, 1] - x[1, 1] * x[2, 0]))
+    norm = np.sqrt((x * x).sum(axis=(0, 1)))
+    bad = ~(det > _POLAR_MIN_DET * norm ** 3)  # flipped, (nearly) singular or NaN
+    orig = None
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        orig = x[:, :, idx].transpose(2, 0, 1).copy()
+        x[:, :, idx] = np.eye(3)[:, :, None]
+    src, dst = buf[0], buf[1]
+    src[...] = x
+    for it in range(_POLAR_ITERS):
+        delta = _newton_step(src, dst, it >= 1)
+        src, dst = dst, src
+        if delta <= _POLAR_TOL32:
+            break
+    else:
+        # not converged in single precision: find the culprits, SVD them below
+        _newton_step(src, dst, False)
+        slow = np.abs(dst - src).max(axis=(0, 1)) > _POLAR_TOL32
+        if slow.any():
+            idx = np.flatnonzero(slow & ~bad)
+            orig = np.concatenate([orig, x[:, :, idx].transpose(2, 0, 1)]) if orig is not None \
+                else x[:, :, idx].transpose(2, 0, 1).copy()
+            bad = bad | slow
+    y = np.empty_like(x)
+    _newton_step(src.astype(np.float64), y, False)
+    x[...] = y
+    if orig is not None:
+        x[:, :, np.flatnonzero(bad)] = _svd_rotation(orig).transpose(1, 2, 0)
+
+
+def _newton_step(x, y, check):
+    """One scaled Newton polar step ``y = (g x + x^-T / g) / 2`` on (3,3,c) arrays.
+
+    Returns the largest entry change when ``check`` (else infinity).
     """
     a, b, c = x[0]
     d, e, f = x[1]
     g, h, i = x[2]
-    fail = None
-    for it in range(_POLAR_ITERS):
-        c00 = e * i - f * h
-        c01 = f * g - d * i
-        c02 = d * h - e * g
-        det = a * c00 + b * c01 + c * c02
-        if it == 0:
-            norm = np.sqrt((x * x).sum(axis=(0, 1)))
-            bad = ~(det > 1e-9 * norm ** 3)  # flipped, singular or NaN
-            if bad.any():
-                fail = bad
-                x[:, :, bad] = np.eye(3)[:, :, None]
-                c00, c01, c02 = e * i - f * h, f * g - d * i, d * h - e * g
-                det = a * c00 + b * c01 + c * c02
-        gam = np.cbrt(det)  # determinant scaling, gamma = det^(-1/3)
-        s1 = 0.5 / gam
-        s2 = 0.5 * gam / det
-        new = (s1 * a + s2 * c00, s1 * b + s2 * c01, s1 * c + s2 * c02,
-               s1 * d + s2 * (c * h - b * i), s1 * e + s2 * (a * i - c * g),
-               s1 * f + s2 * (b * g - a * h),
-               s1 * g + s2 * (b * f - c * e), s1 * h + s2 * (c * d - a * f),
-               s1 * i + s2 * (a * e - b * d))
-        check = it >= 1
-        delta = 0.0
-        if check:
-            delta = max(float(np.abs(new[0] - a).max()), float(np.abs(new[4] - e).max()),
-                        float(np.abs(new[8] - i).max()), float(np.abs(new[1] - b).max()),
-                        float(np.abs(new[5] - f).max()), float(np.abs(new[6] - g).max()))
-        x[0, 0], x[0, 1], x[0, 2] = new[0], new[1], new[2]
-        x[1, 0], x[1, 1], x[1, 2] = new[3], new[4], new[5]
-        x[2, 0], x[2, 1], x[2, 2] = new[6], new[7], new[8]
-        if check and delta <= _POLAR_TOL:
-            return fail
-    # not converged: hand the chunk's worst ones to the SVD
-    return np.ones(x.shape[2], dtype=bool)
+    c00 = e * i - f * h
+    c01 = f * g - d * i
+    c02 = d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    gam = np.cbrt(det)  # gamma = det^(-1/3)
+    s1 = 0.5 / gam
+    s2 = 0.5 * gam / det
+    np.add(s1 * a, s2 * c00, out=y[0, 0])
+    np.add(s1 * b, s2 * c01, out=y[0, 1])
+    np.add(s1 * c, s2 * c02, out=y[0, 2])
+    np.add(s1 * d, s2 * (c * h - b * i), out=y[1, 0])
+    np.add(s1 * e, s2 * (a * i - c * g), out=y[1, 1])
+    np.add(s1 * f, s2 * (b * g - a * h), out=y[1, 2])
+    np.add(s1 * g, s2 * (b * f - c * e), out=y[2, 0])
+    np.add(s1 * h, s2 * (c * d - a * f), out=y[2, 1])
+    np.add(s1 * i, s2 * (a * e - b * d), out=y[2, 2])
+    if not check:
+        return np.inf
+    return max(float(np.abs(y[0, 0] - a).max()), float(np.abs(y[1, 1] - e).max()),
+               float(np.abs(y[2, 2] - i).max()), float(np.abs(y[0, 1] - b).max()),
+               float(np.abs(y[1, 2] - f).max()), float(np.abs(y[2, 0] - g).max()))
 
 
 def _svd_rotation(F):
