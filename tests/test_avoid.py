@@ -1,0 +1,175 @@
+"""The default method's parts and its behaviour on generated stages (issue 4)."""
+import json
+
+import numpy as np
+import pytest
+
+from usdlattice import samples
+from usdlattice.avoid_default import smooth_in_time, temporal_weights
+from usdlattice.cli import main
+from usdlattice.ik import foot_ik, leg_chains
+from usdlattice.metrics import planted
+
+
+def _report(tmp_path, stage, *extra):
+    out = tmp_path / "out"
+    rep = tmp_path / "r.json"
+    rc = main(["apply", str(stage), "--out", str(out), "--report", str(rep), "--quiet", *extra])
+    assert rc == 0
+    return json.loads(rep.read_text())
+
+
+def test_temporal_weights_are_one_on_contact_zero_far_and_ramp_smoothly():
+    F = 120
+    secs = np.arange(F) / 30.0
+    active = np.zeros(F, bool)
+    active[50:60] = True
+    gap = np.full(F, 1.0)
+    gap[40:70] = 0.1
+    w = temporal_weights(active, gap, secs)
+    assert np.all(w[50:60] == 1.0)
+    assert np.all(w[:30] == 0.0) and np.all(w[80:] == 0.0)
+    # monotone ramps, no step larger than a smoothstep over >= 0.2 s allows
+    assert np.all(np.diff(w[:50]) >= -1e-12) and np.all(np.diff(w[60:]) <= 1e-12)
+    assert np.abs(np.diff(w)).max() <= 1.5 / (0.2 * 30) + 1e-9
+
+
+def test_smoothing_is_local_and_keeps_far_frames_exact():
+    F = 100
+    d = np.zeros((F, 3, 3))
+    d[40:60] = 0.05
+    out = smooth_in_time(d, np.arange(F) / 30.0)
+    assert np.all(out[:30] == 0) and np.all(out[70:] == 0)
+    assert np.abs(out[45:55] - 0.05).max() < 0.01
+
+
+def test_foot_ik_puts_planted_ankles_back_and_keeps_bones():
+    c = samples.clip("walk")
+    W = c.world_transforms()
+    P = W[:, :, 3, :3]
+    ground = float(P[..., 1].min())
+    dt = np.full(len(P), 1 / c.fps)
+    feet, plant = planted(P, 1, ground, dt)
+    chains = leg_chains(c.parents, P, feet)
+    assert len(chains) == 2
+    # push the whole body 4 cm sideways: feet slide unless IK fixes them
+    Wm = W.copy()
+    Wm[:, :, 3, 0] += 0.04
+    beta = np.ones((len(P), len(chains)))
+    Wf = foot_ik(Wm, W, c.parents, chains, beta)
+    for h, k, a in chains:
+        assert np.abs(Wf[:, a, 3, :3] - P[:, a]).max() < 1e-9
+        for x, y in ((h, k), (k, a)):
+            L0 = np.linalg.norm(P[:, x] - P[:, y], axis=-1)
+            L1 = np.linalg.norm(Wf[:, x, 3, :3] - Wf[:, y, 3, :3], axis=-1)
+            assert np.abs(L1 - L0).max() < 1e-9
+    # the toes follow the restored ankle orientation
+    toes = [i for i, j in enumerate(c.joints) if j.endswith("Toe_L")]
+    assert np.abs(Wf[:, toes[0], 3, :3] - P[:, toes[0]]).max() < 1e-9
+
+
+def test_far_frames_are_bit_identical(tmp_path):
+    stage = samples.write_sample("walk_still_sphere", str(tmp_path / "walk.usda"))
+    del stage
+    rep = _report(tmp_path, tmp_path / "walk.usda")
+    from pxr import Sdf, Usd
+
+    anim = Sdf.Layer.FindOrOpen(rep["outputs"]["anim"])
+    src = Usd.Stage.Open(str(tmp_path / "walk.usda"))
+    attr = src.GetPrimAtPath("/Character/Skel/Anim").GetAttribute("rotations")
+    same, differ = 0, 0
+    for t in anim.ListTimeSamplesForPath("/Character/Skel/Anim.rotations"):
+        a = anim.QueryTimeSample("/Character/Skel/Anim.rotations", t)
+        b = attr.Get(t)
+        if list(a) == list(b):
+            same += 1
+        else:
+            differ += 1
+    # the contact lasts ~0.5 s of the 3 s walk: most frames are untouched, bit for bit
+    assert differ > 5
+    assert same > 45
+
+
+def test_obstacle_over_a_planted_foot_is_best_effort_and_said(tmp_path, capsys):
+    c = samples.clip("walk")
+    # a ball sitting on the left foot's second plant (x 0.1, z 0.221 in the clip's frame)
+    ball = samples.Sphere(name="OnFoot", radius=0.12, center=np.array([0.1, 0.1, 0.221]),
+                          color=(0.8, 0.2, 0.2))
+    path = tmp_path / "foot.usda"
+    samples.write_clip_stage(str(path), c, obstacles=[ball])
+    rep = _report(tmp_path, path)
+    sk = rep["skeletons"][0]
+    err = capsys.readouterr().err
+    assert sk["penetration_m"]["before"]["max"] > 0.05
+    # the feet stay planted, so some penetration must remain, and the tool says so
+    assert sk["penetration_m"]["after"]["max"] > 0.01
+    assert sk["notes"] and "best effort" in sk["notes"][0]
+    assert "best effort" in err
+    assert sk["metrics"]["foot_slip_m"]["max"] <= 0.01
+
+
+def test_default_beats_the_paper_on_every_sample(tmp_path):
+    for name in ("walk_still_sphere", "twist_two_spheres", "punch_moving_sphere"):
+        stage = tmp_path / f"{name}.usda"
+        samples.write_sample(name, str(stage))
+        d = _report(tmp_path / name / "d", stage)["skeletons"][0]
+        p = _report(tmp_path / name / "p", stage, "--method", "paper")["skeletons"][0]
+        assert d["penetration_m"]["after"]["max"] <= 0.01, name
+        assert d["penetration_m"]["after"]["sum"] < p["penetration_m"]["after"]["sum"], name
+        assert d["metrics"]["idle_displacement_m"]["mean"] <= 0.005, name
+        assert d["metrics"]["acceleration_ratio"] <= 1.15, name
+        assert d["metrics"]["foot_slip_m"]["max"] <= 0.01, name
+
+
+def _ground_stage(tmp_path, step):
+    """The walk sample plus a ground mesh: flat at 0, or with a raised slab ahead."""
+    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+    stage_path = tmp_path / "walk.usda"
+    samples.write_sample("walk_still_sphere", str(stage_path))
+    st = Usd.Stage.Open(str(stage_path))
+    mpu = UsdGeom.GetStageMetersPerUnit(st)
+    mesh = UsdGeom.Mesh.Define(st, "/Ground")
+    pts = [(-2, 0, -3), (2, 0, -3), (2, 0, 3), (-2, 0, 3)]
+    counts, idx = [4], [0, 1, 2, 3]
+    if step:
+        # a 15 cm slab far from the path of the feet, but under part of the lattice
+        pts += [(0.35, 0.15, -3), (2, 0.15, -3), (2, 0.15, 3), (0.35, 0.15, 3)]
+        counts.append(4)
+        idx += [4, 5, 6, 7]
+    mesh.CreatePointsAttr(Vt.Vec3fArray([Gf.Vec3f(*(v / mpu for v in p)) for p in pts]))
+    mesh.CreateFaceVertexCountsAttr(counts)
+    mesh.CreateFaceVertexIndicesAttr(idx)
+    st.GetRootLayer().Save()
+    return stage_path
+
+
+def test_ground_mesh_pins_vertices_at_or_below_it(tmp_path):
+    flat = _ground_stage(tmp_path / "flat", step=False)
+    base = _report(tmp_path / "flat" / "a", flat)["skeletons"][0]
+    with_ground = _report(tmp_path / "flat" / "b", flat, "--ground", "/Ground")["skeletons"][0]
+    assert with_ground["lattice"]["fixed"] >= base["lattice"]["fixed"]
+    assert with_ground["penetration_m"]["after"]["max"] <= 0.01
+
+    stepped = _ground_stage(tmp_path / "step", step=True)
+    rep = _report(tmp_path / "step" / "b", stepped, "--ground", "/Ground")
+    sk = rep["skeletons"][0]
+    assert sk["lattice"]["fixed"] > with_ground["lattice"]["fixed"]
+    assert sk["metrics"]["foot_slip_m"]["max"] <= 0.01
+    from pxr import Usd, UsdGeom
+
+    lat = Usd.Stage.Open(rep["outputs"]["lattice"])
+    pinned = [p for p in lat.Traverse() if p.GetName() == "Pinned"]
+    pts = np.concatenate([np.array(UsdGeom.Points(p).GetPointsAttr().Get()) for p in pinned]) * 0.01
+    # some pinned vertices sit above the flat floor, on the slab (x > 0.35 m, y <= 0.15 m)
+    assert np.any((pts[:, 0] > 0.35) & (pts[:, 1] > 0.05) & (pts[:, 1] <= 0.15 + 1e-6))
+
+
+def test_ground_must_be_a_mesh(tmp_path, capsys):
+    stage = tmp_path / "walk.usda"
+    samples.write_sample("walk_still_sphere", str(stage))
+    rc = main(["apply", str(stage), "--out", str(tmp_path / "o"), "--ground", "/Obstacles",
+               "--quiet"])
+    assert rc == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a UsdGeom.Mesh" in err[0]
