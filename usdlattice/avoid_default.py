@@ -16,7 +16,11 @@ What it changes relative to the paper's single pass (:func:`usdlattice.avoid.def
    clearance is added to the targets of the cells involved. It stops when no
    capsule is deeper than the margin, or after ``max_iterations``. A solver is
    cached per fixed-vertex set, so its factorisation is reused whenever an
-   iteration only changes target positions, and solves warm-start.
+   iteration only changes target positions, and solves warm-start (with
+   ``WARM_ITERATIONS`` local/global steps). Residual corrections are
+   over-relaxed by ``GAIN`` (2): ARAP spreads each push over its neighbours, so a
+   correction of the bare residual converges slowly (about 35 % per iteration on
+   the spinning kick; with the gain, 3 iterations instead of 7).
 4. **Feet.** Foot plants are detected in the source (near-ground, slow joints);
    two-bone leg IK puts planted ankles and feet back where they were, with short
    blends around each plant.
@@ -92,6 +96,19 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
 #: Body joints farther than this from every obstacle surface (m) anchor their lattice
 #: cells at rest, so the deformation stays local (negative: off).
 ANCHOR_GAP = float(__import__("os").environ.get("USDLATTICE_ANCHOR", "0.2"))
+
+
+#: Local/global ARAP steps of a warm-started re-solve (the first solve uses ARAP_ITERATIONS).
+WARM_ITERATIONS = 4
+#: Over-relaxation of the residual corrections (iterations after the first).
+GAIN = float(__import__("os").environ.get("USDLATTICE_GAIN", "2.0"))
+
+
+def _set_iterations(solver, n):
+    if hasattr(solver, "iterations"):
+        solver.iterations = int(n)
+    elif hasattr(solver, "data"):
+        solver.data.max_iter = int(n)
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -196,6 +213,8 @@ class _Window:
         self.factorisations = 0
         self.ground_pins = None
         self.anchors = np.zeros(0, np.int64)
+        self.dirty = False
+        self.solves = 0
 
     def set_anchors(self, pts):
         """Pin (at rest) the cells holding these rest-space points, unless targeted."""
@@ -214,6 +233,7 @@ class _Window:
 
     def commit(self):
         changed = bool(self._pending)
+        self.dirty = self.dirty or changed
         for c, vecs in self._pending.items():
             vecs = np.asarray(vecs)
             best = vecs[np.argmax(np.linalg.norm(vecs, axis=1))]
@@ -238,6 +258,10 @@ class _Window:
             self.solvers = {key: precompute(self.V, self.T, fixed, solver=self.settings.solver)}
             self.factorisations += 1
         solver = self.solvers[key]
+        # later solves start from the previous one: fewer local/global steps suffice
+        _set_iterations(solver, K.ARAP_ITERATIONS if self.solves == 0 else WARM_ITERATIONS)
+        self.solves += 1
+        self.dirty = False
         tgt = self.V[idx] + np.array([self.disp[i] for i in idx])
         # keep targets on or above the ground
         up = self.lat.up
@@ -329,6 +353,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
         depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
         # depth here already includes the margin (clearance)
         actual = depth - mg
+        if __import__("os").environ.get("USDLATTICE_TRACE"):
+            print("iter", it, "max clearance deficit", float(depth.max()) if depth.size else 0, "count", int((depth > 1e-4).sum()), file=__import__("sys").stderr)
         if it > 0 and (actual.size == 0 or actual.max() <= 0.0):
             tm["constraints"] += time.perf_counter() - t0
             break
@@ -357,7 +383,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                     n = np.eye(3)[up]
                 else:
                     n = n / nn
-                delta = sub_depth[f_local, b, s] * n
+                delta = (GAIN if it > 0 else 1.0) * sub_depth[f_local, b, s] * n
                 # rest-space points whose cells are moved: the closest point and the bone's joints
                 As, Bs = P[f, a_j], P[f, b_j]
                 xs = As + par * (Bs - As)
@@ -370,7 +396,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             break
         t0 = time.perf_counter()
         for win in windows:
-            win.solve()
+            if win.dirty:
+                win.solve()
         tm["arap"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         disp = np.zeros_like(P)
