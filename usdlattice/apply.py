@@ -225,6 +225,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
             "penetration_m": metrics["penetration_m"],
             "metrics": {k: v for k, v in metrics.items() if k != "penetration_m"},
             "iterations": res.iterations,
+            "clearance_deficit_m_by_iteration": [round(r, 6) for r in res.residuals],
             "settings": eff_out,
             "notes": list(res.notes),
             "timings_s": {k: round(v, 4) for k, v in ts.items()},

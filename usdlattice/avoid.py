@@ -68,6 +68,8 @@ class Deformation:
     iterations: int = 1
     notes: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
+    #: Deepest clearance deficit (m, body radius + margin) before each iteration.
+    residuals: list = field(default_factory=list)
 
 
 def _animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

@@ -347,14 +347,14 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     R_clear = radii + rb + mg          # clearance radius per (F,S)
     iterations = 0
     max_it = max(int(settings.max_iterations), 1)
+    residuals = []
     cur = P
     for it in range(max_it + 1):
         t0 = time.perf_counter()
         depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
         # depth here already includes the margin (clearance)
         actual = depth - mg
-        if __import__("os").environ.get("USDLATTICE_TRACE"):
-            print("iter", it, "max clearance deficit", float(depth.max()) if depth.size else 0, "count", int((depth > 1e-4).sum()), file=__import__("sys").stderr)
+        residuals.append(float(depth.max()) if depth.size else 0.0)
         if it > 0 and (actual.size == 0 or actual.max() <= 0.0):
             tm["constraints"] += time.perf_counter() - t0
             break
@@ -436,7 +436,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     tm["factorisations"] = float(sum(win.factorisations for win in windows))
     return Deformation(world=world, Q=Q, bones=bones, nonrigid=nonrigid, chained=chained,
                        in_body=in_body, solves=solves, pen_before=pen_before, pen_after=pen_after,
-                       ground=ground, iterations=iterations, notes=notes, timings=tm)
+                       ground=ground, iterations=iterations, notes=notes, timings=tm,
+                       residuals=residuals)
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:
