@@ -70,6 +70,9 @@ class Deformation:
     timings: dict = field(default_factory=dict)
     #: Deepest clearance deficit (m, body radius + margin) before each iteration.
     residuals: list = field(default_factory=list)
+    #: ARAP factorisations computed and ARAP solves run.
+    factorisations: int = 1
+    arap_solves: int = 1
 
 
 def _animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

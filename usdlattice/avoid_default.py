@@ -433,11 +433,12 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
         else:
             tg, pinned = Targets.empty(), pinned_vertices(win.lat, settings)
         solves.append(LatticeSolve(lattice=win.lat, U=win.U, targets=tg, pinned=pinned, frames=wt))
-    tm["factorisations"] = float(sum(win.factorisations for win in windows))
+    factorisations = int(sum(win.factorisations for win in windows))
+    solves_n = int(sum(win.solves for win in windows))
     return Deformation(world=world, Q=Q, bones=bones, nonrigid=nonrigid, chained=chained,
                        in_body=in_body, solves=solves, pen_before=pen_before, pen_after=pen_after,
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
-                       residuals=residuals)
+                       residuals=residuals, factorisations=factorisations, arap_solves=solves_n)
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:
