@@ -179,12 +179,21 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
             settings.ground_heights = read.read_ground(stage, info, eff["ground"],
                                                        sd.motion.times)
         ts["obstacles"] = time.perf_counter() - t0
+        obst_all = obst
         if not enabled:
             warn(f"{sd.motion.skeleton}: usdlattice:enabled is false; motion left unchanged")
             settings.method = "paper"
             obst = type(obst)(names=[], centers=np.zeros((sd.motion.n_frames, 0, 3)),
                               radii=np.zeros((sd.motion.n_frames, 0)))
         res = _deform_canonical(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
+        if not enabled:  # measure, report and render against the real obstacles all the same
+            from .body import frame_penetration
+
+            obst = obst_all
+            res.pen_before = frame_penetration(sd.motion.positions, res.bones, obst,
+                                               settings.body_radius)
+            res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
+                                              settings.body_radius)
         res.world, undriven = _realizable_world(sd, res.world)
         if undriven:
             from .body import frame_penetration
@@ -226,6 +235,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
             "metrics": {k: v for k, v in metrics.items() if k != "penetration_m"},
             "iterations": res.iterations,
             "clearance_deficit_m_by_iteration": [round(r, 6) for r in res.residuals],
+            "arap": {"factorisations": res.factorisations, "solves": res.arap_solves},
             "settings": eff_out,
             "notes": list(res.notes),
             "timings_s": {k: round(v, 4) for k, v in ts.items()},
@@ -521,13 +531,16 @@ def _render(opts, info, skeletons, results, obstacle_sets, paths, out_dir):
         suffix = "" if k == 0 else f".{k}"
         qa = qa_data(sd, res, obst.centers, obst.radii, st.body_radius,
                      info.tcps, title=f"{stem}  {sd.motion.skeleton}")
-        sheet = os.path.join(out_dir, f"{stem}{suffix}.qa.png")
-        pen = os.path.join(out_dir, f"{stem}{suffix}.penetration.png")
-        render.contact_sheet(qa, sheet)
-        plot.penetration_plot(qa, pen)
-        out[sd.motion.skeleton] = {"sheet": sheet, "plot": pen}
+        out[sd.motion.skeleton] = {}
+        if opts.render:  # --movie alone writes only the movie
+            sheet = os.path.join(out_dir, f"{stem}{suffix}.qa.png")
+            pen = os.path.join(out_dir, f"{stem}{suffix}.penetration.png")
+            render.contact_sheet(qa, sheet)
+            plot.penetration_plot(qa, pen)
+            out[sd.motion.skeleton].update(sheet=sheet, plot=pen)
         if opts.movie:
-            movie = opts.movie if k == 0 else opts.movie.replace(".", f"{suffix}.", 1)
+            base, ext = os.path.splitext(opts.movie)  # not the first "." of the whole path
+            movie = opts.movie if k == 0 else f"{base}{suffix}{ext}"
             render.movie(qa, movie)
             out[sd.motion.skeleton]["movie"] = movie
     return out

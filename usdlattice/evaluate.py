@@ -91,11 +91,32 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _lattice_from_stage(stage, mpu, skel_name):
+def _lattice_scope(stage, skel_path):
+    """The ``/UsdLattice/<name>`` scope ``apply`` wrote for ``skel_path``, or None.
+
+    Skeletons with the same name (``/A/Skel``, ``/B/Skel``) get ``Skel``, ``Skel_2``, ...;
+    each scope's documentation names its skeleton (found by tests/test_cli_render.py)."""
+    from pxr import Sdf
+
+    root = stage.GetPrimAtPath("/UsdLattice")
+    if not root:
+        return None
+    doc = f"usdlattice lattices for {skel_path}"
+    for child in root.GetChildren():
+        if child.GetMetadata("documentation") == doc:
+            return child
+    base = root.GetChild(Sdf.Path(skel_path).name)
+    documented = base.GetMetadata("documentation") if base else None
+    if not base or (documented and documented.startswith("usdlattice lattices for ")):
+        return None  # absent, or another skeleton's
+    return base
+
+
+def _lattice_from_stage(stage, mpu, skel_path):
     """Rest/deformed lattice, constraints and pins written by ``apply``, or None."""
     from pxr import UsdGeom
 
-    base = stage.GetPrimAtPath(f"/UsdLattice/{skel_name}")
+    base = _lattice_scope(stage, skel_path)
     if not base:
         return None
     groups = [base] if base.GetChild("Rest") else [c for c in base.GetChildren() if c.GetChild("Rest")]
@@ -146,7 +167,7 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     pb = frame_penetration(source_P, bones, obst, body_radius)
     pa = frame_penetration(sd.motion.positions, bones, obst, body_radius)
     ground = float(source_P[:, in_body][..., sd.motion.up].min()) if np.any(in_body) else 0.0
-    lat = _lattice_from_stage(stage, info.meters_per_unit, skel_prim.GetName())
+    lat = _lattice_from_stage(stage, info.meters_per_unit, str(skel_prim.GetPath()))
     if lat is None:
         from .lattice import build
 

@@ -347,6 +347,7 @@ def commit_layers(layers_by_path: dict, sources=()):
         if os.path.realpath(p) in srcs:
             raise OutputError(f"{p}: would overwrite a source file; choose another --out")
     temps = {}
+    backups = {}
     old = {}
     interrupted = []
 
@@ -389,15 +390,22 @@ def commit_layers(layers_by_path: dict, sources=()):
         except OSError as exc:
             raise OutputError(f"{tmp}: cannot set permissions ({exc.strerror or exc}); "
                               f"{_out_advice(exc)}") from None
+        # hard links to the files being replaced, so a rename failing half-way can put the
+        # earlier outputs back (found by tests/test_provenance.py)
+        backups.update({final: _backup(final, temps[final]) for final in temps})
+        replaced = []
         for final in list(temps):
             try:
                 os.replace(temps[final], final)
             except OSError as exc:
+                state = ("earlier outputs were left as they were" if _restore(replaced, backups)
+                         else "some outputs may be from this run and some from an earlier one")
                 raise OutputError(f"{final}: cannot replace ({exc.strerror or exc}); "
-                                  f"{_out_advice(exc)}") from None
+                                  f"{_out_advice(exc)}; {state}") from None
+            replaced.append(final)
             del temps[final]
     finally:
-        for tmp in temps.values():
+        for tmp in list(temps.values()) + [b for b in backups.values() if b]:
             try:
                 os.unlink(tmp)
             except OSError:
@@ -406,6 +414,38 @@ def commit_layers(layers_by_path: dict, sources=()):
             signal.signal(sig, h)
     if interrupted:  # the new outputs are complete and in place; stop now as asked
         raise _interrupt(interrupted[0], "the new outputs were complete and in place")
+
+
+def _backup(final: str, tmp: str):
+    """A hard link ``TMP.bak`` to the existing ``final``; None when there is no such file,
+    "" when the link cannot be made (then that file cannot be put back)."""
+    if not os.path.lexists(final):
+        return None
+    backup = tmp + ".bak"
+    try:
+        os.link(final, backup, follow_symlinks=False)
+    except OSError:
+        return ""
+    return backup
+
+
+def _restore(replaced, backups):
+    """Undo the renames of ``replaced`` (best effort): old files back, new ones removed.
+    Returns whether everything was undone."""
+    ok = True
+    for final in reversed(replaced):
+        b = backups.get(final)
+        try:
+            if b:
+                os.replace(b, final)
+                backups[final] = ""
+            elif b is None:  # there was no earlier file
+                os.unlink(final)
+            else:  # no backup could be made
+                ok = False
+        except OSError:
+            ok = False
+    return ok
 
 
 def _interrupt(signum, state: str) -> KeyboardInterrupt:
