@@ -226,7 +226,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
         rep = {
             "skeleton": sd.motion.skeleton, "animation": sd.anim.path,
             "frames": sd.motion.n_frames, "joints": sd.motion.n_joints,
-            "method": settings.method,
+            "method": settings.method if enabled else "disabled",
             "lattice": {"shape": list(lat.shape) if lat else [0, 0, 0],
                         "vertices": int(sum(s.lattice.n_vertices for s in res.solves)),
                         "cell_size_m": settings.cell_size, "targets": n_targets,
