@@ -224,29 +224,34 @@ def build_lattice_layer(info, skeletons, results, custom):
                 U = sol.U / mpu
                 faces = _grid_faces(lat.shape)
                 disp = np.linalg.norm(U - V, axis=1)
+                # Rest carries the topology; Deformed references it (same layer) and
+                # overrides only what differs, which keeps the layer about half the size
                 for mesh_name, pts in (("Rest", V), ("Deformed", U)):
                     m = Sdf.PrimSpec(grp, mesh_name, Sdf.SpecifierDef, "Mesh")
-                    _attr(m, "purpose", Sdf.ValueTypeNames.Token, "guide", uniform=True)
+                    if mesh_name == "Rest":
+                        rest_path = m.path
+                        _attr(m, "purpose", Sdf.ValueTypeNames.Token, "guide", uniform=True)
+                        _attr(m, "faceVertexCounts", Sdf.ValueTypeNames.IntArray,
+                              Vt.IntArray.FromNumpy(np.full(len(faces), 4, np.int32)))
+                        _attr(m, "faceVertexIndices", Sdf.ValueTypeNames.IntArray,
+                              Vt.IntArray.FromNumpy(np.ascontiguousarray(faces.ravel(), np.int32)))
+                        _attr(m, "subdivisionScheme", Sdf.ValueTypeNames.Token, "none",
+                              uniform=True)
+                        _attr(m, "doubleSided", Sdf.ValueTypeNames.Bool, True, uniform=True)
+                        _attr(m, "primvars:displayOpacity", Sdf.ValueTypeNames.FloatArray,
+                              Vt.FloatArray([0.15]))
+                    else:
+                        m.referenceList.Prepend(Sdf.Reference(primPath=rest_path))
+                        a = _attr(m, "primvars:displacement", Sdf.ValueTypeNames.FloatArray,
+                                  Vt.FloatArray.FromNumpy(np.ascontiguousarray(disp, np.float32)))
+                        a.SetInfo("interpolation", "vertex")
+                        a.SetInfo("documentation", "Displacement length of each lattice vertex, "
+                                                   "in stage units.")
                     _attr(m, "points", Sdf.ValueTypeNames.Point3fArray,
                           Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pts, np.float32)))
-                    _attr(m, "faceVertexCounts", Sdf.ValueTypeNames.IntArray,
-                          Vt.IntArray.FromNumpy(np.full(len(faces), 4, np.int32)))
-                    _attr(m, "faceVertexIndices", Sdf.ValueTypeNames.IntArray,
-                          Vt.IntArray.FromNumpy(np.ascontiguousarray(faces.ravel(), np.int32)))
-                    _attr(m, "subdivisionScheme", Sdf.ValueTypeNames.Token, "none", uniform=True)
-                    _attr(m, "doubleSided", Sdf.ValueTypeNames.Bool, True, uniform=True)
                     lo, hi = pts.min(0), pts.max(0)
                     _attr(m, "extent", Sdf.ValueTypeNames.Float3Array,
                           Vt.Vec3fArray.FromNumpy(np.stack([lo, hi]).astype(np.float32)))
-                    a = _attr(m, "primvars:displacement", Sdf.ValueTypeNames.FloatArray,
-                              Vt.FloatArray.FromNumpy(np.ascontiguousarray(
-                                  disp if mesh_name == "Deformed" else np.zeros_like(disp),
-                                  np.float32)))
-                    a.SetInfo("interpolation", "vertex")
-                    a.SetInfo("documentation", "Displacement length of each lattice vertex, "
-                                               "in stage units.")
-                    _attr(m, "primvars:displayOpacity", Sdf.ValueTypeNames.FloatArray,
-                          Vt.FloatArray([0.15]))
                     col = (0.6, 0.6, 0.6) if mesh_name == "Rest" else (0.1, 0.5, 1.0)
                     _attr(m, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray,
                           Vt.Vec3fArray.FromNumpy(np.array([col], np.float32)))
