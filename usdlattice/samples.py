@@ -188,19 +188,9 @@ def _mat_to_quat(R: np.ndarray) -> np.ndarray:
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
     """Quaternions ``(...,4)`` as ``(w, x, y, z)`` to rotation matrices ``(...,3,3)``."""
-    q = _normalize(np.asarray(q, dtype=np.float64))
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
-    R[..., 1, 0] = 2 * (x * y + w * z)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
-    R[..., 2, 0] = 2 * (x * z - w * y)
-    R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    from .pose import quat_to_matrix
+
+    return quat_to_matrix(np.asarray(q, dtype=np.float64))
 
 
 def _continuous(q: np.ndarray) -> np.ndarray:
