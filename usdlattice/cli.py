@@ -274,6 +274,13 @@ def main(argv=None) -> int:
     except Exception as exc:  # noqa: BLE001 - last resort: never a traceback on a farm
         if debug:
             raise
+        if type(exc).__name__ == "ErrorException" and type(exc).__module__.startswith("pxr"):
+            # a USD failure the reading code did not anticipate: almost always the input
+            from .read import _squash, _tf_detail
+
+            _err(f"USD error ({_squash(_tf_detail(exc))}); check the stage, or rerun with "
+                 "--debug and report it")
+            return 1
         _err(f"internal error ({type(exc).__name__}: {exc}); rerun with --debug and report it")
         return 1
 

@@ -227,9 +227,39 @@ def _check_composition(stage, path, diags):
             continue
         if found is None:
             problems.append(f"missing sublayer @{sub}@")
+    if not problems:
+        problems.extend(_layer_time_problems(stage))
     if problems:
         raise StageError(f"{path}: composition failed: {problems[0].rstrip('.')}; fix the layer "
                          "or remove the arc")
+
+
+def _layer_time_problems(stage) -> list:
+    """Time metadata USD cannot map: non-finite or non-positive timeCodesPerSecond /
+    framesPerSecond, non-finite start/end time codes, non-finite or zero sublayer offsets.
+
+    USD composes these into layer offsets; a NaN there makes UsdSkel's time-sample queries
+    spin forever (found by tests/test_fuzz.py), so they are refused before any query.
+    """
+    out = []
+    for layer in stage.GetUsedLayers():
+        name = os.path.basename(layer.realPath or layer.identifier)
+        for field, has, get, positive in (
+                ("timeCodesPerSecond", layer.HasTimeCodesPerSecond, "timeCodesPerSecond", True),
+                ("framesPerSecond", layer.HasFramesPerSecond, "framesPerSecond", True),
+                ("startTimeCode", layer.HasStartTimeCode, "startTimeCode", False),
+                ("endTimeCode", layer.HasEndTimeCode, "endTimeCode", False)):
+            if not has():
+                continue
+            v = float(getattr(layer, get))
+            if not np.isfinite(v) or (positive and v <= 0):
+                out.append(f"{field} {v:g} in @{name}@ is not a "
+                           f"{'positive ' if positive else ''}finite number")
+        for sub, off in zip(layer.subLayerPaths, layer.subLayerOffsets):
+            if not (np.isfinite(off.offset) and np.isfinite(off.scale) and off.scale != 0):
+                out.append(f"the offset of sublayer @{sub}@ in @{name}@ (offset {off.offset:g}, "
+                           f"scale {off.scale:g}) is not usable")
+    return out
 
 
 def _shorten_sublayer_error(text: str, root_path: str) -> str:
