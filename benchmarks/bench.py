@@ -41,10 +41,10 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
-def bench_pose(repeats: int = 7):
+def bench_pose(repeats: int = 21):
     """Median refit time per frame on a real 22-joint clip (or a synthetic one)."""
     from usdlattice.body import joint_classes
-    from usdlattice.pose import refit
+    from usdlattice.pose import RefitPlan
 
     W = None
     kick = SHOTS / "kick_two_spheres.usda"
@@ -65,14 +65,17 @@ def bench_pose(repeats: int = 7):
     rng = np.random.default_rng(0)
     Q = P + rng.normal(scale=0.02, size=P.shape)
     chained, _ = joint_classes(P, parents)
+    t0 = time.perf_counter()
+    plan = RefitPlan(P, parents, chained)  # once per skeleton and source clip
+    t_plan = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        refit(W, Q, parents, chained)
+        plan.solve(W, Q)
         times.append(time.perf_counter() - t0)
     t = float(np.median(times))
     return {"frames": int(W.shape[0]), "joints": int(W.shape[1]), "total_s": t,
-            "per_frame_us": 1e6 * t / W.shape[0]}
+            "per_frame_us": 1e6 * t / W.shape[0], "plan_s": t_plan}
 
 
 def bench_apply(shot: Path, out: Path, extra=()):
@@ -107,10 +110,14 @@ def main(argv=None) -> int:
             print()
     pose = bench_pose()
     print("## Pose refit\n")
-    print("| frames | joints | total (ms) | per frame (µs) | paper (i7-6700, per frame) |")
-    print("|---|---|---|---|---|")
-    print(f"| {pose['frames']} | {pose['joints']} | {1000 * pose['total_s']:.2f} | "
-          f"{pose['per_frame_us']:.1f} | 120 µs mean, 380 µs max |\n")
+    print("Median of RefitPlan.solve over all frames at once; the plan (joint levels and "
+          "aims, once per skeleton) is made beforehand.\n")
+    print("| frames | joints | plan (ms) | total (ms) | per frame (µs) "
+          "| paper (i7-6700, per frame) |")
+    print("|---|---|---|---|---|---|")
+    print(f"| {pose['frames']} | {pose['joints']} | {1000 * pose['plan_s']:.2f} | "
+          f"{1000 * pose['total_s']:.2f} | {pose['per_frame_us']:.1f} "
+          "| 120 µs mean, 380 µs max |\n")
     shots = sorted(SHOTS.glob("*.usda"))
     if not shots:
         print("(../shared/data/shots absent: apply table skipped)")

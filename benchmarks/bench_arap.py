@@ -5,6 +5,10 @@ lattice, which takes about a minute). Prints a markdown table: median wall time
 of precompute and of one solve (10 local/global iterations), the speed-up, the
 largest deviation from libigl as a fraction of the lattice diagonal, and the peak
 RSS of a separate process that runs only our solver on the lattice.
+
+``--reference FILE`` also times another version of ``usdlattice/arap_grid.py``
+(e.g. ``git show HEAD~1:usdlattice/arap_grid.py > /tmp/old.py``) in the same run,
+interleaved with ours, for a before/after comparison on a noisy machine.
 """
 from __future__ import annotations
 
@@ -59,21 +63,46 @@ def setup(shape, n_pull=6, pull=0.2, seed=0):
     return V, T, fixed, bc
 
 
-def measure(solver, shape, repeats):
-    """Median precompute and solve times (s) and the last result."""
+def _make(solver):
+    """``(V, T, fixed) -> solver object``: "igl", "ours" or a loaded module."""
+    if isinstance(solver, str):
+        return lambda V, T, fixed: precompute(V, T, fixed, solver=solver, iterations=ITERATIONS)
+    return lambda V, T, fixed: solver.GridArap(V, T, fixed, ITERATIONS)
+
+
+def measure(solvers, shape, repeats):
+    """Median precompute and solve times (s) and the last result, per solver.
+
+    Several solvers are run interleaved (one repetition of each in turn), so that
+    the load of a shared machine affects them alike.
+    """
     V, T, fixed, bc = setup(shape)
-    pre, sol = [], []
-    U = None
+    make = {k: _make(v) for k, v in solvers.items()}
+    pre = {k: [] for k in solvers}
+    sol = {k: [] for k in solvers}
+    U = {}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        s = precompute(V, T, fixed, solver=solver, iterations=ITERATIONS)
-        t1 = time.perf_counter()
-        U = s.solve(bc)
-        t2 = time.perf_counter()
-        pre.append(t1 - t0)
-        sol.append(t2 - t1)
-        del s
-    return statistics.median(pre), statistics.median(sol), U, V
+        for k in solvers:
+            t0 = time.perf_counter()
+            s = make[k](V, T, fixed)
+            t1 = time.perf_counter()
+            U[k] = s.solve(bc)
+            t2 = time.perf_counter()
+            pre[k].append(t1 - t0)
+            sol[k].append(t2 - t1)
+            del s
+    return {k: (statistics.median(pre[k]), statistics.median(sol[k]), U[k]) for k in solvers}, V
+
+
+def load_reference(path):
+    """Import another version of ``usdlattice/arap_grid.py`` as a module."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("usdlattice._arap_grid_reference", path)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "usdlattice"
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def peak_rss_mb():
@@ -120,42 +149,52 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="skip libigl on 30x60x40")
     ap.add_argument("--repeats", type=int, default=5, help="runs per small case")
+    ap.add_argument("--reference", metavar="FILE",
+                    help="another arap_grid.py to time in the same run (before/after)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         child(tuple(int(v) for v in args.child.split("x")))
         return 0
+    ref = load_reference(args.reference) if args.reference else None
 
     rows = []
     for shape in SHAPES:
         n = int(np.prod(shape))
         big = n > BIG
-        po, so, Uo, V = measure("ours", shape, 3 if big else args.repeats)
+        solvers = {"ours": "ours"}
+        if ref is not None:
+            solvers["ref"] = ref
+        res, V = measure(solvers, shape, 3 if big else args.repeats)
+        po, so, Uo = res["ours"]
+        pr = res["ref"][0] + res["ref"][1] if ref is not None else None
         pi = si = dev = None
         if not (big and args.quick):
-            pi, si, Ui, _ = measure("igl", shape, 1 if big else args.repeats)
+            (pi, si, Ui), = measure({"igl": "igl"}, shape, 1 if big else args.repeats)[0].values()
             dev = float(np.linalg.norm(Uo - Ui, axis=1).max()
                         / np.linalg.norm(V.max(0) - V.min(0)))
         rss = isolated(shape)["rss_mb"] if big else None
-        rows.append((shape, n, po, so, pi, si, dev, rss))
+        rows.append((shape, n, po, so, pi, si, dev, rss, pr))
         print(f"done {shape}", file=sys.stderr, flush=True)
     mem = isolated(MEMORY_SHAPE)
 
     print(f"ARAP, {ITERATIONS} iterations, bottom layer pinned + 6 interior vertices "
           f"pulled 0.2 m; h = 0.1 m; median wall seconds; {os.cpu_count()} cores")
     print()
+    ref_cols = " | reference total | ours vs reference" if ref is not None else ""
     print("| lattice | vertices | ours pre | ours solve | ours total | igl pre | igl solve "
-          "| igl total | speed-up (total) | max dev / diag | ours peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for shape, n, po, so, pi, si, dev, rss in rows:
+          "| igl total | speed-up (total) | max dev / diag | ours peak RSS MB" + ref_cols + " |")
+    print("|---|---|---|---|---|---|---|---|---|---|---" + ("|---|---" if ref else "") + "|")
+    for shape, n, po, so, pi, si, dev, rss, pr in rows:
         it = None if pi is None else pi + si
         ratio = None if it is None else it / (po + so)
+        extra = f" | {fmt(pr)} | {fmt(pr / (po + so), 1)}" if ref is not None else ""
         print(f"| {'x'.join(map(str, shape))} | {n} | {fmt(po)} | {fmt(so)} | {fmt(po + so)} "
               f"| {fmt(pi)} | {fmt(si)} | {fmt(it)} | {fmt(ratio, 1)} "
-              f"| {'-' if dev is None else f'{dev:.1e}'} | {fmt(rss, 0)} |")
+              f"| {'-' if dev is None else f'{dev:.1e}'} | {fmt(rss, 0)}{extra} |")
     print(f"| {'x'.join(map(str, MEMORY_SHAPE))} | {int(np.prod(MEMORY_SHAPE))} "
           f"| {fmt(mem['pre'])} | {fmt(mem['solve'])} | {fmt(mem['pre'] + mem['solve'])} "
-          f"| - | - | - | - | - | {fmt(mem['rss_mb'], 0)} |")
+          f"| - | - | - | - | - | {fmt(mem['rss_mb'], 0)}" + (" | - | -" if ref else "") + " |")
     return 0
 
 

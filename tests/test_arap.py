@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+import usdlattice.arap_grid as arap_grid
 from usdlattice.arap import IglArap, precompute
 from usdlattice.arap_grid import GridArap, polar
 from usdlattice.lattice import Lattice
@@ -38,7 +39,7 @@ def test_agrees_with_igl(shape, n_pull, seed):
     err = np.linalg.norm(U_ours - U_igl, axis=1).max()
     moved = np.linalg.norm(U_igl - V, axis=1).max()
     assert moved > 0.1  # the case is not trivial
-    assert err < 0.01 * size, (err, size)
+    assert err < 1e-4 * size, (err, size)  # ~1e-6 in practice (libigl's float32 SVD)
     np.testing.assert_array_equal(U_ours[fixed], bc)
 
 
@@ -50,7 +51,7 @@ def test_agrees_with_igl_warm_start():
     U_igl = IglArap(V, T, fixed, 4).solve(bc, U0)
     U_ours = GridArap(V, T, fixed, 4).solve(bc, U0)
     size = np.linalg.norm(V.max(0) - V.min(0))
-    assert np.linalg.norm(U_ours - U_igl, axis=1).max() < 0.01 * size
+    assert np.linalg.norm(U_ours - U_igl, axis=1).max() < 1e-4 * size
 
 
 def test_rest_pose_stays():
@@ -153,4 +154,113 @@ def test_non_grid_mesh_falls_back():
     U_igl = IglArap(Vp, T, fixed, 10).solve(bc)
     U_ours = GridArap(Vp, T, fixed, 10).solve(bc)
     size = np.linalg.norm(V.max(0) - V.min(0))
-    assert np.linalg.norm(U_ours - U_igl, axis=1).max() < 0.01 * size
+    assert np.linalg.norm(U_ours - U_igl, axis=1).max() < 1e-4 * size
+
+
+def _max_dev(U, U_ref, V):
+    return np.linalg.norm(U - U_ref, axis=1).max() / np.linalg.norm(V.max(0) - V.min(0))
+
+
+def _kind(solver):
+    return type(solver._local).__name__, type(solver._solver).__name__
+
+
+@pytest.mark.parametrize("band_flops,kind", [(1e30, "_Banded"), (0, "_Refined")])
+def test_band_and_nested_dissection_agree_with_igl(monkeypatch, band_flops, kind):
+    # small lattices take the banded factor; force the nested dissection (single
+    # precision factor + refinement) on the same case
+    monkeypatch.setattr(arap_grid, "_BAND_FLOPS", band_flops)
+    lat = _lattice((9, 11, 8))
+    V, fixed, bc = _pull_setup(lat, 5, 11)
+    T = lat.tets()
+    solver = GridArap(V, T, fixed, 10)
+    assert _kind(solver) == ("_KuhnLocal", kind)
+    U_igl = IglArap(V, T, fixed, 10).solve(bc)
+    assert _max_dev(solver.solve(bc), U_igl, V) < 1e-4
+    # warm start, fewer iterations (as the default method re-solves)
+    U0 = U_igl + 0.01 * np.sin(3.0 * V)
+    solver.iterations = 4
+    U_igl4 = IglArap(V, T, fixed, 4).solve(bc, U0)
+    assert _max_dev(solver.solve(bc, U0), U_igl4, V) < 1e-4
+
+
+def test_double_precision_fallback(monkeypatch):
+    # a single-precision factor found too inaccurate is redone in double precision
+    monkeypatch.setattr(arap_grid, "_BAND_FLOPS", 0)
+    monkeypatch.setattr(arap_grid, "_CHECK_EXTENT", 0)
+    monkeypatch.setattr(arap_grid, "_REFINE_TOL", 0.0)
+    lat = _lattice((8, 9, 7))
+    V, fixed, bc = _pull_setup(lat, 4, 12)
+    T = lat.tets()
+    solver = GridArap(V, T, fixed, 10)
+    assert solver._solver.dtype == np.float64
+    assert _max_dev(solver.solve(bc), IglArap(V, T, fixed, 10).solve(bc), V) < 1e-4
+
+
+def test_uneven_spacing_agrees_with_igl():
+    # a Kuhn lattice of boxes (not cubes): per-axis scaling of the gradients
+    lat = _lattice((7, 8, 6))
+    V0, fixed, bc0 = _pull_setup(lat, 4, 13)
+    scale = np.array([1.0, 1.6, 0.7])
+    V, bc = V0 * scale, bc0 * scale
+    T = lat.tets()
+    solver = GridArap(V, T, fixed, 10)
+    assert _kind(solver)[0] == "_KuhnLocal"
+    assert not solver._local.uniform
+    assert _max_dev(solver.solve(bc), IglArap(V, T, fixed, 10).solve(bc), V) < 1e-4
+
+
+def test_permuted_vertices_take_the_general_grid_path():
+    # vertices not in C order: no stencil shortcut, but still the grid Cholesky
+    lat = _lattice((6, 7, 8))
+    V0, fixed0, bc = _pull_setup(lat, 4, 14)
+    rng = np.random.default_rng(14)
+    perm = rng.permutation(len(V0))   # new index -> old index
+    inv = np.argsort(perm)
+    V = V0[perm]
+    T = inv[lat.tets()]
+    fixed = inv[fixed0]
+    solver = GridArap(V, T, fixed, 10)
+    assert _kind(solver) == ("_SparseLocal", "_Refined")
+    U = solver.solve(bc)
+    U_igl = IglArap(V, T, fixed, 10).solve(bc)
+    assert _max_dev(U, U_igl, V) < 1e-4
+
+
+def test_other_tet_split_takes_the_general_path():
+    # the same grid split along the other diagonal is not the Kuhn split
+    lat = _lattice((6, 6, 7))
+    V, fixed, bc = _pull_setup(lat, 3, 15)
+    T = lat.tets()
+    # mirror x: corner (i, j, k) -> (nx-1-i, j, k); still a valid tetrahedrisation
+    nx, ny, nz = lat.shape
+    ijk = np.stack(np.unravel_index(np.arange(len(V)), lat.shape), axis=1)
+    mirror = np.ravel_multi_index((nx - 1 - ijk[:, 0], ijk[:, 1], ijk[:, 2]), lat.shape)
+    T2 = mirror[T]
+    assert arap_grid._kuhn_grid(V, T2) is None
+    solver = GridArap(V, T2, fixed, 10)
+    assert _kind(solver)[0] == "_SparseLocal"
+    assert _max_dev(solver.solve(bc), IglArap(V, T2, fixed, 10).solve(bc), V) < 1e-4
+
+
+def test_nothing_fixed_is_refused():
+    lat = _lattice((4, 4, 4))
+    with pytest.raises(np.linalg.LinAlgError):
+        GridArap(lat.vertices(), lat.tets(), np.zeros(0, dtype=np.int64), 10)
+
+
+def test_polar32_flipped_and_slow_matrices():
+    # the single-precision polar used by the solver: chunks, Newton tail, SVD
+    rng = np.random.default_rng(16)
+    n = 3 * arap_grid._POLAR_CHUNK + 17
+    F = np.eye(3) + 0.2 * rng.normal(size=(n, 3, 3))
+    F[::97] = rng.normal(size=F[::97].shape)                  # some flipped
+    F[5] = np.diag([1.0, 1e-6, 1e-7])                        # nearly singular
+    F[7] = np.diag([1e3, 1.0, 1e-3]) @ F[7]                  # badly conditioned
+    X = np.ascontiguousarray(F.transpose(1, 2, 0), dtype=np.float32)
+    arap_grid._polar32(X, arap_grid._polar_work(n))
+    R = X.transpose(2, 0, 1).astype(np.float64)
+    U, _, Vt = np.linalg.svd(F)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    np.testing.assert_allclose(R, U @ Vt, atol=2e-5)

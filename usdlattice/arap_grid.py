@@ -9,21 +9,40 @@ with ``c_ij`` the ``igl.cotmatrix_entries`` weights. For a linear tet this is
 ``sum_t vol_t ||F_t - R_t||^2`` with ``F_t`` the deformation gradient, so
 
 - the local step is the polar decomposition ``R_t = polar(F_t)``, done for all
-  tets at once with a vectorised Newton iteration (SVD fallback for flipped or
-  degenerate tets);
+  tets at once in single precision (like libigl's ``fit_rotations``): three
+  scaled Newton steps on every tet, then a few more on the handful that have not
+  converged, an SVD for flipped or degenerate ones;
 - the global step solves ``L_ff U_f = b_f - L_fb bc`` with the cotangent
   Laplacian restricted to the free vertices, factored once.
 
-The lattice structure is exploited twice: the geometry of the tets repeats from
-cell to cell (six Kuhn tets per cube), so gradients and weights are computed for
-one cell and broadcast; and the Laplacian is a grid stencil, so it is factored
-with a sparse Cholesky on a geometric nested-dissection ordering whose
-separator planes are themselves ordered recursively, which keeps every frontal
-update a handful of dense blocks (BLAS-3 only, no scalar Python loops).
+The lattice structure is exploited throughout:
+
+- when the tets are the Kuhn split of the grid (six tets per cube, one per
+  monotone path from corner 0 to corner 7, as :meth:`usdlattice.lattice.Lattice.tets`
+  makes them), each column of a tet's deformation gradient is the difference of
+  the deformed positions along one cube edge, so the gradients of all tets are
+  18 array differences on the grid and the right-hand side is their transpose:
+  no sparse gradient operator, no per-tet geometry;
+- the Laplacian is assembled as a grid stencil (per-direction edge weights);
+- small lattices are factored as a band matrix (LAPACK ``pbtrf``, double
+  precision, the longest axis outermost): one LAPACK call each way;
+- larger ones with a multifrontal sparse Cholesky on a geometric
+  nested-dissection ordering whose separator planes are themselves ordered
+  recursively, which keeps every frontal update a handful of dense blocks
+  (BLAS-3 only, no scalar Python loops). That factor is single precision: each
+  global step solves for the correction ``x += L^-1 (b - A x)`` from the previous
+  iterate with the residual in double precision (one step of iterative
+  refinement), so the error left is that of the correction, ``~cond(A) eps_32``
+  times the change of the iterate. On lattices long enough for that to matter
+  the factor is checked once on a smooth vector and redone in double precision
+  if it is too inaccurate.
+
+Other meshes go through a sparse gradient operator and SuperLU.
 """
 from __future__ import annotations
 
 from contextlib import contextmanager
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -36,17 +55,40 @@ _EDGES = np.array([[1, 2], [2, 0], [0, 1], [3, 0], [3, 1], [3, 2]], dtype=np.int
 # Relative size below which a cotangent weight is exactly zero (the Kuhn split
 # of a cube has zero weights on its diagonals; dropping them halves the fill).
 _ZERO_WEIGHT = 1e-12
-# Polar decomposition: Newton iterations, stopping tolerance, chunk length.
+# Polar decomposition: Newton steps on every matrix before the convergence test,
+# largest number of steps, stopping tolerance (largest entry change of a step).
+_POLAR_FIRST = 3
 _POLAR_ITERS = 12
-# the single-precision phase stops when a step moves entries less than this
 _POLAR_TOL32 = 3e-4
 # det(F) / |F|^3 below this: left to the SVD (flipped, or too close to singular)
 _POLAR_MIN_DET = 1e-5
-_POLAR_CHUNK = 16384
+# Matrices per chunk of the Newton steps (the working set stays in cache)
+_POLAR_CHUNK = 12288
 # BLAS threads inside the solver (oversubscribed OpenBLAS threads are very slow).
 _BLAS_THREADS = 1
+# Kuhn lattices whose band factor costs at most this many (free vertices x
+# bandwidth^2) use a banded Cholesky instead of the nested dissection.
+_BAND_FLOPS = 3e8
+# Fronts eliminating at most this many unknowns keep the inverse of their
+# diagonal factor block for the triangular solves.
+_INVERSE_MAX = 200
 # Nested dissection: boxes with at most this many vertices are dense leaves.
-_LEAF = 96
+_LEAF = 160
+# A single-precision factor whose relative error on a smooth vector exceeds this
+# (cond(A) eps_32 too large) is redone in double precision.
+_REFINE_TOL = 1e-3
+# ... checked on lattices with a longer side or more free vertices than this (or
+# uneven spacings): cond(A) grows with the square of the extent (the relative
+# error is ~1e-4 at 60 cells)
+_CHECK_EXTENT = 64
+_CHECK_ABOVE = 200_000
+
+# Corners of a unit cube (as in usdlattice.lattice.CORNERS) and the six axis
+# orders of the Kuhn split: tet p of a cell walks from corner 0 along the axes
+# _PATHS[p][0], [1], [2] to corner 7.
+_CORNERS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0],
+                     [0, 0, 1], [1, 0, 1], [0, 1, 1], [1, 1, 1]], dtype=np.int64)
+_PATHS = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
 
 
 class GridArap:
@@ -66,7 +108,8 @@ class GridArap:
         Indices of constrained vertices (hard constraints); at least one, so
         that the system is definite.
     iterations : int
-        Local/global iterations per :meth:`solve` (libigl's ``max_iter``).
+        Local/global iterations per :meth:`solve` (libigl's ``max_iter``); may
+        be changed between solves.
 
     Raises
     ------
@@ -85,31 +128,107 @@ class GridArap:
         self.n, self.m = n, m
         if len(np.unique(self.fixed)) != len(self.fixed):
             raise ValueError("fixed vertex indices must be unique")
-
-        G, vol, pattern = _tet_geometry(self.V, self.T)
-        # Gradient operator, rows ordered (b, t): (Gop @ u_i)[b*m + t] = F_t[i, b]
-        # for the i-th coordinate column u_i of the deformed vertices.
-        Gt = G.transpose(2, 0, 1)  # (3,p,4): [b, shape, a] = d(phi_a)/dx_b
-        vt = vol
-        if pattern is not None:
-            Gt, vt = Gt[:, pattern], vol[pattern]
-        cols = np.broadcast_to(self.T[None, :, :], (3, m, 4)).ravel()
-        indptr = np.arange(0, 12 * m + 1, 4, dtype=np.int64)
-        self._Gop = sp.csr_matrix((Gt.ravel(), cols, indptr), shape=(3 * m, n))
-        # Volume-weighted transpose: b_i = GwT @ R[i, :, :].ravel().
-        Gw = sp.csr_matrix(((Gt * vt[None, :, None]).ravel(), cols, indptr), shape=(3 * m, n))
-        self._GwT = Gw.T.tocsr()
-        del Gt, Gw, cols
-        L = _stiffness(self.T, G, vol, pattern, n)
+        if len(self.fixed) == 0:
+            raise np.linalg.LinAlgError("ARAP system is singular: no fixed vertex")
         is_free = np.ones(n, dtype=bool)
         is_free[self.fixed] = False
         self.free = np.flatnonzero(is_free)
+        with _blas_threads(_BLAS_THREADS):
+            grid = _kuhn_grid(self.V, self.T)
+            if grid is not None:
+                self._local = _KuhnLocal(*grid)
+                self._setup_stencil(is_free)
+            else:
+                self._local = _SparseLocal(self.V, self.T)
+                self._setup_sparse(is_free)
+
+    # ------------------------------------------------------------------ setup
+    def _setup_stencil(self, is_free):
+        """Kuhn lattice: stencil Laplacian straight into the solver's order.
+
+        Small lattices (band factor cheaper than the nested dissection's Python
+        overhead) use a banded Cholesky with the longest axis outermost; the rest
+        the grid nested dissection.
+        """
+        loc = self._local
+        n = self.n
+        f = len(self.free)
+        a, b, w = loc.edges()
+        diag = np.bincount(a, w, minlength=n) + np.bincount(b, w, minlength=n)
+        axes = sorted(range(3), key=lambda ax: -loc.shape[ax])  # outermost first
+        inner = loc.shape[axes[1]] * loc.shape[axes[2]]
+        banded = f * float(inner) ** 2 <= _BAND_FLOPS
+        chol = None
+        if banded:
+            g = np.arange(n).reshape(loc.shape).transpose(axes).ravel()
+            fv = g[is_free[g]]
+        elif f:
+            present = np.full(loc.shape, -1, dtype=np.int64)
+            present.reshape(-1)[self.free] = np.arange(f)
+            chol = _GridCholesky(present)
+            fv = self.free[chol.perm]
+        else:
+            fv = self.free
+        pos = np.full(n, -1, dtype=np.int64)
+        pos[fv] = np.arange(f)
+        fpos = np.full(n, -1, dtype=np.int64)
+        fpos[self.fixed] = np.arange(len(self.fixed))
+        pa, pb = pos[a], pos[b]
+        ff = (pa >= 0) & (pb >= 0)
+        fb1 = (pa >= 0) & (pb < 0)
+        fb2 = (pb >= 0) & (pa < 0)
+        self._A_fb = sp.csr_matrix(
+            (np.concatenate([-w[fb1], -w[fb2]]),
+             (np.concatenate([pa[fb1], pb[fb2]]), np.concatenate([fpos[b[fb1]], fpos[a[fb2]]]))),
+            shape=(f, len(self.fixed)))
+        self._fv = fv
+        if not f:
+            self._solver = None
+            return
+        if banded:
+            self._solver = _Banded(pa[ff], pb[ff], -w[ff], diag[fv])
+            return
+        rows = np.concatenate([pa[ff], pb[ff], np.arange(f)])
+        cols = np.concatenate([pb[ff], pa[ff], np.arange(f)])
+        vals = np.concatenate([-w[ff], -w[ff], diag[fv]])
+        A = sp.csr_matrix((vals, (rows, cols)), shape=(f, f))
+        A.sum_duplicates()
+        A.sort_indices()
+        # lattices of cubic cells that are not large are well enough conditioned
+        # for single precision
+        check = (f > _CHECK_ABOVE or max(loc.shape) > _CHECK_EXTENT
+                 or float(loc.h.max()) > 2.0 * float(loc.h.min()))
+        self._solver = _Refined(chol, A, self.V[fv], check=check)
+
+    def _setup_sparse(self, is_free):
+        """Any tet mesh: Laplacian from the tet geometry; grid Cholesky when V is a grid."""
+        loc = self._local
+        L = _stiffness(self.T, loc.G, loc.vol, loc.pattern, self.n)
         Lf = L[self.free]
         self._A_fb = sp.csr_matrix(Lf[:, self.fixed])
         A_ff = sp.csr_matrix(Lf[:, self.free])
-        with _blas_threads(_BLAS_THREADS):
-            self._factor = _factor(A_ff, self.V, self.free, L)
+        f = len(self.free)
+        chol = None
+        grid = _grid_index(self.V) if f else None
+        if grid is not None:
+            ijk, shape = grid
+            coo = L.tocoo()
+            if np.all(np.abs(ijk[coo.row] - ijk[coo.col]) <= 1):
+                present = np.full(shape, -1, dtype=np.int64)
+                present[tuple(ijk[self.free].T)] = np.arange(f)
+                chol = _GridCholesky(present)
+        if chol is not None:
+            A = A_ff[chol.perm][:, chol.perm].tocsr()
+            A.sort_indices()
+            self._fv = self.free[chol.perm]
+            self._A_fb = self._A_fb[chol.perm]
+            self._solver = _Refined(chol, A, self.V[self._fv])
+        else:
+            A = A_ff
+            self._fv = self.free
+            self._solver = _SuperLU(A) if f else None
 
+    # ------------------------------------------------------------------ solve
     def solve(self, bc, U0=None):
         """Deform.
 
@@ -129,22 +248,257 @@ class GridArap:
         bc = np.ascontiguousarray(bc, dtype=np.float64).reshape(len(self.fixed), 3)
         U = self.V.copy() if U0 is None else np.array(U0, dtype=np.float64, copy=True)
         U[self.fixed] = bc
-        if len(self.free) == 0:
+        if len(self.free) == 0 or self.iterations <= 0:
             return U
+        Ut = np.ascontiguousarray(U.T)  # (3,n): the local step works per coordinate
+        fv = self._fv
+        x = np.ascontiguousarray(U[fv])  # free unknowns in elimination order
         rhs_fixed = self._A_fb @ bc
-        m = self.m
-        U = np.asfortranarray(U)
-        F = np.empty((3, 3, m))
-        rhs = np.empty((self.n, 3), order="F")
+        loc = self._local
         with _blas_threads(_BLAS_THREADS):
             for _ in range(self.iterations):
-                for i in range(3):
-                    F[i].reshape(-1)[:] = self._Gop @ U[:, i]
-                _polar_soa(F)  # F[i, b, t] becomes R_t[i, b]
-                for i in range(3):
-                    rhs[:, i] = self._GwT @ F[i].reshape(-1)
-                U[self.free] = self._factor.solve(rhs[self.free] - rhs_fixed)
-        return np.ascontiguousarray(U)
+                rhs = loc.step(Ut)  # (3,n)
+                b = rhs[:, fv].T - rhs_fixed
+                self._solver.update(x, b)
+                Ut[:, fv] = x.T
+        return np.ascontiguousarray(Ut.T)
+
+
+# --------------------------------------------------------------------------- local steps
+
+
+def _kuhn_grid(V, T):
+    """Recognise a C-ordered regular grid split into Kuhn tets.
+
+    Returns
+    -------
+    (shape, h) : ((3,) int tuple, (3,) float) or None
+        Vertex counts and spacings when vertex ``(i*ny + j)*nz + k`` sits at
+        ``V[0] + (i, j, k) * h`` and ``T`` holds exactly the six Kuhn tets of
+        every cell (vertex order within a tet is free).
+    """
+    n = len(V)
+    if n < 8 or len(T) == 0 or len(T) % 6:
+        return None
+    p0 = V[0]
+    moved = np.flatnonzero(V[:, 0] != p0[0])
+    nyz = int(moved[0]) if len(moved) else n
+    moved = np.flatnonzero((V[:nyz, 1] != p0[1]))
+    nz = int(moved[0]) if len(moved) else nyz
+    if nz < 2 or nyz % nz or n % nyz:
+        return None
+    ny, nx = nyz // nz, n // nyz
+    if nx < 2 or ny < 2:
+        return None
+    h = np.array([V[nyz, 0] - p0[0], V[nz, 1] - p0[1], V[1, 2] - p0[2]])
+    if not np.all(h > 0):
+        return None
+    axes = [p0[a] + h[a] * np.arange(s) for a, s in enumerate((nx, ny, nz))]
+    tol = 1e-9 * float(np.abs(h).max() * max(nx, ny, nz) + np.abs(p0).max())
+    G = V.reshape(nx, ny, nz, 3)
+    if (np.abs(G[..., 0] - axes[0][:, None, None]).max() > tol
+            or np.abs(G[..., 1] - axes[1][None, :, None]).max() > tol
+            or np.abs(G[..., 2] - axes[2][None, None, :]).max() > tol):
+        return None
+    # tets: the four vertices are corners of the cell at their smallest index and
+    # form one of the six Kuhn paths from corner 0 to corner 7
+    m = len(T)
+    cells = (nx - 1) * (ny - 1) * (nz - 1)
+    if m != 6 * cells:
+        return None
+    Tt = T.T  # (4,m): one vertex of every tet per row
+    base = np.minimum(np.minimum(Tt[0], Tt[1]), np.minimum(Tt[2], Tt[3]))
+    top = nyz + nz + 1
+    corner_of = np.full(top + 2, 8, dtype=np.int64)  # 8: not a corner
+    corner_of[_CORNERS @ np.array([nyz, nz, 1])] = np.arange(8)
+    bits = np.zeros(m, dtype=np.int64)
+    for q in range(4):
+        o = Tt[q] - base
+        np.minimum(o, top + 1, out=o)
+        bits |= np.left_shift(1, corner_of[o])
+    path_of = np.full(512, -1, dtype=np.int64)
+    for p, path in enumerate(_PATHS):
+        c = np.zeros(3, dtype=np.int64)
+        mask = 1
+        for a in path:
+            c[a] = 1
+            mask |= 1 << int(c[0] + 2 * c[1] + 4 * c[2])
+        path_of[mask] = p
+    path = path_of[bits]
+    if np.any(path < 0):
+        return None
+    i, r = np.divmod(base, nyz)
+    j, k = np.divmod(r, nz)
+    if i.max() >= nx - 1 or j.max() >= ny - 1 or k.max() >= nz - 1:
+        return None
+    tid = ((i * (ny - 1) + j) * (nz - 1) + k) * 6 + path
+    if np.bincount(tid, minlength=m).max() != 1:
+        return None
+    return (nx, ny, nz), h
+
+
+class _KuhnLocal:
+    """Local step and stencil of a Kuhn-split grid (see the module docstring).
+
+    Rotations live in ``R[i, b, p*C + c]`` (float32): tet of path ``p`` in cell ``c``.
+    """
+
+    def __init__(self, shape, h):
+        self.shape = tuple(int(s) for s in shape)
+        self.h = np.asarray(h, dtype=np.float64)
+        cs = tuple(s - 1 for s in self.shape)
+        self.cells = cs
+        C = cs[0] * cs[1] * cs[2]
+        self.C = C
+        self.m = 6 * C
+        self.vol = float(np.prod(self.h)) / 6.0
+        self.uniform = bool(np.all(self.h == self.h[0]))
+        # (path p, step s): axis a and offset (in cells) of the edge it crosses
+        self.steps = []
+        for p, path in enumerate(_PATHS):
+            off = np.zeros(3, dtype=np.int64)
+            for a in path:
+                self.steps.append((p, a, tuple(off)))
+                off = off.copy()
+                off[a] = 1
+        self._R = None
+        self._work = None
+
+    def _slice(self, off, a=None):
+        """Grid slice of the cells' vertices shifted by ``off`` (+1 along ``a``)."""
+        o = list(off)
+        if a is not None:
+            o[a] += 1
+        return (slice(None),) + tuple(slice(o[b], o[b] + self.cells[b]) for b in range(3))
+
+    def step(self, Ut):
+        """Rotations of the deformed grid ``Ut`` (3,n), then the right-hand side (3,n)."""
+        nx, ny, nz = self.shape
+        C = self.C
+        if self._R is None:
+            self._R = np.empty((3, 3, self.m), dtype=np.float32)
+            self._work = _polar_work(self.m)
+            self._rhs = np.empty((3, nx, ny, nz))
+            # per axis, sums of the rotation columns over the tets crossing each edge
+            self._edge = [np.empty((3,) + tuple(s - (b == a) for b, s in enumerate(self.shape)),
+                                   dtype=np.float32) for a in range(3)]
+            self._rhs_slices = []
+            for a in range(3):
+                lo = [slice(None)] * 4
+                hi = [slice(None)] * 4
+                lo[a + 1] = slice(0, self.shape[a] - 1)
+                hi[a + 1] = slice(1, self.shape[a])
+                w = self.vol / self.h[a]
+                self._rhs_slices.append((tuple(lo), tuple(hi), w))
+            cshape = (3,) + self.cells
+            self._blocks = []
+            for p, a, off in self.steps:
+                blk = self._R[:, a, p * C:(p + 1) * C]
+                blk.shape = cshape  # a view, never a copy
+                self._blocks.append((blk, a, self._slice(off), self._slice(off, a)))
+        R = self._R
+        G = Ut.reshape(3, nx, ny, nz)
+        for blk, a, lo, hi in self._blocks:
+            np.subtract(G[hi], G[lo], out=blk)
+        if not self.uniform:
+            for a in range(3):
+                R[:, a] *= np.float32(1.0 / self.h[a])
+        _polar32(R, self._work)
+        # right-hand side: sum over edges of +-(vol / h_a) R[:, a]
+        for a in range(3):
+            self._edge[a].fill(0.0)
+        for blk, a, lo, _ in self._blocks:
+            self._edge[a][lo] += blk
+        rhs = self._rhs
+        rhs.fill(0.0)
+        for a, (lo, hi, w) in enumerate(self._rhs_slices):
+            E = self._edge[a]
+            if not self.uniform:
+                E *= np.float32(w / self._rhs_slices[0][2])
+            rhs[hi] += E
+            rhs[lo] -= E
+        rhs *= self._rhs_slices[0][2]
+        return rhs.reshape(3, -1)
+
+    def edges(self):
+        """Stencil edges ``(a, b, w)``: vertex pairs and cotangent weights, each once."""
+        nx, ny, nz = self.shape
+        # one cell's six tets
+        P = _CORNERS * self.h[None, :]
+        corner = {tuple(c): q for q, c in enumerate(_CORNERS)}
+        T = []
+        for path in _PATHS:
+            c = np.zeros(3, dtype=np.int64)
+            tet = [corner[tuple(c)]]
+            for a in path:
+                c = c.copy()
+                c[a] = 1
+                tet.append(corner[tuple(c)])
+            T.append(tet)
+        T = np.array(T)
+        G, vol, _ = _tet_geometry(P, T)
+        Cw = -vol[:, None] * np.einsum("pek,pek->pe", G[:, _EDGES[:, 0]], G[:, _EDGES[:, 1]])
+        Cw[np.abs(Cw) <= _ZERO_WEIGHT * np.abs(Cw).max()] = 0.0
+        K = np.zeros((8, 8))
+        for q in range(6):
+            for e in range(6):
+                i, j = T[q, _EDGES[e, 0]], T[q, _EDGES[e, 1]]
+                K[i, j] += Cw[q, e]
+                K[j, i] += Cw[q, e]
+        # per direction d (first nonzero component positive), weight of the edge
+        # from each vertex v to v + d, accumulated over the cells sharing it
+        W = {}
+        for i in range(8):
+            for j in range(i + 1, 8):
+                if K[i, j] == 0.0:
+                    continue
+                oi, oj = _CORNERS[i], _CORNERS[j]
+                d = oj - oi
+                if d[np.flatnonzero(d)[0]] < 0:
+                    oi, d = oj, -d
+                key = tuple(int(v) for v in d)
+                if key not in W:
+                    W[key] = np.zeros(self.shape)
+                W[key][tuple(slice(oi[b], oi[b] + self.cells[b]) for b in range(3))] += K[i, j]
+        stride = np.array([ny * nz, nz, 1])
+        A, B, Wt = [], [], []
+        for d, w in W.items():
+            a = np.flatnonzero(w)
+            A.append(a)
+            B.append(a + int(np.dot(d, stride)))
+            Wt.append(w.reshape(-1)[a])
+        return np.concatenate(A), np.concatenate(B), np.concatenate(Wt)
+
+
+class _SparseLocal:
+    """Local step of any tet mesh through a sparse gradient operator."""
+
+    def __init__(self, V, T):
+        G, vol, pattern = _tet_geometry(V, T)
+        self.G, self.vol, self.pattern = G, vol, pattern
+        m, n = len(T), len(V)
+        self.m = m
+        Gt = G.transpose(2, 0, 1)  # (3,p,4): [b, shape, a] = d(phi_a)/dx_b
+        vt = vol
+        if pattern is not None:
+            Gt, vt = Gt[:, pattern], vol[pattern]
+        cols = np.broadcast_to(T[None, :, :], (3, m, 4)).ravel()
+        indptr = np.arange(0, 12 * m + 1, 4, dtype=np.int64)
+        # rows (b, t): (Gop @ u_i)[b*m + t] = F_t[i, b]
+        self._Gop = sp.csr_matrix((Gt.ravel(), cols, indptr), shape=(3 * m, n))
+        Gw = sp.csr_matrix(((Gt * vt[None, :, None]).ravel(), cols, indptr), shape=(3 * m, n))
+        self._GwT = Gw.T.tocsr()
+        self._R = np.empty((3, 3, m), dtype=np.float32)
+        self._work = _polar_work(m)
+
+    def step(self, Ut):
+        m = self.m
+        Fm = self._Gop @ Ut.T  # (3m, 3): [b*m + t, i]
+        R = self._R
+        R[...] = Fm.reshape(3, m, 3).transpose(2, 0, 1)
+        _polar32(R, self._work)
+        Rm = np.ascontiguousarray(R.transpose(1, 2, 0), dtype=np.float64).reshape(3 * m, 3)
+        return (self._GwT @ Rm).T
 
 
 def _tet_geometry(V, T):
@@ -188,11 +542,11 @@ def _stiffness(T, G, vol, pattern, n):
     C = -vol[:, None] * np.einsum("pek,pek->pe", G[:, _EDGES[:, 0]], G[:, _EDGES[:, 1]])  # (p,6)
     C[np.abs(C) <= _ZERO_WEIGHT * np.abs(C).max()] = 0.0
     if pattern is None:
-        rows = [T[:, _EDGES[:, 0]].ravel()]
-        cols = [T[:, _EDGES[:, 1]].ravel()]
-        wts = [C.ravel()]
-        keep = wts[0] != 0
-        rows, cols, wts = rows[0][keep], cols[0][keep], wts[0][keep]
+        rows = T[:, _EDGES[:, 0]].ravel()
+        cols = T[:, _EDGES[:, 1]].ravel()
+        wts = C.ravel()
+        keep = wts != 0
+        rows, cols, wts = rows[keep], cols[keep], wts[keep]
     else:
         p = len(C)
         Tp = T.reshape(-1, p, 4)
@@ -211,6 +565,9 @@ def _stiffness(T, G, vol, pattern, n):
     L.sum_duplicates()
     L.sort_indices()
     return L
+
+
+# --------------------------------------------------------------------------- polar
 
 
 def polar(F):
@@ -233,94 +590,166 @@ def polar(F):
     """
     F = np.asarray(F, dtype=np.float64)
     P = np.ascontiguousarray(F.transpose(1, 2, 0))
-    _polar_soa(P)
-    return np.ascontiguousarray(P.transpose(2, 0, 1))
-
-
-def _polar_soa(P):
-    """In-place :func:`polar` of matrices stored as ``P[r, c, t]`` (3,3,m)."""
-    m = P.shape[2]
-    nchunk = max(1, -(-m // _POLAR_CHUNK))
-    size = -(-m // nchunk)
-    buf32 = np.empty((2, 3, 3, size), dtype=np.float32)
-    for s in range(0, m, size):
-        e = min(m, s + size)
-        _polar_chunk(P[:, :, s:e], buf32[:, :, :, :e - s])
-
-
-def _polar_chunk(x, buf):
-    """Polar factor of ``x`` (3,3,c) float64 in place; ``buf`` (2,3,3,c) float32 scratch.
-
-    Newton's iteration ``X <- (g X + X^-T / g) / 2`` with determinant scaling
-    ``g = det(X)^(-1/3)`` runs in single precision until it has converged, then
-    one double-precision step makes the result orthogonal to double precision.
-    The rotation itself is accurate to single precision (~1e-7), like libigl's
-    ``fit_rotations(..., single_precision=true)``; an exact rotation or the
-    identity is reproduced exactly. Flipped or nearly singular matrices, and any
-    that do not converge, are left to the SVD (double precision).
-    """
-    det = (x[0, 0] * (x[1, 1] * x[2, 2] - x[1, 2] * x[2, 1])
-           + x[0, 1] * (x[1, 2] * x[2, 0] - x[1, 0] * x[2, 2])
-           + x[0, 2] * (x[1, 0] * x[2, 1] - x[1, 1] * x[2, 0]))
-    norm = np.sqrt((x * x).sum(axis=(0, 1)))
-    bad = ~(det > _POLAR_MIN_DET * norm ** 3)  # flipped, (nearly) singular or NaN
-    orig = None
-    if bad.any():
-        idx = np.flatnonzero(bad)
-        orig = x[:, :, idx].transpose(2, 0, 1).copy()
-        x[:, :, idx] = np.eye(3)[:, :, None]
-    src, dst = buf[0], buf[1]
-    src[...] = x
-    for it in range(_POLAR_ITERS):
-        delta = _newton_step(src, dst, it >= 1)
-        src, dst = dst, src
-        if delta <= _POLAR_TOL32:
-            break
-    else:
-        # not converged in single precision: find the culprits, SVD them below
-        _newton_step(src, dst, False)
-        slow = np.abs(dst - src).max(axis=(0, 1)) > _POLAR_TOL32
-        if slow.any():
-            idx = np.flatnonzero(slow & ~bad)
-            orig = np.concatenate([orig, x[:, :, idx].transpose(2, 0, 1)]) if orig is not None \
-                else x[:, :, idx].transpose(2, 0, 1).copy()
-            bad = bad | slow
+    X = P.astype(np.float32)
+    fail = _polar32(X, _polar_work(X.shape[2]), svd=False)
+    # one double-precision step: orthogonal to double precision
+    x = X.astype(np.float64)
     y = np.empty_like(x)
-    _newton_step(src.astype(np.float64), y, False)
-    x[...] = y
-    if orig is not None:
-        x[:, :, np.flatnonzero(bad)] = _svd_rotation(orig).transpose(1, 2, 0)
+    with np.errstate(all="ignore"):
+        _newton(x, y, np.empty_like(x), *np.empty((5, x.shape[2])))
+    if fail.size:
+        y[:, :, fail] = _svd_rotation(P[:, :, fail].transpose(2, 0, 1)).transpose(1, 2, 0)
+    return np.ascontiguousarray(y.transpose(2, 0, 1))
 
 
-def _newton_step(x, y, check):
+def _polar_work(m):
+    """Scratch buffers for :func:`_polar32` on ``m`` matrices (one chunk's worth)."""
+    size = -(-m // max(1, -(-m // _POLAR_CHUNK)))  # balanced chunks
+    return (np.empty((3, 3, size), np.float32), np.empty((3, 3, size), np.float32),
+            np.empty((5, size), np.float32))
+
+
+def _polar32(X, work, svd=True):
+    """In-place polar factor of ``X`` (3,3,m) float32 (matrix ``t`` is ``X[:, :, t]``).
+
+    Scaled Newton ``X <- (g X + X^-T / g) / 2``, ``g = det(X)^(-1/3)``: the first
+    :data:`_POLAR_FIRST` steps on every matrix, further steps (up to
+    :data:`_POLAR_ITERS`) on those whose last step still moved an entry by more
+    than :data:`_POLAR_TOL32`. Accurate to single precision (~1e-7), like
+    libigl's ``fit_rotations(..., single_precision=true)``; an exact rotation or
+    the identity is reproduced exactly. Flipped or nearly singular matrices and
+    any that do not converge are done by the SVD when ``svd``; otherwise their
+    indices are returned (their entries are then undefined).
+    """
+    m = X.shape[2]
+    Yb, cofb, sbb = work
+    size = Yb.shape[2]
+    bad_all, orig_all, act_all = [], [], []
+    with np.errstate(all="ignore"):
+        # chunks small enough for the caches
+        for c0 in range(0, m, size):
+            c1 = min(m, c0 + size)
+            Xc = X[:, :, c0:c1]
+            n = c1 - c0
+            src, dst = Xc, Yb[:, :, :n]
+            cof, sb = cofb[:, :, :n], sbb[:, :n]
+            for k in range(_POLAR_FIRST):
+                det = _newton(src, dst, cof, *sb)
+                if k == 0:
+                    n2 = np.einsum("ijt,ijt->t", src, src)
+                    n2 *= np.sqrt(n2)
+                    n2 *= _POLAR_MIN_DET
+                    bad = ~(det > n2)  # flipped, (nearly) singular or NaN
+                    if bad.any():
+                        idx = np.flatnonzero(bad)
+                        bad_all.append(idx + c0)
+                        if svd:
+                            orig_all.append(src[:, :, idx].transpose(2, 0, 1))
+                        # identity keeps them finite and converged
+                        dst[:, :, idx] = np.eye(3, dtype=np.float32)[:, :, None]
+                src, dst = dst, src
+            # largest change of the last step, per matrix
+            np.subtract(src, dst, out=cof)
+            np.abs(cof, out=cof)
+            ch = cof.max(axis=(0, 1))
+            if src is not Xc:
+                Xc[...] = src
+            act_all.append(np.flatnonzero(~(ch <= _POLAR_TOL32)) + c0)
+        bad_idx = np.concatenate(bad_all) if bad_all else None
+        orig = np.concatenate(orig_all) if orig_all else None
+        act = np.concatenate(act_all)
+        slow = None
+        if act.size:
+            Xa, late = _newton_small(X[:, :, act], _POLAR_ITERS - _POLAR_FIRST)
+            X[:, :, act] = Xa
+            if late is not None:
+                slow = act[late]
+    fail = []
+    if bad_idx is not None:
+        if svd:
+            X[:, :, bad_idx] = _svd_rotation(orig).transpose(1, 2, 0)
+        else:
+            fail.append(bad_idx)
+    if slow is not None and slow.size:
+        if svd:
+            # Newton keeps the singular vectors: the iterate has the same polar factor
+            Fs = X[:, :, slow].transpose(2, 0, 1).astype(np.float64)
+            X[:, :, slow] = _svd_rotation(Fs).transpose(1, 2, 0)
+        else:
+            fail.append(slow)
+    return np.unique(np.concatenate(fail)) if fail else np.zeros(0, dtype=np.int64)
+
+
+def _newton(x, y, cof, t1, t2, det, s1, s2):
     """One scaled Newton polar step ``y = (g x + x^-T / g) / 2`` on (3,3,c) arrays.
 
-    Returns the largest entry change when ``check`` (else infinity).
+    ``cof``, ``t1`` ... are scratch buffers of matching shape; returns ``det(x)``
+    (the ``det`` buffer).
     """
     a, b, c = x[0]
     d, e, f = x[1]
     g, h, i = x[2]
-    c00 = e * i - f * h
-    c01 = f * g - d * i
-    c02 = d * h - e * g
-    det = a * c00 + b * c01 + c * c02
-    gam = np.cbrt(det)  # gamma = det^(-1/3)
-    s1 = 0.5 / gam
-    s2 = 0.5 * gam / det
-    np.add(s1 * a, s2 * c00, out=y[0, 0])
-    np.add(s1 * b, s2 * c01, out=y[0, 1])
-    np.add(s1 * c, s2 * c02, out=y[0, 2])
-    np.add(s1 * d, s2 * (c * h - b * i), out=y[1, 0])
-    np.add(s1 * e, s2 * (a * i - c * g), out=y[1, 1])
-    np.add(s1 * f, s2 * (b * g - a * h), out=y[1, 2])
-    np.add(s1 * g, s2 * (b * f - c * e), out=y[2, 0])
-    np.add(s1 * h, s2 * (c * d - a * f), out=y[2, 1])
-    np.add(s1 * i, s2 * (a * e - b * d), out=y[2, 2])
-    if not check:
-        return np.inf
-    return max(float(np.abs(y[0, 0] - a).max()), float(np.abs(y[1, 1] - e).max()),
-               float(np.abs(y[2, 2] - i).max()), float(np.abs(y[0, 1] - b).max()),
-               float(np.abs(y[1, 2] - f).max()), float(np.abs(y[2, 0] - g).max()))
+    for out, p, q, r, s in ((cof[0, 0], e, i, f, h), (cof[0, 1], f, g, d, i),
+                            (cof[0, 2], d, h, e, g), (cof[1, 0], c, h, b, i),
+                            (cof[1, 1], a, i, c, g), (cof[1, 2], b, g, a, h),
+                            (cof[2, 0], b, f, c, e), (cof[2, 1], c, d, a, f),
+                            (cof[2, 2], a, e, b, d)):
+        np.multiply(p, q, out=t1)
+        np.multiply(r, s, out=t2)
+        np.subtract(t1, t2, out=out)
+    np.multiply(a, cof[0, 0], out=det)
+    np.multiply(b, cof[0, 1], out=t1)
+    det += t1
+    np.multiply(c, cof[0, 2], out=t1)
+    det += t1
+    np.cbrt(det, out=t2)       # 1/g
+    np.divide(0.5, t2, out=s1)  # g/2
+    np.divide(s1, t2, out=s2)   # g^2/2 = 1/(2 g det)
+    np.multiply(x, s1, out=y)
+    cof *= s2
+    y += cof
+    return det
+
+
+def _newton_small(X, steps):
+    """Newton steps on a few matrices ``X`` (3,3,k) until all have converged.
+
+    Works on a periodically extended copy (``E[r, c] = X[r % 3, c % 3]``) so that
+    a step is a dozen whole-array operations. Returns ``(R, late)``: the
+    iterates (3,3,k) and a mask of the ones still moving (None if none).
+    """
+    k = X.shape[2]
+    dt = X.dtype
+    E = np.empty((5, 5, k), dt)
+    Y = np.empty((5, 5, k), dt)
+    c1 = np.empty((3, 3, k), dt)
+    c2 = np.empty((3, 3, k), dt)
+    det, g, s1, s2 = np.empty((4, k), dt)
+    E[:3, :3] = X
+    E[3:5, :3] = E[0:2, :3]
+    E[:, 3:5] = E[:, 0:2]
+    chk = None
+    for _ in range(steps):
+        np.multiply(E[1:4, 1:4], E[2:5, 2:5], out=c1)
+        np.multiply(E[1:4, 2:5], E[2:5, 1:4], out=c2)
+        c1 -= c2  # cofactors
+        np.multiply(E[0, :3], c1[0], out=c2[0])
+        np.sum(c2[0], axis=0, out=det)
+        np.cbrt(det, out=g)
+        np.divide(0.5, g, out=s1)
+        np.divide(s1, g, out=s2)
+        np.multiply(E[:3, :3], s1, out=Y[:3, :3])
+        c1 *= s2
+        Y[:3, :3] += c1
+        Y[3:5, :3] = Y[0:2, :3]
+        Y[:, 3:5] = Y[:, 0:2]
+        np.subtract(Y[:3, :3], E[:3, :3], out=c2)
+        np.abs(c2, out=c2)
+        chk = c2.max(axis=(0, 1))
+        E, Y = Y, E
+        if not float(chk.max()) > _POLAR_TOL32:
+            return E[:3, :3], None
+    return E[:3, :3], ~(chk <= _POLAR_TOL32)
 
 
 def _svd_rotation(F):
@@ -386,23 +815,6 @@ def _openblas():
     return _OPENBLAS[0]
 
 
-def _factor(A, V, free, L):
-    """Factor the SPD free-vertex system ``A`` (f,f).
-
-    Uses the grid nested-dissection Cholesky when the vertices sit on a regular
-    grid and the stencil only links grid neighbours; SuperLU otherwise.
-    """
-    grid = _grid_index(V)
-    if grid is not None:
-        ijk, shape = grid
-        coo = L.tocoo()
-        if np.all(np.abs(ijk[coo.row] - ijk[coo.col]) <= 1):
-            present = np.full(shape, -1, dtype=np.int64)
-            present[tuple(ijk[free].T)] = np.arange(len(free))
-            return _GridCholesky(A, present)
-    return _SuperLU(A)
-
-
 def _grid_index(V):
     """Integer grid coordinates of lattice vertices.
 
@@ -435,7 +847,7 @@ def _grid_index(V):
 
 
 class _SuperLU:
-    """Fallback factorisation for meshes that are not grids."""
+    """Fallback factorisation for meshes that are not grids (double precision)."""
 
     def __init__(self, A):
         from scipy.sparse.linalg import splu
@@ -443,8 +855,67 @@ class _SuperLU:
         self._lu = splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                         options={"SymmetricMode": True})
 
-    def solve(self, b):
-        return self._lu.solve(np.asarray(b, dtype=np.float64))
+    def update(self, x, b):
+        """``x <- A^-1 b`` (in place)."""
+        x[...] = self._lu.solve(np.asarray(b, dtype=np.float64))
+
+
+class _Banded:
+    """Banded Cholesky (LAPACK ``pbtrf``, double precision) of a small stencil matrix.
+
+    Parameters
+    ----------
+    i, j : (e,) int
+        Off-diagonal entries ``A[i, j] = A[j, i] = v`` (each pair once).
+    v : (e,) float
+    d : (f,) float
+        Diagonal.
+    """
+
+    def __init__(self, i, j, v, d):
+        lo, hi = np.minimum(i, j), np.maximum(i, j)
+        kd = int((hi - lo).max()) if len(lo) else 0
+        ab = np.zeros((kd + 1, len(d)), order="F")
+        ab[0] = d
+        ab[hi - lo, lo] = v
+        self._c, info = lapack.dpbtrf(ab, lower=1, overwrite_ab=1)
+        if info != 0:
+            raise np.linalg.LinAlgError("ARAP system is not positive definite")
+
+    def update(self, x, b):
+        """``x <- A^-1 b`` (in place)."""
+        x[...], _ = lapack.dpbtrs(self._c, b, lower=1)
+
+
+class _Refined:
+    """Single-precision grid Cholesky with double-precision residuals.
+
+    ``update(x, b)`` replaces ``x`` by ``x + L^-T L^-1 (b - A x)``: one step of
+    iterative refinement from the previous iterate. With ``check`` the factor is
+    tried once on a smooth vector (the rest positions ``x0``): if its relative
+    error exceeds :data:`_REFINE_TOL` (``cond(A) eps_32`` too large), it is redone
+    in double precision.
+    """
+
+    def __init__(self, chol, A, x0, dtype=np.float32, check=True):
+        self.chol, self.A = chol, A
+        self.dtype = np.dtype(dtype)
+        self.chol.factor(A, self.dtype)
+        if self.dtype != np.float64 and check:
+            x0 = x0 - x0.mean(axis=0)
+            y = np.array(A @ x0, dtype=self.dtype)
+            self.chol.solve(y)
+            scale = float(np.abs(x0).max())
+            if not float(np.abs(y - x0).max()) <= _REFINE_TOL * scale:
+                self.dtype = np.dtype(np.float64)
+                self.chol.factor(A, self.dtype)
+
+    def update(self, x, b):
+        """``x <- x + A^-1 (b - A x)`` in place."""
+        r = b - self.A @ x
+        y = np.array(r, dtype=self.dtype, order="C")
+        self.chol.solve(y)
+        x += y
 
 
 def _nd_order(shape, leaf):
@@ -517,20 +988,33 @@ def _nd_order(shape, leaf):
     return np.concatenate(out), nodes
 
 
-def _runs(x):
+@lru_cache(maxsize=8)
+def _nd_order_cached(shape, leaf):
+    """:func:`_nd_order`, remembered per grid shape (refactorisations of one lattice
+    with another set of fixed vertices reuse it). Read-only results."""
+    order, nodes = _nd_order(shape, leaf)
+    order.flags.writeable = False
+    return order, nodes
+
+
+def _runs(x, cut=0):
     """Split an increasing int array into maximal runs of consecutive values.
+
+    A run is also broken before position ``cut``.
 
     Returns
     -------
-    (r,2) int
-        ``[start, stop)`` positions into ``x`` of each run.
+    list of (start, stop)
+        Positions into ``x`` of each run.
     """
-    if len(x) == 0:
-        return np.empty((0, 2), dtype=np.int64)
-    br = np.flatnonzero(np.diff(x) != 1) + 1
-    starts = np.concatenate([[0], br])
-    stops = np.concatenate([br, [len(x)]])
-    return np.stack([starts, stops], axis=1)
+    n = len(x)
+    if n == 0:
+        return []
+    br = np.diff(x) != 1
+    if 0 < cut < n:
+        br[cut - 1] = True
+    br = (np.flatnonzero(br) + 1).tolist()
+    return list(zip([0] + br, br + [n]))
 
 
 class _GridCholesky:
@@ -538,88 +1022,90 @@ class _GridCholesky:
 
     Parameters
     ----------
-    A : (f,f) sparse, symmetric positive definite
-        Stencil matrix over the unknowns.
     present : (nx,ny,nz) int
         Unknown index at each grid vertex, -1 where there is none (fixed).
     leaf : int
         Largest box eliminated as one dense front.
+
+    Attributes
+    ----------
+    perm : (f,) int
+        Unknowns in elimination order; :meth:`factor` takes the matrix in this order.
     """
 
-    def __init__(self, A, present, leaf=_LEAF):
-        A = sp.csr_matrix(A)
-        nu = A.shape[0]
-        order, nodes = _nd_order(present.shape, leaf)
+    def __init__(self, present, leaf=_LEAF):
+        order, nodes = _nd_order_cached(tuple(int(v) for v in present.shape), int(leaf))
         unk = present.ravel()[order]
         keep = unk >= 0
-        cum = np.concatenate([[0], np.cumsum(keep)])
-        perm = unk[keep]
-        self.perm = perm
-        Ap = A[perm][:, perm].tocsr()
-        Ap.sort_indices()
-        indptr, indices, data = Ap.indptr, Ap.indices, Ap.data
+        self._cum = np.concatenate([[0], np.cumsum(keep)])
+        self.perm = unk[keep]
+        self._nodes = nodes
+        self._structs = None
 
-        # symbolic pass: front structure of every node
-        nn = len(nodes)
+    def _symbolic(self, indptr, indices):
+        """Front structure (rows below the diagonal block) of every node."""
+        cum = self._cum
+        nn = len(self._nodes)
         rng = np.empty((nn, 2), dtype=np.int64)
         structs = [None] * nn
-        for k, (g0, g1, children) in enumerate(nodes):
+        for k, (g0, g1, children) in enumerate(self._nodes):
             s0, s1 = int(cum[g0]), int(cum[g1])
             rng[k] = s0, s1
             cols = indices[indptr[s0]:indptr[s1]]
-            parts = [cols[cols >= s1]] + [structs[c] for c in children]
-            B = np.unique(np.concatenate(parts))
-            structs[k] = B[B >= s1]
-        bsize = np.array([len(B) for B in structs], dtype=np.int64)
-        # updates live on a stack (post-order): size it once
-        top, peak = 0, 0
-        for k, (_, _, children) in enumerate(nodes):
-            top -= int(sum(bsize[c] ** 2 for c in children))
-            top += int(bsize[k] ** 2)
-            peak = max(peak, top)
-        stack = np.empty(max(peak, 1))
-        work = np.empty(max(int((bsize ** 2).max()), 1))
+            B = np.concatenate([cols[cols >= s1]] + [structs[c] for c in children])
+            B.sort()
+            if len(B):
+                keep = np.empty(len(B), dtype=bool)
+                keep[0] = True
+                np.not_equal(B[1:], B[:-1], out=keep[1:])
+                B = B[keep]
+            structs[k] = B[np.searchsorted(B, s1):]
+        self._rng, self._structs = rng, structs
 
+    def factor(self, A, dtype=np.float64):
+        """Numeric factorisation of ``A`` (f,f) CSR in elimination order, sorted indices."""
+        dtype = np.dtype(dtype)
+        single = dtype == np.float32
+        potrf = lapack.spotrf if single else lapack.dpotrf
+        trsm = blas.strsm if single else blas.dtrsm
+        syrk = blas.ssyrk if single else blas.dsyrk
+        trtri = lapack.strtri if single else lapack.dtrtri
+        self._trsm = trsm
+        nu = A.shape[0]
+        indptr, indices, data = A.indptr, A.indices, A.data
+        if self._structs is None:
+            self._symbolic(indptr, indices)
+        rng, structs = self._rng, self._structs
         loc = np.zeros(nu, dtype=np.int64)
+        arow = np.repeat(np.arange(nu), np.diff(indptr))
         fac = []
-        top = 0
-        offsets = np.zeros(nn, dtype=np.int64)
-        for k, (_, _, children) in enumerate(nodes):
+        upd = {}
+        for k, (_, _, children) in enumerate(self._nodes):
             s0, s1 = int(rng[k, 0]), int(rng[k, 1])
             s = s1 - s0
             B = structs[k]
             b = len(B)
             loc[s0:s1] = np.arange(s)
             loc[B] = s + np.arange(b)
-            SS = np.zeros((s, s), order="F")
-            BS = np.zeros((b, s), order="F")
-            BB = work[:b * b].reshape((b, b), order="F")
-            BB.fill(0.0)
+            SS = np.zeros((s, s), dtype=dtype, order="F")
+            BS = np.zeros((b, s), dtype=dtype, order="F")
+            BB = np.zeros((b, b), dtype=dtype, order="F")
             if s:
-                cols = indices[indptr[s0]:indptr[s1]]
-                rows = np.repeat(np.arange(s), np.diff(indptr[s0:s1 + 1]))
-                v = data[indptr[s0]:indptr[s1]]
-                ins = (cols >= s0 + rows) & (cols < s1)
-                SS[cols[ins] - s0, rows[ins]] = v[ins]
+                a0, a1 = indptr[s0], indptr[s1]
+                cols = indices[a0:a1]
+                rows = arow[a0:a1]
+                v = data[a0:a1]
+                ins = (cols >= rows) & (cols < s1)
+                SS[cols[ins] - s0, rows[ins] - s0] = v[ins]
                 out = cols >= s1
-                BS[loc[cols[out]] - s, rows[out]] = v[out]
+                BS[loc[cols[out]] - s, rows[out] - s0] = v[out]
             for c in children:
-                Bc = structs[c]
-                bc_ = len(Bc)
-                if bc_ == 0:
+                U = upd.pop(c, None)
+                if U is None:
                     continue
-                o = int(offsets[c])
-                U = stack[o:o + bc_ * bc_].reshape((bc_, bc_), order="F")
+                Bc = structs[c]
                 li = loc[Bc]
-                runs = _runs(li)
-                cut = int(np.searchsorted(li, s))
-                if 0 < cut < bc_:
-                    inside = np.flatnonzero((runs[:, 0] < cut) & (runs[:, 1] > cut))
-                    if len(inside):
-                        j = int(inside[0])
-                        runs = np.insert(runs, j + 1, [cut, runs[j, 1]], axis=0)
-                        runs[j, 1] = cut
-                runs = runs.tolist()
+                runs = _runs(li, int(np.searchsorted(li, s)))
                 for p, (p0, p1) in enumerate(runs):
                     d0 = int(li[p0])
                     for q0, q1 in runs[:p + 1]:
@@ -631,37 +1117,51 @@ class _GridCholesky:
                             BS[d0 - s:d0 - s + p1 - p0, e0:e0 + q1 - q0] += blk
                         else:
                             BB[d0 - s:d0 - s + p1 - p0, e0 - s:e0 - s + q1 - q0] += blk
-            # pop the children, push this node's update
-            top -= int(sum(bsize[c] ** 2 for c in children))
+                del U
             if s:
-                Lss, info = lapack.dpotrf(SS, lower=1, clean=0, overwrite_a=1)
+                Lss, info = potrf(SS, lower=1, clean=0, overwrite_a=1)
                 if info != 0:
                     raise np.linalg.LinAlgError("ARAP system is not positive definite")
                 if b:
-                    BS = blas.dtrsm(1.0, Lss, BS, side=1, lower=1, trans_a=1, overwrite_b=1)
-                    BB = blas.dsyrk(-1.0, BS, beta=1.0, c=BB, trans=0, lower=1, overwrite_c=1)
-                fac.append((s0, s1, Lss, BS, B))
+                    BS = trsm(1.0, Lss, BS, side=1, lower=1, trans_a=1, overwrite_b=1)
+                    BB = syrk(-1.0, BS, beta=1.0, c=BB, trans=0, lower=1, overwrite_c=1)
+                if s <= _INVERSE_MAX:
+                    # OpenBLAS's trsm with 3 right-hand sides is several times slower
+                    # than a product with the explicit inverse (cheap to form here)
+                    Lss, info = trtri(Lss, lower=1, overwrite_c=1)
+                    if info != 0:
+                        raise np.linalg.LinAlgError("ARAP system is not positive definite")
+                    Lss = np.ascontiguousarray(np.tril(Lss))
+                fac.append((s0, s1, Lss, BS if b else None, B if b else None, s <= _INVERSE_MAX))
+                del Lss
             if b:
-                offsets[k] = top
-                stack[top:top + b * b] = BB.reshape(-1, order="F")
-                top += b * b
+                upd[k] = BB
         self._fac = fac
+        self.dtype = dtype
 
-    def solve(self, b):
-        """Solve ``A x = b`` for ``b`` (f,) or (f,r)."""
-        b = np.asarray(b, dtype=np.float64)
-        vec = b.ndim == 1
-        y = np.asfortranarray(b[self.perm].reshape(len(self.perm), -1))
-        for s0, s1, L, W, B in self._fac:
-            ys = blas.dtrsm(1.0, L, y[s0:s1], lower=1)
-            y[s0:s1] = ys
-            if len(B):
+    def solve(self, y):
+        """Solve ``A x = y`` in place; ``y`` (f,r) C-ordered, of the factor's dtype.
+
+        Node blocks are ``(s0, s1, D, W, B, inv)``: ``D`` the diagonal block's
+        Cholesky factor, or its inverse when ``inv``; ``W`` the block below it
+        (rows ``B``).
+        """
+        trsm = self._trsm
+        for s0, s1, D, W, B, inv in self._fac:
+            ys = y[s0:s1]
+            if inv:
+                ys[...] = D @ ys
+            else:
+                # ys^T <- ys^T L^-T, i.e. ys <- L^-1 ys (in place: ys^T is F-contiguous)
+                trsm(1.0, D, ys.T, side=1, lower=1, trans_a=1, overwrite_b=1)
+            if B is not None:
                 y[B] -= W @ ys
-        for s0, s1, L, W, B in reversed(self._fac):
-            r = y[s0:s1]
-            if len(B):
-                r = r - W.T @ y[B]
-            y[s0:s1] = blas.dtrsm(1.0, L, r, lower=1, trans_a=1)
-        x = np.empty_like(y)
-        x[self.perm] = y
-        return x[:, 0] if vec else x
+        for s0, s1, D, W, B, inv in reversed(self._fac):
+            ys = y[s0:s1]
+            if B is not None:
+                ys -= W.T @ y[B]
+            if inv:
+                ys[...] = D.T @ ys
+            else:
+                trsm(1.0, D, ys.T, side=1, lower=1, trans_a=0, overwrite_b=1)
+        return y

@@ -7,10 +7,9 @@ lengths and scales are kept exactly.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .constants import ZERO_BONE
-from .pose import polar, swing
+from .pose import matrix_to_quat, polar, quat_to_matrix, swing
 
 
 def subtree(parents: np.ndarray, j: int) -> np.ndarray:
@@ -44,9 +43,22 @@ def rotate_subtree(W: np.ndarray, joints: np.ndarray, R: np.ndarray, pivot: np.n
 
 
 def scale_rotation(R: np.ndarray, beta: np.ndarray) -> np.ndarray:
-    """``R ** beta`` per frame (slerp from the identity), ``(F,3,3)``."""
-    rv = Rotation.from_matrix(R).as_rotvec()
-    return Rotation.from_rotvec(rv * beta[:, None]).as_matrix()
+    """``R ** beta`` per frame (slerp from the identity), ``(F,3,3)``.
+
+    The rotation angle (in [0, pi], about the rotation's own axis) is scaled by
+    ``beta``: quaternion power ``q^beta`` of the shortest unit quaternion.
+    """
+    q = matrix_to_quat(R)
+    q = np.where(q[:, :1] < 0, -q, q)  # shortest arc: angle in [0, pi]
+    s = np.linalg.norm(q[:, 1:], axis=1)  # sin(angle / 2)
+    half = np.arctan2(s, q[:, 0])
+    b = np.asarray(beta, dtype=float)
+    # sin(beta half) / sin(half), -> beta as the angle vanishes
+    ratio = np.where(s > 1e-12, np.sin(b * half) / np.where(s > 1e-12, s, 1.0), b)
+    out = np.empty_like(q)
+    out[:, 0] = np.cos(b * half)
+    out[:, 1:] = q[:, 1:] * ratio[:, None]
+    return quat_to_matrix(out)
 
 
 def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray):

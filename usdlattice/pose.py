@@ -155,28 +155,149 @@ def swing(u: np.ndarray, w: np.ndarray) -> np.ndarray:
     -------
     R : (F,3,3) float
     """
-    nu = np.sqrt(np.einsum("fi,fi->f", u, u))
-    nw = np.sqrt(np.einsum("fi,fi->f", w, w))
-    s = nu * nw
-    c = np.einsum("fi,fi->f", u, w)
-    v = np.cross(u, w)
-    # half-way quaternion: q = (|u||w| + u.w, u x w), normalised
-    q = np.empty((len(u), 4))
-    q[:, 0] = s + c
-    q[:, 1:] = v
-    bad = (nu <= 1e-12) | (nw <= 1e-12)
-    opp = ~bad & (q[:, 0] <= 1e-9 * np.maximum(s, 1e-300))
-    if np.any(bad):
-        q[bad] = (1.0, 0.0, 0.0, 0.0)
-    if np.any(opp):
-        # 180 degrees about an axis perpendicular to u
-        a = u[opp] / nu[opp, None]
-        ax = np.cross(a, np.array([1.0, 0, 0]))
-        small = np.linalg.norm(ax, axis=-1) < 1e-6
-        ax[small] = np.cross(a[small], np.array([0, 1.0, 0]))
-        q[opp, 0] = 0.0
-        q[opp, 1:] = ax
-    return quat_to_matrix(q)
+    return _quat_matrix(*_swing_quat(u, w))
+
+
+def _swing_quat(u, w):
+    """Quaternions ``(a, v)`` (not normalised) of :func:`swing`."""
+    u = np.asarray(u, dtype=float)
+    w = np.asarray(w, dtype=float)
+    uu = np.einsum("fi,fi->f", u, u)
+    ww = np.einsum("fi,fi->f", w, w)
+    s = np.sqrt(uu * ww)
+    # half-way quaternion q = (|u||w| + u.w, u x w), not normalised
+    a = s + np.einsum("fi,fi->f", u, w)
+    v = _cross(u, w)
+    bad = (uu <= 1e-24) | (ww <= 1e-24)
+    opp = a <= 1e-9 * s
+    if np.any(bad) or np.any(opp):
+        opp &= ~bad
+        a = a.copy()
+        a[bad] = 1.0
+        v[bad] = 0.0
+        if np.any(opp):
+            # 180 degrees about an axis perpendicular to u
+            ua = u[opp] / np.sqrt(uu[opp])[:, None]
+            ax = np.cross(ua, np.array([1.0, 0, 0]))
+            small = np.linalg.norm(ax, axis=-1) < 1e-6
+            ax[small] = np.cross(ua[small], np.array([0, 1.0, 0]))
+            a[opp] = 0.0
+            v[opp] = ax
+    return a, v
+
+
+def _cross(u, w):
+    """Row-wise cross product of (N,3) arrays (faster than ``np.cross`` for small N)."""
+    out = np.empty(np.broadcast_shapes(u.shape, w.shape))
+    np.multiply(u[..., 1], w[..., 2], out=out[..., 0])
+    out[..., 0] -= u[..., 2] * w[..., 1]
+    np.multiply(u[..., 2], w[..., 0], out=out[..., 1])
+    out[..., 1] -= u[..., 0] * w[..., 2]
+    np.multiply(u[..., 0], w[..., 1], out=out[..., 2])
+    out[..., 2] -= u[..., 1] * w[..., 0]
+    return out
+
+
+def _quat_matrix(a, v):
+    """Rotation matrices of quaternions ``(a, v)`` (scalar, vector part), not normalised.
+
+    ``R = I + k (a [v]x + [v]x^2)`` with ``k = 2 / |q|^2``, entry by entry.
+    """
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    k = 2.0 / (a * a + x * x + y * y + z * z)
+    kx, ky, kz = k * x, k * y, k * z
+    xx, yy, zz = kx * x, ky * y, kz * z
+    xy, xz, yz = kx * y, kx * z, ky * z
+    ax, ay, az = kx * a, ky * a, kz * a
+    R = np.empty((len(a), 3, 3))
+    R[:, 0, 0] = 1.0 - (yy + zz)
+    R[:, 1, 1] = 1.0 - (xx + zz)
+    R[:, 2, 2] = 1.0 - (xx + yy)
+    np.subtract(xy, az, out=R[:, 0, 1])
+    np.add(xy, az, out=R[:, 1, 0])
+    np.add(xz, ay, out=R[:, 0, 2])
+    np.subtract(xz, ay, out=R[:, 2, 0])
+    np.subtract(yz, ax, out=R[:, 1, 2])
+    np.add(yz, ax, out=R[:, 2, 1])
+    return R
+
+
+def _best_rotation(H):
+    """Rotations ``R`` maximising ``trace(R^T H)``; see :func:`_best_quat`.
+
+    Returns
+    -------
+    R : (N,3,3) float
+    degenerate : (N,) bool
+    """
+    a, v, degenerate = _best_quat(H)
+    return _quat_matrix(a, v), degenerate
+
+
+def _best_quat(H):
+    """Rotations maximising ``trace(R^T H)`` for a batch of 3x3 ``H`` (rank >= 2),
+    as quaternions ``(a, v)`` (scalar and vector part, not normalised).
+
+    Horn's quaternion method: ``R`` is the rotation of the unit quaternion that
+    is the dominant eigenvector of the symmetric, trace-free 4x4 matrix ``K(H)``
+    (eigenvalues ``s1 + s2 + s3`` ... in the singular values). The eigenvalue
+    comes from Halley's iteration on the characteristic polynomial from an upper
+    bound, the eigenvector from the polynomial's cofactor ``g(K)``. Same result
+    as :func:`polar` (reflection removed), without a batched SVD.
+
+    Returns
+    -------
+    a : (N,) float
+    v : (N,3) float
+    degenerate : (N,) bool
+        Rank below 2 (second singular value below about 1e-6 of the first):
+        the rotation is then not unique.
+    """
+    N = len(H)
+    h = H.reshape(N, 9)
+    tr = h[:, 0] + h[:, 4] + h[:, 8]
+    K = np.empty((N, 4, 4))
+    K[:, 0, 0] = tr
+    K[:, 0, 1] = K[:, 1, 0] = h[:, 7] - h[:, 5]
+    K[:, 0, 2] = K[:, 2, 0] = h[:, 2] - h[:, 6]
+    K[:, 0, 3] = K[:, 3, 0] = h[:, 3] - h[:, 1]
+    np.add(H, np.swapaxes(H, -1, -2), out=K[:, 1:, 1:])
+    Kd = K.reshape(N, 16)[:, ::5]  # diagonal view
+    Kd[:, 1:] -= tr[:, None]
+    K2 = K @ K
+    K3 = K2 @ K
+    # power sums of the eigenvalues (K symmetric) and, by Newton's identities,
+    # P(l) = det(l I - K) = l^4 + e2 l^2 - e3 l + e4
+    p2 = np.einsum("nij,nij->n", K, K)
+    p3 = np.einsum("nij,nij->n", K2, K)
+    p4 = np.einsum("nij,nij->n", K2, K2)
+    e2 = -0.5 * p2
+    e3 = p3 / 3.0
+    e4 = 0.25 * (0.5 * p2 * p2 - p4)
+    # |H|_F^2 = p2 / 4; |cof H|_F^2 = e2(s^2) = (p4 - p2^2 / 4) / 16 ~ s1^2 s2^2
+    n2 = 0.25 * p2
+    degenerate = ~(p4 - 0.25 * p2 * p2 > 16e-12 * n2 * n2)
+    lam = np.sqrt(3.0 * n2)  # >= s1 + s2 + s3 >= largest eigenvalue
+    for _ in range(30):
+        l2 = lam * lam
+        f0 = (l2 + e2) * l2 - e3 * lam + e4
+        f1 = (4.0 * l2 + 2.0 * e2) * lam - e3
+        f2 = 12.0 * l2 + 2.0 * e2
+        den = 2.0 * f1 * f1 - f0 * f2
+        step = np.divide(2.0 * f0 * f1, den, out=np.zeros(N), where=den > 0)
+        lam -= step
+        if not float(np.abs(step).max()) > 1e-15 * float(lam.max()):
+            break
+    # g(K) = P(K) / (K - lam I) = K^3 + lam K^2 + (lam^2 + e2) K + (lam^3 + e2 lam - e3) I
+    # is a multiple of q q^T
+    G = K3
+    G += lam[:, None, None] * K2
+    G += (lam * lam + e2)[:, None, None] * K
+    Gd = G.reshape(N, 16)[:, ::5]
+    Gd += (lam * (lam * lam + e2) - e3)[:, None]
+    j = np.argmax(np.abs(Gd), axis=1)
+    q = G[np.arange(N), :, j]
+    return q[:, 0], q[:, 1:], degenerate
 
 
 def kabsch(U: np.ndarray, W: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
@@ -247,43 +368,54 @@ class RefitPlan:
                                 multi_w, inherit))
 
     def solve(self, world, Q):
-        """Refit; see :func:`refit`."""
+        """Refit; see :func:`refit`.
+
+        Works joint-major (``[joint, frame, ...]``) so that gathering the joints
+        of a level copies contiguous blocks, and keeps the transposed world-space
+        rotations ``T = dR^T`` (row-vector form, ``dR v = v T``) so that every
+        batched 3x3 product has contiguous operands (numpy's small-matrix
+        ``matmul`` is several times slower on transposed views).
+        """
         F, J = world.shape[:2]
-        P = world[:, :, 3, :3]
+        Pj = np.ascontiguousarray(world[:, :, 3, :3].transpose(1, 0, 2))  # (J,F,3)
+        Qj = np.ascontiguousarray(np.asarray(Q, dtype=float).transpose(1, 0, 2))
         par = np.where(self.parents >= 0, self.parents, J)   # slot J holds the identity
-        dR = np.empty((F, J + 1, 3, 3))
-        dR[:, J] = np.eye(3)
-        newP = np.empty((F, J, 3))
+        D = Pj - Pj[np.maximum(self.parents, 0)]             # bone vectors (0 at roots)
+        T = np.empty((J + 1, F, 3, 3))
+        T[J] = np.eye(3)
+        newP = np.empty((J, F, 3))
         for ch, free, single, single_c, multi, multi_c, multi_w, inherit in self.levels:
             if ch.size:
                 pp = par[ch]
-                newP[:, ch] = newP[:, pp] + np.einsum("fnij,fnj->fni", dR[:, pp], P[:, ch] - P[:, pp])
+                newP[ch] = newP[pp] + np.einsum("nfj,nfji->nfi", D[ch], T[pp])
             if free.size:
-                newP[:, free] = Q[:, free]
+                newP[free] = Qj[free]
             if inherit.size:
-                dR[:, inherit] = dR[:, par[inherit]]
+                T[inherit] = T[par[inherit]]
             if single.size:
-                Rp = dR[:, par[single]]
-                u = np.einsum("fnij,fnj->fni", Rp, P[:, single_c] - P[:, single])
-                w = Q[:, single_c] - newP[:, single]
-                Rs = swing(u.reshape(-1, 3), w.reshape(-1, 3)).reshape(F, len(single), 3, 3)
-                dR[:, single] = Rs @ Rp
+                Tp = T[par[single]]
+                u = np.einsum("nfj,nfji->nfi", D[single_c], Tp)
+                w = Qj[single_c] - newP[single]
+                a, v = _swing_quat(u.reshape(-1, 3), w.reshape(-1, 3))
+                T[single] = Tp @ _quat_matrix(-a, v).reshape(Tp.shape)  # (Rs dR)^T
             if multi.size:
-                Rp = dR[:, par[multi]]
-                U = (P[:, multi_c] - P[:, multi][:, :, None]) @ np.swapaxes(Rp, -1, -2)
-                Wv = Q[:, multi_c] - newP[:, multi][:, :, None]
-                H = np.swapaxes(Wv * multi_w[None, :, :, None], -1, -2) @ U
-                Rk, sv = polar(H, return_singular_values=True)
-                degenerate = sv[..., 1] < 1e-6 * np.maximum(sv[..., 0], 1e-12)
+                Tp = T[par[multi]]                                   # (n,F,3,3)
+                U = np.einsum("cnfj,nfji->nfci", D[multi_c.T], Tp)  # (n,F,k,3)
+                Wv = Qj[multi_c.T] - newP[multi][None]              # (k,n,F,3)
+                Wv = Wv.transpose(1, 2, 0, 3) * multi_w[:, None, :, None]
+                H = np.swapaxes(Wv, -1, -2) @ U                     # (n,F,3,3)
+                a, v, degenerate = _best_quat(H.reshape(-1, 3, 3))
                 if np.any(degenerate):
-                    n = len(multi)
-                    Rs = swing((U * (multi_w > 0)[None, :, :, None]).sum(2).reshape(-1, 3),
-                               (Wv * (multi_w > 0)[None, :, :, None]).sum(2).reshape(-1, 3))
-                    Rk = np.where(degenerate[..., None, None], Rs.reshape(F, n, 3, 3), Rk)
-                dR[:, multi] = Rk @ Rp
-        W = world.copy()
-        W[:, :, :3, :3] = world[:, :, :3, :3] @ np.swapaxes(dR[:, :J], -1, -2)
-        W[:, :, 3, :3] = newP
+                    on = (multi_w > 0)[:, None, :, None]
+                    a2, v2 = _swing_quat((U * on).sum(2).reshape(-1, 3),
+                                         (Wv * on).sum(2).reshape(-1, 3))
+                    a = np.where(degenerate, a2, a)
+                    v = np.where(degenerate[:, None], v2, v)
+                T[multi] = Tp @ _quat_matrix(-a, v).reshape(Tp.shape)
+        W = np.empty_like(world)
+        W[:, :, :, 3] = world[:, :, :, 3]
+        np.matmul(world[:, :, :3, :3], T[:J].transpose(1, 0, 2, 3), out=W[:, :, :3, :3])
+        W[:, :, 3, :3] = newP.transpose(1, 0, 2)
         return W
 
 

@@ -525,7 +525,8 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
                 arr = np.array([rest_v[i] if i >= 0 else _IDENT[width] for i in anim_to_skel])
             else:
                 if width == 4:
-                    arr = np.array([[q.GetReal(), *q.GetImaginary()] for q in v], dtype=np.float64) \
+                    # the Vt buffer holds (i, j, k, real) per quaternion: reorder to (w, x, y, z)
+                    arr = np.array(v, dtype=np.float64).reshape(-1, 4)[:, [3, 0, 1, 2]] \
                         if len(v) else np.zeros((0, 4))
                 else:
                     arr = np.array(v, dtype=np.float64).reshape(-1, 3)
