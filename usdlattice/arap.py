@@ -5,8 +5,8 @@ vertices; ``.solve(bc, U0)`` deforms. Two backends:
 
 - ``"igl"``: libigl's ``arap_precomputation`` / ``arap_solve`` on the tetrahedra
   (the reference).
-- ``"ours"``: see :mod:`usdlattice.arap` ``OursArap`` (vectorised local step, cached
-  sparse factorisation) when available.
+- ``"ours"``: :class:`usdlattice.arap_grid.GridArap`, the same energy on the regular
+  lattice (grid-stencil gradients, vectorised polar step, one cached Cholesky).
 """
 from __future__ import annotations
 

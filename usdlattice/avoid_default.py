@@ -81,14 +81,20 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
     sigma = SMOOTH_S / max(dt, 1e-9)
     if sigma < 0.3:
         return disp
-    from scipy.ndimage import gaussian_filter1d
-
-    out = gaussian_filter1d(disp, sigma, axis=0, mode="constant", truncate=3.0)
     radius = int(3.0 * sigma + 0.5)
-    from scipy.ndimage import maximum_filter1d
-
-    moved = np.any(disp != 0, axis=(1, 2))
-    near = maximum_filter1d(moved.astype(np.uint8), size=2 * radius + 1, mode="constant") > 0
+    taps = np.arange(-radius, radius + 1)
+    kernel = np.exp(-0.5 * (taps / sigma) ** 2)
+    kernel /= kernel.sum()
+    # zero-padded convolution along time (numpy only: no scipy.ndimage import)
+    pad = np.zeros((radius,) + disp.shape[1:])
+    ext = np.concatenate([pad, disp, pad])
+    out = np.zeros_like(disp)
+    for k, wk in zip(taps, kernel):
+        out += wk * ext[radius + k:radius + k + F]
+    moved = np.any(disp != 0, axis=(1, 2)).astype(np.int64)
+    csum = np.concatenate([[0], np.cumsum(np.concatenate([np.zeros(radius, np.int64), moved,
+                                                           np.zeros(radius, np.int64)]))])
+    near = (csum[2 * radius + 1:2 * radius + 1 + F] - csum[:F]) > 0
     out[~near] = 0.0
     return out
 
@@ -100,6 +106,8 @@ ANCHOR_GAP = float(__import__("os").environ.get("USDLATTICE_ANCHOR", "0.2"))
 
 #: Local/global ARAP steps of a warm-started re-solve (the first solve uses ARAP_ITERATIONS).
 WARM_ITERATIONS = 4
+#: Residual corrections go to vertices that already carry targets when they can.
+REUSE = __import__("os").environ.get("USDLATTICE_REUSE", "1") == "1"
 #: Over-relaxation of the residual corrections (iterations after the first).
 GAIN = float(__import__("os").environ.get("USDLATTICE_GAIN", "2.0"))
 
@@ -222,8 +230,16 @@ class _Window:
             corners, _ = self.lat.locate(np.asarray(pts).reshape(-1, 3))
             self.anchors = np.unique(corners.ravel())
 
-    def add(self, corners, vec):
-        """Add ``vec`` to the targets of ``corners`` (farthest wins within one call)."""
+    def add(self, corners, vec, reuse=False):
+        """Add ``vec`` to the targets of ``corners`` (farthest wins within one call).
+
+        With ``reuse``, corners that already carry a target take the correction alone
+        when there are any, so the fixed set (and the factorisation) stays the same.
+        """
+        if reuse:
+            have = [c for c in corners if int(c) in self.disp]
+            if have:
+                corners = have
         for c in corners:
             c = int(c)
             self._pending.setdefault(c, []).append(vec)
@@ -389,7 +405,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 xs = As + par * (Bs - As)
                 pts = np.stack([xs, As, Bs])
                 corners, _ = win.lat.locate(pts)
-                win.add(np.unique(corners.ravel()), delta)
+                win.add(np.unique(corners.ravel()), delta, reuse=it > 0 and REUSE)
             any_change |= win.commit()
         tm["constraints"] += time.perf_counter() - t0
         if not any_change:
