@@ -58,7 +58,7 @@ PLANT_BLEND_S = 0.1
 
 
 #: Standard deviation of the temporal low-pass on joint displacements, seconds.
-SMOOTH_S = float(__import__("os").environ.get("USDLATTICE_SMOOTH_S", "0.04"))
+SMOOTH_S = 0.04
 
 
 def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
@@ -101,15 +101,15 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
 
 #: Body joints farther than this from every obstacle surface (m) anchor their lattice
 #: cells at rest, so the deformation stays local (negative: off).
-ANCHOR_GAP = float(__import__("os").environ.get("USDLATTICE_ANCHOR", "0.2"))
+ANCHOR_GAP = 0.2
 
 
 #: Local/global ARAP steps of a warm-started re-solve (the first solve uses ARAP_ITERATIONS).
-WARM_ITERATIONS = 4
+WARM_ITERATIONS = 2
 #: Residual corrections go to vertices that already carry targets when they can.
-REUSE = __import__("os").environ.get("USDLATTICE_REUSE", "1") == "1"
+REUSE = True
 #: Over-relaxation of the residual corrections (iterations after the first).
-GAIN = float(__import__("os").environ.get("USDLATTICE_GAIN", "2.0"))
+GAIN = 2.0
 
 
 def _set_iterations(solver, n):
