@@ -786,3 +786,25 @@ def test_real_shot_succeeds_quietly(capfd, tmp_path):
     assert sorted(tree_digests(out)) == sorted(f"walk_still_sphere{s}" for s in OUTPUT_SUFFIXES)
     assert temp_leftovers(tmp_path) == []
     _no_usd_noise(res.err)
+
+
+def test_interrupt_after_the_layers_are_written_says_so(tmp_path, monkeypatch, capsys):
+    """Ctrl-C while rendering: the layers are already in place, and the message says so."""
+    from pathlib import Path
+
+    from usdlattice import apply as apply_mod
+    from usdlattice.cli import main
+
+    def boom(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(apply_mod, "_render", boom)
+    sample = Path(__file__).resolve().parents[1] / "samples" / "walk_still_sphere.usda"
+    out = tmp_path / "out"
+    rc = main(["apply", str(sample), "--out", str(out), "--render", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 130
+    assert err[-1].startswith("usdlattice: error: interrupted after the layers were written")
+    assert sorted(p.name for p in out.iterdir()) == [
+        "walk_still_sphere.anim.usda", "walk_still_sphere.deformed.usda",
+        "walk_still_sphere.lattice.usda"]

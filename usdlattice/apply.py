@@ -267,6 +267,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
         progress("write", 0, 3)
     write.commit_layers({paths.lattice: lat_layer, paths.anim: anim_layer, paths.root: root_layer},
                         sources)
+    opts.extra["committed"] = True  # an interruption from here on leaves the new layers
     timings["write"] = time.perf_counter() - t0
     report = {"usdlattice": __version__, "source": opts.stage,
               "outputs": {"lattice": paths.lattice, "anim": paths.anim, "root": paths.root},

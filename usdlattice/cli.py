@@ -199,7 +199,15 @@ def _cmd_apply(args) -> int:
         summaries.append(msg)
 
     try:
-        report = run(opts, progress=bar, warn=warn, info_cb=info)
+        try:
+            report = run(opts, progress=bar, warn=warn, info_cb=info)
+        except KeyboardInterrupt as exc:
+            if not opts.extra.get("committed"):
+                raise
+            late = KeyboardInterrupt("interrupted after the layers were written; the renders "
+                                     "or the report may be missing")
+            late.signum = getattr(exc, "signum", signal.SIGINT)
+            raise late from None
     finally:
         bar.close()
     for msg in summaries:
