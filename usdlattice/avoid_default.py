@@ -43,7 +43,8 @@ from . import constants as K
 from .arap import precompute
 from .avoid import (Deformation, LatticeSolve, _animated_mask, _ground, _sphere_like,
                     pinned_vertices)
-from .body import capsule_penetration, frame_penetration, joint_classes, rigid_bones
+from .body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
+                   sphere_gaps)
 from .constraints import Targets
 from .ik import foot_ik, leg_chains
 from .lattice import build, deform_points
@@ -188,20 +189,6 @@ def _runs(mask: np.ndarray):
     return [np.arange(s, e + 1) for s, e in zip(starts, ends)]
 
 
-def _source_gap(P, bones, centers, radii, body_radius):
-    from .body import segment_distance
-
-    F = P.shape[0]
-    if len(bones) == 0 or centers.shape[1] == 0:
-        return np.full(F, np.inf)
-    A = P[:, bones[:, 0]][:, :, None, :]
-    B = P[:, bones[:, 1]][:, :, None, :]
-    d, _ = segment_distance(centers[:, None], A, B)
-    g = d - radii[:, None, :] - body_radius
-    g = np.where(radii[:, None, :] > 0, g, np.inf)
-    return g.min(axis=(1, 2))
-
-
 class _Window:
     """One contact episode: its frames, lattice, targets and cached solvers."""
 
@@ -322,7 +309,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     notes = []
 
     # source gap to the obstacles; active frames need clearance
-    gap = _source_gap(P, bones, centers, radii, rb)
+    g = sphere_gaps(P, bones, centers, radii, rb)
+    gap = g.min(axis=(1, 2)) if g.size else np.full(F, np.inf)
     active = gap < mg
     if not np.any(active) or len(bones) == 0:
         lat = build(P[:, in_body].reshape(-1, 3).min(0) if np.any(in_body) else P.reshape(-1, 3).min(0),

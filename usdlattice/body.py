@@ -91,6 +91,38 @@ def segment_distance(X: np.ndarray, A: np.ndarray, B: np.ndarray):
     return np.linalg.norm(X - C, axis=-1), s
 
 
+def sphere_gaps(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii: np.ndarray,
+                body_radius: float) -> np.ndarray:
+    """Signed gap between every bone capsule and every sphere.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+    bones : (B,2) int
+    centers : (F,S,3) float
+    radii : (F,S) float
+        0 where a sphere is absent (invisible): its gap is ``+inf``.
+    body_radius : float
+
+    Returns
+    -------
+    gap : (F,B,S) float
+        ``dist(bone, centre) - r_s - body_radius``; negative is a penetration that deep.
+    """
+    P = np.asarray(P, dtype=float)
+    bones = np.asarray(bones, dtype=np.int64).reshape(-1, 2)
+    centers = np.asarray(centers, dtype=float)
+    radii = np.asarray(radii, dtype=float)
+    F = P.shape[0]
+    S = radii.shape[1] if radii.ndim == 2 else 0
+    if len(bones) == 0 or S == 0:
+        return np.full((F, len(bones), S), np.inf)
+    A = P[:, bones[:, 0]][:, :, None, :]
+    B = P[:, bones[:, 1]][:, :, None, :]
+    d, _ = segment_distance(centers[:, None], A, B)
+    return np.where(radii[:, None, :] > 0, d - radii[:, None, :] - body_radius, np.inf)
+
+
 def capsule_penetration(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii: np.ndarray,
                         body_radius: float):
     """Penetration depth of every body capsule into every sphere.

@@ -123,14 +123,9 @@ def distance_to_obstacles(P, bones, obstacles, body_radius) -> np.ndarray:
     F = P.shape[0]
     gap = np.full(F, np.inf)
     if len(bones) and obstacles.n_spheres:
-        # depth with an inflated body radius gives the gap: gap = -(depth) when >0
-        A = P[:, bones[:, 0]][:, :, None, :]
-        B = P[:, bones[:, 1]][:, :, None, :]
-        from .body import segment_distance
+        from .body import sphere_gaps
 
-        d, _ = segment_distance(obstacles.centers[:, None], A, B)
-        g = d - obstacles.radii[:, None, :] - body_radius
-        g = np.where(obstacles.radii[:, None, :] > 0, g, np.inf)
+        g = sphere_gaps(P, bones, obstacles.centers, obstacles.radii, body_radius)
         gap = np.minimum(gap, g.min(axis=(1, 2)))
     if len(bones) and obstacles.n_capsules:
         from .body import segment_segment_distance

@@ -39,9 +39,9 @@ def active_intervals(qa) -> list:
     runs : list of list of (int, int)
         Per sphere, inclusive ``(first, last)`` frame index pairs, in time order.
     """
-    from .render import sphere_gaps
+    from .body import sphere_gaps
 
-    gap = sphere_gaps(qa.source, qa.bones, qa.body_radius, qa.centers, qa.radii)
+    gap = sphere_gaps(qa.source, qa.bones, qa.centers, qa.radii, qa.body_radius)
     if gap.shape[1] == 0:
         return [[] for _ in range(gap.shape[2])]
     near = gap.min(axis=1) < IDLE_DISTANCE           # (F,S); invisible spheres are +inf

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .body import sphere_gaps
 from .constants import PEN_FRAME_EPS
 from .errors import OutputError
 
@@ -61,64 +62,12 @@ _SHEET_MIN = (1600, 900)
 
 # --------------------------------------------------------------------------- geometry
 def segment_distance(P, A, B):
-    """Distance from points to segments, broadcasting.
+    """Distance from points to segments, broadcasting, ``(...) float``
+    (:func:`usdlattice.body.segment_distance` without the closest parameter)."""
+    from .body import segment_distance as _segment_distance
 
-    Parameters
-    ----------
-    P : (...,3) float
-        Points.
-    A, B : (...,3) float
-        Segment end points (broadcast against ``P``).
-
-    Returns
-    -------
-    d : (...) float
-    """
     P, A, B = (np.asarray(x, dtype=float) for x in (P, A, B))
-    AB = B - A
-    L2 = np.einsum("...i,...i->...", AB, AB)
-    t = np.einsum("...i,...i->...", P - A, AB) / np.where(L2 > 0, L2, 1.0)
-    t = np.clip(np.where(L2 > 0, t, 0.0), 0.0, 1.0)
-    Q = A + t[..., None] * AB
-    return np.linalg.norm(P - Q, axis=-1)
-
-
-def sphere_gaps(points, bones, body_radius, centers, radii):
-    """Signed gap between every bone capsule and every sphere.
-
-    Parameters
-    ----------
-    points : (F,J,3) float
-        Joint positions.
-    bones : (B,2) int
-        Joint index pairs of the capsules.
-    body_radius : float
-    centers : (F,S,3) float
-    radii : (F,S) float
-        0 where a sphere is invisible; such spheres get a gap of ``+inf``.
-
-    Returns
-    -------
-    gap : (F,B,S) float
-        ``dist(segment, centre) - r_s - body_radius``; negative means penetration
-        of that depth.
-    """
-    points = np.asarray(points, dtype=float)
-    bones = np.asarray(bones, dtype=np.int64).reshape(-1, 2)
-    centers = np.asarray(centers, dtype=float)
-    radii = np.asarray(radii, dtype=float)
-    F = points.shape[0]
-    S = radii.shape[1] if radii.ndim == 2 else 0
-    gap = np.full((F, bones.shape[0], S), np.inf)
-    if bones.shape[0] == 0 or S == 0:
-        return gap
-    A = points[:, bones[:, 0]]          # (F,B,3)
-    Bp = points[:, bones[:, 1]]
-    for s in range(S):                  # one sphere at a time bounds memory to (F,B)
-        d = segment_distance(centers[:, s, None, :], A, Bp)
-        g = d - radii[:, s, None] - body_radius
-        gap[:, :, s] = np.where(radii[:, s, None] > 0, g, np.inf)
-    return gap
+    return _segment_distance(P, A, B)[0]
 
 
 def bone_penetration(points, bones, body_radius, centers, radii):
@@ -140,7 +89,7 @@ def bone_penetration(points, bones, body_radius, centers, radii):
     depth : (F,B) float
         Meters, 0 where no sphere is touched.
     """
-    gap = sphere_gaps(points, bones, body_radius, centers, radii)
+    gap = sphere_gaps(points, bones, centers, radii, body_radius)
     if gap.shape[2] == 0:
         return np.zeros(gap.shape[:2])
     return np.maximum(0.0, -gap.min(axis=2))
@@ -158,7 +107,7 @@ def clearance(qa) -> np.ndarray:
     c : (F,) float
         Meters (negative when penetrating); ``+inf`` where no sphere is visible.
     """
-    gap = sphere_gaps(qa.source, qa.bones, qa.body_radius, qa.centers, qa.radii)
+    gap = sphere_gaps(qa.source, qa.bones, qa.centers, qa.radii, qa.body_radius)
     if gap.shape[1] == 0 or gap.shape[2] == 0:
         return np.full(len(qa.times), np.inf)
     return gap.min(axis=(1, 2))
@@ -179,7 +128,7 @@ def deepest_contact(qa):
     """
     f = int(np.argmax(qa.pen_before))
     pos = np.asarray(qa.source[f], float)[None]
-    gap = sphere_gaps(pos, qa.bones, qa.body_radius, qa.centers[f:f + 1], qa.radii[f:f + 1])[0]
+    gap = sphere_gaps(pos, qa.bones, qa.centers[f:f + 1], qa.radii[f:f + 1], qa.body_radius)[0]
     if gap.size == 0 or not np.isfinite(gap).any() or gap.min() >= 0:
         return None
     b, s = np.unravel_index(int(np.argmin(gap)), gap.shape)
