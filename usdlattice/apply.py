@@ -149,8 +149,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
                               "choose a folder for --out")
     # fail before the long part, without creating anything
     write.precheck_out_dir(out_dir)
-    if hasattr(write, "check_overwrite"):
-        write.check_overwrite(paths.all(), opts.force)
+    write.check_overwrite(paths.all(), opts.force)
     if opts.report:
         _check_report_path(opts.report, sources)
     selected = read.select_skeletons(stage, stage_path, opts.skeletons,
@@ -186,7 +185,14 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
             obst = type(obst)(names=[], centers=np.zeros((sd.motion.n_frames, 0, 3)),
                               radii=np.zeros((sd.motion.n_frames, 0)))
         res = _deform_canonical(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
-        if not enabled:  # measure, report and render against the real obstacles all the same
+        res.world, undriven = _realizable_world(sd, res.world)
+        if undriven:
+            warn(f"{sd.motion.skeleton}: joint(s) "
+                 f"{', '.join(sd.motion.joints[j].split('/')[-1] for j in undriven[:5])} are not "
+                 f"in the animation {sd.anim.path}, so they keep their rest transforms "
+                 "(an override cannot move them)")
+        if not enabled or undriven:
+            # measure, report and render the pose that is written, against the real obstacles
             from .body import frame_penetration
 
             obst = obst_all
@@ -194,16 +200,6 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
                                                settings.body_radius)
             res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
                                               settings.body_radius)
-        res.world, undriven = _realizable_world(sd, res.world)
-        if undriven:
-            from .body import frame_penetration
-
-            res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
-                                              settings.body_radius)
-            warn(f"{sd.motion.skeleton}: joint(s) "
-                 f"{', '.join(sd.motion.joints[j].split('/')[-1] for j in undriven[:5])} are not "
-                 f"in the animation {sd.anim.path}, so they keep their rest transforms "
-                 "(an override cannot move them)")
         for p, c, lo, hi in res.nonrigid:
             if p >= 0 and c >= 0:
                 warn(f"{sd.motion.skeleton}: bone {sd.motion.joints[p].split('/')[-1]} -> "

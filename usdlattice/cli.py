@@ -27,24 +27,22 @@ from . import constants as K
 from .errors import UsdLatticeError
 
 
-def _meters(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of meters") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number of meters")
-    return v
+def _lengths(allow_zero: bool):
+    """An argparse type for a length in meters: positive, or also zero."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number of meters") from None
+        if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+            what = "zero or a positive" if allow_zero else "a positive"
+            raise argparse.ArgumentTypeError(f"{text!r} must be {what} number of meters")
+        return v
+    return parse
 
 
-def _nonneg_meters(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of meters") from None
-    if not math.isfinite(v) or v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be zero or a positive number of meters")
-    return v
+_meters = _lengths(allow_zero=False)
+_nonneg_meters = _lengths(allow_zero=True)
 
 
 def _count(text: str) -> int:
