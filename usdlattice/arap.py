@@ -39,6 +39,15 @@ class IglArap:
         self.data.max_iter = int(iterations)
         igl.arap_precomputation(self.V, self.T, 3, self.fixed, self.data)
 
+    @property
+    def iterations(self) -> int:
+        """Local/global iterations per :meth:`solve` (libigl's ``max_iter``)."""
+        return int(self.data.max_iter)
+
+    @iterations.setter
+    def iterations(self, n: int) -> None:
+        self.data.max_iter = int(n)
+
     def solve(self, bc, U0=None):
         """Deform.
 
@@ -74,7 +83,7 @@ def precompute(V, T, fixed, solver="igl", iterations=ARAP_ITERATIONS):
 
     Returns
     -------
-    An object with ``solve(bc, U0=None) -> (n,3) float``.
+    An object with ``solve(bc, U0=None) -> (n,3) float`` and a settable ``iterations``.
     """
     if solver == "igl":
         return IglArap(V, T, fixed, iterations)

@@ -113,13 +113,6 @@ REUSE = True
 GAIN = 2.0
 
 
-def _set_iterations(solver, n):
-    if hasattr(solver, "iterations"):
-        solver.iterations = int(n)
-    elif hasattr(solver, "data"):
-        solver.data.max_iter = int(n)
-
-
 def _joint_gap(P, centers, radii, body_radius):
     """Gap between each joint's body surface and the nearest obstacle, ``(F,J)`` m."""
     if centers.shape[1] == 0:
@@ -262,7 +255,7 @@ class _Window:
             self.factorisations += 1
         solver = self.solvers[key]
         # later solves start from the previous one: fewer local/global steps suffice
-        _set_iterations(solver, K.ARAP_ITERATIONS if self.solves == 0 else WARM_ITERATIONS)
+        solver.iterations = K.ARAP_ITERATIONS if self.solves == 0 else WARM_ITERATIONS
         self.solves += 1
         self.dirty = False
         tgt = self.V[idx] + np.array([self.disp[i] for i in idx])
