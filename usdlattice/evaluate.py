@@ -47,18 +47,18 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         if not r_skel or not r_anim:
             raise SkeletonError(f"{result}: has no {path} (or its animation {sd.anim.path}) to "
                                 "compare with the source")
-        rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim)
-        if rd.motion.n_frames != sd.motion.n_frames or \
-                not np.allclose(rd.motion.times, sd.motion.times):
+        rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim).motion
+        res_P = rd.positions
+        if rd.n_frames != sd.motion.n_frames or not np.allclose(rd.times, sd.motion.times):
             # compare at the source's times
-            rd = _resample(r_stage, r_info, r_skel, sd.motion.times)
+            res_P = _resample(r_stage, r_info, r_skel, sd.motion.times)
         obst = read.read_obstacles(s_stage, s_info, sd.motion.times, obstacles)
         P = sd.motion.positions
         bones, _ = rigid_bones(P, sd.motion.parents)
         _, in_body = joint_classes(P, sd.motion.parents)
         ground = float(P[:, in_body][..., sd.motion.up].min()) if np.any(in_body) else 0.0
-        m = evaluate(P, rd.motion.positions if hasattr(rd, "motion") else rd, bones, obst,
-                     body_radius, sd.motion.up, ground, sd.motion.times, s_info.tcps, in_body)
+        m = evaluate(P, res_P, bones, obst, body_radius, sd.motion.up, ground, sd.motion.times,
+                     s_info.tcps, in_body)
         m.update({"skeleton": path, "frames": sd.motion.n_frames})
         out["skeletons"].append(m)
     return out
