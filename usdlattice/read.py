@@ -451,14 +451,7 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
     spath = str(skel_prim.GetPath())
     apath = str(anim_prim.GetPath())
     skel = UsdSkel.Skeleton(skel_prim)
-    cache = UsdSkel.Cache()
-    root = UsdSkel.Root.Find(skel_prim)
-    if root:
-        cache.Populate(root, _predicate())
-    query = cache.GetSkelQuery(skel)
-    if not query:
-        raise SkeletonError(f"{spath}: invalid Skeleton (check joints, restTransforms and "
-                            "bindTransforms have one entry per joint)")
+    cache, query = _skel_query(skel_prim)
     if anim_prim.IsInstanceProxy() or anim_prim.IsInPrototype():
         raise SkeletonError(
             f"{apath}: the SkelAnimation is inside an instance (instance proxy) and cannot take "
@@ -824,17 +817,25 @@ def _parents(skel_prim):
     return np.array([topo.GetParent(i) for i in range(topo.GetNumJoints())], dtype=np.int64)
 
 
-def _sample_world(stage, info, skel_prim, times):
-    from pxr import Usd, UsdGeom, UsdSkel
+def _skel_query(skel_prim):
+    """A populated ``UsdSkel.Cache`` and the Skeleton's ``SkeletonQuery``."""
+    from pxr import UsdSkel
 
     cache = UsdSkel.Cache()
     root = UsdSkel.Root.Find(skel_prim)
     if root:
         cache.Populate(root, _predicate())
-    q = cache.GetSkelQuery(UsdSkel.Skeleton(skel_prim))
-    if not q:
+    query = cache.GetSkelQuery(UsdSkel.Skeleton(skel_prim))
+    if not query:
         raise SkeletonError(f"{skel_prim.GetPath()}: invalid Skeleton (check joints, "
                             "restTransforms and bindTransforms have one entry per joint)")
+    return cache, query
+
+
+def _sample_world(stage, info, skel_prim, times):
+    from pxr import Usd, UsdGeom
+
+    _, q = _skel_query(skel_prim)
     out = []
     for t in times:
         tc = Usd.TimeCode(float(t))
