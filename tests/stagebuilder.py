@@ -493,3 +493,19 @@ def validation_errors(stage_or_path):
         v = e.GetValidator()
         out.add((v.GetMetadata().name if v else "", e.GetName(), e.GetMessage()))
     return out
+
+
+def instanced_animation_stage(path):
+    """A character (Skeleton and SkelAnimation) inside an instanceable prim ``/World/Inst``,
+    its prototype the class ``/Proto``; saved, returns the path."""
+    clip = figure()
+    stage = new_stage(path)
+    stage.CreateClassPrim("/Proto")
+    add_skelroot(stage, "/Proto/Character")
+    add_skeleton(stage, "/Proto/Character/Skel", clip)
+    add_animation(stage, "/Proto/Character/Anim", clip)
+    bind(stage, "/Proto/Character/Skel", "/Proto/Character/Anim")
+    inst = stage.DefinePrim("/World/Inst")
+    inst.GetInherits().AddInherit("/Proto")
+    inst.SetInstanceable(True)
+    return save(stage)

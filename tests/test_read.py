@@ -398,17 +398,7 @@ def test_usdz_package_and_the_shot_that_sublayers_it():
 
 
 def test_animation_inside_an_instance_is_refused(tmp_path):
-    clip = sb.figure()
-    stage = sb.new_stage(tmp_path / "s.usda")
-    stage.CreateClassPrim("/Proto")
-    sb.add_skelroot(stage, "/Proto/Character")
-    sb.add_skeleton(stage, "/Proto/Character/Skel", clip)
-    sb.add_animation(stage, "/Proto/Character/Anim", clip)
-    sb.bind(stage, "/Proto/Character/Skel", "/Proto/Character/Anim")
-    inst = stage.DefinePrim("/World/Inst")
-    inst.GetInherits().AddInherit("/Proto")
-    inst.SetInstanceable(True)
-    path = sb.save(stage)
+    path = sb.instanced_animation_stage(tmp_path / "s.usda")
     st, info = _open(path)
     sel = read.select_skeletons(st, str(path))
     with pytest.raises(SkeletonError) as exc:

@@ -448,17 +448,7 @@ def test_out_inside_a_usdz_is_refused(tmp_path):
 
 # --------------------------------------------------------------------------- instancing
 def test_animation_in_an_instance_is_refused_naming_it(tmp_path):
-    clip = sb.figure()
-    stage = sb.new_stage(tmp_path / "s.usda")
-    stage.CreateClassPrim("/Proto")
-    sb.add_skelroot(stage, "/Proto/Character")
-    sb.add_skeleton(stage, "/Proto/Character/Skel", clip)
-    sb.add_animation(stage, "/Proto/Character/Anim", clip)
-    sb.bind(stage, "/Proto/Character/Skel", "/Proto/Character/Anim")
-    inst = stage.DefinePrim("/World/Inst")
-    inst.GetInherits().AddInherit("/Proto")
-    inst.SetInstanceable(True)
-    src = sb.save(stage)
+    src = sb.instanced_animation_stage(tmp_path / "s.usda")
     with pytest.raises(SkeletonError) as exc:
         apply_mod.run(Options(stage=str(src), out=str(tmp_path / "out"), **FAST))
     msg = str(exc.value)
