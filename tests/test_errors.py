@@ -469,27 +469,36 @@ def _first_run(capfd, stage, out):
     return first
 
 
-def test_full_disk(capfd, src, tmp_path, monkeypatch):
-    stage = _stage(src)
-    out = tmp_path / "out"
-    first = _first_run(capfd, stage, out)
+def _fail_on_fsync(monkeypatch, n, what):
+    """Make the n-th ``os.fsync`` of a write raise ``what`` (an exception) or deliver the
+    signal ``what``; returns the list of fsync calls seen."""
     calls = []
     real = os.fsync
 
     def fsync(fd):
         calls.append(fd)
-        if len(calls) == 2:
-            raise OSError(errno.ENOSPC, "No space left on device")
+        if len(calls) == n:
+            if isinstance(what, BaseException):
+                raise what
+            signal.raise_signal(what)
         return real(fd)
 
     monkeypatch.setattr(os, "fsync", fsync)
+    return calls
+
+
+def test_full_disk(capfd, src, tmp_path, monkeypatch):
+    stage = _stage(src)
+    out = tmp_path / "out"
+    first = _first_run(capfd, stage, out)
+    calls = _fail_on_fsync(monkeypatch, 2, OSError(errno.ENOSPC, "No space left on device"))
     line = _fails(capfd, _apply(stage, out, "--cell-size", "0.13"),
                   r"char\.anim\.usda: cannot write \(No space left on device\); free some disk "
                   r"space", src, out)
     assert "earlier outputs were left as they were" in line
     assert len(calls) == 2
     assert tree_digests(out) == first
-    monkeypatch.setattr(os, "fsync", real)
+    monkeypatch.undo()
     # the same run with space to spare replaces all three layers: the check above could fail
     res = run_cli(capfd, _apply(stage, out, "--cell-size", "0.13"))
     assert res.code == 0, res.err
@@ -597,16 +606,7 @@ def test_interrupt_during_export_in_process(capfd, src, tmp_path, monkeypatch):
     stage = _stage(src)
     out = tmp_path / "out"
     first = _first_run(capfd, stage, out)
-    calls = []
-    real = os.fsync
-
-    def fsync(fd):
-        calls.append(fd)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(fd)
-
-    monkeypatch.setattr(os, "fsync", fsync)
+    calls = _fail_on_fsync(monkeypatch, 2, KeyboardInterrupt())
     res = run_cli(capfd, _apply(stage, out, "--cell-size", "0.13"))
     assert res.code == 130
     assert res.err_lines == ["usdlattice: error: interrupted; no output was changed"]
@@ -620,16 +620,7 @@ def test_signal_during_write_is_deferred(capfd, src, tmp_path, monkeypatch, sig)
     stage = _stage(src)
     out = tmp_path / "out"
     first = _first_run(capfd, stage, out)
-    calls = []
-    real = os.fsync
-
-    def fsync(fd):
-        calls.append(fd)
-        if len(calls) == 1:
-            signal.raise_signal(sig)
-        return real(fd)
-
-    monkeypatch.setattr(os, "fsync", fsync)
+    calls = _fail_on_fsync(monkeypatch, 1, sig)
     res = run_cli(capfd, _apply(stage, out, "--cell-size", "0.13"))
     assert res.code == 128 + sig
     assert res.err_lines == [f"usdlattice: error: interrupted by {signal.Signals(sig).name}; "
