@@ -327,9 +327,9 @@ def _check_report_path(path, sources):
         raise OutputError(f"--report {path}: would overwrite a source layer; choose another path")
     if os.path.isdir(path):
         raise OutputError(f"--report {path}: is a folder; give a file name such as report.json")
-    parent = os.path.dirname(os.path.abspath(path))
-    while not os.path.exists(parent) and os.path.dirname(parent) != parent:
-        parent = os.path.dirname(parent)
+    from .write import nearest_existing
+
+    parent = nearest_existing(os.path.dirname(os.path.abspath(path)))
     if not os.path.isdir(parent):
         raise OutputError(f"--report {path}: cannot create its folder ({parent} is a file, not a "
                           "folder); choose another path")

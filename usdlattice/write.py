@@ -319,16 +319,19 @@ def check_out_dir(out_dir: str, sources):
                           "or choose another --out")
 
 
+def nearest_existing(path: str) -> str:
+    """``path`` itself if it exists, else its nearest existing ancestor (absolute)."""
+    p = os.path.abspath(path)
+    while not os.path.exists(p) and os.path.dirname(p) != p:
+        p = os.path.dirname(p)
+    return p
+
+
 def precheck_out_dir(out_dir: str):
     """Fail early, without creating anything, when ``out_dir`` cannot become a writable folder."""
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise OutputError(f"--out {out_dir}: exists and is not a folder; choose another --out")
-    parent = os.path.abspath(out_dir)
-    while not os.path.exists(parent):
-        up = os.path.dirname(parent)
-        if up == parent:
-            break
-        parent = up
+    parent = nearest_existing(out_dir)
     if not os.path.isdir(parent):
         raise OutputError(f"--out {out_dir}: cannot create the folder ({parent} is a file, not a "
                           "folder); choose another --out")
