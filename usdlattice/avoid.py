@@ -18,7 +18,7 @@ import numpy as np
 
 from . import constants as K
 from .arap import precompute
-from .body import frame_penetration, joint_classes, rigid_bones
+from .body import body_points, frame_penetration, joint_classes, rigid_bones
 from .constraints import Targets, paper_targets
 from .lattice import Lattice, build, deform_points
 from .pose import refit
@@ -89,11 +89,19 @@ def _ground(P, in_body, up, settings: Settings) -> float:
     the ``--ground`` mesh under the body."""
     if settings.ground is not None:
         return float(settings.ground)
-    sel = P[:, in_body] if np.any(in_body) else P
+    sel = body_points(P, in_body)
     if settings.ground_heights is not None:
         pts = sel.reshape(-1, 3)
         return float(min(settings.ground_heights.height(pts).min(), pts[:, up].min()))
     return float(sel[..., up].min())
+
+
+def body_lattice(P, in_body, up, ground, settings: Settings) -> Lattice:
+    """The paper's lattice: the box of every frame's body joints, padded by the body
+    radius, its bottom layer on the ground."""
+    pts = body_points(P, in_body).reshape(-1, 3)
+    return build(pts.min(0), pts.max(0), settings.cell_size, up, ground,
+                 pad=settings.body_radius, max_vertices=settings.max_vertices)
 
 
 def pinned_vertices(lat: Lattice, settings: Settings) -> np.ndarray:
@@ -130,10 +138,8 @@ def deform_paper(motion: Motion, obstacles: Obstacles, settings: Settings,
     chained, in_body = joint_classes(P, motion.parents)
     ground = _ground(P, in_body, up, settings)
     pen_before = frame_penetration(P, bones, obstacles, settings.body_radius)
-    body_P = P[:, in_body] if np.any(in_body) else P
-    lo, hi = body_P.reshape(-1, 3).min(0), body_P.reshape(-1, 3).max(0)
-    lat = build(lo, hi, settings.cell_size, up, ground, pad=settings.body_radius,
-                max_vertices=settings.max_vertices)
+    body_P = body_points(P, in_body)
+    lat = body_lattice(P, in_body, up, ground, settings)
     tm["lattice"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -42,7 +42,7 @@ import numpy as np
 from . import constants as K
 from .arap import precompute
 from .avoid import (Deformation, LatticeSolve, _animated_mask, _ground, _sphere_like,
-                    pinned_vertices)
+                    body_lattice, pinned_vertices)
 from .body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
                    sphere_gaps)
 from .constraints import Targets
@@ -306,9 +306,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     gap = g.min(axis=(1, 2)) if g.size else np.full(F, np.inf)
     active = gap < mg
     if not np.any(active) or len(bones) == 0:
-        lat = build(P[:, in_body].reshape(-1, 3).min(0) if np.any(in_body) else P.reshape(-1, 3).min(0),
-                    P[:, in_body].reshape(-1, 3).max(0) if np.any(in_body) else P.reshape(-1, 3).max(0),
-                    settings.cell_size, up, ground, pad=rb, max_vertices=settings.max_vertices)
+        lat = body_lattice(P, in_body, up, ground, settings)
         solve = LatticeSolve(lattice=lat, U=lat.vertices(), targets=Targets.empty(),
                              pinned=np.zeros(0, np.int64), frames=np.zeros(F))
         return Deformation(world=motion.world.copy(), Q=P.copy(), bones=bones, nonrigid=nonrigid,
@@ -341,7 +339,6 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     body_pts = np.flatnonzero(in_body)
     world = motion.world.copy()
     Q = P.copy()
-    R_clear = radii + rb + mg          # clearance radius per (F,S)
     iterations = 0
     max_it = max(int(settings.max_iterations), 1)
     residuals = []

@@ -69,6 +69,11 @@ def joint_classes(P: np.ndarray, parents: np.ndarray):
     return chained, in_body
 
 
+def body_points(P: np.ndarray, in_body: np.ndarray) -> np.ndarray:
+    """Positions of the body joints, ``(F,k,3)`` (all joints when none is body)."""
+    return P[:, in_body] if np.any(in_body) else P
+
+
 def segment_distance(X: np.ndarray, A: np.ndarray, B: np.ndarray):
     """Distance from points to segments, and the closest parameter.
 

@@ -11,7 +11,7 @@ import os
 
 import numpy as np
 
-from .body import joint_classes, rigid_bones
+from .body import body_points, joint_classes, rigid_bones
 from .errors import SkeletonError
 from .metrics import evaluate
 
@@ -56,7 +56,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         P = sd.motion.positions
         bones, _ = rigid_bones(P, sd.motion.parents)
         _, in_body = joint_classes(P, sd.motion.parents)
-        ground = float(P[:, in_body][..., sd.motion.up].min()) if np.any(in_body) else 0.0
+        ground = float(body_points(P, in_body)[..., sd.motion.up].min())
         m = evaluate(P, res_P, bones, obst, body_radius, sd.motion.up, ground, sd.motion.times,
                      s_info.tcps, in_body)
         m.update({"skeleton": path, "frames": sd.motion.n_frames})
@@ -166,12 +166,12 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
 
     pb = frame_penetration(source_P, bones, obst, body_radius)
     pa = frame_penetration(sd.motion.positions, bones, obst, body_radius)
-    ground = float(source_P[:, in_body][..., sd.motion.up].min()) if np.any(in_body) else 0.0
+    ground = float(body_points(source_P, in_body)[..., sd.motion.up].min())
     lat = _lattice_from_stage(stage, info.meters_per_unit, str(skel_prim.GetPath()))
     if lat is None:
         from .lattice import build
 
-        sel_P = source_P[:, in_body] if np.any(in_body) else source_P
+        sel_P = body_points(source_P, in_body)
         L = build(sel_P.reshape(-1, 3).min(0), sel_P.reshape(-1, 3).max(0), 0.1, sd.motion.up,
                   ground, pad=body_radius, max_vertices=2_000_000)
         V = L.vertices()

@@ -121,7 +121,6 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
     W : (F,J,4,4) float
     """
     W = W.copy()
-    F = W.shape[0]
     for c, (h, k, a) in enumerate(chains):
         b = beta[:, c]
         sel = np.flatnonzero(b > 0)
