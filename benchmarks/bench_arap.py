@@ -71,16 +71,20 @@ def _make(solver):
 
 
 def measure(solvers, shape, repeats):
-    """Median precompute and solve times (s) and the last result, per solver.
+    """Median precompute and solve times (s), the last result, and the total
+    time of every run, per solver.
 
     Several solvers are run interleaved (one repetition of each in turn), so that
-    the load of a shared machine affects them alike.
+    the load of a shared machine affects them alike; :func:`paired_ratio` compares
+    the runs of one round.
     """
     V, T, fixed, bc = setup(shape)
     make = {k: _make(v) for k, v in solvers.items()}
     pre = {k: [] for k in solvers}
     sol = {k: [] for k in solvers}
     U = {}
+    for k in solvers:  # one unmeasured round: first-call costs (caches, BLAS set-up)
+        make[k](V, T, fixed).solve(bc)
     for _ in range(repeats):
         for k in solvers:
             t0 = time.perf_counter()
@@ -91,7 +95,14 @@ def measure(solvers, shape, repeats):
             pre[k].append(t1 - t0)
             sol[k].append(t2 - t1)
             del s
-    return {k: (statistics.median(pre[k]), statistics.median(sol[k]), U[k]) for k in solvers}, V
+    return {k: (statistics.median(pre[k]), statistics.median(sol[k]), U[k],
+                [p + q for p, q in zip(pre[k], sol[k])]) for k in solvers}, V
+
+
+def paired_ratio(slow, fast):
+    """Median and smallest of ``slow[i] / fast[i]`` over rounds (totals of one round)."""
+    r = [a / b for a, b in zip(slow, fast)]
+    return statistics.median(r), min(r)
 
 
 def load_reference(path):
@@ -148,7 +159,8 @@ def fmt(x, digits=3):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="skip libigl on 30x60x40")
-    ap.add_argument("--repeats", type=int, default=5, help="runs per small case")
+    ap.add_argument("--repeats", type=int, default=9, help="runs per small case")
+    ap.add_argument("--shapes", help="only these lattices, e.g. 10x10x18,7x29x19")
     ap.add_argument("--reference", metavar="FILE",
                     help="another arap_grid.py to time in the same run (before/after)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
@@ -159,22 +171,31 @@ def main(argv=None):
     ref = load_reference(args.reference) if args.reference else None
 
     rows = []
-    for shape in SHAPES:
+    shapes = SHAPES if not args.shapes else [tuple(int(v) for v in x.split("x"))
+                                             for x in args.shapes.split(",")]
+    for shape in shapes:
         n = int(np.prod(shape))
         big = n > BIG
         solvers = {"ours": "ours"}
         if ref is not None:
             solvers["ref"] = ref
+        if not big:
+            solvers["igl"] = "igl"  # interleaved with ours, round by round
         res, V = measure(solvers, shape, 3 if big else args.repeats)
-        po, so, Uo = res["ours"]
+        if big and not args.quick:
+            res.update(measure({"igl": "igl"}, shape, 1)[0])
+        po, so, Uo, to = res["ours"]
         pr = res["ref"][0] + res["ref"][1] if ref is not None else None
-        pi = si = dev = None
-        if not (big and args.quick):
-            (pi, si, Ui), = measure({"igl": "igl"}, shape, 1 if big else args.repeats)[0].values()
+        pi = si = dev = ratio = None
+        if "igl" in res:
+            pi, si, Ui, ti = res["igl"]
             dev = float(np.linalg.norm(Uo - Ui, axis=1).max()
                         / np.linalg.norm(V.max(0) - V.min(0)))
+            # small lattices: median and worst of the per-round ratios; the big
+            # one: libigl once against the median of ours
+            ratio = paired_ratio(ti, to) if not big else ((pi + si) / (po + so),) * 2
         rss = isolated(shape)["rss_mb"] if big else None
-        rows.append((shape, n, po, so, pi, si, dev, rss, pr))
+        rows.append((shape, n, po, so, pi, si, ratio, dev, rss, pr))
         print(f"done {shape}", file=sys.stderr, flush=True)
     mem = isolated(MEMORY_SHAPE)
 
@@ -183,18 +204,19 @@ def main(argv=None):
     print()
     ref_cols = " | reference total | ours vs reference" if ref is not None else ""
     print("| lattice | vertices | ours pre | ours solve | ours total | igl pre | igl solve "
-          "| igl total | speed-up (total) | max dev / diag | ours peak RSS MB" + ref_cols + " |")
-    print("|---|---|---|---|---|---|---|---|---|---|---" + ("|---|---" if ref else "") + "|")
-    for shape, n, po, so, pi, si, dev, rss, pr in rows:
+          "| igl total | speed-up (median) | speed-up (worst round) | max dev / diag "
+          "| ours peak RSS MB" + ref_cols + " |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---" + ("|---|---" if ref else "") + "|")
+    for shape, n, po, so, pi, si, ratio, dev, rss, pr in rows:
         it = None if pi is None else pi + si
-        ratio = None if it is None else it / (po + so)
+        r_med, r_min = ratio if ratio is not None else (None, None)
         extra = f" | {fmt(pr)} | {fmt(pr / (po + so), 1)}" if ref is not None else ""
         print(f"| {'x'.join(map(str, shape))} | {n} | {fmt(po)} | {fmt(so)} | {fmt(po + so)} "
-              f"| {fmt(pi)} | {fmt(si)} | {fmt(it)} | {fmt(ratio, 1)} "
+              f"| {fmt(pi)} | {fmt(si)} | {fmt(it)} | {fmt(r_med, 1)} | {fmt(r_min, 1)} "
               f"| {'-' if dev is None else f'{dev:.1e}'} | {fmt(rss, 0)}{extra} |")
     print(f"| {'x'.join(map(str, MEMORY_SHAPE))} | {int(np.prod(MEMORY_SHAPE))} "
           f"| {fmt(mem['pre'])} | {fmt(mem['solve'])} | {fmt(mem['pre'] + mem['solve'])} "
-          f"| - | - | - | - | - | {fmt(mem['rss_mb'], 0)}" + (" | - | -" if ref else "") + " |")
+          f"| - | - | - | - | - | - | {fmt(mem['rss_mb'], 0)}" + (" | - | -" if ref else "") + " |")
     return 0
 
 

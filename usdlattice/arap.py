@@ -1,7 +1,8 @@
 """As-rigid-as-possible deformation of the lattice.
 
 ``precompute(V, T, fixed, solver=...)`` factors the problem for one set of fixed
-vertices; ``.solve(bc, U0)`` deforms. Two backends:
+vertices (``precompute_lattice(lat, fixed, ...)`` for the Kuhn tets of a
+:class:`usdlattice.lattice.Lattice`); ``.solve(bc, U0)`` deforms. Two backends:
 
 - ``"igl"``: libigl's ``arap_precomputation`` / ``arap_solve`` on the tetrahedra
   (the reference).
@@ -92,3 +93,23 @@ def precompute(V, T, fixed, solver="igl", iterations=ARAP_ITERATIONS):
 
         return GridArap(V, T, fixed, iterations)
     raise ValueError(f"unknown ARAP solver {solver!r}")
+
+
+def precompute_lattice(lat, fixed, solver="igl", iterations=ARAP_ITERATIONS):
+    """:func:`precompute` on the Kuhn tetrahedra of a regular lattice.
+
+    Our backend works on the grid directly, so the tetrahedra are only built
+    for libigl.
+
+    Parameters
+    ----------
+    lat : usdlattice.lattice.Lattice
+    fixed : (k,) int
+    solver : {"igl", "ours"}
+    iterations : int
+    """
+    if solver == "ours":
+        from .arap_grid import GridArap  # noqa: WPS433
+
+        return GridArap.on_lattice(lat, fixed, iterations)
+    return precompute(lat.vertices(), lat.tets(), fixed, solver=solver, iterations=iterations)

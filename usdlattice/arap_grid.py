@@ -69,9 +69,6 @@ _BLAS_THREADS = 1
 # Kuhn lattices whose band factor costs at most this many (free vertices x
 # bandwidth^2) use a banded Cholesky instead of the nested dissection.
 _BAND_FLOPS = 3e8
-# Fronts eliminating at most this many unknowns keep the inverse of their
-# diagonal factor block for the triangular solves.
-_INVERSE_MAX = 200
 # Nested dissection: boxes with at most this many vertices are dense leaves.
 _LEAF = 160
 # A single-precision factor whose relative error on a smooth vector exceeds this
@@ -119,12 +116,19 @@ class GridArap:
         The constrained system is singular (e.g. nothing fixed).
     """
 
-    def __init__(self, V, T, fixed, iterations=ARAP_ITERATIONS):
+    def __init__(self, V, T, fixed, iterations=ARAP_ITERATIONS, grid=None):
         self.V = np.ascontiguousarray(V, dtype=np.float64)
-        self.T = np.ascontiguousarray(T, dtype=np.int64)
+        self.T = None if T is None else np.ascontiguousarray(T, dtype=np.int64)
         self.fixed = np.ascontiguousarray(np.asarray(fixed, dtype=np.int64).ravel())
         self.iterations = int(iterations)
-        n, m = len(self.V), len(self.T)
+        n = len(self.V)
+        if grid is not None:
+            shape, h = tuple(int(v) for v in grid[0]), np.asarray(grid[1], dtype=np.float64)
+            m = 6 * int(np.prod(np.asarray(shape) - 1))
+        elif self.T is None:
+            raise ValueError("GridArap needs the tetrahedra or the grid")
+        else:
+            m = len(self.T)
         self.n, self.m = n, m
         if len(np.unique(self.fixed)) != len(self.fixed):
             raise ValueError("fixed vertex indices must be unique")
@@ -134,7 +138,10 @@ class GridArap:
         is_free[self.fixed] = False
         self.free = np.flatnonzero(is_free)
         with _blas_threads(_BLAS_THREADS):
-            grid = _kuhn_grid(self.V, self.T)
+            if grid is None:
+                grid = _kuhn_grid(self.V, self.T)
+            else:
+                grid = shape, h
             if grid is not None:
                 self._local = _KuhnLocal(*grid)
                 self._setup_stencil(is_free)
@@ -143,6 +150,16 @@ class GridArap:
                 self._setup_sparse(is_free)
 
     # ------------------------------------------------------------------ setup
+    @classmethod
+    def on_lattice(cls, lat, fixed, iterations=ARAP_ITERATIONS):
+        """The solver for a :class:`usdlattice.lattice.Lattice` and its Kuhn tets.
+
+        Same as ``GridArap(lat.vertices(), lat.tets(), fixed, iterations)``
+        without building the tetrahedra or recognising the grid in them.
+        """
+        return cls(lat.vertices(), None, fixed, iterations,
+                   grid=(lat.shape, np.broadcast_to(np.asarray(lat.h, dtype=np.float64), (3,))))
+
     def _setup_stencil(self, is_free):
         """Kuhn lattice: stencil Laplacian straight into the solver's order.
 
@@ -252,13 +269,15 @@ class GridArap:
             return U
         Ut = np.ascontiguousarray(U.T)  # (3,n): the local step works per coordinate
         fv = self._fv
-        x = np.ascontiguousarray(U[fv])  # free unknowns in elimination order
-        rhs_fixed = self._A_fb @ bc
+        # free unknowns in elimination order, one column per coordinate
+        x = np.asfortranarray(U[fv])
+        rhs_fixed = np.asfortranarray(self._A_fb @ bc)
+        b = np.empty_like(x)
         loc = self._local
         with _blas_threads(_BLAS_THREADS):
             for _ in range(self.iterations):
                 rhs = loc.step(Ut)  # (3,n)
-                b = rhs[:, fv].T - rhs_fixed
+                np.subtract(rhs[:, fv].T, rhs_fixed, out=b)
                 self._solver.update(x, b)
                 Ut[:, fv] = x.T
         return np.ascontiguousarray(Ut.T)
@@ -390,16 +409,29 @@ class _KuhnLocal:
                 hi[a + 1] = slice(1, self.shape[a])
                 w = self.vol / self.h[a]
                 self._rhs_slices.append((tuple(lo), tuple(hi), w))
+            # per axis, the edge vectors of the whole grid (float32): every
+            # gradient column is a slice of one of them (a copy, not a subtract)
+            self._diff = []
+            for a in range(3):
+                hi = [slice(None)] * 4
+                lo = [slice(None)] * 4
+                hi[a + 1] = slice(1, None)
+                lo[a + 1] = slice(0, -1)
+                D = np.empty(self._edge[a].shape, dtype=np.float32)
+                self._diff.append((D, tuple(hi), tuple(lo)))
             cshape = (3,) + self.cells
             self._blocks = []
             for p, a, off in self.steps:
                 blk = self._R[:, a, p * C:(p + 1) * C]
                 blk.shape = cshape  # a view, never a copy
-                self._blocks.append((blk, a, self._slice(off), self._slice(off, a)))
+                lo = self._slice(off)
+                self._blocks.append((blk, self._diff[a][0][lo], self._edge[a][lo]))
         R = self._R
         G = Ut.reshape(3, nx, ny, nz)
-        for blk, a, lo, hi in self._blocks:
-            np.subtract(G[hi], G[lo], out=blk)
+        for D, hi, lo in self._diff:
+            np.subtract(G[hi], G[lo], out=D)
+        for blk, src, _ in self._blocks:
+            np.copyto(blk, src)
         if not self.uniform:
             for a in range(3):
                 R[:, a] *= np.float32(1.0 / self.h[a])
@@ -407,8 +439,8 @@ class _KuhnLocal:
         # right-hand side: sum over edges of +-(vol / h_a) R[:, a]
         for a in range(3):
             self._edge[a].fill(0.0)
-        for blk, a, lo, _ in self._blocks:
-            self._edge[a][lo] += blk
+        for blk, _, dst in self._blocks:
+            np.add(dst, blk, out=dst)
         rhs = self._rhs
         rhs.fill(0.0)
         for a, (lo, hi, w) in enumerate(self._rhs_slices):
@@ -883,8 +915,11 @@ class _Banded:
             raise np.linalg.LinAlgError("ARAP system is not positive definite")
 
     def update(self, x, b):
-        """``x <- A^-1 b`` (in place)."""
-        x[...], _ = lapack.dpbtrs(self._c, b, lower=1)
+        """``x <- A^-1 b`` (in place; no copy when ``x`` is Fortran-ordered)."""
+        np.copyto(x, b)
+        y, info = lapack.dpbtrs(self._c, x, lower=1, overwrite_b=1)
+        if y is not x:
+            x[...] = y
 
 
 class _Refined:
@@ -1070,7 +1105,6 @@ class _GridCholesky:
         trsm = blas.strsm if single else blas.dtrsm
         syrk = blas.ssyrk if single else blas.dsyrk
         trtri = lapack.strtri if single else lapack.dtrtri
-        self._trsm = trsm
         nu = A.shape[0]
         indptr, indices, data = A.indptr, A.indices, A.data
         if self._structs is None:
@@ -1125,14 +1159,16 @@ class _GridCholesky:
                 if b:
                     BS = trsm(1.0, Lss, BS, side=1, lower=1, trans_a=1, overwrite_b=1)
                     BB = syrk(-1.0, BS, beta=1.0, c=BB, trans=0, lower=1, overwrite_c=1)
-                if s <= _INVERSE_MAX:
-                    # OpenBLAS's trsm with 3 right-hand sides is several times slower
-                    # than a product with the explicit inverse (cheap to form here)
-                    Lss, info = trtri(Lss, lower=1, overwrite_c=1)
-                    if info != 0:
-                        raise np.linalg.LinAlgError("ARAP system is not positive definite")
-                    Lss = np.ascontiguousarray(np.tril(Lss))
-                fac.append((s0, s1, Lss, BS if b else None, B if b else None, s <= _INVERSE_MAX))
+                # every front keeps the inverse of its diagonal factor block: OpenBLAS's
+                # trsm with 3 right-hand sides is several times slower than a product
+                # with the explicit inverse (its cost, s^3/3, is potrf's), and single
+                # precision loses nothing measurable by it (the residual correction of
+                # _Refined absorbs the rest)
+                Lss, info = trtri(Lss, lower=1, overwrite_c=1)
+                if info != 0:
+                    raise np.linalg.LinAlgError("ARAP system is not positive definite")
+                Lss = np.ascontiguousarray(np.tril(Lss))
+                fac.append((s0, s1, Lss, BS if b else None, B if b else None))
                 del Lss
             if b:
                 upd[k] = BB
@@ -1142,26 +1178,17 @@ class _GridCholesky:
     def solve(self, y):
         """Solve ``A x = y`` in place; ``y`` (f,r) C-ordered, of the factor's dtype.
 
-        Node blocks are ``(s0, s1, D, W, B, inv)``: ``D`` the diagonal block's
-        Cholesky factor, or its inverse when ``inv``; ``W`` the block below it
-        (rows ``B``).
+        Node blocks are ``(s0, s1, Dinv, W, B)``: ``Dinv`` the inverse of the
+        diagonal block's Cholesky factor, ``W`` the block below it (rows ``B``).
         """
-        trsm = self._trsm
-        for s0, s1, D, W, B, inv in self._fac:
+        for s0, s1, D, W, B in self._fac:
             ys = y[s0:s1]
-            if inv:
-                ys[...] = D @ ys
-            else:
-                # ys^T <- ys^T L^-T, i.e. ys <- L^-1 ys (in place: ys^T is F-contiguous)
-                trsm(1.0, D, ys.T, side=1, lower=1, trans_a=1, overwrite_b=1)
+            ys[...] = D @ ys
             if B is not None:
                 y[B] -= W @ ys
-        for s0, s1, D, W, B, inv in reversed(self._fac):
+        for s0, s1, D, W, B in reversed(self._fac):
             ys = y[s0:s1]
             if B is not None:
                 ys -= W.T @ y[B]
-            if inv:
-                ys[...] = D.T @ ys
-            else:
-                trsm(1.0, D, ys.T, side=1, lower=1, trans_a=0, overwrite_b=1)
+            ys[...] = D.T @ ys
         return y

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import constants as K
-from .arap import precompute
+from .arap import precompute_lattice
 from .body import body_points, frame_penetration, joint_classes, rigid_bones
 from .constraints import Targets, paper_targets
 from .lattice import Lattice, build, deform_points
@@ -158,7 +158,7 @@ def deform_paper(motion: Motion, obstacles: Obstacles, settings: Settings,
     else:
         fixed = np.concatenate([targets.index, pinned])
         bc = np.concatenate([targets.position, V[pinned]])
-        solver = precompute(V, lat.tets(), fixed, solver=settings.solver)
+        solver = precompute_lattice(lat, fixed, solver=settings.solver)
         U = solver.solve(bc)
     tm["arap"] = time.perf_counter() - t0
 

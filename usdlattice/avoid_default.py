@@ -40,7 +40,7 @@ import time
 import numpy as np
 
 from . import constants as K
-from .arap import precompute
+from .arap import precompute_lattice
 from .avoid import (Deformation, LatticeSolve, _animated_mask, _ground, _sphere_like,
                     body_lattice, pinned_vertices)
 from .body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
@@ -193,7 +193,6 @@ class _Window:
         self.lat = build(lo, hi, settings.cell_size, up, ground, pad=pad,
                          max_vertices=settings.max_vertices)
         self.V = self.lat.vertices()
-        self.T = None
         self.disp = {}          # vertex -> accumulated displacement (3,)
         self.solvers = {}       # frozenset(fixed) -> solver
         self.U = self.V.copy()
@@ -249,9 +248,7 @@ class _Window:
         fixed = np.concatenate([idx, pinned])
         key = fixed.tobytes()
         if key not in self.solvers:
-            if self.T is None:
-                self.T = self.lat.tets()
-            self.solvers = {key: precompute(self.V, self.T, fixed, solver=self.settings.solver)}
+            self.solvers = {key: precompute_lattice(self.lat, fixed, solver=self.settings.solver)}
             self.factorisations += 1
         solver = self.solvers[key]
         # later solves start from the previous one: fewer local/global steps suffice
