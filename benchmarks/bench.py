@@ -78,18 +78,24 @@ def bench_pose(repeats: int = 21):
             "per_frame_us": 1e6 * t / W.shape[0], "plan_s": t_plan}
 
 
-def bench_apply(shot: Path, out: Path, extra=()):
+def bench_apply(shot: Path, out: Path, extra=(), runs: int = 3):
+    """``usdlattice apply`` in ``runs`` fresh processes: median and slowest wall
+    time, and the ``--report`` stage timings of the median run."""
     report = out / f"{shot.stem}.json"
     cmd = [sys.executable, "-m", "usdlattice", "apply", str(shot), "--out", str(out),
-           "--report", str(report), "--quiet", *extra]
-    t0 = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if r.returncode != 0:
-        return {"shot": shot.stem, "error": r.stderr.strip()}
-    rep = json.loads(report.read_text())
+           "--report", str(report), "--quiet", "--force", *extra]
+    done = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if r.returncode != 0:
+            return {"shot": shot.stem, "error": r.stderr.strip()}
+        done.append((wall, json.loads(report.read_text())))
+    done.sort(key=lambda d: d[0])
+    wall, rep = done[len(done) // 2]
     sk = rep["skeletons"][0]
-    return {"shot": shot.stem, "wall_s": wall, "frames": sk["frames"],
+    return {"shot": shot.stem, "wall_s": wall, "wall_max_s": done[-1][0], "frames": sk["frames"],
             "vertices": sk["lattice"]["vertices"], "iterations": sk["iterations"],
             "stages": sk["timings_s"], "total_s": rep["timings_s"]["total"]}
 
@@ -98,6 +104,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--quick", action="store_true", help="skip libigl on 30x60x40")
     p.add_argument("--skip-arap", action="store_true")
+    p.add_argument("--runs", type=int, default=3, help="fresh-process runs per apply row")
     a = p.parse_args(argv)
     print(f"machine: {machine()}\n")
     if not a.skip_arap:
@@ -123,19 +130,22 @@ def main(argv=None) -> int:
         print("(../shared/data/shots absent: apply table skipped)")
         return 0
     print("## Whole `usdlattice apply` (fresh process, process start included)\n")
-    print("| shot | cell (m) | frames | lattice vertices | iterations | wall (s) | read | "
-          "constraints | arap | pose | feet | write+report total (s) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"Wall time: median and slowest of {a.runs} runs; stages (s) from the median "
+          "run's `--report`.\n")
+    print("| shot | cell (m) | frames | lattice vertices | iterations | wall (s) | slowest (s) "
+          "| read | constraints | arap | pose | feet | in-process total (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for cell in ("0.1", "0.05"):
             for shot in shots:
-                r = bench_apply(shot, Path(tmp) / cell, ["--cell-size", cell])
+                r = bench_apply(shot, Path(tmp) / cell, ["--cell-size", cell], a.runs)
                 if "error" in r:
                     print(f"| {shot.stem} | {cell} | error: {r['error']} |")
                     continue
                 s = r["stages"]
                 print(f"| {r['shot']} | {cell} | {r['frames']} | {r['vertices']} | "
-                      f"{r['iterations']} | {r['wall_s']:.2f} | {s.get('read', 0):.3f} | "
+                      f"{r['iterations']} | {r['wall_s']:.2f} | {r['wall_max_s']:.2f} "
+                      f"| {s.get('read', 0):.3f} | "
                       f"{s.get('constraints', 0):.3f} | {s.get('arap', 0):.3f} | "
                       f"{s.get('pose', 0):.3f} | {s.get('feet', 0):.3f} | {r['total_s']:.2f} |")
     return 0

@@ -37,6 +37,7 @@ class Options:
     max_iterations: int | None = None
     solver: str = "ours"
     max_vertices: int = K.MAX_VERTICES
+    jobs: int = 0
     ground: str | None = None
     report: str | None = None
     force: bool = False
@@ -81,7 +82,7 @@ def _settings_for(sd, opts: Options, warn) -> tuple:
     cli = dict(cell_size=opts.cell_size, body_radius=opts.body_radius, margin=opts.margin,
                method=opts.method, max_iterations=opts.max_iterations, ground=opts.ground)
     eff = resolve(cli, authored)
-    s = Settings(solver=opts.solver, max_vertices=opts.max_vertices)
+    s = Settings(solver=opts.solver, max_vertices=opts.max_vertices, jobs=opts.jobs)
     for k in ("cell_size", "body_radius", "margin", "method", "max_iterations"):
         if eff.get(k) is not None:
             setattr(s, k, type(getattr(s, k))(eff[k]))
@@ -231,7 +232,8 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
             "metrics": {k: v for k, v in metrics.items() if k != "penetration_m"},
             "iterations": res.iterations,
             "clearance_deficit_m_by_iteration": [round(r, 6) for r in res.residuals],
-            "arap": {"factorisations": res.factorisations, "solves": res.arap_solves},
+            "arap": {"factorisations": res.factorisations, "solves": res.arap_solves,
+                     "jobs": res.jobs},
             "settings": eff_out,
             "notes": list(res.notes),
             "timings_s": {k: round(v, 4) for k, v in ts.items()},

@@ -36,6 +36,7 @@ class Settings:
     max_iterations: int = K.MAX_ITERATIONS
     solver: str = "ours"
     max_vertices: int = K.MAX_VERTICES
+    jobs: int = 0  # worker processes for the time windows; 0: one per available core
     ground: float | None = None
     ground_heights: object = None  # callable (x, z) -> height, for --ground meshes
 
@@ -73,6 +74,8 @@ class Deformation:
     #: ARAP factorisations computed and ARAP solves run.
     factorisations: int = 1
     arap_solves: int = 1
+    #: Processes that solved the lattices (see usdlattice.workers).
+    jobs: int = 1
 
 
 def _animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

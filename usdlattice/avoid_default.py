@@ -51,6 +51,7 @@ from .lattice import build, deform_points
 from .metrics import planted
 from .pose import refit
 from .types import Motion, Obstacles
+from .workers import WindowPool
 
 #: Ramp of the temporal blend, seconds (min, max).
 RAMP_S = (0.2, 0.5)
@@ -340,73 +341,74 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     max_it = max(int(settings.max_iterations), 1)
     residuals = []
     cur = P
-    for it in range(max_it + 1):
-        t0 = time.perf_counter()
-        depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
-        # depth here already includes the margin (clearance)
-        actual = depth - mg
-        residuals.append(float(depth.max()) if depth.size else 0.0)
-        if it > 0 and (actual.size == 0 or actual.max() <= 0.0):
+    # workers fork here, each with a copy of the windows (see usdlattice.workers)
+    pool = WindowPool(windows, settings.jobs)
+    with pool:
+        for it in range(max_it + 1):
+            t0 = time.perf_counter()
+            depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
+            # depth here already includes the margin (clearance)
+            actual = depth - mg
+            residuals.append(float(depth.max()) if depth.size else 0.0)
+            if it > 0 and (actual.size == 0 or actual.max() <= 0.0):
+                tm["constraints"] += time.perf_counter() - t0
+                break
+            if it == max_it:
+                tm["constraints"] += time.perf_counter() - t0
+                break
+            iterations = it + 1
+            any_change = False
+            for win in windows:
+                win.begin()
+                fr = win.frames
+                sub_depth = depth[fr]
+                ff, bb, ss = np.nonzero(sub_depth > 1e-4)
+                for f_local, b, s in zip(ff, bb, ss):
+                    f = fr[f_local]
+                    if w[f] < 1.0 - 1e-9:
+                        continue
+                    a_j, b_j = bones[b]
+                    A, B = cur[f, a_j], cur[f, b_j]
+                    par = sparam[f, b, s]
+                    x = A + par * (B - A)
+                    c = centers[f, s]
+                    n = x - c
+                    nn = np.linalg.norm(n)
+                    if nn < 1e-9:
+                        n = np.eye(3)[up]
+                    else:
+                        n = n / nn
+                    delta = (GAIN if it > 0 else 1.0) * sub_depth[f_local, b, s] * n
+                    # rest-space points whose cells are moved: the closest point and the bone's joints
+                    As, Bs = P[f, a_j], P[f, b_j]
+                    xs = As + par * (Bs - As)
+                    pts = np.stack([xs, As, Bs])
+                    corners, _ = win.lat.locate(pts)
+                    win.add(np.unique(corners.ravel()), delta, reuse=it > 0 and REUSE)
+                any_change |= win.commit()
             tm["constraints"] += time.perf_counter() - t0
-            break
-        if it == max_it:
-            tm["constraints"] += time.perf_counter() - t0
-            break
-        iterations = it + 1
-        any_change = False
-        for win in windows:
-            win.begin()
-            fr = win.frames
-            sub_depth = depth[fr]
-            ff, bb, ss = np.nonzero(sub_depth > 1e-4)
-            for f_local, b, s in zip(ff, bb, ss):
-                f = fr[f_local]
-                if w[f] < 1.0 - 1e-9:
-                    continue
-                a_j, b_j = bones[b]
-                A, B = cur[f, a_j], cur[f, b_j]
-                par = sparam[f, b, s]
-                x = A + par * (B - A)
-                c = centers[f, s]
-                n = x - c
-                nn = np.linalg.norm(n)
-                if nn < 1e-9:
-                    n = np.eye(3)[up]
-                else:
-                    n = n / nn
-                delta = (GAIN if it > 0 else 1.0) * sub_depth[f_local, b, s] * n
-                # rest-space points whose cells are moved: the closest point and the bone's joints
-                As, Bs = P[f, a_j], P[f, b_j]
-                xs = As + par * (Bs - As)
-                pts = np.stack([xs, As, Bs])
-                corners, _ = win.lat.locate(pts)
-                win.add(np.unique(corners.ravel()), delta, reuse=it > 0 and REUSE)
-            any_change |= win.commit()
-        tm["constraints"] += time.perf_counter() - t0
-        if not any_change:
-            break
-        t0 = time.perf_counter()
-        for win in windows:
-            if win.dirty:
-                win.solve()
-        tm["arap"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        disp = np.zeros_like(P)
-        for win in windows:
-            fr = win.frames
-            D = deform_points(win.lat, win.U, P[fr][:, body_pts])
-            disp[fr[:, None], body_pts[None, :]] = w[fr][:, None, None] * (D - P[fr][:, body_pts])
-        Q = P + smooth_in_time(disp, secs)
-        world = refit(motion.world, Q, motion.parents, chained, animated)
-        tm["pose"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        if chains:
-            b = beta * np.any(Q != P, axis=(1, 2))[:, None]
-            world = foot_ik(world, motion.world, motion.parents, chains, b)
-        tm["feet"] += time.perf_counter() - t0
-        cur = world[:, :, 3, :3]
-        if progress is not None:
-            progress("iterations", it + 1, max_it)
+            if not any_change:
+                break
+            t0 = time.perf_counter()
+            pool.solve([k for k, win in enumerate(windows) if win.dirty])
+            tm["arap"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            disp = np.zeros_like(P)
+            for win in windows:
+                fr = win.frames
+                D = deform_points(win.lat, win.U, P[fr][:, body_pts])
+                disp[fr[:, None], body_pts[None, :]] = w[fr][:, None, None] * (D - P[fr][:, body_pts])
+            Q = P + smooth_in_time(disp, secs)
+            world = refit(motion.world, Q, motion.parents, chained, animated)
+            tm["pose"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            if chains:
+                b = beta * np.any(Q != P, axis=(1, 2))[:, None]
+                world = foot_ik(world, motion.world, motion.parents, chains, b)
+            tm["feet"] += time.perf_counter() - t0
+            cur = world[:, :, 3, :3]
+            if progress is not None:
+                progress("iterations", it + 1, max_it)
 
     pen_after = frame_penetration(cur, bones, obstacles, rb)
     if pen_after.size and pen_after.max() > mg:
@@ -429,7 +431,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     return Deformation(world=world, Q=Q, bones=bones, nonrigid=nonrigid, chained=chained,
                        in_body=in_body, solves=solves, pen_before=pen_before, pen_after=pen_after,
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
-                       residuals=residuals, factorisations=factorisations, arap_solves=solves_n)
+                       residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
+                       jobs=pool.jobs)
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:

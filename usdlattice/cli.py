@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ARAP backend: our regular-grid solver (default) or libigl (reference)")
     a.add_argument("--max-vertices", metavar="N", type=_positive_count, default=K.MAX_VERTICES,
                    help=f"refuse lattices larger than this (default {K.MAX_VERTICES})")
+    a.add_argument("--jobs", metavar="N", type=_positive_count, default=0,
+                   help="worker processes for the default method's time windows (default: one "
+                        "per available core); the output does not depend on it")
     a.add_argument("--ground", metavar="PRIM_PATH",
                    help="a UsdGeom.Mesh used as the ground (default: the lowest joint height)")
     a.add_argument("--report", metavar="FILE.json", help="write a JSON report")
@@ -178,7 +181,8 @@ def _cmd_apply(args) -> int:
                    obstacles=args.obstacles, obstacle_skeletons=args.obstacle_skeletons,
                    cell_size=args.cell_size, body_radius=args.body_radius, margin=args.margin,
                    method=args.method, max_iterations=args.max_iterations, solver=args.solver,
-                   max_vertices=args.max_vertices, ground=args.ground, report=args.report,
+                   max_vertices=args.max_vertices, jobs=args.jobs, ground=args.ground,
+                   report=args.report,
                    force=args.force, render=args.render, movie=args.movie)
     bar = _Progress(enabled=not args.quiet and sys.stderr.isatty())
     warned = set()
