@@ -51,14 +51,15 @@ def main(argv=None):
                              pen["before"]["max"], pen["after"]["max"], pen["after"]["frames"],
                              m["foot_slip_m"]["max"], m["idle_displacement_m"]["mean"],
                              m["acceleration_ratio"], m["bone_length_change"]["max_relative"],
-                             sk["iterations"], wall))
+                             sk["iterations"], wall, m["plant_shift_m"]["max"]))
     print("| shot | method | pen. sum before → after (m) | removed | pen. max before → after (cm) "
-          "| frames > 5 mm after | foot slip max (cm) | idle disp. (mm) | accel. ratio "
-          "| bone Δ (rel) | iterations | wall (s) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| frames > 5 mm after | foot slip max (cm) | plant shift max (cm) | idle disp. (mm) "
+          "| accel. ratio | bone Δ (rel) | iterations | wall (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r[0]} | {r[1]} | {r[2]:.3f} → {r[3]:.3f} | {100 * r[4]:.0f} % | "
-              f"{100 * r[5]:.1f} → {100 * r[6]:.1f} | {r[7]} | {100 * r[8]:.2f} | {1000 * r[9]:.2f} | "
+              f"{100 * r[5]:.1f} → {100 * r[6]:.1f} | {r[7]} | {100 * r[8]:.2f} | "
+              f"{100 * r[14]:.2f} | {1000 * r[9]:.2f} | "
               f"{r[10]:.3f} | {r[11]:.1e} | {r[12]} | {r[13]:.2f} |")
     return 0
 

@@ -90,7 +90,10 @@ def test_far_frames_are_bit_identical(tmp_path):
     assert same > 45
 
 
-def test_obstacle_over_a_planted_foot_is_best_effort_and_said(tmp_path, capsys):
+def test_obstacle_over_a_planted_foot_moves_the_plant(tmp_path, capsys):
+    """A ball on a planted foot: the plant moves out of it as a whole. Its hip
+    cannot reach the new place at every frame of the stance, so the foot slides
+    by the rest, and the report says how much."""
     c = samples.clip("walk")
     # a ball sitting on the left foot's second plant (x 0.1, z 0.221 in the clip's frame)
     ball = samples.Sphere(name="OnFoot", radius=0.12, center=np.array([0.1, 0.1, 0.221]),
@@ -99,13 +102,57 @@ def test_obstacle_over_a_planted_foot_is_best_effort_and_said(tmp_path, capsys):
     samples.write_clip_stage(str(path), c, obstacles=[ball])
     rep = _report(tmp_path, path)
     sk = rep["skeletons"][0]
-    err = capsys.readouterr().err
+    capsys.readouterr()
+    m = sk["metrics"]
     assert sk["penetration_m"]["before"]["max"] > 0.05
-    # the feet stay planted, so some penetration must remain, and the tool says so
-    assert sk["penetration_m"]["after"]["max"] > 0.01
-    assert sk["notes"] and "best effort" in sk["notes"][0]
-    assert "best effort" in err
-    assert sk["metrics"]["foot_slip_m"]["max"] <= 0.01
+    assert sk["penetration_m"]["after"]["max"] <= 0.01
+    assert m["plant_shift_m"]["max"] > 0.1       # the step lands elsewhere
+    assert m["foot_slip_m"]["max"] < 0.1         # measured 6.7 cm
+    assert m["foot_slip_m"]["max"] < 0.5 * m["plant_shift_m"]["max"]
+
+
+def test_moved_plant_does_not_slide(tmp_path):
+    """A ball beside the right foot's plant, reachable: the plant moves as a
+    whole, the foot does not slide and the obstacle is cleared."""
+    from usdlattice.metrics import plant_slide
+
+    c = samples.clip("walk")
+    W = c.world_transforms()
+    P = W[:, :, 3, :3]
+    j = c.joints.index("Hips/UpperLeg_R/LowerLeg_R/Foot_R")
+    # the middle frame of the right foot's longest slow stretch near the ground
+    v = np.linalg.norm(np.diff(P[:, j], axis=0), axis=-1)
+    low = np.flatnonzero((v < 0.005) & (P[1:, j, 1] < P[:, j, 1].min() + 0.03))
+    f = int(low[len(low) // 2])
+    ball = samples.Sphere(name="BesideFoot", radius=0.1,
+                          center=P[f, j] + np.array([-0.12, 0.0, 0.0]), color=(0.8, 0.2, 0.2))
+    path = tmp_path / "beside.usda"
+    samples.write_clip_stage(str(path), c, obstacles=[ball])
+    sk = _report(tmp_path, path)["skeletons"][0]
+    m = sk["metrics"]
+    assert sk["penetration_m"]["before"]["max"] > 0.03
+    assert sk["penetration_m"]["after"]["max"] <= 0.01
+    assert m["foot_slip_m"]["max"] <= 0.005
+    assert m["plant_shift_m"]["max"] > 0.02
+
+
+def test_plant_slide_measures_drift_not_shift():
+    d = np.zeros((6, 1, 3))
+    plant = np.ones((6, 1), bool)
+    d[:, 0, 0] = 0.3                              # the plant moved as a whole
+    assert plant_slide_max(d, plant) == 0.0
+    d[3:, 0, 2] = 0.05                            # then it drifts 5 cm
+    assert abs(plant_slide_max(d, plant) - 0.05) < 1e-12
+    plant[4, 0] = False                           # two plants, each on its own:
+    assert abs(plant_slide_max(d, plant) - 0.05) < 1e-12   # frames 0-3 drift
+    d[:3, 0, 2] = 0.05                            # now frames 0-3 moved as a whole
+    assert plant_slide_max(d, plant) == 0.0
+
+
+def plant_slide_max(d, plant):
+    from usdlattice.metrics import plant_slide
+
+    return float(plant_slide(d, plant).max())
 
 
 def test_default_beats_the_paper_on_every_sample(tmp_path):

@@ -46,7 +46,7 @@ from .avoid import (Deformation, LatticeSolve, _animated_mask, _ground, _sphere_
 from .body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
                    sphere_gaps)
 from .constraints import Targets
-from .ik import foot_ik, leg_chains
+from .ik import foot_ik, leg_chains, plant_offsets, subtree
 from .lattice import build, deform_points
 from .metrics import planted
 from .pose import refit
@@ -327,12 +327,11 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     feet, plant = planted(P, up, settings.ground_heights or ground, dt, in_body)
     chains = leg_chains(motion.parents, P, feet)
     beta = np.zeros((F, len(chains)))
+    plants = np.zeros((F, len(chains)), bool)
     for c, (h, k, a) in enumerate(chains):
-        from .ik import subtree
-
         sub = subtree(motion.parents, a)
-        pl = plant[:, sub].any(axis=1).astype(float)
-        beta[:, c] = _blend_plants(pl, secs)
+        plants[:, c] = plant[:, sub].any(axis=1)
+        beta[:, c] = _blend_plants(plants[:, c].astype(float), secs)
 
     body_pts = np.flatnonzero(in_body)
     world = motion.world.copy()
@@ -403,8 +402,11 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             tm["pose"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             if chains:
-                b = beta * np.any(Q != P, axis=(1, 2))[:, None]
-                world = foot_ik(world, motion.world, motion.parents, chains, b)
+                offs = plant_offsets(world, motion.world, Q - P, chains, plants, up, beta)
+                # frames the deformation leaves alone keep their feet, unless their
+                # plant moves as a whole
+                moved = np.any(Q != P, axis=(1, 2))[:, None] | np.any(offs != 0, axis=2)
+                world = foot_ik(world, motion.world, motion.parents, chains, beta * moved, offs)
             tm["feet"] += time.perf_counter() - t0
             cur = world[:, :, 3, :3]
             if progress is not None:

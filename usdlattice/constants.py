@@ -31,3 +31,11 @@ PLANT_HEIGHT_FRAC = 0.06
 PLANT_SPEED_FRAC = 0.35
 #: Floor of the source's mean joint acceleration in the acceleration ratio (m/s^2).
 ACCEL_FLOOR = 1.0
+
+#: Fraction of a leg's length kept in reserve when a plant must move so that its
+#: hip can reach it (a fully straight leg has no room for the IK).
+LEG_RESERVE = 0.02
+#: Plant offsets shorter than this (m) are dropped: the plant stays exactly.
+PLANT_SHIFT_MIN = 1e-4
+#: Alternating projections when a plant is moved to where its hip can reach it.
+PLANT_PROJECTIONS = 64

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constants import ZERO_BONE
+from .constants import LEG_RESERVE, PLANT_PROJECTIONS, PLANT_SHIFT_MIN, ZERO_BONE
 from .pose import matrix_to_quat, polar, quat_to_matrix, swing
 
 
@@ -102,7 +102,106 @@ def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray):
     return chains
 
 
-def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta: np.ndarray):
+def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
+                  plants: np.ndarray, up: int, beta: np.ndarray | None = None) -> np.ndarray:
+    """Where each foot plant goes: one horizontal offset per plant, never a slide.
+
+    A planted foot is put back where the source planted it (:func:`foot_ik`),
+    unless the deformation pushes it (an obstacle at the foot: ``push`` at the
+    ankle) or moves its hip out of the leg's reach (an obstacle at the hips or
+    thigh). Then the whole
+    plant moves by one constant offset in the ground plane: the step lands
+    elsewhere but the foot does not slide while it is down. The offset is the
+    deformation's largest push of the ankle during the plant, then lengthened
+    toward the hip until the hip reaches it at every frame of the plant without
+    stretching the leg more than the source did, or beyond
+    ``(1 - LEG_RESERVE)`` of its length where the source was more bent. Where
+    no such place exists, clearance comes first: the plant takes the push
+    alone and the IK stretches the leg as far as it goes (the foot then slides
+    by what is out of reach; the report's ``foot_slip_m`` shows it).
+
+    Parameters
+    ----------
+    W : (F,J,4,4) float
+        Refit world matrices (before the leg IK).
+    W_src : (F,J,4,4) float
+        Source world matrices.
+    push : (F,J,3) float
+        What the deformation asks of each joint (its target minus the source),
+        before the refit adds the effects of moving its parents.
+    chains : list of (hip, knee, ankle)
+    plants : (F,C) bool
+        Planted frames of each chain (its foot sub-tree).
+    up : int
+    beta : (F,C) float, optional
+        The IK blend weights: frames with a weight outside any plant (the blends
+        around it) take the offset of the nearest plant.
+
+    Returns
+    -------
+    offsets : (F,C,3) float
+        Zero where the plant stays.
+    """
+    F = W.shape[0]
+    out = np.zeros((F, len(chains), 3))
+    for c, (h, k, a) in enumerate(chains):
+        idx = np.flatnonzero(plants[:, c])
+        if idx.size == 0:
+            continue
+        l1 = np.linalg.norm(W_src[:, k, 3, :3] - W_src[:, h, 3, :3], axis=-1).mean()
+        l2 = np.linalg.norm(W_src[:, a, 3, :3] - W_src[:, k, 3, :3], axis=-1).mean()
+        # the leg may stretch as far as the source stretched it, and at least to
+        # (1 - LEG_RESERVE) of its length
+        src_ext = np.linalg.norm(W_src[:, a, 3, :3] - W_src[:, h, 3, :3], axis=-1)
+        reach_all = np.maximum(src_ext, (l1 + l2) * (1.0 - LEG_RESERVE))
+        reach_all = np.minimum(reach_all, (l1 + l2) * (1.0 - 1e-6))
+        runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+        for run in runs:
+            A_src = W_src[run, a, 3, :3]
+            pa = push[run, a].copy()
+            pa[:, up] = 0.0
+            n = np.linalg.norm(pa, axis=-1)
+            o = pa[int(np.argmax(n))].copy() if n.max() > PLANT_SHIFT_MIN else np.zeros(3)
+            H = W[run, h, 3, :3]
+            # in the ground plane: the hip reaches the foot at frame f when the foot
+            # lies in a disc around the hip's foot point, of radius given by the
+            # height between them; the offset goes to the intersection of the discs
+            # (the worst frame is satisfied, repeatedly: alternating projections)
+            dz = H[:, up] - A_src[:, up]
+            r = np.sqrt(np.maximum(reach_all[run] ** 2 - dz ** 2, 0.0))
+            c_h = H - A_src
+            c_h[:, up] = 0.0
+            o0 = o.copy()
+            over = 0.0
+            for _ in range(PLANT_PROJECTIONS):
+                g = c_h - o
+                dist = np.linalg.norm(g, axis=-1)
+                f = int(np.argmax(dist - r))
+                over = dist[f] - r[f]
+                if over <= 1e-7:
+                    break
+                o = o + g[f] / dist[f] * (over * (1.0 + 1e-6))
+            if over > 1e-6:
+                # no single place lets the hip reach the foot all through the plant
+                # (a near-straight stance leg pushed sideways): the plant takes the
+                # deformation's push alone, and the IK stretches the leg as far as it
+                # goes; the foot slides by what is out of reach (the report shows it)
+                o = o0
+            if np.linalg.norm(o) > PLANT_SHIFT_MIN:
+                out[run, c] = o
+        if beta is not None:
+            # the blends around plants carry the nearest plant's offset
+            blend = np.flatnonzero((beta[:, c] > 0) & ~plants[:, c])
+            if blend.size:
+                nearest = idx[np.clip(np.searchsorted(idx, blend), 0, len(idx) - 1)]
+                prev = idx[np.clip(np.searchsorted(idx, blend) - 1, 0, len(idx) - 1)]
+                pick = np.where(np.abs(prev - blend) < np.abs(nearest - blend), prev, nearest)
+                out[blend, c] = out[pick, c]
+    return out
+
+
+def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta: np.ndarray,
+            offsets: np.ndarray | None = None):
     """Pull ankles (and the feet below them) back to the source on planted frames.
 
     Parameters
@@ -115,6 +214,8 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
     chains : list of (hip, knee, ankle)
     beta : (F,C) float
         Blend weight per frame and chain: 1 = foot exactly at the source, 0 = untouched.
+    offsets : (F,C,3) float, optional
+        Where each plant goes relative to the source (:func:`plant_offsets`).
 
     Returns
     -------
@@ -131,7 +232,8 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         H = Ws[:, h, 3, :3]
         Kc = Ws[:, k, 3, :3]
         Ac = Ws[:, a, 3, :3]
-        T = (1 - bs)[:, None] * Ac + bs[:, None] * W_src[sel, a, 3, :3]
+        goal = W_src[sel, a, 3, :3] if offsets is None else W_src[sel, a, 3, :3] + offsets[sel, c]
+        T = (1 - bs)[:, None] * Ac + bs[:, None] * goal
         l1 = np.linalg.norm(W_src[sel, k, 3, :3] - W_src[sel, h, 3, :3], axis=-1)
         l2 = np.linalg.norm(W_src[sel, a, 3, :3] - W_src[sel, k, 3, :3], axis=-1)
         d_vec = T - H

@@ -57,6 +57,37 @@ def planted(P: np.ndarray, up: int, ground: float, dt: np.ndarray, joints=None):
     return feet, plant
 
 
+def plant_slide(dvec: np.ndarray, plant: np.ndarray) -> np.ndarray:
+    """How far each planted foot slides within its plant.
+
+    For every run of consecutive planted frames of a joint, the largest distance
+    between the joint's displacements (result minus source) at two frames of the
+    run: zero when the plant is kept or moved as a whole, the length of the drift
+    when the foot slides.
+
+    Parameters
+    ----------
+    dvec : (F,J,3) float
+        Displacement of every joint from the source.
+    plant : (F,J) bool
+
+    Returns
+    -------
+    (n,) float
+        One value per planted sample (the slide of its run).
+    """
+    out = []
+    for j in np.flatnonzero(plant.any(axis=0)):
+        idx = np.flatnonzero(plant[:, j])
+        cuts = np.flatnonzero(np.diff(idx) > 1) + 1
+        for run in np.split(idx, cuts):
+            d = dvec[run, j]
+            spread = np.linalg.norm(d[:, None, :] - d[None, :, :], axis=-1).max() \
+                if len(run) > 1 else 0.0
+            out.append(np.full(len(run), spread))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
 def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcps,
              in_body=None) -> dict:
     """All metrics of a result against its source.
@@ -78,7 +109,10 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     Returns
     -------
     dict
-        ``penetration_m`` (before/after sum, max, frames), ``foot_slip_m`` (max, mean),
+        ``penetration_m`` (before/after sum, max, frames), ``foot_slip_m`` (max, mean:
+        how far a planted foot slides during its plant, see :func:`plant_slide`),
+        ``plant_shift_m`` (max, mean distance of planted feet from where the source
+        planted them: a plant moved as a whole counts here, not as slip),
         ``idle_displacement_m``, ``acceleration_ratio``, ``bone_length_change``
         (max absolute m and relative).
     """
@@ -91,11 +125,15 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     secs = np.asarray(times, float) / float(tcps)
     dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
     feet, plant = planted(src_P, up, ground, dt, in_body)
-    disp = np.linalg.norm(res_P - src_P, axis=-1)
-    slip = disp[plant]
-    out["foot_slip_m"] = {"max": float(slip.max()) if slip.size else 0.0,
-                          "mean": float(slip.mean()) if slip.size else 0.0,
+    dvec = res_P - src_P
+    disp = np.linalg.norm(dvec, axis=-1)
+    slide = plant_slide(dvec, plant)
+    out["foot_slip_m"] = {"max": float(slide.max()) if slide.size else 0.0,
+                          "mean": float(slide.mean()) if slide.size else 0.0,
                           "planted_samples": int(plant.sum())}
+    shift = disp[plant]
+    out["plant_shift_m"] = {"max": float(shift.max()) if shift.size else 0.0,
+                            "mean": float(shift.mean()) if shift.size else 0.0}
     # idle frames: the source body is far from every obstacle
     clear = distance_to_obstacles(src_P, bones, obstacles, body_radius)
     idle = clear > K.IDLE_DISTANCE
