@@ -104,6 +104,9 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
 #: Body joints farther than this from every obstacle surface (m) anchor their lattice
 #: cells at rest, so the deformation stays local (negative: off).
 ANCHOR_GAP = 0.2
+#: Joints within this of an obstacle take the window's deformation in full; beyond
+#: IDLE_DISTANCE (0.25 m) not at all (see _nearness).
+NEAR_GAP = 0.1
 
 
 #: Local/global ARAP steps of a warm-started re-solve (the first solve uses ARAP_ITERATIONS).
@@ -122,6 +125,28 @@ def _joint_gap(P, centers, radii, body_radius):
     g = d - radii[:, None, :] - body_radius
     g = np.where(radii[:, None, :] > 0, g, np.inf)
     return g.min(axis=2)
+
+
+def _nearness(P, parents, bones, g, centers, radii, body_radius):
+    """Per-frame, per-joint weight of the deformation: 1 near an obstacle, 0 far.
+
+    A window's lattice is static, so at the frames of its ramps it would also
+    move body parts that pass through its deformed cells far from any obstacle
+    (the paper's "unneeded motion", inside one window). Each joint takes the
+    deformation in full while it, or a bone it ends, is within ``NEAR_GAP`` of an
+    obstacle, and not at all beyond ``IDLE_DISTANCE``, with a smoothstep between.
+
+    Returns
+    -------
+    (F,J) float
+    """
+    jg = _joint_gap(P, centers, radii, body_radius)
+    if g.size:
+        bg = g.min(axis=2)  # (F,B)
+        for b, (i, j) in enumerate(bones):
+            np.minimum(jg[:, i], bg[:, b], out=jg[:, i])
+            np.minimum(jg[:, j], bg[:, b], out=jg[:, j])
+    return _smoothstep((K.IDLE_DISTANCE - jg) / (K.IDLE_DISTANCE - NEAR_GAP))
 
 
 def _smoothstep(x):
@@ -320,6 +345,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             fr = win.frames
             far = (jgap[fr] > ANCHOR_GAP) & in_body[None, :]
             win.set_anchors(P[fr][far])
+    near = _nearness(P, motion.parents, bones, g, centers, radii, rb)
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
@@ -396,7 +422,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             for win in windows:
                 fr = win.frames
                 D = deform_points(win.lat, win.U, P[fr][:, body_pts])
-                disp[fr[:, None], body_pts[None, :]] = w[fr][:, None, None] * (D - P[fr][:, body_pts])
+                wj = w[fr][:, None] * near[fr][:, body_pts]
+                disp[fr[:, None], body_pts[None, :]] = wj[:, :, None] * (D - P[fr][:, body_pts])
             Q = P + smooth_in_time(disp, secs)
             world = refit(motion.world, Q, motion.parents, chained, animated)
             tm["pose"] += time.perf_counter() - t0

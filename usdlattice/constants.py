@@ -34,7 +34,7 @@ ACCEL_FLOOR = 1.0
 
 #: Fraction of a leg's length kept in reserve when a plant must move so that its
 #: hip can reach it (a fully straight leg has no room for the IK).
-LEG_RESERVE = 0.02
+LEG_RESERVE = 0.005
 #: Plant offsets shorter than this (m) are dropped: the plant stays exactly.
 PLANT_SHIFT_MIN = 1e-4
 #: Alternating projections when a plant is moved to where its hip can reach it.
