@@ -220,3 +220,22 @@ def test_ground_must_be_a_mesh(tmp_path, capsys):
     assert rc == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a UsdGeom.Mesh" in err[0]
+
+
+def test_joint_a_body_bone_starts_on_through_zero_length_bones_is_body():
+    """Root -> zero-length hip joint -> thigh: the root is a body joint (the thigh
+    capsule starts on it), a lone end effector below a zero-length chain too."""
+    from usdlattice.body import joint_classes
+
+    F = 4
+    parents = np.array([-1, 0, 1, 2, 0])
+    P = np.zeros((F, 5, 3))
+    P[:, 0] = [0.0, 1.0, 0.0]
+    P[:, 1] = P[:, 0]                     # zero-length "LHipJoint"
+    P[:, 2] = [0.0, 0.55, 0.0]            # knee: the thigh bone 1 -> 2
+    P[:, 3] = [0.0, 0.1, 0.0]             # ankle
+    P[:, 4] = [0.0, 1.0, 0.0]
+    P[:, 4, 0] = np.arange(F) * 0.3       # a "bone" that changes length: not body
+    chained, in_body = joint_classes(P, parents)
+    assert chained.tolist() == [False, True, True, True, False]
+    assert in_body.tolist() == [True, True, True, True, False]

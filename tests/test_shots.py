@@ -133,3 +133,58 @@ def test_three_layers_written_as_specified(results):
         assert layer.framesPerSecond == 30
         assert layer.startTimeCode == 0 and layer.endTimeCode == 194
         assert layer.defaultPrim == "Character"
+
+
+# --------------------------------------------------------------------------- beyond the shots
+def _beside(tmp_path, motion, joint_suffix, depth, radius=0.2):
+    """A stage that sublayers a shared motion untouched and puts a still sphere
+    beside one joint at the clip's middle frame (away from the body's centre),
+    so that the joint's capsule (r 0.08 m) penetrates it by ``depth`` m."""
+    from usdlattice import read
+
+    src = SHARED / "motions" / motion
+    st = read.open_stage(str(src))
+    info = read.stage_info(st, str(src))
+    (sk, an), = read.select_skeletons(st, str(src))
+    m = read.read_skeleton(st, info, sk, an).motion
+    P = m.positions
+    f = len(P) // 2
+    j = next(i for i, n in enumerate(m.joints) if n.split("/")[-1] == joint_suffix)
+    side = P[f, j] - P[f].mean(axis=0)
+    side[m.up] = 0.0
+    side /= np.linalg.norm(side)
+    c = [float(v) for v in (P[f, j] + side * (radius + 0.08 - depth)) / info.meters_per_unit]
+    stage = tmp_path / f"{Path(motion).stem}_{joint_suffix}.usda"
+    stage.write_text("\n".join([
+        "#usda 1.0", "(", f"    subLayers = [@{src.resolve()}@]",
+        f"    metersPerUnit = {float(info.meters_per_unit)!r}", f'    upAxis = "{info.up_axis}"',
+        f"    timeCodesPerSecond = {float(info.tcps)!r}",
+        f"    startTimeCode = {float(info.start)!r}", f"    endTimeCode = {float(info.end)!r}",
+        ")", 'def Sphere "Ball"', "{", f"    double radius = {float(radius / info.meters_per_unit)!r}",
+        f"    double3 xformOp:translate = ({c[0]!r}, {c[1]!r}, {c[2]!r})",
+        '    uniform token[] xformOpOrder = ["xformOp:translate"]', "}", ""]))
+    return stage
+
+
+def test_sphere_beside_the_hips_of_a_zero_length_hip_layout(tmp_path):
+    """CMU's thighs start at zero-length LHipJoint/RHipJoint on the Hips: clearing
+    a sphere at the hips must move the Hips (before the fix: 18.7 -> 18.4 cm)."""
+    stage = _beside(tmp_path, "cmu_02_01_walk.usda", "Hips", 0.06)
+    sk = _apply(stage, tmp_path / "out")["skeletons"][0]
+    pen = sk["penetration_m"]
+    assert pen["before"]["max"] > 0.15
+    assert pen["after"]["max"] <= 0.01
+    assert sk["metrics"]["bone_length_change"]["max_relative"] < 1e-4
+
+
+def test_sphere_beside_a_planted_foot_moves_the_plant_not_the_foot(tmp_path):
+    """A ball beside the walk's left foot (16 cm deep in the source): the plant
+    moves out of it as a whole (4.4 cm measured) and the foot does not slide."""
+    stage = _beside(tmp_path, "bandai_walk.usda", "Foot_L", 0.04, radius=0.12)
+    sk = _apply(stage, tmp_path / "out")["skeletons"][0]
+    m = sk["metrics"]
+    assert sk["penetration_m"]["before"]["max"] > 0.1
+    assert sk["penetration_m"]["after"]["max"] <= 0.01
+    assert m["foot_slip_m"]["max"] <= 0.005
+    assert m["plant_shift_m"]["max"] > 0.02
+    assert not sk["notes"]

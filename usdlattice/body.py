@@ -52,6 +52,7 @@ def joint_classes(P: np.ndarray, parents: np.ndarray):
     J = len(parents)
     chained = np.zeros(J, bool)
     in_body = np.zeros(J, bool)
+    zero = np.zeros(J, bool)  # sits on its parent (zero-length bone)
     for j, p in enumerate(parents):
         if p < 0:
             continue
@@ -60,12 +61,20 @@ def joint_classes(P: np.ndarray, parents: np.ndarray):
         spread = float(L.max() - L.min())
         if mean <= ZERO_BONE or spread <= max(RIGID_REL_TOL * mean, RIGID_ABS_TOL):
             chained[j] = True
+            zero[j] = mean <= ZERO_BONE
             if mean > ZERO_BONE:
                 in_body[j] = in_body[p] = True
     # zero-length chains hanging from body joints are body too
     for j, p in enumerate(parents):
         if p >= 0 and chained[j] and in_body[p]:
             in_body[j] = True
+    # and so are the joints a body joint sits on through zero-length bones (CMU's
+    # Hips -> LHipJoint -> LeftUpLeg: the thigh capsule starts at the Hips, so
+    # moving it means moving the Hips)
+    for j in range(J - 1, -1, -1):
+        p = parents[j]
+        if p >= 0 and in_body[j] and zero[j]:
+            in_body[p] = True
     return chained, in_body
 
 
