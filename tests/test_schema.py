@@ -142,7 +142,7 @@ def test_apply_deformer_api_on_skeleton(stage):
     assert attr.Get() == _f32(0.1)
     assert not attr.HasAuthoredValue()
     assert attr.GetVariability() == Sdf.VariabilityUniform
-    assert skel.GetAttribute("usdlattice:maxIterations").Get() == 8
+    assert skel.GetAttribute("usdlattice:maxIterations").Get() == 16
     assert skel.GetAttribute("usdlattice:method").Get() == "default"
     assert skel.GetRelationship("usdlattice:ground").IsValid()
     # Fallbacks are not authored values.

@@ -136,7 +136,7 @@ def test_defaults_without_authored_settings(tmp_path, capsys):
     _, rep = apply(capsys, tmp_path, stage, "--quiet")
     assert rep["method"] == "default"
     assert rep["settings"] == {"cell_size_m": 0.1, "body_radius_m": 0.08, "margin_m": 0.01,
-                               "method": "default", "max_iterations": 8, "solver": "ours"}
+                               "method": "default", "max_iterations": 16, "solver": "ours"}
     h, _ = lattice_spacing(tmp_path / "out" / "shot.lattice.usda")
     assert h == pytest.approx(0.1, abs=1e-5)
 

@@ -7,7 +7,7 @@ BODY_RADIUS = 0.08
 #: Default clearance margin added beyond sphere radius + body radius (m).
 MARGIN = 0.01
 #: Default avoidance iterations for the default method.
-MAX_ITERATIONS = 8
+MAX_ITERATIONS = 16
 #: ARAP local/global iterations per solve.
 ARAP_ITERATIONS = 10
 #: Default maximum lattice vertex count (about 1 GB of solver memory).
