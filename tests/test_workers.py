@@ -92,6 +92,23 @@ def test_dead_worker_is_reported(monkeypatch):
             pool.solve([0, 1])
 
 
+@linux_only
+def test_no_processes_to_be_had_falls_back_to_this_process(monkeypatch):
+    import multiprocessing.process as mp_process
+
+    def refuse(self):
+        raise OSError(11, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(mp_process.BaseProcess, "start", refuse)
+    wins = [_Win(40), _Win(40)]
+    for w in wins:
+        w.disp = {2: np.ones(3)}
+    with _pool(wins, 2, monkeypatch) as pool:
+        assert pool.jobs == 1 and not pool._procs
+        pool.solve([0, 1])
+    assert [w.solves for w in wins] == [1, 1]
+
+
 def test_small_problems_stay_in_process():
     wins = [_Win(10), _Win(10)]
     for w in wins:

@@ -82,13 +82,19 @@ class WindowPool:
     def __enter__(self):
         if self.jobs > 1:
             ctx = multiprocessing.get_context("fork")
-            for w in range(self.jobs):
-                parent, child = ctx.Pipe()
-                p = ctx.Process(target=_serve, args=(child, self.windows), daemon=True)
-                p.start()
-                child.close()
-                self._conns.append(parent)
-                self._procs.append(p)
+            try:
+                for w in range(self.jobs):
+                    parent, child = ctx.Pipe()
+                    p = ctx.Process(target=_serve, args=(child, self.windows), daemon=True)
+                    p.start()
+                    child.close()
+                    self._conns.append(parent)
+                    self._procs.append(p)
+            except OSError:
+                # no processes to be had (limits, memory): solve in this process
+                self.__exit__(RuntimeError, None, None)
+                self.jobs = 1
+                self.owner = {k: 0 for k in self.owner}
         return self
 
     def __exit__(self, exc_type, exc, tb):
