@@ -107,6 +107,9 @@ ANCHOR_GAP = 0.2
 #: Joints within this of an obstacle take the window's deformation in full; beyond
 #: IDLE_DISTANCE (0.25 m) not at all (see _nearness).
 NEAR_GAP = 0.1
+#: Share of a plant's shortfall (the push its hip cannot follow) that the whole
+#: body moves by at the next iteration.
+FOLLOW_GAIN = 0.5
 
 
 #: Local/global ARAP steps of a warm-started re-solve (the first solve uses ARAP_ITERATIONS).
@@ -366,6 +369,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     max_it = max(int(settings.max_iterations), 1)
     residuals = []
     cur = P
+    follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
+    push_cap = float(radii.max()) + rb + mg if radii.size else rb + mg
     # workers fork here, each with a copy of the windows (see usdlattice.workers)
     pool = WindowPool(windows, settings.jobs)
     with pool:
@@ -425,11 +430,20 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 wj = w[fr][:, None] * near[fr][:, body_pts]
                 disp[fr[:, None], body_pts[None, :]] = wj[:, :, None] * (D - P[fr][:, body_pts])
             Q = P + smooth_in_time(disp, secs)
+            if np.any(follow):
+                Q[:, body_pts] += follow[:, None, :]
             world = refit(motion.world, Q, motion.parents, chained, animated)
             tm["pose"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             if chains:
-                offs = plant_offsets(world, motion.world, Q - P, chains, plants, up, beta)
+                short = np.zeros((F, len(chains), 3))
+                offs = plant_offsets(world, motion.world, Q - P, chains, plants, up, beta,
+                                     short, cap=push_cap)
+                # the hips follow a plant that their legs cannot reach: next
+                # iteration, the body moves by part of what the plant lacks
+                s = short.sum(axis=1) if short.size else np.zeros((F, 3))
+                if np.any(s):
+                    follow += FOLLOW_GAIN * smooth_in_time(s[:, None, :], secs)[:, 0, :]
                 # frames the deformation leaves alone keep their feet, unless their
                 # plant moves as a whole
                 moved = np.any(Q != P, axis=(1, 2))[:, None] | np.any(offs != 0, axis=2)

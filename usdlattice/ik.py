@@ -103,7 +103,8 @@ def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray):
 
 
 def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
-                  plants: np.ndarray, up: int, beta: np.ndarray | None = None) -> np.ndarray:
+                  plants: np.ndarray, up: int, beta: np.ndarray | None = None,
+                  shortfall: np.ndarray | None = None, cap: float | None = None) -> np.ndarray:
     """Where each foot plant goes: one horizontal offset per plant, never a slide.
 
     A planted foot is put back where the source planted it (:func:`foot_ik`),
@@ -136,6 +137,12 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
     beta : (F,C) float, optional
         The IK blend weights: frames with a weight outside any plant (the blends
         around it) take the offset of the nearest plant.
+    shortfall : (F,C,3) float, optional
+        Filled with what each pushed plant lacks because its hip cannot reach
+        farther (along the push: the push minus the offset given), on the
+        plant's frames; zero elsewhere.
+    cap : float, optional
+        Longest push taken (m).
 
     Returns
     -------
@@ -162,6 +169,8 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
             pa[:, up] = 0.0
             n = np.linalg.norm(pa, axis=-1)
             o = pa[int(np.argmax(n))].copy() if n.max() > PLANT_SHIFT_MIN else np.zeros(3)
+            if cap is not None and np.linalg.norm(o) > cap:
+                o *= cap / np.linalg.norm(o)
             H = W[run, h, 3, :3]
             # in the ground plane: the hip reaches the foot at frame f when the foot
             # lies in a disc around the hip's foot point, of radius given by the
@@ -187,6 +196,11 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                 # deformation's push alone, and the IK stretches the leg as far as it
                 # goes; the foot slides by what is out of reach (the report shows it)
                 o = o0
+            elif shortfall is not None and np.linalg.norm(o0) > PLANT_SHIFT_MIN:
+                # only what the foot's own push lacks, along that push: a plant
+                # held back by a hip pushed away from it never pulls the hip back
+                u0 = o0 / np.linalg.norm(o0)
+                shortfall[run, c] = max(float((o0 - o) @ u0), 0.0) * u0
             if np.linalg.norm(o) > PLANT_SHIFT_MIN:
                 out[run, c] = o
         if beta is not None:
