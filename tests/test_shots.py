@@ -188,3 +188,18 @@ def test_sphere_beside_a_planted_foot_moves_the_plant_not_the_foot(tmp_path):
     assert m["foot_slip_m"]["max"] <= 0.005
     assert m["plant_shift_m"]["max"] > 0.02
     assert not sk["notes"]
+
+
+def test_body_follows_a_plant_its_hip_cannot_reach(tmp_path):
+    """A big ball (r 0.2 m) at the walk's left foot: the plant must move farther
+    than the stance leg reaches from where the hip was, so the body follows it
+    (before: 14.2 cm left); the foot still does not slide."""
+    stage = _beside(tmp_path, "bandai_walk.usda", "Foot_L", 0.06, radius=0.2)
+    sk = _apply(stage, tmp_path / "out")["skeletons"][0]
+    m = sk["metrics"]
+    assert sk["penetration_m"]["before"]["max"] > 0.2
+    assert sk["penetration_m"]["after"]["max"] <= 0.01
+    assert m["foot_slip_m"]["max"] <= 0.01
+    assert m["plant_shift_m"]["max"] > 0.1
+    assert m["acceleration_ratio"] <= 1.5
+    assert m["bone_length_change"]["max_relative"] < 1e-4
