@@ -23,11 +23,18 @@ What it changes relative to the paper's single pass (:func:`usdlattice.avoid.def
    the spinning kick; with the gain, 3 iterations instead of 7).
 4. **Feet.** Foot plants are detected in the source (near-ground, slow joints);
    two-bone leg IK puts planted ankles and feet back where they were, with short
-   blends around each plant.
-5. **Anchors.** Within a window, the lattice cells holding body joints that are
-   farther than ``ANCHOR_GAP`` (0.2 m) from every obstacle surface at that frame
-   are pinned at rest (unless they carry a target), so the deformation stays
-   local: the arm that hits the sphere moves, the character as a whole does not.
+   blends around each plant. A plant the deformation pushes, or whose hip it
+   moves out of reach, moves as a whole (:func:`usdlattice.ik.plant_offsets`):
+   the step lands elsewhere, the foot does not slide while it is down. What a
+   pushed plant lacks because its hip cannot reach farther moves the whole body
+   at the next iteration (``FOLLOW_GAIN`` of it, smoothed in time).
+5. **Anchors and nearness.** Within a window, the lattice cells holding body
+   joints that are farther than ``ANCHOR_GAP`` (0.2 m) from every obstacle
+   surface at that frame are pinned at rest (unless they carry a target), and
+   each joint takes the deformation by its own nearness to the obstacles
+   (:func:`_nearness`), so the deformation stays local: the arm that hits the
+   sphere moves, the character as a whole does not, and a hand crossing the
+   deformed cells at another frame of the window stays put.
 6. **Smoothing.** Joint displacements are low-passed in time (Gaussian, sigma
    ``SMOOTH_S`` = 0.04 s) before the refit, so the result adds no jitter.
 
