@@ -33,13 +33,13 @@ from usdlattice.cli import main as cli  # noqa: E402
 MOTIONS = ROOT / ".." / "shared" / "data" / "motions"
 #: Body part -> name fragments (lower case) of the joint, first match wins.
 PARTS = {
-    "hand": ["hand_l", "lefthand"],
-    "elbow": ["lowerarm_l", "leftforearm"],
-    "head": ["head"],
-    "chest": ["chest", "spine1"],
-    "hips": ["hips"],
-    "knee": ["lowerleg_l", "leftleg"],
-    "foot": ["foot_l", "leftfoot"],
+    "hand": ["hand_l", "lefthand", "arm_joint_l__2_"],
+    "elbow": ["lowerarm_l", "leftforearm", "arm_joint_l__3_"],
+    "head": ["head", "neck_joint_2"],
+    "chest": ["chest", "spine1", "torso_joint_3"],
+    "hips": ["hips", "torso_joint_1"],
+    "knee": ["lowerleg_l", "leftleg", "leg_joint_l_2"],
+    "foot": ["foot_l", "leftfoot", "leg_joint_l_3"],
 }
 BODY_R = 0.08
 
@@ -90,9 +90,15 @@ def _stage(motion_path, info, out, name, centres, times, radius_m):
 
 
 def cases(motions, parts, depths, radius):
-    for mp in sorted(Path(motions).glob("*.usda")):
-        sd, info = _motion(mp)
+    paths = sorted(p for p in Path(motions).iterdir() if p.suffix in (".usda", ".usdc", ".usdz"))
+    for mp in paths:
+        try:
+            sd, info = _motion(mp)
+        except Exception:  # noqa: BLE001 - not a single-skeleton clip: not a stress source
+            continue
         m = sd.motion
+        if m.n_frames < 10:
+            continue
         P = m.positions  # (F,J,3) meters, stage axes
         up = m.up
         F = P.shape[0]
