@@ -131,3 +131,67 @@ def test_local_from_world_inverts_forward_kinematics():
     for j, p in enumerate(parents):
         W2[:, j] = L[:, j] if p < 0 else L[:, j] @ W2[:, p]
     assert np.abs(W2 - W).max() < 1e-12
+
+
+# --------------------------------------------------------------------------- plants
+def _leg(F=11, sideways=0.0):
+    """Hip (0), knee (1), ankle (2): the ankle planted at the origin, the hip
+    walking over it from x -0.15 to 0.15 at height 0.95 (legs 0.5 + 0.5 m); in
+    the "refit" pose the hip is moved ``sideways`` along z. The hip reaches the
+    foot moved within about 0.25 m sideways of its path."""
+    t = np.linspace(-0.15, 0.15, F)
+    def mats(z):
+        W = np.tile(np.eye(4), (F, 3, 1, 1))
+        W[:, 0, 3, :3] = np.stack([t, np.full(F, 0.95), np.full(F, z)], axis=1)
+        # knee: bent forward, 0.5 from the hip and from the ankle
+        H = W[:, 0, 3, :3]
+        mid = H / 2
+        d = np.linalg.norm(H, axis=1)
+        off = np.sqrt(np.maximum(0.25 - (d / 2) ** 2, 0))
+        perp = np.stack([np.full(F, 1.0), -H[:, 0] / H[:, 1], np.zeros(F)], axis=1)
+        perp /= np.linalg.norm(perp, axis=1, keepdims=True)
+        W[:, 1, 3, :3] = mid + off[:, None] * perp
+        W[:, 2, 3, :3] = 0.0
+        return W
+    return mats(0.0), mats(sideways)
+
+
+def test_plant_moves_where_the_moved_hip_reaches_it():
+    from usdlattice.ik import plant_offsets
+
+    W_src, W = _leg(sideways=0.4)
+    plants = np.ones((11, 1), bool)
+    push = np.zeros((11, 3, 3))
+    off = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, up=1)
+    o = off[:, 0]
+    assert np.allclose(o, o[0])                 # one offset for the whole plant
+    assert o[0, 1] == 0.0 and o[0, 2] > 0.1      # in the ground plane, toward the hip
+    reach = np.maximum(np.linalg.norm(W_src[:, 0, 3, :3], axis=1), 0.995)
+    dist = np.linalg.norm(W[:, 0, 3, :3] - o, axis=1)
+    assert np.all(dist <= reach + 1e-6)
+
+
+def test_pushed_plant_takes_the_push_and_reports_its_shortfall():
+    from usdlattice.ik import plant_offsets
+
+    W_src, W = _leg()
+    plants = np.ones((11, 1), bool)
+    push = np.zeros((11, 3, 3))
+    push[:, 2] = [0.0, 0.0, 0.04]               # an obstacle beside the foot
+    short = np.zeros((11, 1, 3))
+    off = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, 1, None, short)
+    assert np.allclose(off[:, 0], [0.0, 0.0, 0.04], atol=1e-9)   # reachable: all of it
+    assert not short.any()
+    push[:, 2] = [0.0, 0.0, 0.6]                 # farther than the leg reaches
+    off = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, 1, None, short)
+    o = off[0, 0]
+    assert 0.2 < o[2] < 0.3                      # as far as the hip reaches
+    assert np.allclose(short[:, 0], [0.0, 0.0, 0.6 - o[2]], atol=1e-9)  # along the push
+
+
+def test_unmoved_plant_stays_exactly():
+    from usdlattice.ik import plant_offsets
+
+    W_src, W = _leg()
+    off = plant_offsets(W, W_src, np.zeros((11, 3, 3)), [(0, 1, 2)], np.ones((11, 1), bool), 1)
+    assert not off.any()

@@ -110,8 +110,8 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
     A planted foot is put back where the source planted it (:func:`foot_ik`),
     unless the deformation pushes it (an obstacle at the foot: ``push`` at the
     ankle) or moves its hip out of the leg's reach (an obstacle at the hips or
-    thigh). Then the whole
-    plant moves by one constant offset in the ground plane: the step lands
+    thigh). Then the whole plant moves by one constant offset in the ground
+    plane: the step lands
     elsewhere but the foot does not slide while it is down. The offset is the
     deformation's largest push of the ankle during the plant, then lengthened
     toward the hip until the hip reaches it at every frame of the plant without
