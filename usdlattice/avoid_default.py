@@ -464,8 +464,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     if pen_after.size and pen_after.max() > mg:
         f = int(np.argmax(pen_after.max(axis=1)))
         notes.append(f"best effort: {pen_after.max() * 100:.1f} cm of penetration remains (deepest "
-                     f"at time {motion.times[f]:g}) after {iterations} iterations; the obstacle may "
-                     "sit over a planted foot or be unreachable by the lattice")
+                     f"at time {motion.times[f]:g}) after {iterations} iterations; the body may stay "
+                     "in the obstacle for much of the clip, or a leg be unable to reach where its "
+                     "plant must go (a larger --max-iterations may help)")
     solves = []
     for win in windows:
         wt = np.zeros(F)
