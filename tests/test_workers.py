@@ -77,9 +77,10 @@ def test_worker_error_is_raised_in_the_caller(monkeypatch):
     for w in wins:
         w.disp = {0: np.ones(3)}
     with _pool(wins, 2, monkeypatch) as pool:
+        procs = list(pool._procs)
         with pytest.raises(np.linalg.LinAlgError, match="singular: test"):
             pool.solve([0, 1, 2])
-    assert not any(p.is_alive() for p in pool._procs)
+    assert len(procs) == 2 and not any(p.is_alive() for p in procs)
 
 
 @linux_only
@@ -208,9 +209,9 @@ def test_sigterm_while_workers_run(tmp_path):
                              "--jobs", "2", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
-        line = proc.stdout.readline()
-        assert line.strip() == "READY", (line, proc.stderr.read() if proc.poll() is not None
-                                         else "")
+        line = proc.stdout.readline()  # both workers print: "READY" may come twice in a line
+        assert line.startswith("READY"), (line, proc.stderr.read() if proc.poll() is not None
+                                          else "")
         kids = _children(proc.pid)
         assert kids, "the workers should be running"
         t0 = time.monotonic()
