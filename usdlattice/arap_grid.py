@@ -383,12 +383,9 @@ class _KuhnLocal:
         self._R = None
         self._work = None
 
-    def _slice(self, off, a=None):
-        """Grid slice of the cells' vertices shifted by ``off`` (+1 along ``a``)."""
-        o = list(off)
-        if a is not None:
-            o[a] += 1
-        return (slice(None),) + tuple(slice(o[b], o[b] + self.cells[b]) for b in range(3))
+    def _slice(self, off):
+        """Grid slice of the cells' vertices shifted by ``off``."""
+        return (slice(None),) + tuple(slice(off[b], off[b] + self.cells[b]) for b in range(3))
 
     def step(self, Ut):
         """Rotations of the deformed grid ``Ut`` (3,n), then the right-hand side (3,n)."""

@@ -137,7 +137,7 @@ def _joint_gap(P, centers, radii, body_radius):
     return g.min(axis=2)
 
 
-def _nearness(P, parents, bones, g, centers, radii, body_radius):
+def _nearness(jgap, bones, g):
     """Per-frame, per-joint weight of the deformation: 1 near an obstacle, 0 far.
 
     A window's lattice is static, so at the frames of its ramps it would also
@@ -146,11 +146,19 @@ def _nearness(P, parents, bones, g, centers, radii, body_radius):
     deformation in full while it, or a bone it ends, is within ``NEAR_GAP`` of an
     obstacle, and not at all beyond ``IDLE_DISTANCE``, with a smoothstep between.
 
+    Parameters
+    ----------
+    jgap : (F,J) float
+        Joint gaps (:func:`_joint_gap`).
+    bones : (B,2) int
+    g : (F,B,S) float
+        Capsule gaps (:func:`usdlattice.body.sphere_gaps`).
+
     Returns
     -------
     (F,J) float
     """
-    jg = _joint_gap(P, centers, radii, body_radius)
+    jg = jgap.copy()
     if g.size:
         bg = g.min(axis=2)  # (F,B)
         for b, (i, j) in enumerate(bones):
@@ -349,13 +357,13 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     secs = motion.times / float(motion.tcps)
     w = temporal_weights(active, gap, secs)
     windows = [_Window(fr, P, in_body, settings, up, ground) for fr in _runs(w > 0)]
+    jgap = _joint_gap(P, centers, radii, rb)
     if ANCHOR_GAP >= 0:
-        jgap = _joint_gap(P, centers, radii, rb)
         for win in windows:
             fr = win.frames
             far = (jgap[fr] > ANCHOR_GAP) & in_body[None, :]
             win.set_anchors(P[fr][far])
-    near = _nearness(P, motion.parents, bones, g, centers, radii, rb)
+    near = _nearness(jgap, bones, g)
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
@@ -448,7 +456,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                                      short, cap=push_cap)
                 # the hips follow a plant that their legs cannot reach: next
                 # iteration, the body moves by part of what the plant lacks
-                s = short.sum(axis=1) if short.size else np.zeros((F, 3))
+                s = short.sum(axis=1)
                 if np.any(s):
                     follow += FOLLOW_GAIN * smooth_in_time(s[:, None, :], secs)[:, 0, :]
                 # frames the deformation leaves alone keep their feet, unless their

@@ -131,10 +131,16 @@ def sphere_gaps(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii: np
     S = radii.shape[1] if radii.ndim == 2 else 0
     if len(bones) == 0 or S == 0:
         return np.full((F, len(bones), S), np.inf)
+    d, _ = _bone_sphere_distance(P, bones, centers)
+    return np.where(radii[:, None, :] > 0, d - radii[:, None, :] - body_radius, np.inf)
+
+
+def _bone_sphere_distance(P, bones, centers):
+    """Distance from every sphere centre to every bone segment, and the parameter
+    of the closest point along the bone: ``(F,B,S)`` each."""
     A = P[:, bones[:, 0]][:, :, None, :]
     B = P[:, bones[:, 1]][:, :, None, :]
-    d, _ = segment_distance(centers[:, None], A, B)
-    return np.where(radii[:, None, :] > 0, d - radii[:, None, :] - body_radius, np.inf)
+    return segment_distance(centers[:, None, :, :], A, B)
 
 
 def capsule_penetration(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii: np.ndarray,
@@ -161,10 +167,7 @@ def capsule_penetration(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, r
     B, S = len(bones), centers.shape[1]
     if B == 0 or S == 0:
         return np.zeros((F, B, S)), np.zeros((F, B, S))
-    A = P[:, bones[:, 0]][:, :, None, :]
-    Bp = P[:, bones[:, 1]][:, :, None, :]
-    X = centers[:, None, :, :]
-    d, s = segment_distance(X, A, Bp)
+    d, s = _bone_sphere_distance(P, bones, centers)
     depth = np.where(radii[:, None, :] > 0, np.maximum(0.0, radii[:, None, :] + body_radius - d), 0.0)
     return depth, s
 
