@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from usdlattice.cli import main as cli  # noqa: E402
+from usdlattice.samples import write_sphere_shot  # noqa: E402
 
 MOTIONS = ROOT / ".." / "shared" / "data" / "motions"
 #: Body part -> name fragments (lower case) of the joint, first match wins.
@@ -65,28 +66,7 @@ def _joint(names, part):
 
 def _stage(motion_path, info, out, name, centres, times, radius_m):
     """Write a shot stage: the motion sublayered, one sphere (meters -> stage units)."""
-    mpu = float(info.meters_per_unit)
-    lines = ["#usda 1.0", "(",
-             f"    subLayers = [@{Path(motion_path).resolve()}@]",
-             f"    metersPerUnit = {mpu!r}", f'    upAxis = "{info.up_axis}"',
-             f"    timeCodesPerSecond = {float(info.tcps)!r}",
-             f"    startTimeCode = {float(info.start)!r}", f"    endTimeCode = {float(info.end)!r}",
-             ")", "",
-             'def Scope "Obstacles"', "{", '    def Sphere "S0"', "    {",
-             f"        double radius = {float(radius_m / mpu)!r}"]
-    if len(centres) == 1:
-        c = [float(v) for v in centres[0] / mpu]
-        lines.append(f"        double3 xformOp:translate = ({c[0]!r}, {c[1]!r}, {c[2]!r})")
-    else:
-        lines.append("        double3 xformOp:translate.timeSamples = {")
-        for t, c in zip(times, centres):
-            c = [float(v) for v in c / mpu]
-            lines.append(f"            {t!r}: ({c[0]!r}, {c[1]!r}, {c[2]!r}),")
-        lines.append("        }")
-    lines += ['        uniform token[] xformOpOrder = ["xformOp:translate"]', "    }", "}", ""]
-    p = out / f"{name}.usda"
-    p.write_text("\n".join(lines))
-    return p
+    return write_sphere_shot(out / f"{name}.usda", motion_path, info, centres, radius_m, times)
 
 
 def cases(motions, parts, depths, radius):

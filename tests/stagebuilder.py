@@ -509,3 +509,24 @@ def instanced_animation_stage(path):
     inst.GetInherits().AddInherit("/Proto")
     inst.SetInstanceable(True)
     return save(stage)
+
+
+def instanced_skeletons_stage(path, clip, offsets):
+    """Skeletons instanced from one prototype (``/Proto/Skel``), animations outside.
+
+    For each ``(name, dx)`` of ``offsets``: a SkelRoot ``/World/<name>`` translated
+    by ``dx`` along x, bound to its own ``/Anims/<name>``, with an instanceable
+    ``/World/<name>/Body`` inheriting ``/Proto``. Returns the stage, unsaved.
+    """
+    stage = new_stage(path)
+    stage.CreateClassPrim("/Proto")
+    add_skeleton(stage, "/Proto/Skel", clip)
+    for name, dx in offsets:
+        root = add_skelroot(stage, f"/World/{name}")
+        apply_ops(root, [("translate", (dx, 0, 0))])
+        add_animation(stage, f"/Anims/{name}", clip)
+        bind(stage, f"/World/{name}", f"/Anims/{name}")
+        body = stage.DefinePrim(f"/World/{name}/Body")
+        body.GetInherits().AddInherit("/Proto")
+        body.SetInstanceable(True)
+    return stage

@@ -107,16 +107,22 @@ def test_directory_named_like_a_stage(capfd, tmp_path):
            tmp_path)
 
 
-def test_unreadable_file_access(capfd, src, monkeypatch):
-    stage = _stage(src)
+def _deny_access(monkeypatch, target, flag):
+    """``os.access`` answers False for ``target`` and ``flag`` (as for a read-only
+    or unreadable path when running as root, where chmod does not stop us)."""
     real = os.access
 
     def access(path, mode, *a, **k):
-        if os.path.abspath(path) == str(stage) and mode & os.R_OK:
+        if os.path.abspath(path) == str(target) and mode & flag:
             return False
         return real(path, mode, *a, **k)
 
     monkeypatch.setattr(os, "access", access)
+
+
+def test_unreadable_file_access(capfd, src, monkeypatch):
+    stage = _stage(src)
+    _deny_access(monkeypatch, stage, os.R_OK)
     _fails(capfd, _apply(stage, src / "out"), r"char\.usda: cannot read the file "
            r"\(permission denied\); check its permissions", src)
 
@@ -434,14 +440,7 @@ def test_out_not_writable_access(capfd, src, tmp_path, monkeypatch):
     stage = _stage(src)
     out = tmp_path / "ro"
     out.mkdir()
-    real = os.access
-
-    def access(path, mode, *a, **k):
-        if os.path.abspath(path) == str(out) and mode & os.W_OK:
-            return False
-        return real(path, mode, *a, **k)
-
-    monkeypatch.setattr(os, "access", access)
+    _deny_access(monkeypatch, out, os.W_OK)
     _fails(capfd, _apply(stage, out), r"--out .*ro: the folder is not writable", src, out)
 
 

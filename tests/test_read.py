@@ -154,17 +154,7 @@ def test_animated_rotated_ancestors_and_time_sampled_skelroot(tmp_path):
 def test_skeleton_inside_an_instance_gets_the_instance_transform(tmp_path):
     """UsdSkel's ComputeJointWorldTransforms works on the prototype; usdlattice must not."""
     clip = sb.figure()
-    stage = sb.new_stage(tmp_path / "s.usda")
-    stage.CreateClassPrim("/Proto")
-    sb.add_skeleton(stage, "/Proto/Skel", clip)
-    for name, dx in (("A", 2.0), ("B", -2.0)):
-        root = sb.add_skelroot(stage, f"/World/{name}")
-        sb.apply_ops(root, [("translate", (dx, 0, 0))])
-        sb.add_animation(stage, f"/Anims/{name}", clip)
-        sb.bind(stage, f"/World/{name}", f"/Anims/{name}")
-        body = stage.DefinePrim(f"/World/{name}/Body")
-        body.GetInherits().AddInherit("/Proto")
-        body.SetInstanceable(True)
+    stage = sb.instanced_skeletons_stage(tmp_path / "s.usda", clip, (("A", 2.0), ("B", -2.0)))
     path = sb.save(stage)
     sd, _ = _read(path, "/World/A/Body/Skel")
     assert stage.GetPrimAtPath("/World/A/Body/Skel").IsInstanceProxy()

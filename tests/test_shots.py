@@ -141,6 +141,7 @@ def _beside(tmp_path, motion, joint_suffix, depth, radius=0.2):
     beside one joint at the clip's middle frame (away from the body's centre),
     so that the joint's capsule (r 0.08 m) penetrates it by ``depth`` m."""
     from usdlattice import read
+    from usdlattice.samples import write_sphere_shot
 
     src = SHARED / "motions" / motion
     st = read.open_stage(str(src))
@@ -153,17 +154,8 @@ def _beside(tmp_path, motion, joint_suffix, depth, radius=0.2):
     side = P[f, j] - P[f].mean(axis=0)
     side[m.up] = 0.0
     side /= np.linalg.norm(side)
-    c = [float(v) for v in (P[f, j] + side * (radius + 0.08 - depth)) / info.meters_per_unit]
-    stage = tmp_path / f"{Path(motion).stem}_{joint_suffix}.usda"
-    stage.write_text("\n".join([
-        "#usda 1.0", "(", f"    subLayers = [@{src.resolve()}@]",
-        f"    metersPerUnit = {float(info.meters_per_unit)!r}", f'    upAxis = "{info.up_axis}"',
-        f"    timeCodesPerSecond = {float(info.tcps)!r}",
-        f"    startTimeCode = {float(info.start)!r}", f"    endTimeCode = {float(info.end)!r}",
-        ")", 'def Sphere "Ball"', "{", f"    double radius = {float(radius / info.meters_per_unit)!r}",
-        f"    double3 xformOp:translate = ({c[0]!r}, {c[1]!r}, {c[2]!r})",
-        '    uniform token[] xformOpOrder = ["xformOp:translate"]', "}", ""]))
-    return stage
+    return write_sphere_shot(tmp_path / f"{Path(motion).stem}_{joint_suffix}.usda", src, info,
+                             [P[f, j] + side * (radius + 0.08 - depth)], radius)
 
 
 def test_sphere_beside_the_hips_of_a_zero_length_hip_layout(tmp_path):

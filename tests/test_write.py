@@ -478,17 +478,7 @@ def test_skeleton_in_an_instance_with_animation_outside(tmp_path, monkeypatch):
     from pxr import Sdf
 
     clip = sb.figure(times=np.arange(12.0))
-    stage = sb.new_stage(tmp_path / "s.usda")
-    stage.CreateClassPrim("/Proto")
-    sb.add_skeleton(stage, "/Proto/Skel", clip)
-    for name, dx in (("A", 0.0), ("B", 3.0)):
-        root = sb.add_skelroot(stage, f"/World/{name}")
-        sb.apply_ops(root, [("translate", (dx, 0, 0))])
-        sb.add_animation(stage, f"/Anims/{name}", clip)
-        sb.bind(stage, f"/World/{name}", f"/Anims/{name}")
-        body = stage.DefinePrim(f"/World/{name}/Body")
-        body.GetInherits().AddInherit("/Proto")
-        body.SetInstanceable(True)
+    stage = sb.instanced_skeletons_stage(tmp_path / "s.usda", clip, (("A", 0.0), ("B", 3.0)))
     sb.add_sphere(stage, "/Obstacles/S0", center=sb.hand_sphere_center(clip), radius=0.15)
     src = sb.save(stage)
     rep, cap = run(monkeypatch, src, tmp_path / "out", skeletons=["/World/A/Body/Skel"])

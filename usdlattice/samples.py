@@ -1128,3 +1128,52 @@ def write_sample(name: str, path):
         return write_stage(path, [("Defender", defender), ("Attacker", attacker)],
                            meters_per_unit=1.0, up_axis="Y", default_prim="Defender")
     raise ValueError("unknown sample %r (expected one of %s)" % (name, ", ".join(SAMPLE_NAMES)))
+
+
+def write_sphere_shot(path, motion_path, info, centres, radius_m, times=None) -> Path:
+    """A shot stage in the shared shots' form: a motion sublayered untouched, plus
+    one sphere ``/Obstacles/S0``, still or with translate time samples.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.usda`` to write.
+    motion_path : str or Path
+        The stage to sublayer (by absolute path).
+    info : usdlattice.read.StageInfo
+        The motion's units, up axis, time codes per second and start/end, which
+        the shot repeats.
+    centres : (k,3) float
+        Sphere centres in meters, in stage axes: one for a still sphere, one
+        per time in ``times`` for a moving one.
+    radius_m : float
+    times : (k,) float, optional
+        Time codes of the centres (needed when ``k > 1``).
+
+    Returns
+    -------
+    Path
+    """
+    mpu = float(info.meters_per_unit)
+    centres = np.asarray(centres, dtype=float).reshape(-1, 3) / mpu
+    lines = ["#usda 1.0", "(",
+             f"    subLayers = [@{Path(motion_path).resolve()}@]",
+             f"    metersPerUnit = {mpu!r}", f'    upAxis = "{info.up_axis}"',
+             f"    timeCodesPerSecond = {float(info.tcps)!r}",
+             f"    startTimeCode = {float(info.start)!r}", f"    endTimeCode = {float(info.end)!r}",
+             ")", "",
+             'def Scope "Obstacles"', "{", '    def Sphere "S0"', "    {",
+             f"        double radius = {float(radius_m / mpu)!r}"]
+    if len(centres) == 1:
+        c = [float(v) for v in centres[0]]
+        lines.append(f"        double3 xformOp:translate = ({c[0]!r}, {c[1]!r}, {c[2]!r})")
+    else:
+        lines.append("        double3 xformOp:translate.timeSamples = {")
+        for t, c in zip(times, centres):
+            c = [float(v) for v in c]
+            lines.append(f"            {float(t)!r}: ({c[0]!r}, {c[1]!r}, {c[2]!r}),")
+        lines.append("        }")
+    lines += ['        uniform token[] xformOpOrder = ["xformOp:translate"]', "    }", "}", ""]
+    path = Path(path)
+    path.write_text("\n".join(lines))
+    return path
