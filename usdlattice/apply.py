@@ -46,6 +46,40 @@ class Options:
     extra: dict = field(default_factory=dict)
 
 
+#: The options that decide the written layers. With the source layers' content
+#: (:func:`layer_hashes`) and the version they are what ``usdlattice batch`` compares
+#: to skip a shot whose outputs are up to date (``--jobs`` is left out: the layers are
+#: byte-identical for any value).
+REQUEST_FIELDS = ("skeletons", "obstacles", "obstacle_skeletons", "cell_size", "body_radius",
+                  "margin", "method", "max_iterations", "solver", "max_vertices", "ground")
+
+
+def request_record(opts: "Options") -> dict:
+    """The options of :data:`REQUEST_FIELDS` as given (None = not given), JSON-ready."""
+    return json.loads(json.dumps({k: getattr(opts, k) for k in REQUEST_FIELDS}))
+
+
+def file_hash(path: str) -> str | None:
+    """The first 16 hex digits of the sha256 of a file's bytes (None if it cannot be read)."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return None
+    return h.hexdigest()[:16]
+
+
+def layer_hashes(paths, out_dir: str) -> dict:
+    """:func:`file_hash` of every layer file the stage used (sublayers, references,
+    payloads; a .usdz package as one file), keyed by its path relative to ``out_dir``."""
+    # a layer inside a package ("pkg.usdz[inner.usda]") is hashed as the package
+    files = [p.split("[", 1)[0] if p.endswith("]") and not os.path.exists(p) else p
+             for p in paths]
+    return {rel: file_hash(p) for rel, p in zip(_rel_ids(files, out_dir), files)}
+
+
 def _digest(sd, obstacles) -> str:
     h = hashlib.sha256()
     for arr in (sd.motion.times, sd.anim.translations, sd.anim.rotations, sd.anim.scales,
@@ -256,7 +290,9 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     custom = {"usdlattice": {"version": __version__,
                              "settings": json.dumps(effective, sort_keys=True),
                              "sources": json.dumps(sorted(_rel_ids(info.layer_ids, out_dir))),
-                             "digest": json.dumps(digests, sort_keys=True)}}
+                             "digest": json.dumps(digests, sort_keys=True),
+                             "layers": json.dumps(layer_hashes(sources, out_dir), sort_keys=True),
+                             "request": json.dumps(request_record(opts), sort_keys=True)}}
     anim_layer = write.build_anim_layer(info, skeletons, results, dict(custom, role="anim"))
     lat_layer = write.build_lattice_layer(info, skeletons, results, dict(custom, role="lattice"))
     root_layer = write.build_root_layer(info, paths, dict(custom, role="root"))
