@@ -3,6 +3,8 @@
 Commands:
   apply STAGE      deform the skeletons of STAGE so their bodies clear the obstacles,
                    and write STEM.lattice.usda, STEM.anim.usda and STEM.deformed.usda
+  batch SHOT...     apply to many shots, on this machine's cores or a Dask cluster
+                   (--scheduler); up-to-date shots are skipped
   evaluate SOURCE RESULT
                    compare a result stage against its source (penetration, foot slip,
                    idle displacement, acceleration ratio, bone lengths), in meters
@@ -121,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "skeleton, warnings and errors still print")
     a.add_argument("--debug", action="store_true", help="show tracebacks")
 
+    from .cli_batch import add_parser as add_batch_parser
+
+    add_batch_parser(sub, a)
+
     e = sub.add_parser("evaluate", help="compare a result stage against its source")
     e.add_argument("source", metavar="SOURCE")
     e.add_argument("result", metavar="RESULT")
@@ -223,6 +229,12 @@ def _cmd_apply(args) -> int:
     return 0
 
 
+def _cmd_batch(args) -> int:
+    from .cli_batch import cmd_batch
+
+    return cmd_batch(args)
+
+
 def _cmd_evaluate(args) -> int:
     from .evaluate import evaluate_stages, format_table
 
@@ -248,7 +260,8 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = getattr(args, "debug", False) or os.environ.get("USDLATTICE_DEBUG") == "1"
-    commands = {"apply": _cmd_apply, "evaluate": _cmd_evaluate, "render": _cmd_render}
+    commands = {"apply": _cmd_apply, "evaluate": _cmd_evaluate, "render": _cmd_render,
+                "batch": _cmd_batch}
     if args.command not in commands:
         parser.error("unknown command")
     usd_diags = []
