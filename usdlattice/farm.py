@@ -47,14 +47,15 @@ def _task(job: dict) -> dict:
 
 
 def run(address: str, jobs, on_result, retries: int = TASK_RETRIES,
-        connect_timeout: float = CONNECT_TIMEOUT_S,
-        worker_timeout: float = WORKER_TIMEOUT_S) -> None:
+        connect_timeout: float | None = None, worker_timeout: float | None = None) -> None:
     """Run ``jobs`` on the cluster at ``address``; ``on_result(result)`` as each ends.
 
     On an interruption the tasks not finished are cancelled (a task already running
     finishes on its worker, and its outputs are committed whole or not at all).
     """
     distributed = _dask()
+    connect_timeout = CONNECT_TIMEOUT_S if connect_timeout is None else connect_timeout
+    worker_timeout = WORKER_TIMEOUT_S if worker_timeout is None else worker_timeout
     try:
         client = distributed.Client(address, timeout=connect_timeout, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
@@ -73,7 +74,7 @@ def run(address: str, jobs, on_result, retries: int = TASK_RETRIES,
             fut = client.submit(_task, job, key=f"usdlattice-{token}-{job['index']}",
                                 pure=False, retries=retries)
             futures[fut] = job
-        for fut in distributed.as_completed(list(futures)):
+        for fut in distributed.as_completed(list(futures), loop=client.loop):
             job = futures[fut]
             try:
                 result = fut.result()
