@@ -6,6 +6,9 @@
 3. Whole ``usdlattice apply`` on each shared shot: wall time of the command in a
    fresh process (process start included) and the per-stage timings of ``--report``;
    also with ``--cell-size 0.05``.
+4. ``usdlattice batch`` over the shared shots: one vs two local workers, the rerun
+   (every shot up to date), and, when Dask's distributed is installed, a scheduler
+   and two one-thread workers started on 127.0.0.1 (``--batch-only``: just this).
 
 Figures are measured on the machine that runs this; nothing is hard-coded.
 """
@@ -100,13 +103,118 @@ def bench_apply(shot: Path, out: Path, extra=(), runs: int = 3):
             "stages": sk["timings_s"], "total_s": rep["timings_s"]["total"]}
 
 
+def _batch_run(args, out: Path, report: Path):
+    cmd = [sys.executable, "-m", "usdlattice", "batch", *map(str, args), "--out", str(out),
+           "--report", str(report), "--quiet"]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        return {"error": (r.stderr.strip() or r.stdout.strip())[-300:]}
+    t = json.loads(report.read_text())["totals"]
+    return {"wall_s": wall, "in_process_s": t["wall_s"], "shot_wall_s": t["shot_wall_s"],
+            "ok": t["ok"], "skipped": t["skipped"], "shots": t["shots"]}
+
+
+class _LocalCluster:
+    """A Dask scheduler and two one-thread workers on 127.0.0.1 (subprocesses)."""
+
+    def __init__(self, folder: Path, workers: int = 2):
+        dask = Path(sys.executable).with_name("dask")
+        self.procs = []
+        sched = folder / "scheduler.json"
+        log = open(folder / "cluster.log", "w")
+        self.procs.append(subprocess.Popen(
+            [str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+             "--scheduler-file", str(sched)], stdout=log, stderr=subprocess.STDOUT))
+        t_end = time.monotonic() + 60
+        while not sched.is_file() and time.monotonic() < t_end:
+            time.sleep(0.1)
+        time.sleep(0.2)
+        self.address = json.loads(sched.read_text())["address"]
+        for k in range(workers):
+            self.procs.append(subprocess.Popen(
+                [str(dask), "worker", self.address, "--host", "127.0.0.1", "--nthreads", "1",
+                 "--no-nanny", "--no-dashboard", "--name", f"bench{k}"],
+                stdout=log, stderr=subprocess.STDOUT))
+        from distributed import Client
+
+        with Client(self.address, timeout=30) as c:
+            c.wait_for_workers(workers, timeout=120)
+            # the first task on a worker imports usdlattice: warm them up, unmeasured
+            c.run(lambda: __import__("usdlattice.apply") and None)
+
+    def close(self):
+        for group in (self.procs[1:], self.procs[:1]):
+            for p in group:
+                p.terminate()
+            for p in group:
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+
+
+def bench_batch(shots, tmp: Path):
+    """Rows of the batch table: (label, result)."""
+    rows = []
+    glob = str(SHOTS / "*.usda")
+    for jobs in (1, 2):
+        rows.append((f"local, --jobs {jobs}", _batch_run([glob, "--jobs", jobs],
+                                                        tmp / f"j{jobs}", tmp / f"j{jobs}.json")))
+    rows.append(("local, --jobs 2, rerun (up to date)",
+                 _batch_run([glob, "--jobs", 2], tmp / "j2", tmp / "j2b.json")))
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        rows.append(("Dask, 2 workers on 127.0.0.1", {"error": "distributed not installed"}))
+        return rows
+    (tmp / "dask").mkdir(parents=True)
+    cluster = _LocalCluster(tmp / "dask")
+    try:
+        args = [glob, "--scheduler", cluster.address]
+        rows.append(("Dask, 2 workers on 127.0.0.1", _batch_run(args, tmp / "d", tmp / "d.json")))
+        rows.append(("Dask, 2 workers, rerun (up to date)",
+                     _batch_run(args, tmp / "d", tmp / "db.json")))
+    finally:
+        cluster.close()
+    return rows
+
+
+def print_batch(shots, tmp: Path):
+    print("## `usdlattice batch` over the shared shots (fresh process, process start "
+          "included)\n")
+    print(f"`usdlattice batch '../shared/data/shots/*.usda' --out DIR` ({len(shots)} shots, "
+          "default settings), one run each; the rerun uses the folder of the row above.\n")
+    print("| run | shots ok | skipped | wall (s) | in-process (s) | sum of shot walls (s) |")
+    print("|---|---|---|---|---|---|")
+    for label, r in bench_batch(shots, tmp):
+        if "error" in r:
+            print(f"| {label} | error: {r['error']} |")
+            continue
+        print(f"| {label} | {r['ok']} | {r['skipped']} | {r['wall_s']:.2f} | "
+              f"{r['in_process_s']:.2f} | {r['shot_wall_s']:.2f} |")
+    print()
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--quick", action="store_true", help="skip libigl on 30x60x40")
     p.add_argument("--skip-arap", action="store_true")
     p.add_argument("--runs", type=int, default=3, help="fresh-process runs per apply row")
+    p.add_argument("--batch-only", action="store_true",
+                   help="only the usdlattice batch table")
     a = p.parse_args(argv)
     print(f"machine: {machine()}\n")
+    if a.batch_only:
+        shots = sorted(SHOTS.glob("*.usda"))
+        if not shots:
+            print("(../shared/data/shots absent: batch table skipped)")
+            return 0
+        with tempfile.TemporaryDirectory() as tmp:
+            print_batch(shots, Path(tmp))
+        return 0
     if not a.skip_arap:
         try:
             import bench_arap
@@ -148,6 +256,8 @@ def main(argv=None) -> int:
                       f"| {s.get('read', 0):.3f} | "
                       f"{s.get('constraints', 0):.3f} | {s.get('arap', 0):.3f} | "
                       f"{s.get('pose', 0):.3f} | {s.get('feet', 0):.3f} | {r['total_s']:.2f} |")
+        print()
+        print_batch(shots, Path(tmp) / "batch")
     return 0
 
 

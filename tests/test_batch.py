@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -354,16 +355,17 @@ def test_ctrl_c_stops_cleanly_and_keeps_finished_shots(reference, tmp_path):
     hook = tmp_path / "hook"
     hook.mkdir()
     rep_path = tmp_path / "r.json"
-    # one worker: the shots run in order; the second sleeps until interrupted
+    # one worker: the shots run in order; the second sleeps until interrupted. Ctrl-C on
+    # a terminal signals the whole process group: the batch and its worker
     p = subprocess.Popen(batch_cmd(*src, "--out", out, "--jobs", "1", "--report", rep_path,
                                    *OPTS),
                          env=hook_env(hook, "punch_moving_sphere=600"), stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         worker = wait_for(lambda: started(hook, "punch_moving_sphere"), proc=p,
                           what="the second shot to start")[0]
         t0 = time.monotonic()
-        p.send_signal(signal.SIGINT)
+        os.killpg(p.pid, signal.SIGINT)
         _, err = p.communicate(timeout=60)
         stop_s = time.monotonic() - t0
     finally:
@@ -383,6 +385,20 @@ def test_ctrl_c_stops_cleanly_and_keeps_finished_shots(reference, tmp_path):
         f"walk_still_sphere.{k}.usda" for k in KINDS)
     assert temp_leftovers(out) == []
     assert started(hook, "third") == []
+
+
+def test_a_bar_over_shots_on_a_terminal(tmp_path, capsys, monkeypatch):
+    shots = make_shots(tmp_path / "shots") + [tmp_path / "shots" / "missing.usda"]
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    monkeypatch.setenv("COLUMNS", "120")
+    r = run_cli(capsys, ["batch", *shots, "--out", tmp_path / "out", *OPTS])
+    assert r.code == 1
+    assert "\r" in r.err and "shots: 100%|" in r.err and "3/3" in r.err, r.err
+    assert re.search(r"done=2, failed=1, skipped=0", r.err), r.err
+    assert "usdlattice: ok " not in r.err                 # the bar replaces the lines
+    errors = [ln for ln in r.err.replace("\r", "\n").splitlines()
+              if ln.startswith("usdlattice: error:")]
+    assert len(errors) == 1 and str(shots[2]) in errors[0], r.err
 
 
 def test_without_dask_the_scheduler_option_says_what_to_install(tmp_path, capsys, monkeypatch):

@@ -98,6 +98,7 @@ class _Lines:
             self.bar.set_postfix(done=self.n["ok"], failed=self.n["failed"],
                                  skipped=self.n["skipped"], refresh=False)
             self.bar.update(1)
+            self.bar.refresh()  # shots are few and slow: show every one
 
     def close(self):
         if self.bar is not None:
