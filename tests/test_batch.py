@@ -440,18 +440,18 @@ class Cluster:
         return p
 
     def add_worker(self, name):
-        from distributed import Client
-
+        """Start a worker; ready once its log says it registered (no client in this
+        process: the test process stays free of Dask's threads)."""
         p = self._start([_dask_bin(), "worker", self.address, "--host", "127.0.0.1",
                          "--nthreads", "1", "--no-nanny", "--no-dashboard", "--name", name,
                          "--death-timeout", "60"], name)
-        with Client(self.address, timeout=30) as c:
-            def joined():
-                for addr, w in c.scheduler_info(n_workers=-1)["workers"].items():
-                    if w.get("name") == name:
-                        return addr
-                return None
-            addr = wait_for(joined, timeout=60, what=f"worker {name}", proc=p)
+        log = self.folder / f"{name}.log"
+
+        def registered():
+            text = log.read_text()
+            at = re.search(r"Start worker at:\s+(tcp://\S+)", text)
+            return at.group(1) if at and "Registered to:" in text else None
+        addr = wait_for(registered, timeout=60, what=f"worker {name}", proc=p)
         self.workers[addr] = p
         return addr
 
@@ -502,11 +502,12 @@ def test_dask_cluster_runs_shots_as_apply_isolates_a_bad_one_and_skips_a_rerun(
     bad.write_text("#usda 1.0\n(\n  oops\n")
     out = base / "batch_dask"
     rep_path = tmp_path / "r.json"
-    argv = ["batch", *shots, shared, bad, "--out", out, "--scheduler", cluster.address, *OPTS]
-    r = run_cli(capsys, [*argv, "--report", rep_path])
-    assert r.code == 1, r.err
-    errors = [ln for ln in r.err.splitlines() if ln.startswith("usdlattice: error:")]
-    assert len(errors) == 1 and str(bad) in errors[0], r.err
+    cmd = batch_cmd(*shots, shared, bad, "--out", out, "--scheduler", cluster.address,
+                    "--report", rep_path, *OPTS)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT)
+    assert r.returncode == 1, r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("usdlattice: error:")]
+    assert len(errors) == 1 and str(bad) in errors[0], r.stderr
     for s in [*shots, shared]:
         assert_same_as_apply(out, ref, s.stem)
     rep = json.loads(rep_path.read_text())
@@ -517,8 +518,8 @@ def test_dask_cluster_runs_shots_as_apply_isolates_a_bad_one_and_skips_a_rerun(
     # the rerun: the three good shots skipped, nothing rewritten; the bad one fails again
     files = [p for s in [*shots, shared] for p in layers(out, s.stem).values()]
     before = stat_of(files)
-    r = run_cli(capsys, [*argv, "--report", rep_path])
-    assert r.code == 1
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT)
+    assert r.returncode == 1, r.stderr
     again = json.loads(rep_path.read_text())
     assert [e["status"] for e in again["shots"]] == ["skipped", "skipped", "skipped", "failed"]
     assert stat_of(files) == before

@@ -273,7 +273,7 @@ def _hook(job):
     delay = os.environ.get(HOOK_DELAY_ENV)
     if not folder:
         return
-    stem = os.path.basename(output_paths(job["options"]["stage"], "")["root"])[:-14]
+    stem = os.path.basename(job["options"]["stage"]).rsplit(".", 1)[0]
     first = not any(f.startswith(stem + ".") for f in os.listdir(folder))
     with open(os.path.join(folder, f"{stem}.{os.getpid()}.started"), "a"):
         pass
@@ -519,13 +519,10 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
     todo = []
     cache = {}
     n_local = available_cores() if jobs <= 0 else int(jobs)
-    # a shot's time windows in its own worker's share of the cores (the layers do not
-    # depend on it); one on Dask, where a worker is one core
-    window_jobs = 1 if scheduler else max(1, available_cores() // max(1, n_local))
     on_event("start", {"shots": len(shots)})
     for i, shot in enumerate(shots):
         fields = dict(options, stage=shot.path, out=shot.out_dir, force=force, render=render,
-                      jobs=window_jobs, report=None, movie=None)
+                      report=None, movie=None)
         t0 = time.perf_counter()
         stale = "--force" if force else up_to_date(_apply.Options(**fields), render, cache)
         if stale is None:
@@ -536,6 +533,11 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
             todo.append({"index": i, "shot": shot.name, "options": fields, "debug": debug,
                          "stale": stale})
 
+    # a shot solves its time windows on its worker's share of the cores (the layers do
+    # not depend on it); on Dask a worker is one core
+    busy = min(n_local, len(todo)) or 1
+    for job in todo:
+        job["options"]["jobs"] = 1 if scheduler else max(1, available_cores() // busy)
     lost = {}
     stale_of = {j["index"]: j["stale"] for j in todo}
 

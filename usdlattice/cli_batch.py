@@ -75,6 +75,7 @@ class _Lines:
             if self.tty:
                 from tqdm import tqdm
 
+                tqdm.monitor_interval = 0  # no monitor thread: worker processes are forked
                 self.bar = tqdm(total=e["shots"], desc="shots", unit="shot", file=sys.stderr,
                                 dynamic_ncols=True, leave=False)
             return
