@@ -242,6 +242,34 @@ def test_rerun_skips_up_to_date_shots_and_rewrites_nothing(tmp_path, capsys, mon
     assert temp_leftovers(out) == []
 
 
+def test_with_render_a_shot_is_up_to_date_only_with_its_pictures(tmp_path, capsys):
+    from usdlattice import batch
+    from usdlattice.apply import Options
+
+    shot = make_shots(tmp_path / "shots", ["walk_still_sphere"])[0]
+    out = tmp_path / "out"
+    r = run_cli(capsys, ["batch", shot, "--out", out, "--quiet", *OPTS])
+    assert r.code == 0, r.err
+    opts = Options(stage=str(shot), out=str(out), cell_size=0.25)
+    assert batch.up_to_date(opts) is None
+    assert batch.up_to_date(opts, render=True) == "no up-to-date walk_still_sphere.qa.png"
+    newest = max(p.stat().st_mtime for p in layers(out, shot.stem).values())
+    for name in ("qa", "penetration"):
+        pic = out / f"{shot.stem}.{name}.png"
+        pic.write_bytes(b"png")
+        os.utime(pic, (newest - 10, newest - 10))       # older than the layers: stale
+    assert batch.up_to_date(opts, render=True) == "no up-to-date walk_still_sphere.qa.png"
+    for name in ("qa", "penetration"):
+        os.utime(out / f"{shot.stem}.{name}.png", (newest + 1, newest + 1))
+    assert batch.up_to_date(opts, render=True) is None
+    # a layer from another run (its record differs): out of date
+    other = tmp_path / "other"
+    r = run_cli(capsys, ["apply", shot, "--out", other, "--quiet", "--cell-size", "0.3"])
+    assert r.code == 0, r.err
+    shutil.copyfile(other / f"{shot.stem}.anim.usda", out / f"{shot.stem}.anim.usda")
+    assert batch.up_to_date(opts) == "the three layers are from different runs"
+
+
 def test_a_bad_shot_fails_alone(tmp_path, capsys):
     good = make_shots(tmp_path / "shots")
     broken = tmp_path / "shots" / "broken.usda"
@@ -374,8 +402,9 @@ def test_ctrl_c_stops_cleanly_and_keeps_finished_shots(reference, tmp_path):
             p.wait()
     assert p.returncode == 130, err
     errors = [ln for ln in err.splitlines() if ln.startswith("usdlattice: error:")]
-    assert errors == ["usdlattice: error: interrupted; 1 of 3 shots finished and kept, 2 not "
-                      "finished (their earlier outputs, if any, are as they were)"], err
+    assert errors == ["usdlattice: error: interrupted; 1 of 3 shots finished and kept; the "
+                      "other 2 each wrote its three layers whole or left its earlier ones as "
+                      "they were (a rerun skips those up to date)"], err
     assert stop_s < 30 and not alive(worker)
     rep = json.loads(rep_path.read_text())
     assert [e["status"] for e in rep["shots"]] == ["ok", "interrupted", "interrupted"]
@@ -457,14 +486,15 @@ class Cluster:
 
     def close(self):
         """Workers first (they close faster while their scheduler is up), then the
-        scheduler; each gets 10 s to stop after SIGTERM, then SIGKILL."""
+        scheduler; each gets 5 s to stop after SIGTERM (a worker still running a task
+        waits for it), then SIGKILL."""
         for group in (self.procs[1:], self.procs[:1]):
             for p in group:
                 if p.poll() is None:
                     p.terminate()
             for p in group:
                 try:
-                    p.wait(timeout=10)
+                    p.wait(timeout=5)
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
@@ -557,3 +587,37 @@ def test_dask_worker_killed_mid_shot_is_survived(cluster, tmp_path, capsys):
     for s in shots:
         assert_same_as_apply(out, ref, s.stem)
     assert temp_leftovers(out) == []
+
+
+@needs_dask
+@linux_only
+def test_dask_ctrl_c_cancels_and_keeps_finished_shots(cluster, tmp_path, capsys):
+    shots = make_shots(tmp_path / "shots", ["walk_still_sphere", "slow=punch_moving_sphere"])
+    ref = tmp_path / "ref"
+    apply_reference(capsys, shots[:1], ref)
+    out = tmp_path / "out"
+    rep_path = tmp_path / "r.json"
+    err_file = tmp_path / "stderr.txt"
+    with open(err_file, "w") as fh:
+        p = subprocess.Popen(batch_cmd(*shots, "--out", out, "--scheduler", cluster.address,
+                                       "--report", rep_path, *OPTS),
+                             stdout=subprocess.DEVNULL, stderr=fh, text=True)
+    try:
+        wait_for(lambda: started(cluster.hook, "slow"), proc=p, what="the slow shot to start")
+        # the quick shot's result is in (not only its layers on disk)
+        wait_for(lambda: "usdlattice: ok " in err_file.read_text(), proc=p,
+                 what="the quick shot's result")
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    err = err_file.read_text()
+    assert p.returncode == 130, err
+    errors = [ln for ln in err.splitlines() if ln.startswith("usdlattice: error:")]
+    assert len(errors) == 1 and "interrupted; 1 of 2 shots finished and kept" in errors[0], err
+    rep = json.loads(rep_path.read_text())
+    assert [e["status"] for e in rep["shots"]] == ["ok", "interrupted"]
+    assert_same_as_apply(out, ref, "walk_still_sphere")
+    assert not any(out.glob("slow.*")) and temp_leftovers(out) == []

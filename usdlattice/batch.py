@@ -576,8 +576,8 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
         how = "interrupted by SIGTERM" if getattr(exc, "signum", None) == signal.SIGTERM \
             else "interrupted"
         exc.args = (f"{how}; {t['shots'] - t['interrupted']} of {t['shots']} shots finished "
-                    f"and kept, {t['interrupted']} not finished (their earlier outputs, if "
-                    "any, are as they were)",)
+                    f"and kept; the other {t['interrupted']} each wrote its three layers whole "
+                    "or left its earlier ones as they were (a rerun skips those up to date)",)
         raise
     rep = _report(shots, entries, scheduler, n_local, options, force,
                   time.perf_counter() - t_start)
