@@ -26,6 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 SHOTS = ROOT / ".." / "shared" / "data" / "shots"
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 
 def machine() -> str:
@@ -43,13 +44,13 @@ def machine() -> str:
 
 def bench_pose(repeats: int = 21):
     """Median refit time per frame on a real 22-joint clip (or a synthetic one)."""
-    from usdlattice.body import joint_classes
-    from usdlattice.pose import RefitPlan
+    from usdlattice.solve.body import joint_classes
+    from usdlattice.solve.pose import RefitPlan
 
     W = None
     kick = SHOTS / "kick_two_spheres.usda"
     if kick.is_file():
-        from usdlattice import read
+        from usdlattice.usd import read
 
         st = read.open_stage(str(kick))
         info = read.stage_info(st, str(kick))
@@ -57,7 +58,7 @@ def bench_pose(repeats: int = 21):
         sd = read.read_skeleton(st, info, sk, an)
         W, parents = sd.motion.world, sd.motion.parents
     else:
-        from usdlattice.samples import clip
+        from samplegen import clip
 
         c = clip("walk")
         W, parents = c.world_transforms(), c.parents

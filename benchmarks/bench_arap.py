@@ -1,4 +1,4 @@
-"""Benchmark the lattice ARAP backends: ours (usdlattice.arap_grid) against libigl.
+"""Benchmark the lattice ARAP backends: ours (usdlattice.solve.arap_grid) against libigl.
 
 Run ``python benchmarks/bench_arap.py`` (``--quick`` skips libigl on the large
 lattice, which takes about a minute). Prints a markdown table: median wall time
@@ -6,8 +6,8 @@ of precompute and of one solve (10 local/global iterations), the speed-up, the
 largest deviation from libigl as a fraction of the lattice diagonal, and the peak
 RSS of a separate process that runs only our solver on the lattice.
 
-``--reference FILE`` also times another version of ``usdlattice/arap_grid.py``
-(e.g. ``git show HEAD~1:usdlattice/arap_grid.py > /tmp/old.py``) in the same run,
+``--reference FILE`` also times another version of ``usdlattice/solve/arap_grid.py``
+(e.g. ``git show HEAD~1:usdlattice/solve/arap_grid.py > /tmp/old.py``) in the same run,
 interleaved with ours, for a before/after comparison on a noisy machine.
 """
 from __future__ import annotations
@@ -25,8 +25,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from usdlattice.arap import precompute  # noqa: E402
-from usdlattice.lattice import Lattice  # noqa: E402
+from usdlattice.solve.arap import precompute  # noqa: E402
+from usdlattice.solve.lattice import Lattice  # noqa: E402
 
 ITERATIONS = 10
 SHAPES = [(7, 29, 19), (10, 10, 18), (9, 14, 18), (30, 60, 40)]
@@ -106,12 +106,12 @@ def paired_ratio(slow, fast):
 
 
 def load_reference(path):
-    """Import another version of ``usdlattice/arap_grid.py`` as a module."""
+    """Import another version of ``usdlattice/solve/arap_grid.py`` as a module."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("usdlattice._arap_grid_reference", path)
+    spec = importlib.util.spec_from_file_location("usdlattice.solve._arap_grid_reference", path)
     mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "usdlattice"
+    mod.__package__ = "usdlattice.solve"  # its relative imports: the current factor and polar modules
     spec.loader.exec_module(mod)
     return mod
 

@@ -9,7 +9,7 @@ It reads ``schemas/usdLattice/schema.usda`` with :class:`pxr.Sdf.Layer` (no
 composition, so the ``@usd/schema.usda@`` sublayer need not resolve) and
 writes, in the form usdGenSchema produces for codeless schemas:
 
-``usdlattice/resources/usdLattice/generatedSchema.usda``
+``usdlattice/usd/resources/usdLattice/generatedSchema.usda``
     One ``class`` spec per schema, named by its schema identifier, with the
     schema's properties (fully namespaced names, fallbacks, allowedTokens,
     docs). The schema-definition ``customData`` (apiSchemaType, ...) and the
@@ -17,7 +17,7 @@ writes, in the form usdGenSchema produces for codeless schemas:
     (first sentence of the doc) is kept in customData. Properties are sorted
     by name, as a flattened usdGenSchema output is.
 
-``usdlattice/resources/usdLattice/plugInfo.json``
+``usdlattice/usd/resources/usdLattice/plugInfo.json``
     A ``"Type": "resource"`` plugin named after ``libraryName`` whose
     ``Info.Types`` declares each schema (``bases``, ``schemaKind``,
     ``schemaIdentifier``, ``alias``, ``apiSchemaCanOnlyApplyTo``, ...).
@@ -47,7 +47,7 @@ REPO = Path(__file__).resolve().parent.parent
 #: Default source schema.
 DEFAULT_SCHEMA = REPO / "schemas" / "usdLattice" / "schema.usda"
 #: Default output folder (the plugin folder shipped in the package).
-DEFAULT_OUT = REPO / "usdlattice" / "resources" / "usdLattice"
+DEFAULT_OUT = REPO / "usdlattice" / "usd" / "resources" / "usdLattice"
 
 GENERATED_SCHEMA = "generatedSchema.usda"
 PLUG_INFO = "plugInfo.json"

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from usdlattice import samples  # noqa: E402
+import samplegen as samples  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from usdlattice.cli import main as cli  # noqa: E402
-from usdlattice.samples import write_sphere_shot  # noqa: E402
+from samplegen import write_sphere_shot  # noqa: E402
 
 MOTIONS = ROOT / ".." / "shared" / "data" / "motions"
 #: Body part -> name fragments (lower case) of the joint, first match wins.
@@ -46,7 +46,7 @@ BODY_R = 0.08
 
 
 def _motion(path):
-    from usdlattice import read
+    from usdlattice.usd import read
 
     st = read.open_stage(str(path))
     info = read.stage_info(st, str(path))

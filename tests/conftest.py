@@ -8,6 +8,10 @@ from pathlib import Path
 _TESTS = str(Path(__file__).resolve().parent)
 if _TESTS not in sys.path:
     sys.path.insert(0, _TESTS)
+# The sample generator is not part of the tool: it lives beside the scripts.
+_SCRIPTS = str(Path(__file__).resolve().parents[1] / "scripts")
+if _SCRIPTS not in sys.path:
+    sys.path.insert(1, _SCRIPTS)
 
 import usdlattice  # noqa: E402,F401  - registers the usdLattice schema before any stage opens
 

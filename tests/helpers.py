@@ -327,7 +327,7 @@ def default_sphere(ch: Character, units=1.0, radius_m=0.25, joint=4, frame=None)
 
 def world_positions(ch: Character) -> np.ndarray:
     """Joint world positions (stage units) of a generated character, ``(F,J,3)``."""
-    from usdlattice.pose import compose
+    from usdlattice.solve.pose import compose
 
     F, J = ch.translations.shape[:2]
     L = compose(ch.translations, ch.rotations, ch.scales)
@@ -340,7 +340,7 @@ def world_positions(ch: Character) -> np.ndarray:
 
 def read_world(stage_path, skeleton="/Character/Skel"):
     """World joint positions (meters) and parents of a skeleton, read back through usdlattice."""
-    from usdlattice import read
+    from usdlattice.usd import read
 
     stage = read.open_stage(str(stage_path))
     info = read.stage_info(stage, str(stage_path))

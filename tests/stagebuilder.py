@@ -58,14 +58,14 @@ def quat_mul(a, b) -> np.ndarray:
 
 
 def quat_from_matrix(R) -> np.ndarray:
-    from usdlattice.pose import matrix_to_quat
+    from usdlattice.solve.pose import matrix_to_quat
 
     return matrix_to_quat(np.asarray(R, float))
 
 
 def local_matrices(t, q, s) -> np.ndarray:
     """Row-vector local matrices (scale, rotate, translate) as UsdSkel composes them."""
-    from usdlattice.pose import compose
+    from usdlattice.solve.pose import compose
 
     return compose(np.asarray(t, float), np.asarray(q, float), np.asarray(s, float))
 
@@ -177,7 +177,7 @@ def load_clip(path, skel_path=None) -> Clip:
     parents = np.array([topo.GetParent(i) for i in range(len(joints))], dtype=np.int64)
     rest = np.array(skel.GetRestTransformsAttr().Get(), float).reshape(-1, 4, 4)
     times = np.array(q.GetAnimQuery().GetJointTransformTimeSamples(), float)
-    from usdlattice.pose import decompose
+    from usdlattice.solve.pose import decompose
 
     L = np.stack([np.array(q.ComputeJointLocalTransforms(Usd.TimeCode(float(t))), float)
                   .reshape(-1, 4, 4) for t in times])

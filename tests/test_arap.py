@@ -2,10 +2,13 @@
 import numpy as np
 import pytest
 
-import usdlattice.arap_grid as arap_grid
-from usdlattice.arap import IglArap, precompute
-from usdlattice.arap_grid import GridArap, polar
-from usdlattice.lattice import Lattice
+import usdlattice.solve.arap_grid as arap_grid
+import usdlattice.solve.factor as factor
+from usdlattice.solve.arap import IglArap, precompute
+from usdlattice.solve import polar as polar_mod
+from usdlattice.solve.arap_grid import GridArap
+from usdlattice.solve.polar import polar
+from usdlattice.solve.lattice import Lattice
 
 
 def _lattice(shape):
@@ -165,11 +168,11 @@ def _kind(solver):
     return type(solver._local).__name__, type(solver._solver).__name__
 
 
-@pytest.mark.parametrize("band_flops,kind", [(1e30, "_Banded"), (0, "_Refined")])
+@pytest.mark.parametrize("band_flops,kind", [(1e30, "Banded"), (0, "Refined")])
 def test_band_and_nested_dissection_agree_with_igl(monkeypatch, band_flops, kind):
     # small lattices take the banded factor; force the nested dissection (single
     # precision factor + refinement) on the same case
-    monkeypatch.setattr(arap_grid, "_BAND_FLOPS", band_flops)
+    monkeypatch.setattr(arap_grid, "BAND_FLOPS", band_flops)
     lat = _lattice((9, 11, 8))
     V, fixed, bc = _pull_setup(lat, 5, 11)
     T = lat.tets()
@@ -186,9 +189,9 @@ def test_band_and_nested_dissection_agree_with_igl(monkeypatch, band_flops, kind
 
 def test_double_precision_fallback(monkeypatch):
     # a single-precision factor found too inaccurate is redone in double precision
-    monkeypatch.setattr(arap_grid, "_BAND_FLOPS", 0)
-    monkeypatch.setattr(arap_grid, "_CHECK_EXTENT", 0)
-    monkeypatch.setattr(arap_grid, "_REFINE_TOL", 0.0)
+    monkeypatch.setattr(arap_grid, "BAND_FLOPS", 0)
+    monkeypatch.setattr(arap_grid, "CHECK_EXTENT", 0)
+    monkeypatch.setattr(factor, "REFINE_TOL", 0.0)
     lat = _lattice((8, 9, 7))
     V, fixed, bc = _pull_setup(lat, 4, 12)
     T = lat.tets()
@@ -221,7 +224,7 @@ def test_permuted_vertices_take_the_general_grid_path():
     T = inv[lat.tets()]
     fixed = inv[fixed0]
     solver = GridArap(V, T, fixed, 10)
-    assert _kind(solver) == ("_SparseLocal", "_Refined")
+    assert _kind(solver) == ("_SparseLocal", "Refined")
     U = solver.solve(bc)
     U_igl = IglArap(V, T, fixed, 10).solve(bc)
     assert _max_dev(U, U_igl, V) < 1e-4
@@ -252,13 +255,13 @@ def test_nothing_fixed_is_refused():
 def test_polar32_flipped_and_slow_matrices():
     # the single-precision polar used by the solver: chunks, Newton tail, SVD
     rng = np.random.default_rng(16)
-    n = 3 * arap_grid._POLAR_CHUNK + 17
+    n = 3 * polar_mod.POLAR_CHUNK + 17
     F = np.eye(3) + 0.2 * rng.normal(size=(n, 3, 3))
     F[::97] = rng.normal(size=F[::97].shape)                  # some flipped
     F[5] = np.diag([1.0, 1e-6, 1e-7])                        # nearly singular
     F[7] = np.diag([1e3, 1.0, 1e-3]) @ F[7]                  # badly conditioned
     X = np.ascontiguousarray(F.transpose(1, 2, 0), dtype=np.float32)
-    arap_grid._polar32(X, arap_grid._polar_work(n))
+    polar_mod.polar32(X, polar_mod.polar_work(n))
     R = X.transpose(2, 0, 1).astype(np.float64)
     U, _, Vt = np.linalg.svd(F)
     d = np.sign(np.linalg.det(U @ Vt))

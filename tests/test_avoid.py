@@ -4,11 +4,11 @@ import json
 import numpy as np
 import pytest
 
-from usdlattice import samples
-from usdlattice.avoid_default import smooth_in_time, temporal_weights
+import samplegen as samples
+from usdlattice.methods.default import smooth_in_time, temporal_weights
 from usdlattice.cli import main
-from usdlattice.ik import foot_ik, leg_chains
-from usdlattice.metrics import planted
+from usdlattice.solve.ik import foot_ik, leg_chains
+from usdlattice.qa.metrics import planted
 
 
 def _report(tmp_path, stage, *extra):
@@ -114,7 +114,7 @@ def test_obstacle_over_a_planted_foot_moves_the_plant(tmp_path, capsys):
 def test_moved_plant_does_not_slide(tmp_path):
     """A ball beside the right foot's plant, reachable: the plant moves as a
     whole, the foot does not slide and the obstacle is cleared."""
-    from usdlattice.metrics import plant_slide
+    from usdlattice.qa.metrics import plant_slide
 
     c = samples.clip("walk")
     W = c.world_transforms()
@@ -150,7 +150,7 @@ def test_plant_slide_measures_drift_not_shift():
 
 
 def plant_slide_max(d, plant):
-    from usdlattice.metrics import plant_slide
+    from usdlattice.qa.metrics import plant_slide
 
     return float(plant_slide(d, plant).max())
 
@@ -225,7 +225,7 @@ def test_ground_must_be_a_mesh(tmp_path, capsys):
 def test_joint_a_body_bone_starts_on_through_zero_length_bones_is_body():
     """Root -> zero-length hip joint -> thigh: the root is a body joint (the thigh
     capsule starts on it), a lone end effector below a zero-length chain too."""
-    from usdlattice.body import joint_classes
+    from usdlattice.solve.body import joint_classes
 
     F = 4
     parents = np.array([-1, 0, 1, 2, 0])

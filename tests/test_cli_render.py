@@ -121,7 +121,9 @@ def test_apply_render_and_movie_without_display(tmp_path):
 def test_movie_alone_writes_only_the_movie(tmp_path, capsys, monkeypatch):
     """``--movie`` without ``--render``: the README lists the sheet and the plot under
     ``--render`` only."""
-    from usdlattice import plot, render
+    from usdlattice.qa import plot
+
+    from usdlattice.qa import render
 
     written = []
     monkeypatch.setattr(render, "contact_sheet", lambda qa, path, **k: written.append(("sheet", path)))
@@ -138,7 +140,7 @@ def test_movie_alone_writes_only_the_movie(tmp_path, capsys, monkeypatch):
 def test_movie_per_skeleton_next_to_the_first(tmp_path, capsys, monkeypatch):
     """Two skeletons: ``m.gif`` and ``m.1.gif`` in the folder asked for (dots in folder
     names do not matter)."""
-    from usdlattice import render
+    from usdlattice.qa import render
 
     written = []
     monkeypatch.setattr(render, "movie", lambda qa, path, **k: written.append(str(path)))
@@ -153,7 +155,9 @@ def test_movie_per_skeleton_next_to_the_first(tmp_path, capsys, monkeypatch):
 # --------------------------------------------------------------------------- render command
 def _capture_qa(monkeypatch):
     """Record the QAData handed to the sheet renderer (and skip the drawing)."""
-    from usdlattice import plot, render
+    from usdlattice.qa import plot
+
+    from usdlattice.qa import render
 
     seen = []
 

@@ -130,7 +130,7 @@ def test_unreadable_file_access(capfd, src, monkeypatch):
 def test_unreadable_file_open(capfd, src, monkeypatch):
     import builtins
 
-    from usdlattice import read
+    from usdlattice.usd import read
 
     stage = _stage(src)
     real = builtins.open
@@ -342,12 +342,12 @@ def test_unanticipated_usd_exception(capfd, src, monkeypatch):
     """The CLI's safety net: a USD exception no reader catches is still one clean line."""
     from pxr import Tf
 
-    from usdlattice import read
+    from usdlattice.usd import scene
 
     def boom(*a, **k):
         Tf.RaiseRuntimeError("boom in USD")
 
-    monkeypatch.setattr(read, "read_obstacles", boom)
+    monkeypatch.setattr(scene, "read_obstacles", boom)
     _fails(capfd, _apply(_stage(src), src / "out"), r"^usdlattice: error: USD error \(.*boom in "
            r"USD\); check the stage, or rerun with --debug", src)
 

@@ -126,7 +126,7 @@ def _default_smoothing_broken() -> bool:
     ``smooth_in_time`` fails on clips shorter than its kernel (``np.convolve(mode="same")``
     returns the kernel's length). True while it still does."""
     try:
-        from usdlattice.avoid_default import smooth_in_time
+        from usdlattice.methods.default import smooth_in_time
     except ImportError:
         return False
     try:
@@ -144,7 +144,7 @@ def _method_params():
         marks = []
         if m == "default" and _default_smoothing_broken():
             marks.append(pytest.mark.xfail(
-                reason="known crash in usdlattice.avoid_default.smooth_in_time on clips shorter "
+                reason="known crash in usdlattice.methods.default.smooth_in_time on clips shorter "
                        "than the smoothing kernel (IndexError); fix pending in avoid_default.py",
                 raises=AssertionError, strict=False))
         out.append(pytest.param(m, marks=marks, id=m))
@@ -157,7 +157,7 @@ def _method_params():
 @given(scene=scenes())
 def test_generated_stages(capfd, method, scene):
     from helpers import read_world
-    from usdlattice.body import rigid_bones
+    from usdlattice.solve.body import rigid_bones
 
     scene = dict(scene, method=method)
     rng = np.random.default_rng(scene["seed"])

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from usdlattice.arap import precompute
-from usdlattice.constraints import box_vertices, paper_targets
+from usdlattice.solve.arap import precompute
+from usdlattice.solve.constraints import box_vertices, paper_targets
 from usdlattice.errors import SettingsError
-from usdlattice.lattice import build, deform_points
+from usdlattice.solve.lattice import build, deform_points
 
 
 def test_build_puts_bottom_layer_on_the_ground_and_covers_the_box():

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from usdlattice.body import joint_classes
-from usdlattice.lattice import build, deform_points
-from usdlattice.pose import (compose, decompose, kabsch, local_from_world, matrix_to_quat,
+from usdlattice.solve.body import joint_classes
+from usdlattice.solve.lattice import build, deform_points
+from usdlattice.solve.pose import (compose, decompose, kabsch, local_from_world, matrix_to_quat,
                              quat_to_matrix, refit, swing)
 
 
@@ -157,7 +157,7 @@ def _leg(F=11, sideways=0.0):
 
 
 def test_plant_moves_where_the_moved_hip_reaches_it():
-    from usdlattice.ik import plant_offsets
+    from usdlattice.solve.ik import plant_offsets
 
     W_src, W = _leg(sideways=0.4)
     plants = np.ones((11, 1), bool)
@@ -172,7 +172,7 @@ def test_plant_moves_where_the_moved_hip_reaches_it():
 
 
 def test_pushed_plant_takes_the_push_and_reports_its_shortfall():
-    from usdlattice.ik import plant_offsets
+    from usdlattice.solve.ik import plant_offsets
 
     W_src, W = _leg()
     plants = np.ones((11, 1), bool)
@@ -190,7 +190,7 @@ def test_pushed_plant_takes_the_push_and_reports_its_shortfall():
 
 
 def test_unmoved_plant_stays_exactly():
-    from usdlattice.ik import plant_offsets
+    from usdlattice.solve.ik import plant_offsets
 
     W_src, W = _leg()
     off = plant_offsets(W, W_src, np.zeros((11, 3, 3)), [(0, 1, 2)], np.ones((11, 1), bool), 1)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import stagebuilder as sb
-from usdlattice import read
+from usdlattice.usd import read, scene
 from usdlattice.errors import AnimationError, ObstacleError, SkeletonError
 
 CESIUM = ("usdskel", "CesiumMan.usdz")
@@ -178,7 +178,7 @@ def test_animation_joint_order_and_subset(tmp_path, kind):
     # undriven joints take the Skeleton's rest transforms (UsdSkel.AnimMapper)
     ref = sb.Clip(**{**clip.__dict__})
     ref.t, ref.q, ref.s = clip.t.copy(), clip.q.copy(), clip.s.copy()
-    from usdlattice.pose import decompose
+    from usdlattice.solve.pose import decompose
 
     rt, rq, rs = decompose(clip.rest)
     for j in set(range(J)) - set(order):
@@ -289,7 +289,7 @@ def test_units_and_up_axis(tmp_path, units, up):
     assert info.meters_per_unit == pytest.approx(units) and info.up_axis == up
     assert sd.motion.up == (1 if up == "Y" else 2)
     np.testing.assert_allclose(sd.motion.positions, base.positions_m() @ R.T, atol=1e-6)
-    obst = read.read_obstacles(stage, info, sd.motion.times)
+    obst = scene.read_obstacles(stage, info, sd.motion.times)
     np.testing.assert_allclose(obst.centers[0, 0], [0.1, 0.2, 0.3], atol=1e-9)
     np.testing.assert_allclose(obst.radii[:, 0], 0.25, atol=1e-9)
 
@@ -316,7 +316,7 @@ def test_lbs_no_meters_per_unit_and_skinned_sphere_is_not_an_obstacle():
     np.testing.assert_allclose(sd.motion.world[..., :3, :3], W[..., :3, :3], atol=1e-12)
     np.testing.assert_allclose(sd.motion.positions, W[:, :, 3, :3] * 0.01, atol=1e-12)
     # /Root/Sphere is rigidly skinned to joint1: part of the character, not an obstacle
-    obst = read.read_obstacles(stage, info, sd.motion.times, warn=warnings.append)
+    obst = scene.read_obstacles(stage, info, sd.motion.times, warn=warnings.append)
     assert "/Root/Sphere" not in obst.names
     assert any("/Root/Sphere" in w and "skinned" in w for w in warnings)
 
@@ -420,7 +420,7 @@ def test_sphere_under_animated_parent_with_op_stacks(tmp_path):
 
     st, info, times = _obstacle_stage(tmp_path, build)
     warnings = []
-    obst = read.read_obstacles(st, info, times, warn=warnings.append)
+    obst = scene.read_obstacles(st, info, times, warn=warnings.append)
     assert obst.names == ["/Obstacles/Rot/A", "/Obstacles/B"]
     dx = times * 1.0  # 400 cm over 4 time codes -> 1 m per code
     np.testing.assert_allclose(obst.centers[:, 0], np.stack([dx, np.ones(5), np.zeros(5)], 1),
@@ -441,7 +441,7 @@ def test_non_uniform_scale_gives_bounding_sphere_and_warns_once(tmp_path):
 
     st, info, times = _obstacle_stage(tmp_path, build)
     warnings = []
-    obst = read.read_obstacles(st, info, times, warn=warnings.append)
+    obst = scene.read_obstacles(st, info, times, warn=warnings.append)
     M = _xform([("rotateZ", 45.0), ("scale", (2, 1, 1))]) @ _xform([("scale", (1, 3, 1))])
     r = 0.10 * np.linalg.svd(M[:3, :3], compute_uv=False).max()
     assert r > 0.10 * 3 * math.sqrt(0.5) + 0.01  # more than the largest row norm
@@ -459,7 +459,7 @@ def test_invisible_sphere_is_no_obstacle_at_that_time(tmp_path):
             "visibility", __import__("pxr").Sdf.ValueTypeNames.Token).Set("invisible")
 
     st, info, times = _obstacle_stage(tmp_path, build)
-    obst = read.read_obstacles(st, info, times)
+    obst = scene.read_obstacles(st, info, times)
     np.testing.assert_allclose(obst.radii[:, obst.names.index("/Obstacles/V")],
                                [0.1, 0.1, 0.0, 0.1, 0.1])
     np.testing.assert_array_equal(obst.radii[:, obst.names.index("/Hidden/H")], 0.0)
@@ -483,7 +483,7 @@ def test_spheres_from_referenced_and_sublayered_layers(tmp_path):
         p.GetReferences().AddReference("./lib.usda", Sdf.LayerOffset(0.0, 0.5))
 
     st, info, times = _obstacle_stage(tmp_path, build)
-    obst = read.read_obstacles(st, info, times)
+    obst = scene.read_obstacles(st, info, times)
     b = obst.names.index("/Props/Ball1/Ball")
     r = obst.names.index("/Set/Rock")
     # scale 0.5: the reference's 4 codes of motion take 2 stage codes
@@ -526,7 +526,7 @@ def test_still_sphere_is_read_once_moving_sphere_every_sample(tmp_path, monkeypa
 
     monkeypatch.setattr(UsdGeom, "Xformable", factory)
     try:
-        obst = read.read_obstacles(st, info, times)
+        obst = scene.read_obstacles(st, info, times)
     finally:
         monkeypatch.setattr(UsdGeom, "Xformable", real)
     assert calls == {"/Obstacles/Still": 1, "/Obstacles/Moving": len(times)}
@@ -540,14 +540,14 @@ def test_bad_radius_is_refused(tmp_path):
 
     st, info, times = _obstacle_stage(tmp_path, build)
     with pytest.raises(ObstacleError, match="/Obstacles/Bad"):
-        read.read_obstacles(st, info, times)
+        scene.read_obstacles(st, info, times)
 
 
 def test_obstacle_skeleton_capsules(tmp_path):
     path, _ = _two_characters(tmp_path)
     stage, info = _open(path)
     times = np.arange(12.0)
-    caps, names = read.read_capsule_obstacles(stage, info, times, ["/B/Skel"], 0.08)
+    caps, names = scene.read_capsule_obstacles(stage, info, times, ["/B/Skel"], 0.08)
     W, _ = sb.usd_joint_world(str(path), "/B/Skel", times)
     P = W[:, :, 3, :3]
     assert caps.shape[:2] == (12, len(names)) and len(names) == 10
@@ -556,4 +556,4 @@ def test_obstacle_skeleton_capsules(tmp_path):
         np.testing.assert_allclose(caps[:, c, 0], P[:, a], atol=1e-9)
         np.testing.assert_allclose(caps[:, c, 1], P[:, b], atol=1e-9)
     with pytest.raises(SkeletonError, match="/A/Skel"):
-        read.read_capsule_obstacles(stage, info, times, ["/Nope"], 0.08)
+        scene.read_capsule_obstacles(stage, info, times, ["/Nope"], 0.08)

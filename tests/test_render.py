@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from usdlattice.lattice import Lattice
+from usdlattice.solve.lattice import Lattice
 from usdlattice.types import QAData
 
 IMAGES = Path(__file__).parent / "images"
@@ -55,7 +55,7 @@ def make_qa(n_frames: int = 20) -> QAData:
     The "result" is the source pushed away from the sphere along -Z around the
     contact; the 4x5x3 lattice has a matching bump. Everything is deterministic.
     """
-    from usdlattice.render import bone_penetration
+    from usdlattice.qa.layout import bone_penetration
 
     F = n_frames
     s = np.linspace(0.0, 1.0, F)
@@ -140,7 +140,7 @@ def qa():
 
 
 def test_geometry_depths():
-    from usdlattice.render import bone_penetration, segment_distance
+    from usdlattice.qa.layout import bone_penetration, segment_distance
 
     assert segment_distance([0, 1, 0], [-1, 0, 0], [1, 0, 0]) == pytest.approx(1.0)
     assert segment_distance([3, 0, 0], [-1, 0, 0], [1, 0, 0]) == pytest.approx(2.0)
@@ -155,7 +155,7 @@ def test_geometry_depths():
 
 
 def test_key_frames(qa):
-    from usdlattice.render import key_frames
+    from usdlattice.qa.layout import key_frames
 
     picks = key_frames(qa)
     frames = [f for f, _ in picks]
@@ -166,7 +166,7 @@ def test_key_frames(qa):
 
 
 def test_view_faces_travel(qa):
-    from usdlattice.render import view_basis
+    from usdlattice.qa.layout import view_basis
 
     right, up, fwd = view_basis(qa)
     assert right @ np.array([1.0, 0, 0]) > 0.99     # travel +X goes to screen right
@@ -175,7 +175,7 @@ def test_view_faces_travel(qa):
 
 
 def test_contact_sheet(qa, tmp_path, headless):
-    from usdlattice.render import contact_sheet
+    from usdlattice.qa.render import contact_sheet
 
     out = tmp_path / "sheet.png"
     shown = contact_sheet(qa, out)
@@ -189,7 +189,7 @@ def test_contact_sheet(qa, tmp_path, headless):
 
 
 def test_contact_sheet_deterministic_and_frames(qa, tmp_path, headless):
-    from usdlattice.render import contact_sheet
+    from usdlattice.qa.render import contact_sheet
 
     a, b = tmp_path / "a.png", tmp_path / "b.png"
     times = [1001.0, 1010.2, 1019.0]
@@ -200,7 +200,8 @@ def test_contact_sheet_deterministic_and_frames(qa, tmp_path, headless):
 
 def test_contact_sheet_z_up_no_lattice(tmp_path, headless):
     """Z-up stage, no lattice, no penetration: still a readable sheet."""
-    from usdlattice.render import contact_sheet, view_basis
+    from usdlattice.qa.layout import view_basis
+    from usdlattice.qa.render import contact_sheet
 
     q = make_qa(12)
     swap = np.array([0, 2, 1])
@@ -223,7 +224,7 @@ def test_contact_sheet_z_up_no_lattice(tmp_path, headless):
 
 
 def test_penetration_plot(qa, tmp_path):
-    from usdlattice.plot import active_intervals, penetration_plot
+    from usdlattice.qa.plot import active_intervals, penetration_plot
 
     runs = active_intervals(qa)
     assert len(runs) == 1 and runs[0]
@@ -243,7 +244,7 @@ def test_penetration_plot(qa, tmp_path):
 def test_movie_gif(qa, tmp_path, headless):
     import imageio.v3 as iio
 
-    from usdlattice.render import movie
+    from usdlattice.qa.render import movie
 
     out = tmp_path / "m.gif"
     n = movie(qa, out, size=(480, 240))
@@ -255,7 +256,7 @@ def test_movie_gif(qa, tmp_path, headless):
 
 def test_movie_errors(qa, tmp_path):
     from usdlattice.errors import OutputError
-    from usdlattice.render import movie
+    from usdlattice.qa.render import movie
 
     with pytest.raises(OutputError, match="gif or .mp4"):
         movie(qa, tmp_path / "m.avi")
@@ -264,15 +265,15 @@ def test_movie_errors(qa, tmp_path):
 
 
 def test_imports_stay_light():
-    code = ("import sys, usdlattice.lattice, usdlattice.types, usdlattice.render, "
-            "usdlattice.plot; heavy = [m for m in ('vtkmodules', 'pyvista', 'matplotlib') "
+    code = ("import sys, usdlattice.solve.lattice, usdlattice.types, usdlattice.qa.render, "
+            "usdlattice.qa.plot; heavy = [m for m in ('vtkmodules', 'pyvista', 'matplotlib') "
             "if m in sys.modules]; assert not heavy, heavy")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_movie_mp4(qa, tmp_path, headless):
     pytest.importorskip("imageio_ffmpeg")
-    from usdlattice.render import movie
+    from usdlattice.qa.render import movie
 
     out = tmp_path / "m.mp4"
     assert movie(qa, out, size=(320, 192)) == len(qa.times)
@@ -281,7 +282,7 @@ def test_movie_mp4(qa, tmp_path, headless):
 
 def test_movie_mp4_without_ffmpeg(qa, tmp_path, monkeypatch):
     from usdlattice.errors import OutputError
-    from usdlattice.render import movie
+    from usdlattice.qa.render import movie
 
     monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)    # import fails
     with pytest.raises(OutputError, match="imageio-ffmpeg"):

@@ -16,7 +16,7 @@ import pytest
 pxr = pytest.importorskip("pxr")
 from pxr import Usd, UsdGeom, UsdSkel  # noqa: E402
 
-from usdlattice import samples  # noqa: E402
+import samplegen as samples  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "samples"

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import usdlattice._plugin as plugin
+import usdlattice.usd.plugin as plugin
 
 # Register before anything in this module touches a stage (the schema registry
 # is built once per process).
@@ -21,13 +21,13 @@ plugin.register()
 
 from pxr import Plug, Sdf, Usd, UsdGeom, UsdSkel  # noqa: E402
 
-from usdlattice import settings  # noqa: E402
+from usdlattice.usd import settings  # noqa: E402
 from usdlattice.errors import SettingsError  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 GEN_SCRIPT = REPO / "scripts" / "gen_schema.py"
 SCHEMA_SRC = REPO / "schemas" / "usdLattice" / "schema.usda"
-RESOURCES = REPO / "usdlattice" / "resources" / "usdLattice"
+RESOURCES = REPO / "usdlattice" / "usd" / "resources" / "usdLattice"
 
 DEFORMER_PROPS = [
     "usdlattice:bodyRadius",
@@ -172,7 +172,7 @@ def test_apply_obstacle_api_on_sphere(stage):
 
 def test_registration_in_fresh_process_before_first_stage():
     code = (
-        "import usdlattice._plugin as p\n"
+        "import usdlattice.usd.plugin as p\n"
         "p.register()  # True, or False if `import usdlattice` already registered\n"
         "assert p.register() is False\n"
         "from pxr import Usd\n"
@@ -191,7 +191,7 @@ def test_late_registration_warns_in_fresh_process():
     code = (
         "from pxr import Usd\n"
         "assert Usd.SchemaRegistry().FindAppliedAPIPrimDefinition('SkelBindingAPI')\n"
-        "import usdlattice._plugin as p\n"
+        "import usdlattice.usd.plugin as p\n"
         "p.register()\n"
         "print(p.schemas_available())\n"
     )
@@ -205,7 +205,7 @@ def test_pxr_pluginpath_name_alone_registers_the_schema():
     code = (
         "from pxr import Usd\n"
         "print(Usd.SchemaRegistry().FindAppliedAPIPrimDefinition('LatticeObstacleAPI') is not None)\n"
-        "import usdlattice._plugin as p\n"
+        "import usdlattice.usd.plugin as p\n"
         "print(p.register())\n"
     )
     res = _run(code, {"PXR_PLUGINPATH_NAME": plugin.plugin_path()})

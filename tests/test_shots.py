@@ -88,15 +88,15 @@ def test_sources_are_unchanged(results, source_hashes):
 
 @pytest.mark.parametrize("shot", [s.stem for s in SHOTS])
 def test_round_trip_gives_solver_positions(results, shot, tmp_path):
-    from usdlattice import read
-    from usdlattice.avoid import Settings, deform
+    from usdlattice.usd import read, scene
+    from usdlattice.methods import Settings, deform
 
     src = SHARED / "shots" / f"{shot}.usda"
     stage = read.open_stage(str(src))
     info = read.stage_info(stage, str(src))
     (sk, an), = read.select_skeletons(stage, str(src))
     sd = read.read_skeleton(stage, info, sk, an)
-    obst = read.read_obstacles(stage, info, sd.motion.times)
+    obst = scene.read_obstacles(stage, info, sd.motion.times)
     res = deform(sd.motion, obst, Settings(solver=SOLVER), sd.anim.anim_to_skel)
     root = results[shot]["default"]["outputs"]["root"]
     st2 = read.open_stage(root)
@@ -140,8 +140,8 @@ def _beside(tmp_path, motion, joint_suffix, depth, radius=0.2):
     """A stage that sublayers a shared motion untouched and puts a still sphere
     beside one joint at the clip's middle frame (away from the body's centre),
     so that the joint's capsule (r 0.08 m) penetrates it by ``depth`` m."""
-    from usdlattice import read
-    from usdlattice.samples import write_sphere_shot
+    from usdlattice.usd import read
+    from samplegen import write_sphere_shot
 
     src = SHARED / "motions" / motion
     st = read.open_stage(str(src))

@@ -34,7 +34,7 @@ def _apply(shot, out, solver, method):
 
 def _positions(report):
     """Joint positions (F,J,3), meters, read back from the written root layer."""
-    from usdlattice import read
+    from usdlattice.usd import read
 
     root = report["outputs"]["root"]
     stage = read.open_stage(root)

@@ -1,4 +1,4 @@
-"""Time windows solved in worker processes (usdlattice.workers).
+"""Time windows solved in worker processes (usdlattice.methods.workers).
 
 The output must not depend on ``--jobs``; a worker's error reaches the caller as
 the same exception; a worker that dies is reported, not waited for forever.
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from usdlattice import workers
+from usdlattice.methods import workers
 from usdlattice.cli import main
 
 from helpers import SHOTS, requires_shared, run_cli, sha256
@@ -166,8 +166,8 @@ def test_jobs_must_be_positive(capsys):
 
 _DRIVER = """
 import sys, time
-import usdlattice.avoid_default as ad
-import usdlattice.workers as workers
+import usdlattice.methods.default as ad
+import usdlattice.methods.workers as workers
 from usdlattice.cli import main
 
 workers.PARALLEL_MIN_VERTICES = 0

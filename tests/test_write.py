@@ -275,9 +275,9 @@ def test_sublayer_with_other_time_codes_per_second(tmp_path, monkeypatch):
 
 def test_lattice_mapped_to_z_up_axes():
     """A lattice solved in the internal Y-up frame, renumbered as a Z-up stage's grid."""
-    from usdlattice.avoid import LatticeSolve
-    from usdlattice.constraints import Targets
-    from usdlattice.lattice import Lattice
+    from usdlattice.methods import LatticeSolve
+    from usdlattice.solve.constraints import Targets
+    from usdlattice.solve.lattice import Lattice
 
     lat = Lattice(origin=np.array([-0.3, 0.0, -0.2]), h=0.1, shape=(4, 5, 3), up=1)
     V = lat.vertices()
@@ -458,7 +458,7 @@ def test_animation_in_an_instance_is_refused_naming_it(tmp_path):
 
 def test_animation_in_an_instance_refused_by_the_writer_too():
     """write.build_anim_layer itself refuses an instance-proxy animation."""
-    from usdlattice import write
+    from usdlattice.usd import write
 
     class SD:
         instance_proxy = True

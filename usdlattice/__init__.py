@@ -5,6 +5,6 @@ Avoidance", MiG 2017.
 """
 __version__ = "0.1.0"
 
-from . import _plugin as _plugin  # noqa: E402
+from .usd import plugin as _plugin  # noqa: E402
 
 _plugin.register()  # before any stage is opened: USD builds its schema registry once

@@ -16,9 +16,9 @@ import numpy as np
 
 from . import __version__
 from . import constants as K
-from .avoid import Settings, deform
+from usdlattice.methods import Settings, deform
 from .errors import AlreadyDeformedError, OutputError, SettingsError
-from .metrics import evaluate
+from usdlattice.qa.metrics import evaluate
 
 
 @dataclass
@@ -58,7 +58,7 @@ def _digest(sd, obstacles) -> str:
 
 
 def _own_layers(stage):
-    from .write import MARKER
+    from usdlattice.usd.write import MARKER
 
     mine = []
     for layer in stage.GetLayerStack(includeSessionLayers=False):
@@ -70,7 +70,7 @@ def _own_layers(stage):
 
 def _settings_for(sd, opts: Options, warn) -> tuple:
     try:
-        from .settings import authored_deformer_settings, resolve
+        from usdlattice.usd.settings import authored_deformer_settings, resolve
     except ImportError:  # pragma: no cover - schema module missing
         authored = {}
 
@@ -112,7 +112,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     dict
         The report (also written to ``opts.report``).
     """
-    from . import read, write
+    from usdlattice.usd import read, scene, write
 
     warn = warn or (lambda m: None)
     warned = set()
@@ -168,15 +168,15 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
         settings, eff, enabled = _settings_for(sd, opts, warn)
         _warn_coarse_lattice(sd.motion, settings, warn)
         t0 = time.perf_counter()
-        obst = read.read_obstacles(stage, info, sd.motion.times, opts.obstacles, warn_once)
+        obst = scene.read_obstacles(stage, info, sd.motion.times, opts.obstacles, warn_once)
         if opts.obstacle_skeletons:
-            caps, names = read.read_capsule_obstacles(stage, info, sd.motion.times,
+            caps, names = scene.read_capsule_obstacles(stage, info, sd.motion.times,
                                                       opts.obstacle_skeletons,
                                                       settings.body_radius, warn)
             obst.capsules, obst.capsule_names = caps, names
             obst.capsule_radii = np.full(caps.shape[1], settings.body_radius)
         if eff.get("ground"):
-            settings.ground_heights = read.read_ground(stage, info, eff["ground"],
+            settings.ground_heights = scene.read_ground(stage, info, eff["ground"],
                                                        sd.motion.times)
         ts["obstacles"] = time.perf_counter() - t0
         obst_all = obst
@@ -194,7 +194,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
                  "(an override cannot move them)")
         if not enabled or undriven:
             # measure, report and render the pose that is written, against the real obstacles
-            from .body import frame_penetration
+            from usdlattice.solve.body import frame_penetration
 
             obst = obst_all
             res.pen_before = frame_penetration(sd.motion.positions, res.bones, obst,
@@ -285,7 +285,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
 def _warn_coarse_lattice(motion, settings, warn):
     """Warn when the body spans fewer than 3 lattice cells along its longest axis, i.e. the
     character is tiny for the cell size (and suggest a cell size from the body height)."""
-    from .body import joint_classes
+    from usdlattice.solve.body import joint_classes
 
     P = motion.positions
     if P.size == 0:
@@ -329,7 +329,7 @@ def _check_report_path(path, sources):
         raise OutputError(f"--report {path}: would overwrite a source layer; choose another path")
     if os.path.isdir(path):
         raise OutputError(f"--report {path}: is a folder; give a file name such as report.json")
-    from .write import nearest_existing
+    from usdlattice.usd.write import nearest_existing
 
     parent = nearest_existing(os.path.dirname(os.path.abspath(path)))
     if not os.path.isdir(parent):
@@ -382,7 +382,7 @@ def _solve_to_stage(sol, R):
     permutation): vertices renumbered in the stage grid's own C order."""
     from dataclasses import replace
 
-    from .lattice import Lattice
+    from usdlattice.solve.lattice import Lattice
 
     lat = sol.lattice
     shp = np.asarray(lat.shape)
@@ -437,7 +437,7 @@ def _realizable_world(sd, world):
     moved : list of int
         Undriven joints the solver had moved (now put back).
     """
-    from .pose import local_from_world
+    from usdlattice.solve.pose import local_from_world
 
     m = sd.motion
     a2s = sd.anim.anim_to_skel
@@ -445,7 +445,7 @@ def _realizable_world(sd, world):
     driven[a2s[a2s >= 0]] = True
     if driven.all():
         return world, []
-    from .body import joint_classes
+    from usdlattice.solve.body import joint_classes
 
     L_src = local_from_world(m.world, m.skel_world, m.parents)
     L_sol = local_from_world(world, m.skel_world, m.parents)
@@ -522,7 +522,7 @@ def qa_data(sd, res, obstacles_centers, obstacles_radii, settings_body_radius, t
 
 
 def _render(opts, info, skeletons, results, obstacle_sets, paths, out_dir):
-    from . import plot, render
+    from usdlattice.qa import plot, render
 
     stem = os.path.basename(paths.root)[: -len(".deformed.usda")]
     out = {}

@@ -224,7 +224,7 @@ def _cmd_apply(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from .evaluate import evaluate_stages, format_table
+    from usdlattice.qa.evaluate import evaluate_stages, format_table
 
     result = evaluate_stages(args.source, args.result, args.skeletons, args.obstacles,
                              args.body_radius)
@@ -236,7 +236,7 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_render(args) -> int:
-    from .evaluate import render_stage
+    from usdlattice.qa.evaluate import render_stage
 
     render_stage(args.stage, args.out, args.frames, args.skeleton, args.body_radius)
     sys.stdout.write(f"wrote {args.out}\n")
@@ -256,7 +256,7 @@ def main(argv=None) -> int:
         with _guarded(debug, usd_diags):
             code = commands[args.command](args)
         if usd_diags and not debug:
-            from .read import _squash
+            from usdlattice.usd.read import _squash
 
             sys.stderr.write(f"usdlattice: warning: USD reported {len(usd_diags)} diagnostic "
                              f"line(s), the first: {_squash(usd_diags[0])}; rerun with --debug "
@@ -286,7 +286,7 @@ def main(argv=None) -> int:
             raise
         if type(exc).__name__ == "ErrorException" and type(exc).__module__.startswith("pxr"):
             # a USD failure the reading code did not anticipate: almost always the input
-            from .read import _squash, _tf_detail
+            from usdlattice.usd.read import _squash, _tf_detail
 
             _err(f"USD error ({_squash(_tf_detail(exc))}); check the stage, or rerun with "
                  "--debug and report it")
@@ -306,7 +306,7 @@ def _guarded(debug: bool, usd_diags: list):
     """Run a command with USD's fd-2 diagnostics captured into ``usd_diags`` (unless
     ``debug``), Python warnings silenced (unless ``debug``) and SIGTERM turned into a
     clean interruption."""
-    from .read import captured_diagnostics
+    from usdlattice.usd.read import captured_diagnostics
 
     old = None
     try:

@@ -11,13 +11,13 @@ import os
 
 import numpy as np
 
-from .body import body_points, joint_classes, rigid_bones
-from .errors import SkeletonError
+from usdlattice.solve.body import body_points, joint_classes, rigid_bones
+from usdlattice.errors import SkeletonError
 from .metrics import evaluate
 
 
 def _load(path, skeletons=None):
-    from . import read
+    from usdlattice.usd import read
 
     diags = []
     stage = read.open_stage(os.path.abspath(path), diags)
@@ -34,7 +34,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
     dict
         ``{"source", "result", "body_radius_m", "skeletons": [{"skeleton", "frames", ...metrics}]}``
     """
-    from . import read
+    from usdlattice.usd import read, scene
 
     s_stage, s_info, s_sel = _load(source, skeletons)
     r_stage, r_info, _ = _load(result, None)
@@ -52,7 +52,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         if rd.n_frames != sd.motion.n_frames or not np.allclose(rd.times, sd.motion.times):
             # compare at the source's times
             res_P = _resample(r_stage, r_info, r_skel, sd.motion.times)
-        obst = read.read_obstacles(s_stage, s_info, sd.motion.times, obstacles)
+        obst = scene.read_obstacles(s_stage, s_info, sd.motion.times, obstacles)
         P = sd.motion.positions
         bones, _ = rigid_bones(P, sd.motion.parents)
         _, in_body = joint_classes(P, sd.motion.parents)
@@ -65,7 +65,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
 
 
 def _resample(stage, info, skel_prim, times):
-    from .read import _sample_world
+    from usdlattice.usd.read import _sample_world
 
     return _sample_world(stage, info, skel_prim, times)[:, :, 3, :3]
 
@@ -92,85 +92,34 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _lattice_scope(stage, skel_path):
-    """The ``/UsdLattice/<name>`` scope ``apply`` wrote for ``skel_path``, or None.
-
-    Skeletons with the same name (``/A/Skel``, ``/B/Skel``) get ``Skel``, ``Skel_2``, ...;
-    each scope's documentation names its skeleton (found by tests/test_cli_render.py)."""
-    from pxr import Sdf
-
-    root = stage.GetPrimAtPath("/UsdLattice")
-    if not root:
-        return None
-    doc = f"usdlattice lattices for {skel_path}"
-    for child in root.GetChildren():
-        if child.GetMetadata("documentation") == doc:
-            return child
-    base = root.GetChild(Sdf.Path(skel_path).name)
-    documented = base.GetMetadata("documentation") if base else None
-    if not base or (documented and documented.startswith("usdlattice lattices for ")):
-        return None  # absent, or another skeleton's
-    return base
-
-
-def _lattice_from_stage(stage, mpu, skel_path):
-    """Rest/deformed lattice, constraints and pins written by ``apply``, or None."""
-    from pxr import UsdGeom
-
-    base = _lattice_scope(stage, skel_path)
-    if not base:
-        return None
-    groups = [base] if base.GetChild("Rest") else [c for c in base.GetChildren() if c.GetChild("Rest")]
-    if not groups:
-        return None
-    g = groups[0]
-    rest = np.array(UsdGeom.Mesh(g.GetChild("Rest")).GetPointsAttr().Get(), float) * mpu
-    deformed = np.array(UsdGeom.Mesh(g.GetChild("Deformed")).GetPointsAttr().Get(), float) * mpu
-    cons = g.GetChild("Constraints")
-    seg = np.array(UsdGeom.BasisCurves(cons).GetPointsAttr().Get() or [], float).reshape(-1, 2, 3) * mpu \
-        if cons else np.zeros((0, 2, 3))
-    pins = g.GetChild("Pinned")
-    pinned = np.array(UsdGeom.Points(pins).GetPointsAttr().Get() or [], float).reshape(-1, 3) * mpu \
-        if pins else np.zeros((0, 3))
-    lo = rest.min(0)
-    h = float(np.min(np.diff(np.unique(np.round(rest[:, 0], 6))))) if len(rest) > 1 else 1.0
-    shape = tuple(int(round((rest[:, a].max() - lo[a]) / h)) + 1 for a in range(3))
-    return rest, deformed, seg, pinned, shape
-
-
 def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: float = 0.08):
     """QA contact sheet of a stage, or of a ``STEM.deformed.usda`` against its source."""
-    from . import read
-    from .types import QAData
-    from .write import MARKER
+    from usdlattice.types import QAData
+    from usdlattice.usd import read, readback, scene
 
     stage, info, sel = _load(path, [skeleton] if skeleton else None)
     skel_prim, anim_prim = sel[0]
     sd = read.read_skeleton(stage, info, skel_prim, anim_prim)
     source_P = sd.motion.positions
-    root = stage.GetRootLayer()
-    if MARKER in (root.customLayerData or {}) and root.subLayerPaths:
-        from pxr import Sdf
-
-        src_layer = Sdf.Layer.FindOrOpenRelativeToLayer(root, root.subLayerPaths[-1])
-        if src_layer is not None:
-            s_stage = read.open_stage(src_layer.realPath)
-            s_info = read.stage_info(s_stage, src_layer.realPath)
-            s_skel = s_stage.GetPrimAtPath(sd.motion.skeleton)
-            s_anim = s_stage.GetPrimAtPath(sd.anim.path)
-            if s_skel and s_anim:
-                source_P = read.read_skeleton(s_stage, s_info, s_skel, s_anim).motion.positions
-    obst = read.read_obstacles(stage, info, sd.motion.times)
+    src_path = readback.source_of(stage)
+    if src_path is not None:
+        s_stage = read.open_stage(src_path)
+        s_info = read.stage_info(s_stage, src_path)
+        s_skel = s_stage.GetPrimAtPath(sd.motion.skeleton)
+        s_anim = s_stage.GetPrimAtPath(sd.anim.path)
+        if s_skel and s_anim:
+            source_P = read.read_skeleton(s_stage, s_info, s_skel, s_anim).motion.positions
+    obst = scene.read_obstacles(stage, info, sd.motion.times)
     bones, _ = rigid_bones(source_P, sd.motion.parents)
     _, in_body = joint_classes(source_P, sd.motion.parents)
-    from .body import frame_penetration
+    from usdlattice.solve.body import frame_penetration
 
     pb = frame_penetration(source_P, bones, obst, body_radius)
     pa = frame_penetration(sd.motion.positions, bones, obst, body_radius)
     ground = float(body_points(source_P, in_body)[..., sd.motion.up].min())
-    lat = _lattice_from_stage(stage, info.meters_per_unit, str(skel_prim.GetPath()))
+    lat = readback.read_lattice(stage, info.meters_per_unit, str(skel_prim.GetPath()))
     if lat is None:
-        from .lattice import build
+        from usdlattice.solve.lattice import build
 
         sel_P = body_points(source_P, in_body)
         L = build(sel_P.reshape(-1, 3).min(0), sel_P.reshape(-1, 3).max(0), 0.1, sd.motion.up,

@@ -1,7 +1,7 @@
 """Solve independent time windows in worker processes: :class:`WindowPool`.
 
 The default method gives every contact episode its own lattice, factorisation
-and targets (:mod:`usdlattice.avoid_default`), so the windows' ARAP solves are
+and targets (:mod:`usdlattice.methods.default`), so the windows' ARAP solves are
 independent. Threads do not help here: OpenBLAS serialises calls from several
 threads, and the local step is many short NumPy operations. Processes do: on
 the 358-frame kick at ``--cell-size 0.05`` (three 40k-vertex windows) two

@@ -23,8 +23,8 @@ import math
 import numpy as np
 from pxr import Sdf, Usd, UsdSkel
 
-from .constants import BODY_RADIUS, CELL_SIZE, MARGIN, MAX_ITERATIONS
-from .errors import SettingsError
+from usdlattice.constants import BODY_RADIUS, CELL_SIZE, MARGIN, MAX_ITERATIONS
+from usdlattice.errors import SettingsError
 
 #: Fallback value of every deformer setting (the schema's fallbacks, in meters).
 DEFAULTS = dict(

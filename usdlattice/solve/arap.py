@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constants import ARAP_ITERATIONS
+from usdlattice.constants import ARAP_ITERATIONS
 
 
 class IglArap:

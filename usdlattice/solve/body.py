@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constants import RIGID_ABS_TOL, RIGID_REL_TOL, ZERO_BONE
+from usdlattice.constants import RIGID_ABS_TOL, RIGID_REL_TOL, ZERO_BONE
 
 
 def rigid_bones(P: np.ndarray, parents: np.ndarray):

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import OutputError, SkeletonError
-from .pose import local_from_world, rotation_from_local
+from usdlattice.errors import OutputError, SkeletonError
+from usdlattice.solve.pose import local_from_world, rotation_from_local
 
 #: customLayerData key marking our own layers.
 MARKER = "usdlattice"

@@ -188,7 +188,7 @@ def _mat_to_quat(R: np.ndarray) -> np.ndarray:
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
     """Quaternions ``(...,4)`` as ``(w, x, y, z)`` to rotation matrices ``(...,3,3)``."""
-    from .pose import quat_to_matrix
+    from usdlattice.solve.pose import quat_to_matrix
 
     return quat_to_matrix(np.asarray(q, dtype=np.float64))
 
@@ -1140,7 +1140,7 @@ def write_sphere_shot(path, motion_path, info, centres, radius_m, times=None) ->
         The ``.usda`` to write.
     motion_path : str or Path
         The stage to sublayer (by absolute path).
-    info : usdlattice.read.StageInfo
+    info : usdlattice.usd.read.StageInfo
         The motion's units, up axis, time codes per second and start/end, which
         the shot repeats.
     centres : (k,3) float

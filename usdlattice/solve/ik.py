@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constants import LEG_RESERVE, PLANT_PROJECTIONS, PLANT_SHIFT_MIN, ZERO_BONE
+from usdlattice.constants import LEG_RESERVE, PLANT_PROJECTIONS, PLANT_SHIFT_MIN, ZERO_BONE
 from .pose import matrix_to_quat, polar, quat_to_matrix, swing
 
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .constants import IDLE_DISTANCE, PEN_FRAME_EPS
-from .errors import OutputError
+from usdlattice.constants import IDLE_DISTANCE, PEN_FRAME_EPS
+from usdlattice.errors import OutputError
 
 #: Shading colours of the obstacles' active intervals, in sphere order (cycled).
 INTERVAL_COLORS = ("#d3f9d8", "#e5dbff", "#fff3bf", "#c5f6fa", "#e9ecef", "#f3d9fa")
@@ -39,7 +39,7 @@ def active_intervals(qa) -> list:
     runs : list of list of (int, int)
         Per sphere, inclusive ``(first, last)`` frame index pairs, in time order.
     """
-    from .body import sphere_gaps
+    from usdlattice.solve.body import sphere_gaps
 
     gap = sphere_gaps(qa.source, qa.bones, qa.centers, qa.radii, qa.body_radius)
     if gap.shape[1] == 0:
@@ -68,7 +68,7 @@ def draw_penetration(ax, qa, marks=None, legend_fontsize=10, compact=False):
     compact : bool
         Smaller labels, for a panel of the contact sheet.
     """
-    from .render import RESULT_COLOR, SOURCE_COLOR, seconds
+    from .style import RESULT_COLOR, SOURCE_COLOR, seconds
 
     t = seconds(qa)
     before = 100.0 * np.asarray(qa.pen_before, dtype=float)

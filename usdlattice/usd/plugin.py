@@ -1,7 +1,7 @@
 """Registration of the ``usdLattice`` codeless USD schema plugin.
 
 The package ships a codeless schema library (``LatticeDeformerAPI`` and
-``LatticeObstacleAPI``) in ``usdlattice/resources/usdLattice``.
+``LatticeObstacleAPI``) in ``usdlattice/usd/resources/usdLattice``.
 :func:`register` makes it known to USD's plugin registry.
 
 .. important::
@@ -38,7 +38,7 @@ def plugin_path() -> str:
     """Absolute path of the plugin folder (the one holding ``plugInfo.json``).
 
     Computed from the location of the installed package, so it is right for
-    a wheel install (``site-packages/usdlattice/resources/usdLattice``) as
+    a wheel install (``site-packages/usdlattice/usd/resources/usdLattice``) as
     well as for an editable install (the source tree).
 
     Returns

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constants import ZERO_BONE
+from usdlattice.constants import ZERO_BONE
 
 
 # --------------------------------------------------------------------------- quaternions

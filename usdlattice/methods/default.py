@@ -1,6 +1,6 @@
 """The default method: clear the obstacles, keep the feet, leave far frames alone.
 
-What it changes relative to the paper's single pass (:func:`usdlattice.avoid.deform_paper`):
+What it changes relative to the paper's single pass (:func:`usdlattice.methods.paper.deform_paper`):
 
 1. **Time windows.** Only frames where the body comes within the clearance
    (sphere radius + body radius + margin) of an obstacle are deformed at full
@@ -24,7 +24,7 @@ What it changes relative to the paper's single pass (:func:`usdlattice.avoid.def
 4. **Feet.** Foot plants are detected in the source (near-ground, slow joints);
    two-bone leg IK puts planted ankles and feet back where they were, with short
    blends around each plant. A plant the deformation pushes, or whose hip it
-   moves out of reach, moves as a whole (:func:`usdlattice.ik.plant_offsets`):
+   moves out of reach, moves as a whole (:func:`usdlattice.solve.ik.plant_offsets`):
    the step lands elsewhere, the foot does not slide while it is down. What a
    pushed plant lacks because its hip cannot reach farther moves the whole body
    at the next iteration (``FOLLOW_GAIN`` of it, smoothed in time).
@@ -46,18 +46,19 @@ import time
 
 import numpy as np
 
-from . import constants as K
-from .arap import precompute_lattice
-from .avoid import (Deformation, LatticeSolve, _animated_mask, _ground, _sphere_like,
-                    body_lattice, pinned_vertices)
-from .body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
+from usdlattice import constants as K
+from usdlattice.solve.arap import precompute_lattice
+from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
                    sphere_gaps)
-from .constraints import Targets
-from .ik import foot_ik, leg_chains, plant_offsets, subtree
-from .lattice import build, deform_points
-from .metrics import planted
-from .pose import refit
-from .types import Motion, Obstacles
+from usdlattice.solve.constraints import Targets
+from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
+from usdlattice.solve.lattice import build, deform_points
+from usdlattice.solve.feet import planted
+from usdlattice.solve.pose import refit
+from usdlattice.types import Motion, Obstacles
+
+from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
+                     pinned_vertices, sphere_like)
 from .workers import WindowPool
 
 #: Ramp of the temporal blend, seconds (min, max).
@@ -320,7 +321,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     ----------
     motion : Motion
     obstacles : Obstacles
-    settings : usdlattice.avoid.Settings
+    settings : usdlattice.methods.Settings
     anim_to_skel : (A,) int, optional
     progress : callable(stage, done, total), optional
 
@@ -336,10 +337,10 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     rb, mg = settings.body_radius, settings.margin
     bones, nonrigid = rigid_bones(P, motion.parents)
     chained, in_body = joint_classes(P, motion.parents)
-    ground = _ground(P, in_body, up, settings)
-    centers, radii = _sphere_like(obstacles)
+    ground = ground_height(P, in_body, up, settings)
+    centers, radii = sphere_like(obstacles)
     pen_before = frame_penetration(P, bones, obstacles, rb)
-    animated = _animated_mask(motion, anim_to_skel)
+    animated = animated_mask(motion, anim_to_skel)
     notes = []
 
     # source gap to the obstacles; active frames need clearance

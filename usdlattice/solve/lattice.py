@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import SettingsError
+from usdlattice.errors import SettingsError
 
 # The 8 corners of a unit cube, as (di, dj, dk), in the order used by trilinear weights.
 CORNERS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0],

@@ -1,0 +1,169 @@
+"""The package's layout is its architecture: subpackages by role, no import circles, two fences.
+
+Reads every module's imports (module level and inside functions) with ``ast``; nothing is
+imported. Fails on
+
+- a cycle between modules of the package (``a`` imports ``b`` imports ... ``a``);
+- ``pxr`` imported outside ``usdlattice/usd/``;
+- PyVista, VTK, matplotlib or imageio imported outside ``usdlattice/qa/``;
+- a subpackage importing one that sits above it in the pipeline
+  (``solve`` must not import ``methods``, ``qa``, ``usd`` or the top-level job).
+"""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PKG = Path(__file__).resolve().parents[1] / "usdlattice"
+
+#: Which subpackages each may import (besides itself and the shared top-level modules).
+ALLOWED = {
+    "solve": set(),
+    "usd": {"solve"},
+    "methods": {"solve"},
+    "qa": {"solve", "usd"},
+}
+#: Shared top-level modules any subpackage may import.
+SHARED = {"usdlattice", "usdlattice.errors", "usdlattice.constants", "usdlattice.types"}
+FENCES = {"pxr": "usd", "pyvista": "qa", "vtk": "qa", "vtkmodules": "qa", "matplotlib": "qa",
+          "imageio": "qa", "imageio_ffmpeg": "qa"}
+
+
+def _module_name(path: Path, pkg: Path = PKG) -> str:
+    rel = path.relative_to(pkg.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: Path, pkg: Path = PKG):
+    """(absolute module name, line) of every import in ``path``."""
+    name = _module_name(path, pkg)
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    tree = ast.parse(path.read_text(), str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                yield a.name, node.lineno
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module
+            yield mod, node.lineno
+            for a in node.names:  # ``from pkg import module``
+                yield f"{mod}.{a.name}", node.lineno
+
+
+def _modules():
+    return {_module_name(p): p for p in sorted(PKG.rglob("*.py"))}
+
+
+def _graph():
+    mods = _modules()
+    graph = {m: set() for m in mods}
+    for m, p in mods.items():
+        for imp, _ in _imports(p):
+            if imp in mods and imp != m:
+                graph[m].add(imp)
+    return graph
+
+
+def _cycles(graph):
+    """Every strongly connected component with more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def _sub(mod: str):
+    parts = mod.split(".")
+    return parts[1] if len(parts) > 2 else None
+
+
+def test_subpackages_exist_by_role():
+    for sub in ALLOWED:
+        assert (PKG / sub / "__init__.py").is_file(), sub
+    top = sorted(p.stem for p in PKG.glob("*.py"))
+    assert top == ["__init__", "__main__", "apply", "cli", "constants", "errors", "types"], top
+
+
+def test_no_import_cycles():
+    cycles = _cycles(_graph())
+    assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_cycle_detector_finds_a_cycle():
+    # the check above can fail: a two-module circle and a three-module one are found
+    g = {"a": {"b"}, "b": {"a"}, "c": {"d"}, "d": {"e"}, "e": {"c"}, "f": set()}
+    assert _cycles(g) == [["a", "b"], ["c", "d", "e"]]
+
+
+def test_third_party_fences():
+    bad = []
+    for m, p in _modules().items():
+        for imp, line in _imports(p):
+            top = imp.split(".")[0]
+            if top in FENCES and _sub(m) != FENCES[top]:
+                bad.append(f"{p.relative_to(PKG.parent)}:{line} imports {imp} "
+                           f"(only usdlattice/{FENCES[top]}/ may)")
+    assert not bad, "\n".join(bad)
+
+
+def test_subpackages_import_only_what_sits_below_them():
+    bad = []
+    mods = _modules()
+    for m, p in mods.items():
+        sub = _sub(m) if m.count(".") >= 1 and (PKG / m.split(".")[1]).is_dir() else None
+        if sub is None:
+            continue
+        for imp, line in _imports(p):
+            if imp not in mods or imp in SHARED:
+                continue
+            other = imp.split(".")[1] if imp.count(".") >= 1 else None
+            if other == sub:
+                continue
+            if other not in ALLOWED.get(sub, set()):
+                bad.append(f"{p.relative_to(PKG.parent)}:{line} ({sub}) imports {imp}")
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("source,expect", [
+    ("from pxr import Usd\n", "pxr"),
+    ("def f():\n    import matplotlib.pyplot as plt\n", "matplotlib.pyplot"),
+    ("from ..usd import read\n", "usdlattice.usd.read"),
+])
+def test_import_reader_sees_lazy_and_relative_imports(tmp_path, source, expect):
+    f = tmp_path / "usdlattice" / "solve" / "probe.py"
+    f.parent.mkdir(parents=True)
+    f.write_text(source)
+    assert expect in [imp for imp, _ in _imports(f, tmp_path / "usdlattice")]

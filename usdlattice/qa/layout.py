@@ -1,0 +1,265 @@
+"""What a contact sheet shows and from where: per-bone depth, key frames, the view.
+
+Pure NumPy: no drawing here (see :mod:`usdlattice.qa.draw`).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from usdlattice.constants import PEN_FRAME_EPS
+from usdlattice.solve.body import sphere_gaps
+
+from .style import ELEVATION_DEG
+
+def segment_distance(P, A, B):
+    """Distance from points to segments, broadcasting, ``(...) float``
+    (:func:`usdlattice.body.segment_distance` without the closest parameter)."""
+    from usdlattice.solve.body import segment_distance as _segment_distance
+
+    P, A, B = (np.asarray(x, dtype=float) for x in (P, A, B))
+    return _segment_distance(P, A, B)[0]
+
+
+def bone_penetration(points, bones, body_radius, centers, radii):
+    """Penetration depth of each bone capsule into the deepest sphere.
+
+    ``depth = max(0, r_s + body_radius - dist(segment, centre))``, maximised over
+    the visible spheres (radius > 0).
+
+    Parameters
+    ----------
+    points : (F,J,3) float
+    bones : (B,2) int
+    body_radius : float
+    centers : (F,S,3) float
+    radii : (F,S) float
+
+    Returns
+    -------
+    depth : (F,B) float
+        Meters, 0 where no sphere is touched.
+    """
+    gap = sphere_gaps(points, bones, centers, radii, body_radius)
+    if gap.shape[2] == 0:
+        return np.zeros(gap.shape[:2])
+    return np.maximum(0.0, -gap.min(axis=2))
+
+
+def clearance(qa) -> np.ndarray:
+    """Smallest gap between the source body and any visible sphere per frame.
+
+    Parameters
+    ----------
+    qa : QAData
+
+    Returns
+    -------
+    c : (F,) float
+        Meters (negative when penetrating); ``+inf`` where no sphere is visible.
+    """
+    gap = sphere_gaps(qa.source, qa.bones, qa.centers, qa.radii, qa.body_radius)
+    if gap.shape[1] == 0 or gap.shape[2] == 0:
+        return np.full(len(qa.times), np.inf)
+    return gap.min(axis=(1, 2))
+
+
+def deepest_contact(qa):
+    """Point of the source body nearest the sphere it penetrates most deeply.
+
+    Parameters
+    ----------
+    qa : QAData
+
+    Returns
+    -------
+    p : (3,) float or None
+        On the bone axis, at the frame ``argmax(qa.pen_before)``; ``None`` when
+        nothing penetrates.
+    """
+    f = int(np.argmax(qa.pen_before))
+    pos = np.asarray(qa.source[f], float)[None]
+    gap = sphere_gaps(pos, qa.bones, qa.centers[f:f + 1], qa.radii[f:f + 1], qa.body_radius)[0]
+    if gap.size == 0 or not np.isfinite(gap).any() or gap.min() >= 0:
+        return None
+    b, s = np.unravel_index(int(np.argmin(gap)), gap.shape)
+    A, B = pos[0, qa.bones[b, 0]], pos[0, qa.bones[b, 1]]
+    c = np.asarray(qa.centers[f, s], float)
+    AB = B - A
+    t = float(np.clip((c - A) @ AB / max(AB @ AB, 1e-12), 0.0, 1.0))
+    return A + t * AB
+
+
+def key_frames(qa) -> list:
+    """Frames worth showing: contact start, deepest penetration, contact end, idle.
+
+    The penetration interval is the run of frames around the deepest one whose
+    source penetration exceeds :data:`~usdlattice.constants.PEN_FRAME_EPS`. When the
+    source never penetrates, the closest approach takes the place of the deepest
+    frame. The idle frame is the one with the largest clearance to every sphere
+    (ties: the farthest in time from the deepest frame).
+
+    Parameters
+    ----------
+    qa : QAData
+
+    Returns
+    -------
+    frames : list of (int, str)
+        Frame indices in time order with a short label, 1 to 4 entries.
+    """
+    pen = np.asarray(qa.pen_before, dtype=float)
+    F = len(pen)
+    if F == 0:
+        raise ValueError("QAData has no frames")
+    clr = clearance(qa)
+    picks = []
+    deep = int(np.argmax(pen))
+    if pen[deep] > PEN_FRAME_EPS:
+        f0 = deep
+        while f0 > 0 and pen[f0 - 1] > PEN_FRAME_EPS:
+            f0 -= 1
+        f1 = deep
+        while f1 < F - 1 and pen[f1 + 1] > PEN_FRAME_EPS:
+            f1 += 1
+        picks += [(f0, "contact start"), (deep, "deepest penetration"), (f1, "contact end")]
+    elif np.isfinite(clr).any():
+        deep = int(np.argmin(clr))
+        picks.append((deep, "closest approach"))
+    else:
+        deep = F // 2
+        picks.append((deep, "middle"))
+    finite = np.where(np.isfinite(clr), clr, 1e30)
+    order = np.lexsort((-np.abs(np.arange(F) - deep), -finite))
+    picks.append((int(order[0]), "idle (far from obstacles)"))
+    for f, lab in ((0, "first frame"), (F - 1, "last frame"), (F // 2, "middle")):
+        if len({p[0] for p in picks}) >= min(3, F):
+            break
+        picks.append((f, lab))
+    merged = {}
+    for f, lab in picks:
+        if f in merged:
+            if lab not in merged[f] and not lab.startswith("idle"):
+                merged[f] = merged[f] + " / " + lab
+        else:
+            merged[f] = lab
+    return sorted(merged.items())[:4]
+
+
+def frames_from_times(qa, frames) -> list:
+    times = np.asarray(qa.times, dtype=float)
+    out = []
+    for t in frames:
+        f = int(np.argmin(np.abs(times - float(t))))
+        if f not in [o[0] for o in out]:
+            out.append((f, ""))
+    if not out:
+        raise ValueError("frames is empty")
+    return out
+
+
+def view_basis(qa):
+    """Fixed, up-axis-aware camera axes for a whole motion.
+
+    The camera looks horizontally (then tilted down by :data:`ELEVATION_DEG`) at
+    right angles to the main travel direction, so the travel goes left to right on
+    screen. Travel is the horizontal displacement of the joints' centroid from the
+    first to the last frame, or its main horizontal spread when the body stays in
+    place (under 0.3 m), or the first horizontal stage axis.
+
+    Parameters
+    ----------
+    qa : QAData
+
+    Returns
+    -------
+    right, up, forward : (3,) float
+        Unit screen right, screen up (tilted up axis) and viewing direction.
+    """
+    U = np.zeros(3)
+    U[qa.up] = 1.0
+    hor = [a for a in range(3) if a != qa.up]
+    c = np.asarray(qa.source, dtype=float).mean(axis=1)   # (F,3) centroid
+    c = c - (c @ U)[:, None] * U
+    T = c[-1] - c[0]
+    if np.linalg.norm(T) < 0.3:                           # in place: main spread, if any
+        X = c - c.mean(axis=0)
+        w, v = np.linalg.eigh(X.T @ X / len(X))
+        T = np.zeros(3)
+        if w[-1] > 0.15 ** 2:
+            T = v[:, -1]
+            s = T @ (c[-1] - c[0])
+            if abs(s) < 1e-9:
+                s = T[np.argmax(np.abs(T))]
+            T = T if s > 0 else -T
+    if np.linalg.norm(T) < 1e-9:
+        T = np.zeros(3)
+        T[hor[0]] = 1.0
+    T = T - (T @ U) * U
+    T /= np.linalg.norm(T)
+    D = np.cross(U, T)                       # horizontal view direction, T on screen-right
+    e = math.radians(ELEVATION_DEG)
+    fwd = math.cos(e) * D - math.sin(e) * U  # look slightly down
+    up = np.cross(T, fwd)
+    up /= np.linalg.norm(up)
+    return T, up, fwd
+
+
+def motion_box(qa):
+    """Axis-aligned box of the source and result bodies over all frames, with the ground.
+
+    Returns
+    -------
+    lo, hi : (3,) float
+    """
+    P = np.concatenate([np.asarray(qa.source, float).reshape(-1, 3),
+                        np.asarray(qa.result, float).reshape(-1, 3)])
+    P = P[np.isfinite(P).all(axis=1)]
+    lo = P.min(axis=0) - qa.body_radius
+    hi = P.max(axis=0) + qa.body_radius
+    lo[qa.up] = min(lo[qa.up], qa.ground)
+    return lo, hi
+
+
+class Camera:
+    """Parallel projection framing a box along fixed axes.
+
+    Parameters
+    ----------
+    qa : QAData
+    lo, hi : (3,) float
+        Box to frame.
+    basis : tuple of (3,) float, optional
+        ``(right, up, forward)``; default :func:`view_basis`.
+    """
+
+    def __init__(self, qa, lo, hi, basis=None, margin=1.08):
+        self.right, self.up, self.fwd = basis if basis is not None else view_basis(qa)
+        self.center = 0.5 * (lo + hi)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])]) - self.center
+        self.half_w = float(np.abs(corners @ self.right).max()) * margin + 0.05
+        self.half_h = float(np.abs(corners @ self.up).max()) * margin + 0.05
+        self.diag = float(np.linalg.norm(hi - lo)) + 1.0
+
+    def scale(self, aspect):
+        """Half the viewport height in meters for a width/height ``aspect``."""
+        return max(self.half_h, self.half_w / aspect)
+
+    def apply(self, plotter, aspect):
+        """Set the active renderer's camera for a viewport of width/height ``aspect``."""
+        plotter.camera_position = [tuple(self.center - self.fwd * 4.0 * self.diag),
+                                   tuple(self.center), tuple(self.up)]
+        cam = plotter.camera
+        cam.parallel_projection = True
+        cam.parallel_scale = self.scale(aspect)
+        cam.clipping_range = (0.5 * self.diag, 12.0 * self.diag)
+
+    def project(self, X, w, h):
+        """Pixel coordinates (x right, y down) of points ``X`` ``(n,3)`` in a w x h view."""
+        s = self.scale(w / h)
+        d = np.asarray(X, float).reshape(-1, 3) - self.center
+        px = w / 2 + (d @ self.right) * (h / 2) / s
+        py = h / 2 - (d @ self.up) * (h / 2) / s
+        return np.stack([px, py], axis=1)
