@@ -95,8 +95,50 @@ def _settings_for(sd, opts: Options, warn) -> tuple:
     return s, eff, bool(enabled if enabled is not None else True)
 
 
+@dataclass
+class _Job:
+    """The opened stage and where its outputs go (the first step's result)."""
+
+    stage: object
+    info: object
+    path: str
+    out_dir: str
+    paths: object
+    sources: list
+    selected: list
+    diags: list
+
+
+@dataclass
+class _Done:
+    """One skeleton read, deformed and measured."""
+
+    sd: object
+    settings: Settings
+    obstacles: object
+    result: object
+    report: dict
+    settings_out: dict
+    digest: str
+
+
+class _Say:
+    """The caller's warning and summary callbacks (each obstacle warning said once)."""
+
+    def __init__(self, warn, info):
+        self.warn = warn or (lambda m: None)
+        self.info = info or (lambda m: None)
+        self._said = set()
+
+    def once(self, msg):
+        if msg not in self._said:
+            self._said.add(msg)
+            self.warn(msg)
+
+
 def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
-    """Run the whole ``apply`` job.
+    """Run the whole ``apply`` job: open and check, then for each skeleton read, settings,
+    obstacles, deform and measure; write; report; render.
 
     Parameters
     ----------
@@ -112,25 +154,45 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     dict
         The report (also written to ``opts.report``).
     """
-    from usdlattice.usd import read, scene, write
-
-    warn = warn or (lambda m: None)
-    warned = set()
-
-    def warn_once(msg):  # obstacles are read once per skeleton: say each thing once
-        if msg not in warned:
-            warned.add(msg)
-            warn(msg)
-    info_cb = info_cb or (lambda m: None)
+    say = _Say(warn, info_cb)
     t_start = time.perf_counter()
     timings = {}
-    diags = []
     t0 = time.perf_counter()
+    job = _open_and_check(opts, say)
+    timings["open"] = time.perf_counter() - t0
+    done = [_deform_skeleton(job, skel_prim, anim_prim, opts, progress, say)
+            for skel_prim, anim_prim in job.selected]
+    t0 = time.perf_counter()
+    _write(job, done, opts, progress)
+    timings["write"] = time.perf_counter() - t0
+    report = {"usdlattice": __version__, "source": opts.stage,
+              "outputs": {"lattice": job.paths.lattice, "anim": job.paths.anim,
+                          "root": job.paths.root},
+              "skeletons": [d.report for d in done], "warnings": [], "timings_s": {}}
+    if opts.render or opts.movie:
+        t0 = time.perf_counter()
+        report["renders"] = _render(opts, job.info, done, job.paths, job.out_dir)
+        timings["render"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    report["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
+    report["usd_diagnostics"] = len(job.diags)
+    if opts.report:
+        _write_report(opts.report, report)
+    return report
+
+
+def _open_and_check(opts: Options, say: _Say) -> _Job:
+    """Open the stage and refuse, before anything is computed or created, what cannot be
+    written: a stage that already holds our output, outputs over a source or inside a
+    package, an unwritable folder, existing outputs without ``--force``, a bad report path."""
+    from usdlattice.usd import read, write
+
+    diags = []
     stage_path = os.path.abspath(opts.stage)
     stage = read.open_stage(stage_path, diags)
     if diags:
-        warn(f"USD reported {len(diags)} diagnostic line(s) opening {opts.stage}, the first: "
-             f"{read._squash(diags[0])}")
+        say.warn(f"USD reported {len(diags)} diagnostic line(s) opening {opts.stage}, the first: "
+                 f"{read._squash(diags[0])}")
     mine = _own_layers(stage)
     if mine and not opts.force:
         raise AlreadyDeformedError(
@@ -148,138 +210,147 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
         if pkg:
             raise OutputError(f"--out {out_dir}: cannot write inside the .usdz package {pkg}; "
                               "choose a folder for --out")
-    # fail before the long part, without creating anything
     write.precheck_out_dir(out_dir)
     write.check_overwrite(paths.all(), opts.force)
     if opts.report:
         _check_report_path(opts.report, sources)
     selected = read.select_skeletons(stage, stage_path, opts.skeletons,
                                      exclude=opts.obstacle_skeletons or ())
-    timings["open"] = time.perf_counter() - t0
+    return _Job(stage=stage, info=info, path=stage_path, out_dir=out_dir, paths=paths,
+                sources=sources, selected=selected, diags=diags)
 
-    skeletons, results, reports, digests, effective = [], [], [], {}, {}
-    obstacle_sets = []
-    for skel_prim, anim_prim in selected:
-        ts = {}
-        t0 = time.perf_counter()
-        cb = None if progress is None else (lambda d, n=None: progress("read", d, None))
-        sd = read.read_skeleton(stage, info, skel_prim, anim_prim, cb)
-        ts["read"] = time.perf_counter() - t0
-        settings, eff, enabled = _settings_for(sd, opts, warn)
-        _warn_coarse_lattice(sd.motion, settings, warn)
-        t0 = time.perf_counter()
-        obst = scene.read_obstacles(stage, info, sd.motion.times, opts.obstacles, warn_once)
-        if opts.obstacle_skeletons:
-            caps, names = scene.read_capsule_obstacles(stage, info, sd.motion.times,
-                                                      opts.obstacle_skeletons,
-                                                      settings.body_radius, warn)
-            obst.capsules, obst.capsule_names = caps, names
-            obst.capsule_radii = np.full(caps.shape[1], settings.body_radius)
-        if eff.get("ground"):
-            settings.ground_heights = scene.read_ground(stage, info, eff["ground"],
-                                                       sd.motion.times)
-        ts["obstacles"] = time.perf_counter() - t0
-        obst_all = obst
-        if not enabled:
-            warn(f"{sd.motion.skeleton}: usdlattice:enabled is false; motion left unchanged")
-            settings.method = "paper"
-            obst = type(obst)(names=[], centers=np.zeros((sd.motion.n_frames, 0, 3)),
-                              radii=np.zeros((sd.motion.n_frames, 0)))
-        res = _deform_canonical(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
-        res.world, undriven = _realizable_world(sd, res.world)
-        if undriven:
-            warn(f"{sd.motion.skeleton}: joint(s) "
+
+def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options, say: _Say):
+    """Spheres, other characters' capsules (``--obstacle-skeleton``) and the ground mesh."""
+    from usdlattice.usd import scene
+
+    times = sd.motion.times
+    obst = scene.read_obstacles(job.stage, job.info, times, opts.obstacles, say.once)
+    if opts.obstacle_skeletons:
+        caps, names = scene.read_capsule_obstacles(job.stage, job.info, times,
+                                                  opts.obstacle_skeletons,
+                                                  settings.body_radius, say.warn)
+        obst.capsules, obst.capsule_names = caps, names
+        obst.capsule_radii = np.full(caps.shape[1], settings.body_radius)
+    if eff.get("ground"):
+        settings.ground_heights = scene.read_ground(job.stage, job.info, eff["ground"], times)
+    return obst
+
+
+def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, say: _Say) -> _Done:
+    """Read one skeleton, resolve its settings, read its obstacles, deform and measure."""
+    from usdlattice.usd import read
+
+    ts = {}
+    t0 = time.perf_counter()
+    cb = None if progress is None else (lambda d, n=None: progress("read", d, None))
+    sd = read.read_skeleton(job.stage, job.info, skel_prim, anim_prim, cb)
+    ts["read"] = time.perf_counter() - t0
+    settings, eff, enabled = _settings_for(sd, opts, say.warn)
+    _warn_coarse_lattice(sd.motion, settings, say.warn)
+    t0 = time.perf_counter()
+    obst = obst_all = _read_obstacles(job, sd, settings, eff, opts, say)
+    ts["obstacles"] = time.perf_counter() - t0
+    if not enabled:
+        say.warn(f"{sd.motion.skeleton}: usdlattice:enabled is false; motion left unchanged")
+        settings.method = "paper"
+        obst = type(obst)(names=[], centers=np.zeros((sd.motion.n_frames, 0, 3)),
+                          radii=np.zeros((sd.motion.n_frames, 0)))
+    res = _deform_canonical(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
+    res.world, undriven = _realizable_world(sd, res.world)
+    if undriven:
+        say.warn(f"{sd.motion.skeleton}: joint(s) "
                  f"{', '.join(sd.motion.joints[j].split('/')[-1] for j in undriven[:5])} are not "
                  f"in the animation {sd.anim.path}, so they keep their rest transforms "
                  "(an override cannot move them)")
-        if not enabled or undriven:
-            # measure, report and render the pose that is written, against the real obstacles
-            from usdlattice.solve.body import frame_penetration
+    if not enabled or undriven:
+        # measure, report and render the pose that is written, against the real obstacles
+        from usdlattice.solve.body import frame_penetration
 
-            obst = obst_all
-            res.pen_before = frame_penetration(sd.motion.positions, res.bones, obst,
-                                               settings.body_radius)
-            res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
-                                              settings.body_radius)
-        for p, c, lo, hi in res.nonrigid:
-            if p >= 0 and c >= 0:
-                warn(f"{sd.motion.skeleton}: bone {sd.motion.joints[p].split('/')[-1]} -> "
+        obst = obst_all
+        res.pen_before = frame_penetration(sd.motion.positions, res.bones, obst,
+                                           settings.body_radius)
+        res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
+                                          settings.body_radius)
+    for p, c, lo, hi in res.nonrigid:
+        if p >= 0 and c >= 0:
+            say.warn(f"{sd.motion.skeleton}: bone {sd.motion.joints[p].split('/')[-1]} -> "
                      f"{sd.motion.joints[c].split('/')[-1]} changes length "
                      f"({lo:.3f}-{hi:.3f} m); left out of the body")
-        for note in res.notes:
-            warn(f"{sd.motion.skeleton}: {note}")
-        ts.update(res.timings)
-        t0 = time.perf_counter()
-        metrics = evaluate(sd.motion.positions, res.world[:, :, 3, :3], res.bones, obst,
-                           settings.body_radius, sd.motion.up, res.ground, sd.motion.times,
-                           info.tcps, res.in_body)
-        ts["metrics"] = time.perf_counter() - t0
-        lat = res.solves[0].lattice if res.solves else None
-        n_targets = int(sum(len(s.targets.index) for s in res.solves))
-        n_fixed = int(sum(len(s.pinned) for s in res.solves)) + n_targets
-        eff_out = {"cell_size_m": settings.cell_size, "body_radius_m": settings.body_radius,
-                   "margin_m": settings.margin, "method": settings.method,
-                   "max_iterations": settings.max_iterations, "solver": settings.solver}
-        rep = {
-            "skeleton": sd.motion.skeleton, "animation": sd.anim.path,
-            "frames": sd.motion.n_frames, "joints": sd.motion.n_joints,
-            "method": settings.method if enabled else "disabled",
-            "lattice": {"shape": list(lat.shape) if lat else [0, 0, 0],
-                        "vertices": int(sum(s.lattice.n_vertices for s in res.solves)),
-                        "cell_size_m": settings.cell_size, "targets": n_targets,
-                        "fixed": n_fixed, "windows": len(res.solves)},
-            "penetration_m": metrics["penetration_m"],
-            "metrics": {k: v for k, v in metrics.items() if k != "penetration_m"},
-            "iterations": res.iterations,
-            "clearance_deficit_m_by_iteration": [round(r, 6) for r in res.residuals],
-            "arap": {"factorisations": res.factorisations, "solves": res.arap_solves,
-                     "jobs": res.jobs},
-            "settings": eff_out,
-            "notes": list(res.notes),
-            "timings_s": {k: round(v, 4) for k, v in ts.items()},
-        }
-        reports.append(rep)
-        skeletons.append(sd)
-        results.append(res)
-        obstacle_sets.append((obst, settings))
-        digests[sd.motion.skeleton] = _digest(sd, obst)
-        effective[sd.motion.skeleton] = eff_out
-        b, a = metrics["penetration_m"]["before"], metrics["penetration_m"]["after"]
-        if b["max"] <= 0:
-            info_cb(f"{sd.motion.skeleton}: no obstacle touches the body; motion left unchanged")
-        else:
-            info_cb(f"{sd.motion.skeleton}: {sd.motion.n_frames} frames, penetration max "
-                    f"{b['max'] * 100:.1f} -> {a['max'] * 100:.1f} cm, sum {b['sum']:.3f} -> "
-                    f"{a['sum']:.3f} m over {b['frames']} -> {a['frames']} frames")
-
+    for note in res.notes:
+        say.warn(f"{sd.motion.skeleton}: {note}")
+    ts.update(res.timings)
     t0 = time.perf_counter()
+    metrics = evaluate(sd.motion.positions, res.world[:, :, 3, :3], res.bones, obst,
+                       settings.body_radius, sd.motion.up, res.ground, sd.motion.times,
+                       job.info.tcps, res.in_body)
+    ts["metrics"] = time.perf_counter() - t0
+    eff_out = {"cell_size_m": settings.cell_size, "body_radius_m": settings.body_radius,
+               "margin_m": settings.margin, "method": settings.method,
+               "max_iterations": settings.max_iterations, "solver": settings.solver}
+    rep = _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts)
+    _summarize(sd, metrics, say)
+    return _Done(sd=sd, settings=settings, obstacles=obst, result=res, report=rep,
+                 settings_out=eff_out, digest=_digest(sd, obst))
+
+
+def _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts) -> dict:
+    """One skeleton's entry of the ``--report`` JSON."""
+    lat = res.solves[0].lattice if res.solves else None
+    n_targets = int(sum(len(s.targets.index) for s in res.solves))
+    n_fixed = int(sum(len(s.pinned) for s in res.solves)) + n_targets
+    return {
+        "skeleton": sd.motion.skeleton, "animation": sd.anim.path,
+        "frames": sd.motion.n_frames, "joints": sd.motion.n_joints,
+        "method": settings.method if enabled else "disabled",
+        "lattice": {"shape": list(lat.shape) if lat else [0, 0, 0],
+                    "vertices": int(sum(s.lattice.n_vertices for s in res.solves)),
+                    "cell_size_m": settings.cell_size, "targets": n_targets,
+                    "fixed": n_fixed, "windows": len(res.solves)},
+        "penetration_m": metrics["penetration_m"],
+        "metrics": {k: v for k, v in metrics.items() if k != "penetration_m"},
+        "iterations": res.iterations,
+        "clearance_deficit_m_by_iteration": [round(r, 6) for r in res.residuals],
+        "arap": {"factorisations": res.factorisations, "solves": res.arap_solves,
+                 "jobs": res.jobs},
+        "settings": eff_out,
+        "notes": list(res.notes),
+        "timings_s": {k: round(v, 4) for k, v in ts.items()},
+    }
+
+
+def _summarize(sd, metrics, say: _Say):
+    """The one summary line per skeleton."""
+    b, a = metrics["penetration_m"]["before"], metrics["penetration_m"]["after"]
+    if b["max"] <= 0:
+        say.info(f"{sd.motion.skeleton}: no obstacle touches the body; motion left unchanged")
+    else:
+        say.info(f"{sd.motion.skeleton}: {sd.motion.n_frames} frames, penetration max "
+                 f"{b['max'] * 100:.1f} -> {a['max'] * 100:.1f} cm, sum {b['sum']:.3f} -> "
+                 f"{a['sum']:.3f} m over {b['frames']} -> {a['frames']} frames")
+
+
+def _write(job: _Job, done: list, opts: Options, progress):
+    """Build the three layers (provenance in each) and commit them together."""
+    from usdlattice.usd import write
+
+    effective = {d.sd.motion.skeleton: d.settings_out for d in done}
+    digests = {d.sd.motion.skeleton: d.digest for d in done}
+    skeletons = [d.sd for d in done]
+    results = [d.result for d in done]
     custom = {"usdlattice": {"version": __version__,
                              "settings": json.dumps(effective, sort_keys=True),
-                             "sources": json.dumps(sorted(_rel_ids(info.layer_ids, out_dir))),
+                             "sources": json.dumps(sorted(_rel_ids(job.info.layer_ids, job.out_dir))),
                              "digest": json.dumps(digests, sort_keys=True)}}
-    anim_layer = write.build_anim_layer(info, skeletons, results, dict(custom, role="anim"))
-    lat_layer = write.build_lattice_layer(info, skeletons, results, dict(custom, role="lattice"))
-    root_layer = write.build_root_layer(info, paths, dict(custom, role="root"))
-    write.check_out_dir(out_dir, sources)
+    anim_layer = write.build_anim_layer(job.info, skeletons, results, dict(custom, role="anim"))
+    lat_layer = write.build_lattice_layer(job.info, skeletons, results, dict(custom, role="lattice"))
+    root_layer = write.build_root_layer(job.info, job.paths, dict(custom, role="root"))
+    write.check_out_dir(job.out_dir, job.sources)
     if progress is not None:
         progress("write", 0, 3)
-    write.commit_layers({paths.lattice: lat_layer, paths.anim: anim_layer, paths.root: root_layer},
-                        sources)
+    write.commit_layers({job.paths.lattice: lat_layer, job.paths.anim: anim_layer,
+                         job.paths.root: root_layer}, job.sources)
     opts.extra["committed"] = True  # an interruption from here on leaves the new layers
-    timings["write"] = time.perf_counter() - t0
-    report = {"usdlattice": __version__, "source": opts.stage,
-              "outputs": {"lattice": paths.lattice, "anim": paths.anim, "root": paths.root},
-              "skeletons": reports, "warnings": [], "timings_s": {}}
-    if opts.render or opts.movie:
-        t0 = time.perf_counter()
-        report["renders"] = _render(opts, info, skeletons, results, obstacle_sets, paths, out_dir)
-        timings["render"] = time.perf_counter() - t0
-    timings["total"] = time.perf_counter() - t_start
-    report["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
-    report["usd_diagnostics"] = len(diags)
-    if opts.report:
-        _write_report(opts.report, report)
-    return report
 
 
 def _warn_coarse_lattice(motion, settings, warn):
@@ -521,12 +592,13 @@ def qa_data(sd, res, obstacles_centers, obstacles_radii, settings_body_radius, t
                   constraint_target=sol.targets.position, pinned=V[sol.pinned], title=title)
 
 
-def _render(opts, info, skeletons, results, obstacle_sets, paths, out_dir):
+def _render(opts, info, done, paths, out_dir):
     from usdlattice.qa import plot, render
 
     stem = os.path.basename(paths.root)[: -len(".deformed.usda")]
     out = {}
-    for k, (sd, res, (obst, st)) in enumerate(zip(skeletons, results, obstacle_sets)):
+    for k, d in enumerate(done):
+        sd, res, obst, st = d.sd, d.result, d.obstacles, d.settings
         suffix = "" if k == 0 else f".{k}"
         qa = qa_data(sd, res, obst.centers, obst.radii, st.body_radius,
                      info.tcps, title=f"{stem}  {sd.motion.skeleton}")
