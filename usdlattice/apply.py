@@ -1,7 +1,7 @@
 """The ``apply`` job: read → obstacles → avoid → write → report (→ render).
 
 ``run(options)`` returns the report dict. It never writes the source; outputs are
-committed atomically at the end (see :mod:`usdlattice.write`).
+committed atomically at the end (see :mod:`usdlattice.usd.write`).
 """
 from __future__ import annotations
 

@@ -64,7 +64,7 @@ class Deformation:
     #: ARAP factorisations computed and ARAP solves run.
     factorisations: int = 1
     arap_solves: int = 1
-    #: Processes that solved the lattices (see usdlattice.workers).
+    #: Processes that solved the lattices (see usdlattice.methods.workers).
     jobs: int = 1
 
 

@@ -153,7 +153,7 @@ def _nearness(jgap, bones, g):
         Joint gaps (:func:`_joint_gap`).
     bones : (B,2) int
     g : (F,B,S) float
-        Capsule gaps (:func:`usdlattice.body.sphere_gaps`).
+        Capsule gaps (:func:`usdlattice.solve.body.sphere_gaps`).
 
     Returns
     -------
@@ -387,7 +387,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
     push_cap = float(radii.max()) + rb + mg if radii.size else rb + mg
-    # workers fork here, each with a copy of the windows (see usdlattice.workers)
+    # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
     pool = WindowPool(windows, settings.jobs)
     with pool:
         for it in range(max_it + 1):

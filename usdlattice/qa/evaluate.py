@@ -1,7 +1,7 @@
 """The ``evaluate`` and ``render`` jobs: measure or picture any stage pair.
 
 ``evaluate_stages(SOURCE, RESULT)`` reads the same skeletons from both stages and
-returns :func:`usdlattice.metrics.evaluate` per skeleton, in meters. Obstacles
+returns :func:`usdlattice.qa.metrics.evaluate` per skeleton, in meters. Obstacles
 are read from the source stage; bones, feet and the ground come from the source
 motion.
 """

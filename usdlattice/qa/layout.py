@@ -15,7 +15,7 @@ from .style import ELEVATION_DEG
 
 def segment_distance(P, A, B):
     """Distance from points to segments, broadcasting, ``(...) float``
-    (:func:`usdlattice.body.segment_distance` without the closest parameter)."""
+    (:func:`usdlattice.solve.body.segment_distance` without the closest parameter)."""
     from usdlattice.solve.body import segment_distance as _segment_distance
 
     P, A, B = (np.asarray(x, dtype=float) for x in (P, A, B))

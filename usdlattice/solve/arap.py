@@ -2,11 +2,11 @@
 
 ``precompute(V, T, fixed, solver=...)`` factors the problem for one set of fixed
 vertices (``precompute_lattice(lat, fixed, ...)`` for the Kuhn tets of a
-:class:`usdlattice.lattice.Lattice`); ``.solve(bc, U0)`` deforms. Two backends:
+:class:`usdlattice.solve.lattice.Lattice`); ``.solve(bc, U0)`` deforms. Two backends:
 
 - ``"igl"``: libigl's ``arap_precomputation`` / ``arap_solve`` on the tetrahedra
   (the reference).
-- ``"ours"``: :class:`usdlattice.arap_grid.GridArap`, the same energy on the regular
+- ``"ours"``: :class:`usdlattice.solve.arap_grid.GridArap`, the same energy on the regular
   lattice (grid-stencil gradients, vectorised polar step, one cached Cholesky).
 """
 from __future__ import annotations
@@ -103,7 +103,7 @@ def precompute_lattice(lat, fixed, solver="igl", iterations=ARAP_ITERATIONS):
 
     Parameters
     ----------
-    lat : usdlattice.lattice.Lattice
+    lat : usdlattice.solve.lattice.Lattice
     fixed : (k,) int
     solver : {"igl", "ours"}
     iterations : int

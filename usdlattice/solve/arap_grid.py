@@ -18,7 +18,7 @@ with ``c_ij`` the ``igl.cotmatrix_entries`` weights. For a linear tet this is
 The lattice structure is exploited throughout:
 
 - when the tets are the Kuhn split of the grid (six tets per cube, one per
-  monotone path from corner 0 to corner 7, as :meth:`usdlattice.lattice.Lattice.tets`
+  monotone path from corner 0 to corner 7, as :meth:`usdlattice.solve.lattice.Lattice.tets`
   makes them), each column of a tet's deformation gradient is the difference of
   the deformed positions along one cube edge, so the gradients of all tets are
   18 array differences on the grid and the right-hand side is their transpose:
@@ -59,7 +59,7 @@ _ZERO_WEIGHT = 1e-12
 # bandwidth^2) use a banded Cholesky instead of the nested dissection.
 BAND_FLOPS = 3e8
 
-# Corners of a unit cube (as in usdlattice.lattice.CORNERS) and the six axis
+# Corners of a unit cube (as in usdlattice.solve.lattice.CORNERS) and the six axis
 # orders of the Kuhn split: tet p of a cell walks from corner 0 along the axes
 # _PATHS[p][0], [1], [2] to corner 7.
 _CORNERS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0],
@@ -70,7 +70,7 @@ _PATHS = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
 class GridArap:
     """ARAP deformation of a tetrahedralised regular lattice.
 
-    Drop-in replacement for :class:`usdlattice.arap.IglArap`: same energy, same
+    Drop-in replacement for :class:`usdlattice.solve.arap.IglArap`: same energy, same
     initial guess and the same number of local/global iterations, so the
     results agree with libigl up to its single-precision rotation fitting.
 
@@ -79,7 +79,7 @@ class GridArap:
     V : (n,3) float
         Rest vertices.
     T : (m,4) int
-        Tetrahedra (e.g. :meth:`usdlattice.lattice.Lattice.tets`).
+        Tetrahedra (e.g. :meth:`usdlattice.solve.lattice.Lattice.tets`).
     fixed : (k,) int
         Indices of constrained vertices (hard constraints); at least one, so
         that the system is definite.
@@ -131,7 +131,7 @@ class GridArap:
     # ------------------------------------------------------------------ setup
     @classmethod
     def on_lattice(cls, lat, fixed, iterations=ARAP_ITERATIONS):
-        """The solver for a :class:`usdlattice.lattice.Lattice` and its Kuhn tets.
+        """The solver for a :class:`usdlattice.solve.lattice.Lattice` and its Kuhn tets.
 
         Same as ``GridArap(lat.vertices(), lat.tets(), fixed, iterations)``
         without building the tetrahedra or recognising the grid in them.

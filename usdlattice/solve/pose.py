@@ -441,7 +441,7 @@ def refit(world: np.ndarray, Q: np.ndarray, parents: np.ndarray, chained: np.nda
     parents : (J,) int
         Parents come before children.
     chained : (J,) bool
-        See :func:`usdlattice.body.joint_classes`.
+        See :func:`usdlattice.solve.body.joint_classes`.
     animated : (J,) bool, optional
         Joints the animation drives; others keep their local rotation.
     plan : RefitPlan, optional

@@ -87,7 +87,7 @@ def anim_values(sd, world_new: np.ndarray):
 
     Parameters
     ----------
-    sd : usdlattice.read.SkeletonData
+    sd : usdlattice.usd.read.SkeletonData
     world_new : (F,J,4,4) float
         Deformed world matrices (meters).
 
