@@ -86,6 +86,9 @@ def _settings_for(sd, opts: Options, warn) -> tuple:
     for k in ("cell_size", "body_radius", "margin", "method", "max_iterations"):
         if eff.get(k) is not None:
             setattr(s, k, type(getattr(s, k))(eff[k]))
+    if eff.get("sources", {}).get("margin", "default") == "default":
+        # neither given nor authored: the default margin follows the body radius (an eighth)
+        s.margin = s.body_radius * (K.MARGIN / K.BODY_RADIUS)
     for name, v in (("cell size", s.cell_size), ("body radius", s.body_radius)):
         if not (np.isfinite(v) and v > 0):
             raise SettingsError(f"{name} {v!r} must be a positive number of meters")

@@ -1,10 +1,21 @@
-"""Tolerances and defaults, in one place (meters unless stated)."""
+"""Tolerances and defaults, in one place (meters unless stated).
+
+Lengths of the method are given for a character of ``REFERENCE_HEIGHT``; a character
+of another size uses them times its own height over it (:func:`usdlattice.solve.feet.length_scale`),
+so a 12 cm toy and a giant are treated alike. Those are marked "(scaled)" below.
+"""
+
+#: Height (m) of the tallest joint above the ground over the clip at which the lengths
+#: marked "(scaled)" are given (an adult's head joint; the shared clips measure 1.2-1.6 m).
+REFERENCE_HEIGHT = 1.5
 
 #: Default lattice cell edge (m), from the paper.
 CELL_SIZE = 0.1
 #: Default capsule radius around rigid bones (m).
 BODY_RADIUS = 0.08
-#: Default clearance margin added beyond sphere radius + body radius (m).
+#: Default clearance margin added beyond sphere radius + body radius (m), with the default
+#: body radius; with another ``--body-radius`` the default margin is ``MARGIN / BODY_RADIUS``
+#: of it (an eighth).
 MARGIN = 0.01
 #: Default avoidance iterations for the default method.
 MAX_ITERATIONS = 16
@@ -19,9 +30,10 @@ RIGID_REL_TOL = 1e-3
 RIGID_ABS_TOL = 1e-4
 #: Bones shorter than this (m) are zero-length: no capsule, no aim constraint.
 ZERO_BONE = 1e-4
-#: Penetration below this depth (m) counts as none when counting penetrating frames.
+#: Penetration below this depth (m, scaled) counts as none when counting penetrating frames.
 PEN_FRAME_EPS = 0.005
-#: Bodies farther than this (m) from every obstacle are "idle" for the idle-displacement metric.
+#: Bodies farther than this (m, scaled) from every obstacle are "idle" for the idle-displacement
+#: metric, and take no deformation in the default method.
 IDLE_DISTANCE = 0.25
 #: Displacements below this (m) are treated as no deformation (source values are kept verbatim).
 UNTOUCHED_EPS = 1e-7
@@ -29,13 +41,15 @@ UNTOUCHED_EPS = 1e-7
 PLANT_HEIGHT_FRAC = 0.06
 #: Foot plant detection: speed, in body heights per second.
 PLANT_SPEED_FRAC = 0.35
-#: Floor of the source's mean joint acceleration in the acceleration ratio (m/s^2).
+#: Floor of the source's mean joint acceleration in the acceleration ratio (m/s^2, scaled).
 ACCEL_FLOOR = 1.0
 
 #: Fraction of a leg's length kept in reserve when a plant must move so that its
 #: hip can reach it (a fully straight leg has no room for the IK).
 LEG_RESERVE = 0.005
-#: Plant offsets shorter than this (m) are dropped: the plant stays exactly.
+#: Plant offsets shorter than this (m, scaled) are dropped: the plant stays exactly.
 PLANT_SHIFT_MIN = 1e-4
+#: Penetration below this (m, scaled) gets no new target in the default method.
+TARGET_MIN_DEPTH = 1e-4
 #: Alternating projections when a plant is moved to where its hip can reach it.
 PLANT_PROJECTIONS = 64

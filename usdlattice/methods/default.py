@@ -53,7 +53,7 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
 from usdlattice.solve.lattice import build, deform_points
-from usdlattice.solve.feet import planted
+from usdlattice.solve.feet import length_scale, planted
 from usdlattice.solve.pose import refit
 from usdlattice.types import Motion, Obstacles
 
@@ -109,11 +109,12 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
     return out
 
 
-#: Body joints farther than this from every obstacle surface (m) anchor their lattice
-#: cells at rest, so the deformation stays local (negative: off).
+#: Body joints farther than this from every obstacle surface (m, scaled with the
+#: character: see constants.REFERENCE_HEIGHT) anchor their lattice cells at rest, so the
+#: deformation stays local (negative: off).
 ANCHOR_GAP = 0.2
-#: Joints within this of an obstacle take the window's deformation in full; beyond
-#: IDLE_DISTANCE (0.25 m) not at all (see _nearness).
+#: Joints within this (m, scaled) of an obstacle take the window's deformation in full;
+#: beyond IDLE_DISTANCE (0.25 m, scaled) not at all (see _nearness).
 NEAR_GAP = 0.1
 #: Share of a plant's shortfall (the push its hip cannot follow) that the whole
 #: body moves by at the next iteration.
@@ -150,7 +151,7 @@ def _nearness(jgap, bones, g):
     Parameters
     ----------
     jgap : (F,J) float
-        Joint gaps (:func:`_joint_gap`).
+        Joint gaps (:func:`_joint_gap`), in units of a ``REFERENCE_HEIGHT`` character.
     bones : (B,2) int
     g : (F,B,S) float
         Capsule gaps (:func:`usdlattice.solve.body.sphere_gaps`).
@@ -184,7 +185,7 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> n
     ----------
     active : (F,) bool
     gap : (F,) float
-        Body-to-obstacle gap of the source (m).
+        Body-to-obstacle gap of the source (m, in units of a ``REFERENCE_HEIGHT`` character).
     secs : (F,) float
         Sample times in seconds.
 
@@ -338,6 +339,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     bones, nonrigid = rigid_bones(P, motion.parents)
     chained, in_body = joint_classes(P, motion.parents)
     ground = ground_height(P, in_body, up, settings)
+    # every fixed length of the method is given for a REFERENCE_HEIGHT character: gaps are
+    # compared in those units (divided by scale), thresholds multiplied by it
+    scale = length_scale(P[:, in_body], up, ground)
     centers, radii = sphere_like(obstacles)
     pen_before = frame_penetration(P, bones, obstacles, rb)
     animated = animated_mask(motion, anim_to_skel)
@@ -356,15 +360,15 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                            pen_after=pen_before.copy(), ground=ground, iterations=0, notes=notes,
                            timings=tm)
     secs = motion.times / float(motion.tcps)
-    w = temporal_weights(active, gap, secs)
+    w = temporal_weights(active, gap / scale, secs)
     windows = [_Window(fr, P, in_body, settings, up, ground) for fr in _runs(w > 0)]
     jgap = _joint_gap(P, centers, radii, rb)
     if ANCHOR_GAP >= 0:
         for win in windows:
             fr = win.frames
-            far = (jgap[fr] > ANCHOR_GAP) & in_body[None, :]
+            far = (jgap[fr] > ANCHOR_GAP * scale) & in_body[None, :]
             win.set_anchors(P[fr][far])
-    near = _nearness(jgap, bones, g)
+    near = _nearness(jgap / scale, bones, g / scale)
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
@@ -408,7 +412,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 win.begin()
                 fr = win.frames
                 sub_depth = depth[fr]
-                ff, bb, ss = np.nonzero(sub_depth > 1e-4)
+                ff, bb, ss = np.nonzero(sub_depth > K.TARGET_MIN_DEPTH * scale)
                 for f_local, b, s in zip(ff, bb, ss):
                     f = fr[f_local]
                     if w[f] < 1.0 - 1e-9:
@@ -454,7 +458,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             if chains:
                 short = np.zeros((F, len(chains), 3))
                 offs = plant_offsets(world, motion.world, Q - P, chains, plants, up, beta,
-                                     short, cap=push_cap)
+                                     short, cap=push_cap, min_shift=K.PLANT_SHIFT_MIN * scale)
                 # the hips follow a plant that their legs cannot reach: next
                 # iteration, the body moves by part of what the plant lacks
                 s = short.sum(axis=1)

@@ -8,7 +8,7 @@ import numpy as np
 
 from usdlattice import constants as K
 from usdlattice.solve.body import capsule_penetration, frame_penetration, summarize
-from usdlattice.solve.feet import body_height, planted
+from usdlattice.solve.feet import body_height, length_scale, planted
 
 
 def plant_slide(dvec: np.ndarray, plant: np.ndarray) -> np.ndarray:
@@ -72,10 +72,12 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     """
     F, J = src_P.shape[:2]
     in_body = np.ones(J, bool) if in_body is None else in_body
+    base = float(ground.height(src_P.reshape(-1, 3)).min()) if hasattr(ground, "height") else ground
+    scale = length_scale(src_P[:, in_body], up, base) if F else 1.0
     before = frame_penetration(src_P, bones, obstacles, body_radius)
     after = frame_penetration(res_P, bones, obstacles, body_radius)
-    out = {"penetration_m": {"before": summarize(before, K.PEN_FRAME_EPS),
-                             "after": summarize(after, K.PEN_FRAME_EPS)}}
+    out = {"penetration_m": {"before": summarize(before, K.PEN_FRAME_EPS * scale),
+                             "after": summarize(after, K.PEN_FRAME_EPS * scale)}}
     secs = np.asarray(times, float) / float(tcps)
     dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
     feet, plant = planted(src_P, up, ground, dt, in_body)
@@ -90,12 +92,13 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
                             "mean": float(shift.mean()) if shift.size else 0.0}
     # idle frames: the source body is far from every obstacle
     clear = distance_to_obstacles(src_P, bones, obstacles, body_radius)
-    idle = clear > K.IDLE_DISTANCE
+    idle = clear > K.IDLE_DISTANCE * scale
     sel = disp[idle][:, in_body] if np.any(idle) else np.zeros((0, 0))
     out["idle_displacement_m"] = {"mean": float(sel.mean()) if sel.size else 0.0,
                                   "max": float(sel.max()) if sel.size else 0.0,
                                   "frames": int(idle.sum())}
-    out["acceleration_ratio"] = acceleration_ratio(src_P[:, in_body], res_P[:, in_body], secs)
+    out["acceleration_ratio"] = acceleration_ratio(src_P[:, in_body], res_P[:, in_body], secs,
+                                                   K.ACCEL_FLOOR * scale)
     out["mean_acceleration_m_s2"] = {"source": mean_acceleration(src_P[:, in_body], secs),
                                      "result": mean_acceleration(res_P[:, in_body], secs)}
     if len(bones):
@@ -141,17 +144,19 @@ def mean_acceleration(P: np.ndarray, secs: np.ndarray) -> float:
     return float(np.linalg.norm(a, axis=-1).mean())
 
 
-def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray) -> float:
+def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray,
+                       floor: float = K.ACCEL_FLOOR) -> float:
     """Mean joint acceleration of the result over the source's (1 = unchanged).
 
-    The source's mean is floored at ``ACCEL_FLOOR`` (m/s^2) so that a character
-    standing still (a defender, an idle) does not make the ratio meaningless.
+    The source's mean is floored at ``floor`` (m/s^2; ``ACCEL_FLOOR`` scaled with the
+    character) so that a character standing still (a defender, an idle) does not make
+    the ratio meaningless.
     """
     if src.shape[0] < 3:
         return 1.0
     a_s = mean_acceleration(src, secs)
     a_r = mean_acceleration(res, secs)
-    return float(a_r / max(a_s, K.ACCEL_FLOOR))
+    return float(a_r / max(a_s, floor))
 
 
 __all__ = ["evaluate", "planted", "body_height", "distance_to_obstacles", "acceleration_ratio",

@@ -14,6 +14,20 @@ def body_height(P: np.ndarray, up: int, ground: float) -> float:
     return float(max(np.max(P[..., up]) - ground, 1e-3))
 
 
+def length_scale(P: np.ndarray, up: int, ground: float) -> float:
+    """The character's size relative to ``REFERENCE_HEIGHT``: the factor on every length
+    of the method marked "(scaled)" in :mod:`usdlattice.constants`.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+        Joint positions (m) of the body joints.
+    up : int
+    ground : float
+    """
+    return body_height(P, up, ground) / K.REFERENCE_HEIGHT
+
+
 def planted(P: np.ndarray, up: int, ground: float, dt: np.ndarray, joints=None):
     """Foot plants of the source: near-ground, slow joints.
 

@@ -104,7 +104,8 @@ def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray):
 
 def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                   plants: np.ndarray, up: int, beta: np.ndarray | None = None,
-                  shortfall: np.ndarray | None = None, cap: float | None = None) -> np.ndarray:
+                  shortfall: np.ndarray | None = None, cap: float | None = None,
+                  min_shift: float = PLANT_SHIFT_MIN) -> np.ndarray:
     """Where each foot plant goes: one horizontal offset per plant, never a slide.
 
     A planted foot is put back where the source planted it (:func:`foot_ik`),
@@ -143,6 +144,9 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
         plant's frames; zero elsewhere.
     cap : float, optional
         Longest push taken (m).
+    min_shift : float, optional
+        Offsets shorter than this (m) are dropped: the plant stays exactly
+        (``PLANT_SHIFT_MIN``, scaled with the character by the caller).
 
     Returns
     -------
@@ -168,7 +172,7 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
             pa = push[run, a].copy()
             pa[:, up] = 0.0
             n = np.linalg.norm(pa, axis=-1)
-            o = pa[int(np.argmax(n))].copy() if n.max() > PLANT_SHIFT_MIN else np.zeros(3)
+            o = pa[int(np.argmax(n))].copy() if n.max() > min_shift else np.zeros(3)
             if cap is not None and np.linalg.norm(o) > cap:
                 o *= cap / np.linalg.norm(o)
             H = W[run, h, 3, :3]
@@ -182,26 +186,27 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
             c_h[:, up] = 0.0
             o0 = o.copy()
             over = 0.0
+            tol = 1e-7 * (l1 + l2)  # of the leg's length: any size of character
             for _ in range(PLANT_PROJECTIONS):
                 g = c_h - o
                 dist = np.linalg.norm(g, axis=-1)
                 f = int(np.argmax(dist - r))
                 over = dist[f] - r[f]
-                if over <= 1e-7:
+                if over <= tol:
                     break
                 o = o + g[f] / dist[f] * (over * (1.0 + 1e-6))
-            if over > 1e-6:
+            if over > 10.0 * tol:
                 # no single place lets the hip reach the foot all through the plant
                 # (a near-straight stance leg pushed sideways): the plant takes the
                 # deformation's push alone, and the IK stretches the leg as far as it
                 # goes; the foot slides by what is out of reach (the report shows it)
                 o = o0
-            elif shortfall is not None and np.linalg.norm(o0) > PLANT_SHIFT_MIN:
+            elif shortfall is not None and np.linalg.norm(o0) > min_shift:
                 # only what the foot's own push lacks, along that push: a plant
                 # held back by a hip pushed away from it never pulls the hip back
                 u0 = o0 / np.linalg.norm(o0)
                 shortfall[run, c] = max(float((o0 - o) @ u0), 0.0) * u0
-            if np.linalg.norm(o) > PLANT_SHIFT_MIN:
+            if np.linalg.norm(o) > min_shift:
                 out[run, c] = o
         if beta is not None:
             # the blends around plants carry the nearest plant's offset
@@ -252,7 +257,8 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         l2 = np.linalg.norm(W_src[sel, a, 3, :3] - W_src[sel, k, 3, :3], axis=-1)
         d_vec = T - H
         d = np.linalg.norm(d_vec, axis=-1)
-        d = np.clip(d, np.abs(l1 - l2) + 1e-6, l1 + l2 - 1e-6)
+        eps = 1e-6 * (l1 + l2)  # keep off the straight and folded limits, at any size
+        d = np.clip(d, np.abs(l1 - l2) + eps, l1 + l2 - eps)
         e = d_vec / np.maximum(np.linalg.norm(d_vec, axis=-1, keepdims=True), 1e-12)
         pole = Kc - H
         pole = pole - np.einsum("fi,fi->f", pole, e)[:, None] * e
