@@ -18,6 +18,7 @@ lines on the terminal.
 """
 from __future__ import annotations
 
+import contextlib
 import glob
 import json
 import multiprocessing
@@ -28,6 +29,7 @@ import socket
 import sys
 import time
 import traceback
+import warnings
 from collections import deque
 from dataclasses import dataclass
 
@@ -80,13 +82,9 @@ def _own_output(path: str) -> bool:
     """Whether ``path`` is a layer usdlattice wrote (its customLayerData says so)."""
     if not path.endswith((".lattice.usda", ".anim.usda", ".deformed.usda")):
         return False
-    from pxr import Sdf
+    from usdlattice.usd.write import read_record
 
-    try:
-        layer = Sdf.Layer.OpenAsAnonymous(path, True)
-    except Exception:  # noqa: BLE001 - unreadable: not ours, apply will say what is wrong
-        return False
-    return layer is not None and "usdlattice" in dict(layer.customLayerData or {})
+    return read_record(path) is not None
 
 
 def expand_shots(specs, cwd: str | None = None) -> list:
@@ -181,7 +179,7 @@ def up_to_date(opts, render: bool = False, cache: dict | None = None) -> str | N
     be newer than the layers. Nothing is read but the layers' metadata and the source
     files' bytes; ``cache`` (path → (size, mtime, hash)) saves hashing a file twice.
     """
-    from pxr import Sdf
+    from usdlattice.usd.write import read_record
 
     stage = os.path.abspath(opts.stage)
     out_dir = os.path.abspath(opts.out) if opts.out else os.path.dirname(stage)
@@ -190,13 +188,9 @@ def up_to_date(opts, render: bool = False, cache: dict | None = None) -> str | N
     for kind, p in paths.items():
         if not os.path.isfile(p):
             return f"no {os.path.basename(p)}"
-        try:
-            layer = Sdf.Layer.OpenAsAnonymous(p, True)
-            mine = dict((layer.customLayerData or {}).get("usdlattice") or {})
-        except Exception:  # noqa: BLE001 - unreadable output: make it again
-            return f"{os.path.basename(p)} cannot be read"
+        mine = read_record(p)
         if not mine:
-            return f"{os.path.basename(p)} has no usdlattice record"
+            return f"{os.path.basename(p)} has no usdlattice record (or cannot be read)"
         if record is not None and mine != record:
             return "the three layers are from different runs"
         record = mine
@@ -283,6 +277,24 @@ def _hook(job):
             time.sleep(float(seconds))
 
 
+@contextlib.contextmanager
+def _quiet(diags: list):
+    """As ``apply`` runs under the command line: USD's messages on fd 2 kept in
+    ``diags``, Python warnings silenced."""
+    from usdlattice.usd.read import captured_diagnostics
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with captured_diagnostics(diags):
+            yield
+
+
+def _on_sigterm(signum, frame):
+    exc = KeyboardInterrupt("interrupted by SIGTERM")
+    exc.signum = int(signum)
+    raise exc
+
+
 def local_worker_name() -> str:
     return f"{socket.gethostname()} pid {os.getpid()}"
 
@@ -294,20 +306,18 @@ def run_shot(job: dict, worker: str | None = None) -> dict:
     :class:`usdlattice.apply.Options`), optionally ``"debug"`` (keep the traceback).
     A problem with the shot is the result's ``error``; only an interruption raises.
     """
-    from .cli import _guarded
-
     t0 = time.perf_counter()
-    warnings, summaries, diags = [], [], []
+    said, summaries, diags = [], [], []
 
     def warn(msg):
-        if msg not in warnings:
-            warnings.append(msg)
+        if msg not in said:
+            said.append(msg)
     result = {"index": job["index"], "shot": job["shot"], "status": "ok", "error": None,
-              "warnings": warnings, "report": None, "worker": worker or local_worker_name()}
+              "warnings": said, "report": None, "worker": worker or local_worker_name()}
     try:
         _hook(job)
         opts = _apply.Options(**job["options"])
-        with _guarded(False, diags):  # USD's own messages kept, as apply keeps them
+        with _quiet(diags):  # USD's own messages kept, as apply keeps them
             result["report"] = _apply.run(opts, warn=warn, info_cb=summaries.append)
     except KeyboardInterrupt:
         raise
@@ -343,8 +353,6 @@ class _Worker:
 
 def _serve(conn, parent_pid):
     """Worker loop: a job in, its result out; ``None`` or a gone parent stops it."""
-    from .cli import _on_sigterm
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C: the batch decides
     signal.signal(signal.SIGTERM, _on_sigterm)     # the batch stops us: a clean interruption
     name = local_worker_name()
@@ -564,7 +572,7 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
         if todo and scheduler:
             from . import farm
 
-            farm.run(scheduler, todo, collect)
+            farm.run(scheduler, todo, collect, run_shot)
         elif todo:
             LocalPool(n_local).run(todo, collect, on_lost)
     except KeyboardInterrupt as exc:

@@ -27,11 +27,9 @@ SHARED = ("skeletons", "obstacles", "obstacle_skeletons", "cell_size", "body_rad
           "debug")
 
 
-def add_parser(sub, apply_parser) -> argparse.ArgumentParser:
+def add_parser(sub, apply_parser, positive_count) -> argparse.ArgumentParser:
     """The ``batch`` subparser, with ``apply``'s shot options taken from ``apply_parser``
-    (one definition of each)."""
-    from .cli import _positive_count
-
+    (one definition of each); ``positive_count`` parses ``--jobs``."""
     b = sub.add_parser("batch", help="run apply on many shots, here or on a Dask cluster",
                        description=BATCH_HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -43,7 +41,7 @@ def add_parser(sub, apply_parser) -> argparse.ArgumentParser:
     b.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on the Dask cluster of this scheduler (tcp://HOST:PORT); needs "
                         "pip install 'usdlattice[distributed]'")
-    b.add_argument("--jobs", metavar="N", type=_positive_count, default=0,
+    b.add_argument("--jobs", metavar="N", type=positive_count, default=0,
                    help="worker processes on this machine (default: one per core)")
     b.add_argument("--report", metavar="FILE.json", help="write the batch report (JSON)")
     b.add_argument("--force", action="store_true",

@@ -33,11 +33,11 @@ def _dask():
     return distributed
 
 
-def _task(job: dict) -> dict:
-    """One shot on a Dask worker (named by its address in the report)."""
+def _task(run_shot, job: dict) -> dict:
+    """One shot on a Dask worker (named by its address in the report); ``run_shot`` is
+    :func:`usdlattice.batch.run_shot`, passed in (by reference) so this module needs no
+    import of the batch."""
     from distributed import get_worker
-
-    from .batch import run_shot
 
     try:
         name = get_worker().address
@@ -46,9 +46,10 @@ def _task(job: dict) -> dict:
     return run_shot(job, worker=name)
 
 
-def run(address: str, jobs, on_result, retries: int = TASK_RETRIES,
+def run(address: str, jobs, on_result, run_shot, retries: int = TASK_RETRIES,
         connect_timeout: float | None = None, worker_timeout: float | None = None) -> None:
-    """Run ``jobs`` on the cluster at ``address``; ``on_result(result)`` as each ends.
+    """Run ``run_shot(job)`` for ``jobs`` on the cluster at ``address``;
+    ``on_result(result)`` as each ends.
 
     On an interruption the tasks not finished are cancelled (a task already running
     finishes on its worker, and its outputs are committed whole or not at all).
@@ -71,7 +72,7 @@ def run(address: str, jobs, on_result, retries: int = TASK_RETRIES,
                                 f"{address}`") from None
         token = uuid.uuid4().hex[:8]
         for job in jobs:
-            fut = client.submit(_task, job, key=f"usdlattice-{token}-{job['index']}",
+            fut = client.submit(_task, run_shot, job, key=f"usdlattice-{token}-{job['index']}",
                                 pure=False, retries=retries)
             futures[fut] = job
         for fut in distributed.as_completed(list(futures), loop=client.loop):

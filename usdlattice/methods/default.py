@@ -1,6 +1,6 @@
 """The default method: clear the obstacles, keep the feet, leave far frames alone.
 
-What it changes relative to the paper's single pass (:func:`usdlattice.avoid.deform_paper`):
+What it changes relative to the paper's single pass (:func:`usdlattice.methods.paper.deform_paper`):
 
 1. **Time windows.** Only frames where the body comes within the clearance
    (sphere radius + body radius + margin) of an obstacle are deformed at full
@@ -24,7 +24,7 @@ What it changes relative to the paper's single pass (:func:`usdlattice.avoid.def
 4. **Feet.** Foot plants are detected in the source (near-ground, slow joints);
    two-bone leg IK puts planted ankles and feet back where they were, with short
    blends around each plant. A plant the deformation pushes, or whose hip it
-   moves out of reach, moves as a whole (:func:`usdlattice.ik.plant_offsets`):
+   moves out of reach, moves as a whole (:func:`usdlattice.solve.ik.plant_offsets`):
    the step lands elsewhere, the foot does not slide while it is down. What a
    pushed plant lacks because its hip cannot reach farther moves the whole body
    at the next iteration (``FOLLOW_GAIN`` of it, smoothed in time).
@@ -46,18 +46,19 @@ import time
 
 import numpy as np
 
-from . import constants as K
-from .arap import precompute_lattice
-from .avoid import (Deformation, LatticeSolve, _animated_mask, _ground, _sphere_like,
-                    body_lattice, pinned_vertices)
-from .body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
+from usdlattice import constants as K
+from usdlattice.solve.arap import precompute_lattice
+from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
                    sphere_gaps)
-from .constraints import Targets
-from .ik import foot_ik, leg_chains, plant_offsets, subtree
-from .lattice import build, deform_points
-from .metrics import planted
-from .pose import refit
-from .types import Motion, Obstacles
+from usdlattice.solve.constraints import Targets
+from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
+from usdlattice.solve.lattice import build, deform_points
+from usdlattice.solve.feet import length_scale, planted
+from usdlattice.solve.pose import refit
+from usdlattice.types import Motion, Obstacles
+
+from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
+                     pinned_vertices, sphere_like)
 from .workers import WindowPool
 
 #: Ramp of the temporal blend, seconds (min, max).
@@ -108,11 +109,12 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
     return out
 
 
-#: Body joints farther than this from every obstacle surface (m) anchor their lattice
-#: cells at rest, so the deformation stays local (negative: off).
+#: Body joints farther than this from every obstacle surface (m, scaled with the
+#: character: see constants.REFERENCE_HEIGHT) anchor their lattice cells at rest, so the
+#: deformation stays local (negative: off).
 ANCHOR_GAP = 0.2
-#: Joints within this of an obstacle take the window's deformation in full; beyond
-#: IDLE_DISTANCE (0.25 m) not at all (see _nearness).
+#: Joints within this (m, scaled) of an obstacle take the window's deformation in full;
+#: beyond IDLE_DISTANCE (0.25 m, scaled) not at all (see _nearness).
 NEAR_GAP = 0.1
 #: Share of a plant's shortfall (the push its hip cannot follow) that the whole
 #: body moves by at the next iteration.
@@ -149,10 +151,10 @@ def _nearness(jgap, bones, g):
     Parameters
     ----------
     jgap : (F,J) float
-        Joint gaps (:func:`_joint_gap`).
+        Joint gaps (:func:`_joint_gap`), in units of a ``REFERENCE_HEIGHT`` character.
     bones : (B,2) int
     g : (F,B,S) float
-        Capsule gaps (:func:`usdlattice.body.sphere_gaps`).
+        Capsule gaps (:func:`usdlattice.solve.body.sphere_gaps`).
 
     Returns
     -------
@@ -183,7 +185,7 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> n
     ----------
     active : (F,) bool
     gap : (F,) float
-        Body-to-obstacle gap of the source (m).
+        Body-to-obstacle gap of the source (m, in units of a ``REFERENCE_HEIGHT`` character).
     secs : (F,) float
         Sample times in seconds.
 
@@ -320,7 +322,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     ----------
     motion : Motion
     obstacles : Obstacles
-    settings : usdlattice.avoid.Settings
+    settings : usdlattice.methods.Settings
     anim_to_skel : (A,) int, optional
     progress : callable(stage, done, total), optional
 
@@ -336,10 +338,13 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     rb, mg = settings.body_radius, settings.margin
     bones, nonrigid = rigid_bones(P, motion.parents)
     chained, in_body = joint_classes(P, motion.parents)
-    ground = _ground(P, in_body, up, settings)
-    centers, radii = _sphere_like(obstacles)
+    ground = ground_height(P, in_body, up, settings)
+    # every fixed length of the method is given for a REFERENCE_HEIGHT character: gaps are
+    # compared in those units (divided by scale), thresholds multiplied by it
+    scale = length_scale(P[:, in_body], up, ground)
+    centers, radii = sphere_like(obstacles)
     pen_before = frame_penetration(P, bones, obstacles, rb)
-    animated = _animated_mask(motion, anim_to_skel)
+    animated = animated_mask(motion, anim_to_skel)
     notes = []
 
     # source gap to the obstacles; active frames need clearance
@@ -355,15 +360,15 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                            pen_after=pen_before.copy(), ground=ground, iterations=0, notes=notes,
                            timings=tm)
     secs = motion.times / float(motion.tcps)
-    w = temporal_weights(active, gap, secs)
+    w = temporal_weights(active, gap / scale, secs)
     windows = [_Window(fr, P, in_body, settings, up, ground) for fr in _runs(w > 0)]
     jgap = _joint_gap(P, centers, radii, rb)
     if ANCHOR_GAP >= 0:
         for win in windows:
             fr = win.frames
-            far = (jgap[fr] > ANCHOR_GAP) & in_body[None, :]
+            far = (jgap[fr] > ANCHOR_GAP * scale) & in_body[None, :]
             win.set_anchors(P[fr][far])
-    near = _nearness(jgap, bones, g)
+    near = _nearness(jgap / scale, bones, g / scale)
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
@@ -386,7 +391,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
     push_cap = float(radii.max()) + rb + mg if radii.size else rb + mg
-    # workers fork here, each with a copy of the windows (see usdlattice.workers)
+    # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
     pool = WindowPool(windows, settings.jobs)
     with pool:
         for it in range(max_it + 1):
@@ -407,7 +412,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 win.begin()
                 fr = win.frames
                 sub_depth = depth[fr]
-                ff, bb, ss = np.nonzero(sub_depth > 1e-4)
+                ff, bb, ss = np.nonzero(sub_depth > K.TARGET_MIN_DEPTH * scale)
                 for f_local, b, s in zip(ff, bb, ss):
                     f = fr[f_local]
                     if w[f] < 1.0 - 1e-9:
@@ -453,7 +458,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             if chains:
                 short = np.zeros((F, len(chains), 3))
                 offs = plant_offsets(world, motion.world, Q - P, chains, plants, up, beta,
-                                     short, cap=push_cap)
+                                     short, cap=push_cap, min_shift=K.PLANT_SHIFT_MIN * scale)
                 # the hips follow a plant that their legs cannot reach: next
                 # iteration, the body moves by part of what the plant lacks
                 s = short.sum(axis=1)

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import OutputError, SkeletonError
-from .pose import local_from_world, rotation_from_local
+from usdlattice.errors import OutputError, SkeletonError
+from usdlattice.solve.pose import local_from_world, rotation_from_local
 
 #: customLayerData key marking our own layers.
 MARKER = "usdlattice"
@@ -87,7 +87,7 @@ def anim_values(sd, world_new: np.ndarray):
 
     Parameters
     ----------
-    sd : usdlattice.read.SkeletonData
+    sd : usdlattice.usd.read.SkeletonData
     world_new : (F,J,4,4) float
         Deformed world matrices (meters).
 
@@ -476,6 +476,19 @@ def _out_advice(exc) -> str:
     if getattr(exc, "errno", None) in (errno.EACCES, errno.EPERM, errno.EROFS):
         return "check the folder's permissions or choose another --out"
     return "choose another --out"
+
+
+def read_record(path: str):
+    """The ``usdlattice`` provenance record (``customLayerData``) of a layer usdlattice
+    wrote, read from the layer's metadata only; None when it is not ours or unreadable."""
+    from pxr import Sdf
+
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(path, True)
+    except Exception:  # noqa: BLE001 - not a layer (USD raises its own error types)
+        return None
+    mine = (layer.customLayerData or {}).get(MARKER) if layer is not None else None
+    return dict(mine) if mine else None
 
 
 def check_overwrite(paths, force: bool = False):

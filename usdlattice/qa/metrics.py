@@ -6,55 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import constants as K
-from .body import capsule_penetration, frame_penetration, summarize
-
-
-def body_height(P: np.ndarray, up: int, ground: float) -> float:
-    """Tallest joint height above the ground over the clip (m)."""
-    return float(max(np.max(P[..., up]) - ground, 1e-3))
-
-
-def planted(P: np.ndarray, up: int, ground: float, dt: np.ndarray, joints=None):
-    """Foot plants of the source: near-ground, slow joints.
-
-    Parameters
-    ----------
-    P : (F,J,3) float
-    up : int
-    ground : float or usdlattice.read.GroundMesh
-    dt : (F,) float
-        Seconds between samples (``dt[0]`` repeats ``dt[1]``).
-    joints : (J,) bool, optional
-        Candidate joints (default: all).
-
-    Returns
-    -------
-    feet : (J,) bool
-        Joints that ever come near the ground (feet and toes).
-    plant : (F,J) bool
-        Frames where each foot joint is planted.
-    """
-    F, J = P.shape[:2]
-    if hasattr(ground, "height"):  # a ground mesh: heights under each joint
-        base = ground.height(P.reshape(-1, 3)).reshape(F, J)
-        H = body_height(P, up, float(base.min()))
-    else:
-        base = float(ground)
-        H = body_height(P, up, base)
-    h = P[..., up] - base
-    cand = np.ones(J, bool) if joints is None else joints.copy()
-    minh = h.min(axis=0)
-    feet = cand & (minh < K.PLANT_HEIGHT_FRAC * H)
-    if F < 2:
-        return feet, np.zeros((F, J), bool) | feet[None]
-    v = np.zeros((F, J))
-    d = np.linalg.norm(np.diff(P, axis=0), axis=-1) / np.maximum(dt[1:, None], 1e-9)
-    v[1:-1] = np.minimum(d[:-1], d[1:])
-    v[0], v[-1] = d[0], d[-1]
-    plant = feet[None] & (h - minh[None] < 0.5 * K.PLANT_HEIGHT_FRAC * H) & \
-        (v < K.PLANT_SPEED_FRAC * H)
-    return feet, plant
+from usdlattice import constants as K
+from usdlattice.solve.body import capsule_penetration, frame_penetration, summarize
+from usdlattice.solve.feet import body_height, length_scale, planted
 
 
 def plant_slide(dvec: np.ndarray, plant: np.ndarray) -> np.ndarray:
@@ -118,10 +72,12 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     """
     F, J = src_P.shape[:2]
     in_body = np.ones(J, bool) if in_body is None else in_body
+    base = float(ground.height(src_P.reshape(-1, 3)).min()) if hasattr(ground, "height") else ground
+    scale = length_scale(src_P[:, in_body], up, base) if F else 1.0
     before = frame_penetration(src_P, bones, obstacles, body_radius)
     after = frame_penetration(res_P, bones, obstacles, body_radius)
-    out = {"penetration_m": {"before": summarize(before, K.PEN_FRAME_EPS),
-                             "after": summarize(after, K.PEN_FRAME_EPS)}}
+    out = {"penetration_m": {"before": summarize(before, K.PEN_FRAME_EPS * scale),
+                             "after": summarize(after, K.PEN_FRAME_EPS * scale)}}
     secs = np.asarray(times, float) / float(tcps)
     dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
     feet, plant = planted(src_P, up, ground, dt, in_body)
@@ -136,12 +92,13 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
                             "mean": float(shift.mean()) if shift.size else 0.0}
     # idle frames: the source body is far from every obstacle
     clear = distance_to_obstacles(src_P, bones, obstacles, body_radius)
-    idle = clear > K.IDLE_DISTANCE
+    idle = clear > K.IDLE_DISTANCE * scale
     sel = disp[idle][:, in_body] if np.any(idle) else np.zeros((0, 0))
     out["idle_displacement_m"] = {"mean": float(sel.mean()) if sel.size else 0.0,
                                   "max": float(sel.max()) if sel.size else 0.0,
                                   "frames": int(idle.sum())}
-    out["acceleration_ratio"] = acceleration_ratio(src_P[:, in_body], res_P[:, in_body], secs)
+    out["acceleration_ratio"] = acceleration_ratio(src_P[:, in_body], res_P[:, in_body], secs,
+                                                   K.ACCEL_FLOOR * scale)
     out["mean_acceleration_m_s2"] = {"source": mean_acceleration(src_P[:, in_body], secs),
                                      "result": mean_acceleration(res_P[:, in_body], secs)}
     if len(bones):
@@ -161,12 +118,12 @@ def distance_to_obstacles(P, bones, obstacles, body_radius) -> np.ndarray:
     F = P.shape[0]
     gap = np.full(F, np.inf)
     if len(bones) and obstacles.n_spheres:
-        from .body import sphere_gaps
+        from usdlattice.solve.body import sphere_gaps
 
         g = sphere_gaps(P, bones, obstacles.centers, obstacles.radii, body_radius)
         gap = np.minimum(gap, g.min(axis=(1, 2)))
     if len(bones) and obstacles.n_capsules:
-        from .body import segment_segment_distance
+        from usdlattice.solve.body import segment_segment_distance
 
         A0 = P[:, bones[:, 0]][:, :, None, :]
         A1 = P[:, bones[:, 1]][:, :, None, :]
@@ -187,17 +144,19 @@ def mean_acceleration(P: np.ndarray, secs: np.ndarray) -> float:
     return float(np.linalg.norm(a, axis=-1).mean())
 
 
-def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray) -> float:
+def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray,
+                       floor: float = K.ACCEL_FLOOR) -> float:
     """Mean joint acceleration of the result over the source's (1 = unchanged).
 
-    The source's mean is floored at ``ACCEL_FLOOR`` (m/s^2) so that a character
-    standing still (a defender, an idle) does not make the ratio meaningless.
+    The source's mean is floored at ``floor`` (m/s^2; ``ACCEL_FLOOR`` scaled with the
+    character) so that a character standing still (a defender, an idle) does not make
+    the ratio meaningless.
     """
     if src.shape[0] < 3:
         return 1.0
     a_s = mean_acceleration(src, secs)
     a_r = mean_acceleration(res, secs)
-    return float(a_r / max(a_s, K.ACCEL_FLOOR))
+    return float(a_r / max(a_s, floor))
 
 
 __all__ = ["evaluate", "planted", "body_height", "distance_to_obstacles", "acceleration_ratio",
