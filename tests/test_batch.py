@@ -621,3 +621,16 @@ def test_dask_ctrl_c_cancels_and_keeps_finished_shots(cluster, tmp_path, capsys)
     assert [e["status"] for e in rep["shots"]] == ["ok", "interrupted"]
     assert_same_as_apply(out, ref, "walk_still_sphere")
     assert not any(out.glob("slow.*")) and temp_leftovers(out) == []
+
+
+def test_only_farm_imports_dask():
+    """Dask is an optional extra: no module but usdlattice/farm.py imports it (read from
+    the sources, as tests/test_layout.py reads them)."""
+    from test_layout import PKG, _imports
+
+    bad = [f"{p.relative_to(PKG.parent)}:{line} imports {imp}"
+           for p in sorted(PKG.rglob("*.py")) if p.name != "farm.py"
+           for imp, line in _imports(p) if imp.split(".")[0] in ("dask", "distributed")]
+    assert not bad, "\n".join(bad)
+    farm = [imp for imp, _ in _imports(PKG / "farm.py")]
+    assert "distributed" in farm                          # the check can see an import
