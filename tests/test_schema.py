@@ -37,6 +37,7 @@ DEFORMER_PROPS = [
     "usdlattice:margin",
     "usdlattice:maxIterations",
     "usdlattice:method",
+    "usdlattice:romMargin",
 ]
 OBSTACLE_PROPS = ["usdlattice:enabled", "usdlattice:padding"]
 
@@ -122,6 +123,7 @@ def test_deformer_fallbacks_in_prim_definition():
     assert fb("usdlattice:method") == settings.DEFAULTS["method"]
     assert fb("usdlattice:maxIterations") == settings.DEFAULTS["max_iterations"]
     assert fb("usdlattice:enabled") is settings.DEFAULTS["enabled"]
+    assert fb("usdlattice:romMargin") == pytest.approx(settings.DEFAULTS["rom_margin"], rel=1e-6)
     assert list(prim_def.GetPropertyMetadata("usdlattice:method", "allowedTokens")) == ["default", "paper"]
     assert prim_def.GetSpecType("usdlattice:ground") == Sdf.SpecTypeRelationship
     for name in DEFORMER_PROPS:
@@ -327,6 +329,7 @@ def test_defaults_match_constants():
         margin=constants.MARGIN,
         method="default",
         max_iterations=constants.MAX_ITERATIONS,
+        rom_margin=constants.ROM_MARGIN_DEG,
         enabled=True,
         ground=None,
     )
@@ -374,6 +377,7 @@ def test_authored_values_precedence(stage):
         "margin": "authored",
         "method": "authored",
         "max_iterations": "authored",
+        "rom_margin": "default",
         "enabled": "authored",
         "ground": "authored",
     }
@@ -419,6 +423,8 @@ def test_authored_without_skelroot():
         ("usdlattice:maxIterations", "Int", -1, "/Char/Skel"),
         ("usdlattice:maxIterations", "Double", 2.5, "/Char"),
         ("usdlattice:method", "Token", "fast", "/Char/Skel"),
+        ("usdlattice:romMargin", "Float", -5.0, "/Char/Skel"),
+        ("usdlattice:romMargin", "Float", math.nan, "/Char"),
         ("usdlattice:method", "String", "", "/Char"),
         ("usdlattice:cellSize", "String", "0.1", "/Char/Skel"),
     ],

@@ -38,6 +38,7 @@ _TYPES = {
     "usdlattice:margin": Sdf.ValueTypeNames.Float,
     "usdlattice:padding": Sdf.ValueTypeNames.Float,
     "usdlattice:maxIterations": Sdf.ValueTypeNames.Int,
+    "usdlattice:romMargin": Sdf.ValueTypeNames.Float,
     "usdlattice:method": Sdf.ValueTypeNames.Token,
     "usdlattice:enabled": Sdf.ValueTypeNames.Bool,
 }
@@ -136,7 +137,8 @@ def test_defaults_without_authored_settings(tmp_path, capsys):
     _, rep = apply(capsys, tmp_path, stage, "--quiet")
     assert rep["method"] == "default"
     assert rep["settings"] == {"cell_size_m": 0.1, "body_radius_m": 0.08, "margin_m": 0.01,
-                               "method": "default", "max_iterations": 16, "solver": "ours"}
+                               "method": "default", "max_iterations": 16,
+                               "rom_margin_deg": 30.0, "solver": "ours"}
     h, _ = lattice_spacing(tmp_path / "out" / "shot.lattice.usda")
     assert h == pytest.approx(0.1, abs=1e-5)
 
@@ -322,3 +324,14 @@ def test_invalid_value_on_skelroot_shadowed_by_skeleton_is_fine(tmp_path, capsys
     _, rep = apply(capsys, tmp_path, stage, *PAPER)
     assert rep["lattice"]["cell_size_m"] == 0.2
 
+
+
+def test_rom_margin_authored_then_cli(tmp_path, capsys):
+    """``usdlattice:romMargin`` on the Skeleton is used (and measured with); the command
+    line's ``--rom-margin`` wins over it."""
+    stage = make_shot(tmp_path / "r", skel={"usdlattice:romMargin": 12.5})
+    _, rep = apply(capsys, tmp_path, stage, "--quiet")
+    assert rep["settings"]["rom_margin_deg"] == 12.5
+    assert rep["metrics"]["plausibility"]["rom_excess_deg"]["margin_deg"] == 12.5
+    _, rep2 = apply(capsys, tmp_path, stage, "--quiet", "--rom-margin", "40", out="out2")
+    assert rep2["settings"]["rom_margin_deg"] == 40.0

@@ -35,6 +35,7 @@ class Options:
     margin: float | None = None
     method: str | None = None
     max_iterations: int | None = None
+    rom_margin: float | None = None
     solver: str = "ours"
     max_vertices: int = K.MAX_VERTICES
     jobs: int = 0
@@ -80,10 +81,11 @@ def _settings_for(sd, opts: Options, warn) -> tuple:
     else:
         authored = authored_deformer_settings(sd.settings_prim)
     cli = dict(cell_size=opts.cell_size, body_radius=opts.body_radius, margin=opts.margin,
-               method=opts.method, max_iterations=opts.max_iterations, ground=opts.ground)
+               method=opts.method, max_iterations=opts.max_iterations, ground=opts.ground,
+               rom_margin=opts.rom_margin)
     eff = resolve(cli, authored)
     s = Settings(solver=opts.solver, max_vertices=opts.max_vertices, jobs=opts.jobs)
-    for k in ("cell_size", "body_radius", "margin", "method", "max_iterations"):
+    for k in ("cell_size", "body_radius", "margin", "method", "max_iterations", "rom_margin"):
         if eff.get(k) is not None:
             setattr(s, k, type(getattr(s, k))(eff[k]))
     for name, v in (("cell size", s.cell_size), ("body radius", s.body_radius)):
@@ -284,14 +286,26 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
     metrics = evaluate(sd.motion.positions, res.world[:, :, 3, :3], res.bones, obst,
                        settings.body_radius, sd.motion.up, res.ground, sd.motion.times,
                        job.info.tcps, res.in_body)
+    metrics["plausibility"] = _plausibility(sd.motion, res.world, res, settings, job.info.tcps)
     ts["metrics"] = time.perf_counter() - t0
     eff_out = {"cell_size_m": settings.cell_size, "body_radius_m": settings.body_radius,
                "margin_m": settings.margin, "method": settings.method,
-               "max_iterations": settings.max_iterations, "solver": settings.solver}
+               "max_iterations": settings.max_iterations, "rom_margin_deg": settings.rom_margin,
+               "solver": settings.solver}
     rep = _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts)
     _summarize(sd, metrics, say)
     return _Done(sd=sd, settings=settings, obstacles=obst, result=res, report=rep,
                  settings_out=eff_out, digest=_digest(sd, obst))
+
+
+def _plausibility(motion, world, res, settings, tcps) -> dict:
+    """Hinges, twist, range of motion, pops and the hips' drop of the written pose
+    (:func:`usdlattice.qa.plausibility.plausibility`)."""
+    from usdlattice.qa.plausibility import plausibility
+
+    return plausibility(motion.world, world, motion.skel_world, motion.parents, res.chained,
+                        res.in_body, motion.times / float(tcps), motion.up, res.ground,
+                        motion.joints, settings.rom_margin)
 
 
 def _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts) -> dict:

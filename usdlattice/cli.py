@@ -72,6 +72,16 @@ layer that sublayers both over the untouched source). The source is never writte
 """
 
 
+def _rom_margin(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees, got {text!r}") from None
+    if not (v >= 0 and v <= 180):
+        raise argparse.ArgumentTypeError(f"must be between 0 and 180 degrees, got {text}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="usdlattice", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -101,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "iterated until clear, feet kept")
     a.add_argument("--max-iterations", metavar="N", type=_count,
                    help=f"avoidance iterations of the default method (default {K.MAX_ITERATIONS})")
+    a.add_argument("--rom-margin", metavar="DEG", type=_rom_margin,
+                   help="widening of the clip's own range of motion, degrees (default "
+                        f"{K.ROM_MARGIN_DEG:g}; default method)")
     a.add_argument("--solver", choices=["ours", "igl"], default="ours",
                    help="ARAP backend: our regular-grid solver (default) or libigl (reference)")
     a.add_argument("--max-vertices", metavar="N", type=_positive_count, default=K.MAX_VERTICES,
@@ -127,6 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--skeleton", metavar="PRIM_PATH", nargs="+", action="extend", dest="skeletons")
     e.add_argument("--obstacles", metavar="PRIM_PATH", nargs="+", action="extend")
     e.add_argument("--body-radius", metavar="METERS", type=_meters, default=K.BODY_RADIUS)
+    e.add_argument("--rom-margin", metavar="DEG", type=_rom_margin, default=K.ROM_MARGIN_DEG,
+                   help="widening of the source's range of motion, degrees")
     e.add_argument("--json", action="store_true", help="print JSON instead of a table")
     e.add_argument("--debug", action="store_true", help="show tracebacks")
 
@@ -180,7 +195,8 @@ def _cmd_apply(args) -> int:
     opts = Options(stage=args.stage, out=args.out, skeletons=args.skeletons,
                    obstacles=args.obstacles, obstacle_skeletons=args.obstacle_skeletons,
                    cell_size=args.cell_size, body_radius=args.body_radius, margin=args.margin,
-                   method=args.method, max_iterations=args.max_iterations, solver=args.solver,
+                   method=args.method, max_iterations=args.max_iterations,
+                   rom_margin=args.rom_margin, solver=args.solver,
                    max_vertices=args.max_vertices, jobs=args.jobs, ground=args.ground,
                    report=args.report,
                    force=args.force, render=args.render, movie=args.movie)
@@ -227,7 +243,7 @@ def _cmd_evaluate(args) -> int:
     from usdlattice.qa.evaluate import evaluate_stages, format_table
 
     result = evaluate_stages(args.source, args.result, args.skeletons, args.obstacles,
-                             args.body_radius)
+                             args.body_radius, args.rom_margin)
     if args.json:
         sys.stdout.write(json.dumps(result, indent=2, sort_keys=True) + "\n")
     else:

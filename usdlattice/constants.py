@@ -39,3 +39,29 @@ LEG_RESERVE = 0.005
 PLANT_SHIFT_MIN = 1e-4
 #: Alternating projections when a plant is moved to where its hip can reach it.
 PLANT_PROJECTIONS = 64
+
+#: A knee or elbow counts as bent beyond this (degrees); a reversal needs both the source's
+#: and the result's bends beyond it.
+HINGE_BEND_DEG = 15.0
+#: A joint is a hinge by its motion when it bends beyond HINGE_BEND_DEG on at least this
+#: fraction of the clip, always to one side of one plane of its parent's frame.
+HINGE_MIN_FRACTION = 0.05
+#: ...its bend normals stay within acos(HINGE_PLANE_COS) of their mean (one plane), and it
+#: goes from nearly straight (at most HINGE_STRAIGHT_DEG) to flexed (HINGE_FLEX_DEG or more).
+HINGE_PLANE_COS = 0.9
+HINGE_STRAIGHT_DEG = 30.0
+HINGE_FLEX_DEG = 45.0
+#: A clamped hinge is kept this far (degrees) on its own side of its hinge plane.
+HINGE_EPS_DEG = 1.0
+#: Largest change (degrees) of a joint's twist about its own bone from the source's.
+TWIST_LIMIT_DEG = 30.0
+#: Default widening (degrees) of the clip's own range of motion (``--rom-margin``).
+ROM_MARGIN_DEG = 30.0
+#: Plausibility bounds of a result, as ratios to the source's own: largest one-frame joint
+#: acceleration, fastest joint speed (the mean acceleration bound is ACCEL_RATIO_MAX).
+PEAK_ACCEL_RATIO_MAX = 1.5
+PEAK_SPEED_RATIO_MAX = 1.5
+ACCEL_RATIO_MAX = 1.25
+#: Largest drop of the hips below their source height (fraction of body height: 10 cm on a
+#: 1.7 m body).
+HIPS_DROP_FRAC = 0.06

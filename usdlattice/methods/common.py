@@ -24,6 +24,7 @@ class Settings:
     margin: float = K.MARGIN
     method: str = "default"
     max_iterations: int = K.MAX_ITERATIONS
+    rom_margin: float = K.ROM_MARGIN_DEG  # degrees beyond the clip's own range of motion
     solver: str = "ours"
     max_vertices: int = K.MAX_VERTICES
     jobs: int = 0  # worker processes for the time windows; 0: one per available core

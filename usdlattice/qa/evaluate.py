@@ -13,7 +13,9 @@ import numpy as np
 
 from usdlattice.solve.body import body_points, joint_classes, rigid_bones
 from usdlattice.errors import SkeletonError
+from usdlattice.constants import ROM_MARGIN_DEG
 from .metrics import evaluate
+from .plausibility import plausibility
 
 
 def _load(path, skeletons=None):
@@ -26,7 +28,7 @@ def _load(path, skeletons=None):
 
 
 def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
-                    body_radius: float = 0.08) -> dict:
+                    body_radius: float = 0.08, rom_margin: float = ROM_MARGIN_DEG) -> dict:
     """Metrics of ``result`` against ``source``.
 
     Returns
@@ -48,10 +50,11 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
             raise SkeletonError(f"{result}: has no {path} (or its animation {sd.anim.path}) to "
                                 "compare with the source")
         rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim).motion
-        res_P = rd.positions
+        res_W = rd.world
         if rd.n_frames != sd.motion.n_frames or not np.allclose(rd.times, sd.motion.times):
             # compare at the source's times
-            res_P = _resample(r_stage, r_info, r_skel, sd.motion.times)
+            res_W = _resample(r_stage, r_info, r_skel, sd.motion.times)
+        res_P = res_W[:, :, 3, :3]
         obst = scene.read_obstacles(s_stage, s_info, sd.motion.times, obstacles)
         P = sd.motion.positions
         bones, _ = rigid_bones(P, sd.motion.parents)
@@ -59,6 +62,11 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         ground = float(body_points(P, in_body)[..., sd.motion.up].min())
         m = evaluate(P, res_P, bones, obst, body_radius, sd.motion.up, ground, sd.motion.times,
                      s_info.tcps, in_body)
+        chained, _ = joint_classes(P, sd.motion.parents)
+        m["plausibility"] = plausibility(sd.motion.world, res_W, sd.motion.skel_world,
+                                         sd.motion.parents, chained, in_body,
+                                         sd.motion.times / float(s_info.tcps), sd.motion.up,
+                                         ground, sd.motion.joints, rom_margin)
         m.update({"skeleton": path, "frames": sd.motion.n_frames})
         out["skeletons"].append(m)
     return out
@@ -67,7 +75,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
 def _resample(stage, info, skel_prim, times):
     from usdlattice.usd.read import _sample_world
 
-    return _sample_world(stage, info, skel_prim, times)[:, :, 3, :3]
+    return _sample_world(stage, info, skel_prim, times)
 
 
 def format_table(result: dict) -> str:
@@ -87,6 +95,19 @@ def format_table(result: dict) -> str:
             f"  {'idle displacement (m)':<28}{'':>12}{s['idle_displacement_m']['mean']:>12.4f}",
             f"  {'acceleration ratio':<28}{'':>12}{s['acceleration_ratio']:>12.3f}",
             f"  {'bone length change (rel)':<28}{'':>12}{s['bone_length_change']['max_relative']:>12.2e}",
+        ]
+        pl = s.get("plausibility")
+        if pl:
+            rev = ", ".join(f"{k} {v}" for k, v in pl["hinge_reversals"].items()) or "none"
+            lines += [
+                f"  {'hinge reversal frames':<28}{'':>12}{pl['hinge_reversal_frames']:>12d}  ({rev})",
+                f"  {'twist change max (deg)':<28}{'':>12}{pl['twist_change_deg']['max']:>12.1f}",
+                f"  {'range-of-motion excess (deg)':<28}{'':>12}{pl['rom_excess_deg']['max']:>12.1f}",
+                f"  {'peak acceleration ratio':<28}{'':>12}{pl['peak_acceleration_ratio']:>12.3f}",
+                f"  {'fastest joint ratio':<28}{'':>12}{pl['peak_speed_ratio']:>12.3f}",
+                f"  {'hips drop (m)':<28}{'':>12}{pl['hips_drop_m']:>12.4f}",
+            ]
+        lines += [
             "",
         ]
     return "\n".join(lines)

@@ -23,7 +23,7 @@ import math
 import numpy as np
 from pxr import Sdf, Usd, UsdSkel
 
-from usdlattice.constants import BODY_RADIUS, CELL_SIZE, MARGIN, MAX_ITERATIONS
+from usdlattice.constants import BODY_RADIUS, CELL_SIZE, MARGIN, MAX_ITERATIONS, ROM_MARGIN_DEG
 from usdlattice.errors import SettingsError
 
 #: Fallback value of every deformer setting (the schema's fallbacks, in meters).
@@ -33,6 +33,7 @@ DEFAULTS = dict(
     margin=MARGIN,
     method="default",
     max_iterations=MAX_ITERATIONS,
+    rom_margin=ROM_MARGIN_DEG,
     enabled=True,
     ground=None,
 )
@@ -47,6 +48,7 @@ DEFORMER_ATTRS = {
     "margin": "usdlattice:margin",
     "method": "usdlattice:method",
     "max_iterations": "usdlattice:maxIterations",
+    "rom_margin": "usdlattice:romMargin",
     "enabled": "usdlattice:enabled",
 }
 #: Relationship holding the ground prim (first target used).
@@ -115,6 +117,11 @@ def _check_key(prim: Usd.Prim, key: str, value):
         return _check_length(prim, name, value, allow_zero=False)
     if key == "margin":
         return _check_length(prim, name, value, allow_zero=True)
+    if key == "rom_margin":
+        v = _as_float(prim, name, value)
+        if not (0.0 <= v <= 180.0):
+            raise _fail(prim, name, f"must be between 0 and 180 degrees, got {v!r}")
+        return v
     if key == "max_iterations":
         if isinstance(value, float) and value.is_integer():
             value = int(value)

@@ -1,0 +1,143 @@
+"""Plausibility measures (usdlattice.qa.plausibility) and the joint limits behind them
+(usdlattice.solve.limits), on small synthetic legs whose answers are known."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from usdlattice import constants as K
+from usdlattice.qa.plausibility import hips_joint, plausibility
+from usdlattice.solve.limits import Limits, quat_mul
+from usdlattice.solve.pose import quat_to_matrix
+
+#: pelvis (root, free) -> hip -> knee ("mid", a hinge by its motion, not by its name) ->
+#: ankle ("end") -> toe; and pelvis -> spine, pelvis -> other hip
+PARENTS = np.array([-1, 0, 1, 2, 3, 0, 0])
+NAMES = ["pelvis", "hip", "mid", "end", "toe", "spine", "hip_r"]
+#: local translations (parent frame), meters; the leg hangs down -y
+OFFS = np.array([[0, 1.0, 0], [0.1, 0, 0], [0, -0.45, 0], [0, -0.45, 0], [0, -0.05, 0.15],
+                 [0, 0.3, 0], [-0.1, 0, 0]])
+
+
+def _qaxis(axis, ang):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    ang = np.asarray(ang, float)
+    return np.concatenate([np.cos(ang / 2)[..., None], np.sin(ang / 2)[..., None] * axis], -1)
+
+
+def _world(knee_deg, twist_deg=0.0, thigh_deg=None):
+    """World matrices (F,J,4,4) of the leg: the knee (joint 'mid', bending about x) at
+    ``knee_deg`` per frame and twisted about its own bone (to the foot) by ``twist_deg``."""
+    knee = np.radians(np.asarray(knee_deg, float))
+    F = len(knee)
+    q = np.zeros((F, len(PARENTS), 4))
+    q[..., 0] = 1.0
+    q[:, 1] = _qaxis([1, 0, 0], np.radians(thigh_deg) if thigh_deg is not None
+                     else -0.5 * knee)             # the thigh swings forward
+    shin_bone = OFFS[3] / np.linalg.norm(OFFS[3])  # the knee joint's own bone
+    q[:, 2] = quat_mul(_qaxis([1, 0, 0], knee),    # the knee bends back...
+                       _qaxis(shin_bone, np.radians(np.broadcast_to(twist_deg, (F,)))))
+    W = np.zeros((F, len(PARENTS), 4, 4))
+    for j, p in enumerate(PARENTS):
+        L = np.zeros((F, 4, 4))
+        L[:, :3, :3] = np.swapaxes(quat_to_matrix(q[:, j]), -1, -2)
+        L[:, 3, :3] = OFFS[j]
+        L[:, 3, 3] = 1
+        if j == 0:
+            L[:, 3, 2] = np.linspace(0, 1, F)   # walking forward, 1 m over the clip
+            W[:, j] = L
+        else:
+            W[:, j] = L @ W[:, p]
+    return W
+
+
+def _measure(W_src, W_res, secs=None, **kw):
+    F = W_src.shape[0]
+    secs = np.arange(F) / 30.0 if secs is None else secs
+    chained = PARENTS >= 0
+    in_body = np.ones(len(PARENTS), bool)
+    return plausibility(W_src, W_res, np.repeat(np.eye(4)[None], F, 0), PARENTS, chained,
+                        in_body, secs, 1, 0.0, NAMES, **kw)
+
+
+KNEE = 20 + 50 * (0.5 - 0.5 * np.cos(np.linspace(0, 4 * np.pi, 60)))  # 20-70 degrees
+
+
+def test_knee_found_as_hinge_and_unchanged_result_is_clean():
+    W = _world(KNEE)
+    m = _measure(W, W)
+    assert m["hinges"] == ["mid"]
+    assert m["hinge_reversal_frames"] == 0
+    assert m["twist_change_deg"]["max"] < 1e-6 and m["rom_excess_deg"]["max"] < 1e-6
+    assert m["peak_acceleration_ratio"] == pytest.approx(1.0)
+    assert m["peak_speed_ratio"] == pytest.approx(1.0)
+    assert m["hips_drop_m"] == 0.0
+
+
+def test_reversed_knee_counted_only_where_both_bends_exceed_the_threshold():
+    src = _world(KNEE)
+    bent = -KNEE.copy()
+    bent[:30] = KNEE[:30]                       # reversed on the second half only
+    bent[50:] = -np.minimum(KNEE[50:], 10.0)    # ...but these bend under 15 degrees
+    m = _measure(src, _world(bent))
+    expect = int(np.sum((np.arange(60) >= 30) & (np.arange(60) < 50)))
+    assert m["hinge_reversal_frames"] == expect
+    assert m["hinge_reversals"] == {"mid": expect}
+    assert m["frames"]["hinge"] == list(range(30, 50))
+
+
+def test_twist_about_the_bone_and_range_of_motion_excess():
+    src = _world(KNEE)
+    res = _world(KNEE, twist_deg=np.linspace(0, 60, 60))
+    m = _measure(src, res)
+    assert m["twist_change_deg"]["max"] == pytest.approx(60.0, abs=0.1)
+    assert m["twist_change_deg"]["by_joint"]["mid"] == pytest.approx(60.0, abs=0.1)
+    # the source never twists the knee: 60 degrees is about 30 beyond the 30-degree margin
+    # (the box is on rotation vectors, where the twist and the bend do not add exactly)
+    assert m["rom_excess_deg"]["max"] == pytest.approx(30.0, abs=1.5)
+    assert _measure(src, res, rom_margin_deg=50.0)["rom_excess_deg"]["max"] == \
+        pytest.approx(10.0, abs=1.5)
+
+
+def test_pop_and_haste_ratios_and_hips_drop():
+    src = _world(KNEE)
+    res = src.copy()
+    res[40, 4, 3, 0] += 0.12          # the foot jumps 12 cm for one frame
+    m = _measure(src, res)
+    assert m["peak_acceleration_ratio"] > 10
+    assert m["peak_speed_ratio"] > 2
+    assert 40 in m["frames"]["pop"]
+    drop = np.zeros(60)
+    drop[20:40] = 0.25
+    m = _measure(src, _drop(src, drop))
+    assert m["hips"] == "pelvis"
+    assert m["hips_drop_m"] == pytest.approx(0.25)
+
+
+def _drop(W, d):
+    out = W.copy()
+    out[:, :, 3, 1] -= d[:, None]
+    return out
+
+
+def test_hips_joint_is_the_pelvis():
+    assert hips_joint(PARENTS, np.ones(len(PARENTS), bool)) == 0
+
+
+def test_limits_straighten_a_reversed_knee_and_keep_a_good_pose():
+    src = _world(KNEE)
+    lim = Limits(src, np.repeat(np.eye(4)[None], 60, 0), PARENTS, PARENTS >= 0, NAMES)
+    assert np.array_equal(lim.apply(src), src)          # obeys already: bit for bit
+    res = _world(-KNEE)
+    fixed = lim.apply(res)
+    m = _measure(src, fixed)
+    assert m["hinge_reversal_frames"] == 0
+    assert m["twist_change_deg"]["max"] <= K.TWIST_LIMIT_DEG + 1e-6
+    # bone lengths kept
+    for j, p in enumerate(PARENTS):
+        if p >= 0:
+            L0 = np.linalg.norm(src[:, j, 3, :3] - src[:, p, 3, :3], axis=-1)
+            L1 = np.linalg.norm(fixed[:, j, 3, :3] - fixed[:, p, 3, :3], axis=-1)
+            assert np.abs(L1 - L0).max() < 1e-9
+    twisted = lim.apply(_world(KNEE, twist_deg=80.0))
+    assert _measure(src, twisted)["twist_change_deg"]["max"] == pytest.approx(30.0, abs=0.1)

@@ -1,0 +1,148 @@
+"""Would a TD keep it? Hinges, twist, range of motion, pops, haste and the hips' drop.
+
+Pure NumPy; used by ``apply --report`` and ``usdlattice evaluate`` (``metrics["plausibility"]``)
+and by ``scripts/stress.py``. Every measure compares the result with its own source:
+
+- **hinge reversals**: frames where a knee or elbow (:func:`usdlattice.solve.limits.find_hinges`)
+  bends the other way than the source at that frame, judged in the upper bone's own frame,
+  both bends over ``HINGE_BEND_DEG``;
+- **twist change**: the swing-twist twist, about the joint's own bone, of the change of its
+  local rotation from the source (degrees, largest per joint);
+- **range-of-motion excess**: how far (degrees) a joint's local rotation leaves the clip's
+  own per-axis range widened by the margin (joints below the root only);
+- **peak acceleration / peak speed ratio**: the result's largest one-frame joint
+  acceleration and fastest joint over the source's;
+- **hips drop**: the largest drop of the hips below their source height (m).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from usdlattice import constants as K
+from usdlattice.solve.limits import Limits, bends, local_rotations, twist_angle
+from usdlattice.solve.pose import matrix_to_quat
+
+
+def hips_joint(parents: np.ndarray, in_body: np.ndarray) -> int:
+    """The pelvis: the body joint with three or more children and the largest subtree
+    (else the body joint with the largest subtree)."""
+    J = len(parents)
+    n_child = np.bincount(np.asarray(parents)[np.asarray(parents) >= 0], minlength=J)
+    size = np.ones(J, np.int64)
+    for j in range(J - 1, -1, -1):
+        if parents[j] >= 0:
+            size[parents[j]] += size[j]
+    cand = np.flatnonzero(in_body & (n_child >= 3))
+    if cand.size == 0:
+        cand = np.flatnonzero(in_body) if np.any(in_body) else np.arange(J)
+    return int(cand[np.argmax(size[cand])])
+
+
+def _kinematics(P, secs):
+    """One-frame speeds ``(F-1,J)`` and accelerations ``(F-2,J)`` (m/s, m/s^2)."""
+    h = np.maximum(np.diff(secs), 1e-9)
+    v = np.diff(P, axis=0) / h[:, None, None]
+    a = 2 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None, None]
+    return np.linalg.norm(v, axis=-1), np.linalg.norm(a, axis=-1)
+
+
+def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, ground,
+                 names=None, rom_margin_deg=K.ROM_MARGIN_DEG, limits=None) -> dict:
+    """Plausibility of a result against its source.
+
+    Parameters
+    ----------
+    W_src, W_res : (F,J,4,4) float
+        World matrices (meters).
+    skel_world : (F,4,4) float
+    parents : (J,) int
+    chained, in_body : (J,) bool
+    secs : (F,) float
+        Sample times, seconds.
+    up : int
+    ground : float
+    names : list of str, optional
+    rom_margin_deg : float
+    limits : Limits, optional
+        Reuse limits learnt from this source.
+
+    Returns
+    -------
+    dict
+        ``hinge_reversal_frames`` (total frames with any reversed hinge) and
+        ``hinge_reversals`` ({joint: frames}), ``hinges`` (names), ``twist_change_deg``
+        (max, and ``by_joint`` above 1 degree), ``rom_excess_deg`` (max, ``by_joint``),
+        ``peak_acceleration_ratio``, ``peak_speed_ratio``, ``hips_drop_m``, ``hips``,
+        and ``frames`` ({"hinge", "twist", "pop"}: frame indices to mark).
+    """
+    F, J = W_src.shape[:2]
+    names = [str(n).split("/")[-1] for n in (names or [f"joint{j}" for j in range(J)])]
+    lim = limits or Limits(W_src, skel_world, parents, chained, names, rom_margin_deg)
+    L, R = local_rotations(W_res, skel_world, np.asarray(parents))
+    q = matrix_to_quat(R)
+    out = {"hinges": [names[j] for j in lim.hinges]}
+    # hinges
+    rev_any = np.zeros(F, bool)
+    per = {}
+    if lim.hinges.size:
+        ang, nrm = bends(L, R, lim.axes, lim.hinges)
+        thr = np.radians(K.HINGE_BEND_DEG)
+        rev = (ang > thr) & (lim.src_bend > thr) & (np.sum(nrm * lim.src_normal, axis=-1) < 0)
+        rev_any = rev.any(axis=1)
+        per = {names[j]: int(rev[:, i].sum()) for i, j in enumerate(lim.hinges) if rev[:, i].any()}
+    out["hinge_reversal_frames"] = int(rev_any.sum())
+    out["hinge_reversals"] = per
+    # twist about the bone, range of motion (limited joints only)
+    sel = np.flatnonzero(lim.limited & np.any(lim.axes != 0, axis=1))
+    sign = np.array([1.0, -1.0, -1.0, -1.0])
+    from usdlattice.solve.limits import quat_mul
+
+    tw = np.zeros((F, J))
+    if sel.size:
+        d = quat_mul(lim.q_src[:, sel] * sign, q[:, sel])
+        tw[:, sel] = np.degrees(np.abs(twist_angle(d, lim.axes[sel][None])))
+    ex = np.degrees(lim.rom_excess(q))
+    ex[:, ~lim.limited] = 0.0
+    out["twist_change_deg"] = {"max": float(tw.max()) if tw.size else 0.0,
+                               "by_joint": {names[j]: round(float(tw[:, j].max()), 2)
+                                            for j in range(J) if tw[:, j].max() > 1.0}}
+    out["rom_excess_deg"] = {"max": float(ex.max()) if ex.size else 0.0,
+                             "margin_deg": float(rom_margin_deg),
+                             "by_joint": {names[j]: round(float(ex[:, j].max()), 2)
+                                          for j in range(J) if ex[:, j].max() > 1.0}}
+    # pops and haste, on the body joints
+    body = np.asarray(in_body, bool) if np.any(in_body) else np.ones(J, bool)
+    Ps, Pr = W_src[:, body, 3, :3], W_res[:, body, 3, :3]
+    if F >= 3:
+        vs, as_ = _kinematics(Ps, secs)
+        vr, ar = _kinematics(Pr, secs)
+        a_ref = max(float(as_.max()), K.ACCEL_FLOOR)
+        out["peak_acceleration_ratio"] = float(ar.max() / a_ref)
+        out["peak_speed_ratio"] = float(vr.max() / max(float(vs.max()), 1e-9))
+        pop = np.zeros(F, bool)
+        pop[1:-1] = ar.max(axis=1) > K.PEAK_ACCEL_RATIO_MAX * a_ref
+    else:
+        out["peak_acceleration_ratio"] = out["peak_speed_ratio"] = 1.0
+        pop = np.zeros(F, bool)
+    # the hips
+    hj = hips_joint(np.asarray(parents), np.asarray(in_body, bool))
+    drop = W_src[:, hj, 3, up] - W_res[:, hj, 3, up]
+    out["hips"] = names[hj]
+    out["hips_drop_m"] = float(max(drop.max(), 0.0)) if F else 0.0
+    out["frames"] = {"hinge": np.flatnonzero(rev_any).tolist(),
+                     "twist": np.flatnonzero(tw.max(axis=1) > K.TWIST_LIMIT_DEG).tolist(),
+                     "pop": np.flatnonzero(pop).tolist()}
+    return out
+
+
+def bounds_met(m: dict, acceleration_ratio: float, body_height: float) -> dict:
+    """Which plausibility bounds of issue 14 a result meets (name -> bool)."""
+    return {"accel_mean": acceleration_ratio <= K.ACCEL_RATIO_MAX,
+            "accel_peak": m["peak_acceleration_ratio"] <= K.PEAK_ACCEL_RATIO_MAX,
+            "speed_peak": m["peak_speed_ratio"] <= K.PEAK_SPEED_RATIO_MAX,
+            "hinge": m["hinge_reversal_frames"] == 0,
+            "twist": m["twist_change_deg"]["max"] <= K.TWIST_LIMIT_DEG,
+            "hips": m["hips_drop_m"] <= K.HIPS_DROP_FRAC * body_height}
+
+
+__all__ = ["plausibility", "hips_joint", "bounds_met"]

@@ -1,0 +1,317 @@
+"""Joint limits learnt from the clip itself: hinges, twist about the bone, range of motion.
+
+A *hinge* (knee, elbow) is a joint with one child bone whose bend, seen in its parent's
+frame (the upper bone's own frame), stays on one side of one plane over the source clip,
+or one with the usual names. Its bend direction must not flip. Every chained joint's
+*twist* (the swing-twist split, about its own bone, of its local rotation's change from
+the source) stays within ``TWIST_LIMIT_DEG``; its local rotation stays within the clip's
+own per-axis range (rotation vectors about the joint's mean source rotation) widened by a
+margin. Free joints (roots, the Hips of a skeleton whose root stays put) are the path's
+and facing's to change and are not limited.
+
+Conventions: USD row-vector world matrices ``W`` (F,J,4,4); local rotations are
+returned in column convention (``v_parent = R v_local``). NumPy only.
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from usdlattice import constants as K
+from .pose import local_from_world, matrix_to_quat, polar, quat_to_matrix, swing
+
+#: Name fragments (lower case) of knee and elbow joints, besides the geometric test.
+HINGE_NAMES = re.compile(r"knee|elbow|lowerleg|lowerarm|forearm|shin|calf|(left|right)leg$")
+
+
+def local_rotations(W: np.ndarray, skel_world: np.ndarray, parents: np.ndarray):
+    """Local matrices and their rotations.
+
+    Returns
+    -------
+    L : (F,J,4,4) float
+        Row-vector local matrices (``W[j] = L[j] @ W[parent]``).
+    R : (F,J,3,3) float
+        Their rotations (column convention, reflection and scale removed).
+    """
+    L = local_from_world(W, skel_world, parents)
+    R = polar(np.swapaxes(L[..., :3, :3], -1, -2))
+    return L, R
+
+
+def _unit(v, eps=1e-12):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.maximum(n, eps)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products of (w, x, y, z) quaternions, ``(...,4)``."""
+    aw, av = a[..., :1], a[..., 1:]
+    bw, bv = b[..., :1], b[..., 1:]
+    w = aw * bw - np.sum(av * bv, axis=-1, keepdims=True)
+    v = aw * bv + bw * av + np.cross(av, bv)
+    return np.concatenate([w, v], axis=-1)
+
+
+def quat_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (axis times angle, radians, angle in [0, pi]) of quaternions, ``(...,3)``."""
+    q = np.where(q[..., :1] < 0, -q, q)
+    s = np.linalg.norm(q[..., 1:], axis=-1)
+    ang = 2.0 * np.arctan2(s, q[..., 0])
+    k = np.where(s > 1e-12, ang / np.maximum(s, 1e-12), 2.0)
+    return q[..., 1:] * k[..., None]
+
+
+def quat_exp(r: np.ndarray) -> np.ndarray:
+    """Unit quaternions of rotation vectors, ``(...,4)``."""
+    ang = np.linalg.norm(r, axis=-1)
+    h = 0.5 * ang
+    k = np.where(ang > 1e-12, np.sin(h) / np.maximum(ang, 1e-12), 0.5)
+    return np.concatenate([np.cos(h)[..., None], r * k[..., None]], axis=-1)
+
+
+def twist_angle(q: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Signed twist (radians, in (-pi, pi]) of rotations about unit axes (swing-twist split).
+
+    Parameters
+    ----------
+    q : (...,4) float
+        Rotations (w, x, y, z).
+    axis : (...,3) float
+        Unit twist axes, in the frame the rotation acts in.
+    """
+    along = np.sum(q[..., 1:] * axis, axis=-1)
+    ang = 2.0 * np.arctan2(along, q[..., 0])
+    return (ang + np.pi) % (2 * np.pi) - np.pi
+
+
+def bone_axes(L: np.ndarray, parents: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Each joint's own bone direction in its local frame: the mean direction of its child
+    bones that have length (zero where it has none), ``(J,3)``."""
+    J = len(parents)
+    out = np.zeros((J, 3))
+    for c, p in enumerate(parents):
+        if p < 0:
+            continue
+        if np.linalg.norm(P[:, c] - P[:, p], axis=-1).mean() <= K.ZERO_BONE:
+            continue
+        out[p] += _unit(L[:, c, 3, :3].mean(axis=0))
+    n = np.linalg.norm(out, axis=-1)
+    return np.where(n[:, None] > 1e-9, out / np.maximum(n, 1e-12)[:, None], 0.0)
+
+
+def bends(L: np.ndarray, R: np.ndarray, axes: np.ndarray, joints: np.ndarray):
+    """Bend of each joint seen in its parent's frame (the upper bone's frame).
+
+    Parameters
+    ----------
+    L : (F,J,4,4) float
+    R : (F,J,3,3) float
+    axes : (J,3) float
+        Bone directions (:func:`bone_axes`).
+    joints : (h,) int
+
+    Returns
+    -------
+    angle : (F,h) float
+        Angle between the upper bone (parent -> joint) and the lower one, radians.
+    normal : (F,h,3) float
+        Unit bend normal ``upper x lower`` in the parent's frame.
+    """
+    t = _unit(L[:, joints, 3, :3])                           # upper bone, parent frame
+    s = np.einsum("fhij,hj->fhi", R[:, joints], axes[joints])  # lower bone, parent frame
+    n = np.cross(t, s)
+    ang = np.arctan2(np.linalg.norm(n, axis=-1), np.sum(t * s, axis=-1))
+    return ang, _unit(n)
+
+
+def find_hinges(L, R, parents, P, names=None, min_bend_deg=None):
+    """Knees and elbows: one child bone, a parent bone with length, and a bend that stays
+    in one plane of the parent's frame over the source (95 % of the bent frames' normals
+    within ``acos(HINGE_PLANE_COS)`` of their mean), from nearly straight
+    (``HINGE_STRAIGHT_DEG``) to flexed (``HINGE_FLEX_DEG``); or a hinge's name.
+
+    Returns
+    -------
+    hinges : (h,) int
+    axis : (h,3) float
+        Mean unit bend normal of each hinge in its parent's frame.
+    """
+    min_bend = np.radians(K.HINGE_BEND_DEG if min_bend_deg is None else min_bend_deg)
+    axes = bone_axes(L, parents, P)
+    J = len(parents)
+    n_child = np.zeros(J, np.int64)
+    for c, p in enumerate(parents):
+        if p >= 0 and np.linalg.norm(P[:, c] - P[:, p], axis=-1).mean() > K.ZERO_BONE:
+            n_child[p] += 1
+    cand = [j for j in range(J) if parents[j] >= 0 and n_child[j] == 1
+            and np.linalg.norm(P[:, j] - P[:, parents[j]], axis=-1).mean() > K.ZERO_BONE]
+    cand = np.array(cand, np.int64)
+    if cand.size == 0:
+        return cand, np.zeros((0, 3))
+    ang, nrm = bends(L, R, axes, cand)
+    out, out_axis = [], []
+    for i, j in enumerate(cand):
+        bent = ang[:, i] > min_bend
+        w = np.sin(ang[:, i])[:, None] * nrm[:, i]
+        mean = w.sum(axis=0)
+        axis = _unit(mean)
+        named = names is not None and bool(HINGE_NAMES.search(names[j].split("/")[-1].lower()))
+        a = np.degrees(ang[:, i])
+        planar = bool(bent.any()) and bent.mean() >= K.HINGE_MIN_FRACTION and \
+            np.percentile(nrm[bent, i] @ axis, 5) >= K.HINGE_PLANE_COS and \
+            a.min() <= K.HINGE_STRAIGHT_DEG and a.max() >= K.HINGE_FLEX_DEG
+        if named or planar:
+            out.append(j)
+            out_axis.append(axis)
+    return np.array(out, np.int64), np.array(out_axis).reshape(-1, 3)
+
+
+class Limits:
+    """The clip's own joint limits, and a pass that makes a pose obey them.
+
+    Parameters
+    ----------
+    W_src : (F,J,4,4) float
+        Source world matrices.
+    skel_world : (F,4,4) float
+    parents : (J,) int
+    chained : (J,) bool
+        Joints that hang rigidly from their parent (others are free and not limited).
+    names : list of str, optional
+        Joint names (for :data:`HINGE_NAMES`).
+    rom_margin_deg : float
+        Widening of the clip's range of motion, degrees.
+    animated : (J,) bool, optional
+        Joints the animation drives (others are left alone).
+    """
+
+    def __init__(self, W_src, skel_world, parents, chained, names=None,
+                 rom_margin_deg=K.ROM_MARGIN_DEG, animated=None):
+        self.parents = np.asarray(parents)
+        self.skel_world = skel_world
+        P = W_src[:, :, 3, :3]
+        L, R = local_rotations(W_src, skel_world, self.parents)
+        self.R_src = R
+        self.q_src = matrix_to_quat(R)
+        J = len(parents)
+        animated = np.ones(J, bool) if animated is None else np.asarray(animated, bool)
+        self.chained = np.asarray(chained, bool)
+        self.limited = self.chained & (self.parents >= 0) & animated
+        self.axes = bone_axes(L, self.parents, P)
+        self.hinges, self.hinge_axis = find_hinges(L, R, self.parents, P, names)
+        _, self.src_normal = bends(L, R, self.axes, self.hinges)
+        self.src_bend, _ = bends(L, R, self.axes, self.hinges)
+        # range of motion: per-axis box of rotation vectors about the mean rotation
+        q = self.q_src
+        q = np.where(np.sum(q * q[:1], axis=-1, keepdims=True) < 0, -q, q)
+        mean = q.mean(axis=0)
+        self.q_mean = mean / np.maximum(np.linalg.norm(mean, axis=-1, keepdims=True), 1e-12)
+        r = self._rel(self.q_src)
+        m = np.radians(rom_margin_deg)
+        self.lo = r.min(axis=0) - m
+        self.hi = r.max(axis=0) + m
+        self.twist_limit = np.radians(K.TWIST_LIMIT_DEG)
+
+    def _rel(self, q):
+        """Rotation vectors of local rotations about each joint's mean, ``(F,J,3)``."""
+        inv = self.q_mean * np.array([1.0, -1.0, -1.0, -1.0])
+        return quat_log(quat_mul(inv[None], q))
+
+    def rom_excess(self, q):
+        """Largest per-axis excess over the widened range, radians, ``(F,J)``."""
+        r = self._rel(q)
+        ex = np.maximum(r - self.hi, self.lo - r).max(axis=-1)
+        return np.maximum(ex, 0.0)
+
+    def apply(self, W: np.ndarray) -> np.ndarray:
+        """The pose nearest ``W`` (joint by joint, root to leaf) that obeys the limits.
+
+        Each limited joint's local rotation is clamped into the range of motion, its twist
+        change to ``TWIST_LIMIT_DEG``, and a hinge whose bend flips side is straightened
+        onto its hinge plane; the subtree hangs from the clamped joint with its own local
+        transforms, so a target the limits keep out of reach is left short. Frames and
+        joints that obey already are returned bit for bit.
+
+        Parameters
+        ----------
+        W : (F,J,4,4) float
+
+        Returns
+        -------
+        (F,J,4,4) float
+        """
+        L, R = local_rotations(W, self.skel_world, self.parents)
+        q = matrix_to_quat(R)
+        F, J = W.shape[:2]
+        hinge_of = {int(j): i for i, j in enumerate(self.hinges)}
+        out = W.copy()
+        changed = np.zeros((F, J), bool)
+        sign = np.array([1.0, -1.0, -1.0, -1.0])
+        for j in range(J):
+            p = int(self.parents[j])
+            if p >= 0 and changed[:, p].any() and not self.limited[j]:
+                f = changed[:, p]
+                if not self.chained[j]:
+                    continue  # a free joint keeps its place
+                out[f, j] = L[f, j] @ out[f, p]
+                changed[f, j] = True
+                continue
+            if not self.limited[j]:
+                continue
+            qj = q[:, j]
+            # range of motion
+            r = quat_log(quat_mul(self.q_mean[j] * sign, qj))
+            rc = np.clip(r, self.lo[j], self.hi[j])
+            bad = np.any(rc != r, axis=-1)
+            qn = qj.copy()
+            if bad.any():
+                qn[bad] = quat_mul(self.q_mean[j][None], quat_exp(rc[bad]))
+            # twist about the bone
+            b = self.axes[j]
+            if np.any(b):
+                d = quat_mul(self.q_src[:, j] * sign, qn)
+                tw = twist_angle(d, b[None])
+                over = np.abs(tw) > self.twist_limit
+                if over.any():
+                    fix = np.clip(tw[over], -self.twist_limit, self.twist_limit) - tw[over]
+                    qt = quat_exp(b[None] * fix[:, None])
+                    qn[over] = quat_mul(qn[over], qt)   # twist about b in the joint frame
+                    bad |= over
+            Rn = R[:, j].copy()
+            if bad.any():
+                Rn[bad] = quat_to_matrix(qn[bad])
+            # hinge side
+            if j in hinge_of:
+                i = hinge_of[j]
+                t = _unit(L[:, j, 3, :3])
+                s = Rn @ b
+                nref = np.where((self.src_bend[:, i] > np.radians(K.HINGE_BEND_DEG))[:, None],
+                                self.src_normal[:, i], self.hinge_axis[i][None])
+                m = _unit(np.cross(nref, t))
+                sm = np.sum(s * m, axis=-1)
+                eps = np.sin(np.radians(K.HINGE_EPS_DEG))
+                rev = sm < eps
+                # only a real flip (the bend beyond the plane), not a straight limb
+                bend = np.arccos(np.clip(np.sum(s * t, axis=-1), -1, 1))
+                rev &= bend > np.radians(K.HINGE_EPS_DEG)
+                if rev.any():
+                    s2 = _unit(s[rev] + (eps - sm[rev])[:, None] * m[rev])
+                    Rn[rev] = swing(s[rev], s2) @ Rn[rev]
+                    bad |= rev
+            pc = changed[:, p] if p >= 0 else np.zeros(F, bool)
+            f = bad | pc
+            if not f.any():
+                continue
+            L3 = L[f, j, :3, :3] @ R[f, j] @ np.swapaxes(Rn[f], -1, -2)
+            Lj = L[f, j].copy()
+            Lj[:, :3, :3] = L3
+            parentW = out[f, p] if p >= 0 else self.skel_world[f]
+            out[f, j] = Lj @ parentW
+            changed[f, j] = True
+        return out
+
+
+__all__ = ["Limits", "local_rotations", "find_hinges", "bends", "bone_axes", "twist_angle",
+           "quat_log", "quat_exp", "quat_mul"]
