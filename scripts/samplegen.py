@@ -1177,3 +1177,24 @@ def write_sphere_shot(path, motion_path, info, centres, radius_m, times=None) ->
     path = Path(path)
     path.write_text("\n".join(lines))
     return path
+
+
+def write_spheres_shot(path, motion_path, info, spheres) -> Path:
+    """Like :func:`write_sphere_shot` with several spheres ``/Obstacles/S0``, ``S1``, ...
+
+    Parameters
+    ----------
+    spheres : list of (centres (k,3) float, times (k,) float or None, radius_m float)
+        Per sphere, as :func:`write_sphere_shot` takes them (meters, stage axes).
+    """
+    path = Path(path)
+    text = write_sphere_shot(path, motion_path, info, spheres[0][0], spheres[0][2],
+                             spheres[0][1]).read_text()
+    head, body = text.split('def Scope "Obstacles"', 1)
+    prims = []
+    for i, (centres, times, radius_m) in enumerate(spheres):
+        one = write_sphere_shot(path, motion_path, info, centres, radius_m, times).read_text()
+        sphere = one.split('    def Sphere "S0"', 1)[1].rsplit("}", 1)[0]
+        prims.append(f'    def Sphere "S{i}"' + sphere)
+    path.write_text(head + 'def Scope "Obstacles"\n{\n' + "".join(prims) + "}\n")
+    return path

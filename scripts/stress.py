@@ -1,19 +1,22 @@
-"""Stress the default method beyond the shared shots: spheres beside every body part.
+"""Stress the default method beyond the shared shots, as a new user would.
 
-    .venv/bin/python scripts/stress.py [--motions DIR] [--depth 0.06 0.12] [--radius 0.2]
-                                       [--parts hand head chest hips knee foot] [--json FILE]
+    .venv/bin/python scripts/stress.py [--quick] [--seed 14] [--cases N] [--motions DIR ...]
+                                       [--json FILE]
 
-For each shared motion (``../shared/data/motions``) and each body part, a still
-sphere is placed beside the part at the middle frame of the clip: on the side
-away from the body's centre (horizontally), so close that the joint's capsule
-(r = 0.08 m) penetrates it by ``depth``. A moving case brings the sphere in from
-0.6 m farther out to that spot and takes it away again, over one second.
+Every shared motion (``../shared/data/motions``, plus the Blender 5 export and CesiumMan
+from ``../shared/data/usdskel``) gets, from one seeded random generator (deterministic):
 
-Each case is a small stage in a temporary folder that sublayers the motion
-untouched (as the shared shots do); ``usdlattice apply --report`` runs on it and
-the table lists what the report measured: penetration before/after, foot slip,
-idle displacement, acceleration ratio and iterations. Nothing is edited by hand;
-the cases are deterministic.
+- ``N`` single spheres (r 0.15-0.3 m) beside a random body part at a random frame, on a
+  random horizontal side of it, 4-12 cm into its capsule (r 0.08 m); still, or
+  sweeping through that spot at 1-2 m/s;
+- a ball (r 0.2 m) at chest height on the walking path, for a character that travels
+  (its hips move more than 1 m over the clip): where the chest is at a random frame;
+- three of the single spheres at once.
+
+Each case is a small stage in a temporary folder that sublayers the motion untouched;
+``usdlattice apply --report`` runs on it and one row per case lists what the report
+measured. The summary counts the cases that meet each bound of issue 14; ``--quick`` runs
+two motions, two cases each.
 """
 from __future__ import annotations
 
@@ -27,11 +30,14 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
 
 from usdlattice.cli import main as cli  # noqa: E402
-from samplegen import write_sphere_shot  # noqa: E402
+from samplegen import write_spheres_shot  # noqa: E402
 
-MOTIONS = ROOT / ".." / "shared" / "data" / "motions"
+DATA = ROOT / ".." / "shared" / "data"
+MOTIONS = [DATA / "motions", DATA / "usdskel" / "blender_walk.usda",
+           DATA / "usdskel" / "CesiumMan.usdz"]
 #: Body part -> name fragments (lower case) of the joint, first match wins.
 PARTS = {
     "hand": ["hand_l", "lefthand", "arm_joint_l__2_"],
@@ -41,8 +47,19 @@ PARTS = {
     "hips": ["hips", "torso_joint_1"],
     "knee": ["lowerleg_l", "leftleg", "leg_joint_l_2"],
     "foot": ["foot_l", "leftfoot", "leg_joint_l_3"],
+    "hand_r": ["hand_r", "righthand", "arm_joint_r__3_"],
+    "knee_r": ["lowerleg_r", "rightleg", "leg_joint_r_2"],
 }
 BODY_R = 0.08
+#: The bounds of issue 14: (row key, limit, "le" or "eq").
+BOUNDS = {"penetration ≤ 1 cm": ("pen_after_cm", 1.0), "foot slide ≤ 1 cm": ("slip_cm", 1.0),
+          "idle ≤ 5 mm": ("idle_mm", 5.0), "mean accel. ≤ 1.25×": ("accel", 1.25),
+          "peak accel. ≤ 1.5×": ("peak_accel", 1.5), "fastest joint ≤ 1.5×": ("peak_speed", 1.5),
+          "hinge reversals 0": ("hinge_frames", 0), "twist ≤ 30°": ("twist_deg", 30.0),
+          "hips drop ≤ 10 cm": ("hips_drop_cm", 10.0)}
+#: Defects no TD would keep, in any case.
+NEVER = {"reversed hinge": ("hinge_frames", 0), "pop > 2×": ("peak_accel", 2.0),
+         "twist > 90°": ("twist_deg", 90.0), "stretched bone": ("bone_rel", 1e-4)}
 
 
 def _motion(path):
@@ -51,8 +68,7 @@ def _motion(path):
     st = read.open_stage(str(path))
     info = read.stage_info(st, str(path))
     (sk, an), = read.select_skeletons(st, str(path))
-    sd = read.read_skeleton(st, info, sk, an)
-    return sd, info
+    return read.read_skeleton(st, info, sk, an), info
 
 
 def _joint(names, part):
@@ -64,13 +80,50 @@ def _joint(names, part):
     return None
 
 
-def _stage(motion_path, info, out, name, centres, times, radius_m):
-    """Write a shot stage: the motion sublayered, one sphere (meters -> stage units)."""
-    return write_sphere_shot(out / f"{name}.usda", motion_path, info, centres, radius_m, times)
+def _motion_paths(sources):
+    out = []
+    for s in map(Path, sources):
+        if s.is_dir():
+            out += sorted(p for p in s.iterdir() if p.suffix in (".usda", ".usdc", ".usdz"))
+        elif s.exists():
+            out.append(s)
+    return out
 
 
-def cases(motions, parts, depths, radius):
-    paths = sorted(p for p in Path(motions).iterdir() if p.suffix in (".usda", ".usdc", ".usdz"))
+def _horizontal(rng, up):
+    a = rng.uniform(0, 2 * np.pi)
+    d = np.zeros(3)
+    h = [i for i in range(3) if i != up]
+    d[h[0]], d[h[1]] = np.cos(a), np.sin(a)
+    return d
+
+
+def _single(rng, m, secs):
+    """One random sphere beside a random part: (label, (centres, times, radius))."""
+    P, up, F = m.positions, m.up, m.n_frames
+    parts = [p for p in PARTS if _joint(m.joints, p) is not None]
+    part = parts[int(rng.integers(len(parts)))]
+    j = _joint(m.joints, part)
+    f = int(rng.integers(int(0.1 * F), max(int(0.9 * F), int(0.1 * F) + 1)))
+    side = _horizontal(rng, up)
+    radius = float(rng.uniform(0.15, 0.3))
+    depth = float(rng.uniform(0.04, 0.12))
+    c = P[f, j] + side * (radius + BODY_R - depth)
+    if rng.random() < 0.5:
+        return f"{part}@{f}_d{depth * 100:.0f}_still", ([c], None, radius)
+    speed = float(rng.uniform(1.0, 2.0))
+    d = _horizontal(rng, up)
+    ts, cs = [], []
+    for dt in np.linspace(-0.5, 0.5, 5):
+        k = int(np.argmin(np.abs(secs - (secs[f] + dt))))
+        ts.append(float(m.times[k]))
+        cs.append(c + d * speed * (secs[k] - secs[f]))
+    return f"{part}@{f}_d{depth * 100:.0f}_sweep", (cs, ts, radius)
+
+
+def cases(sources, n_single=4, seed=14, max_motions=None):
+    """Yield ``(motion path, info, name, spheres)`` for every case, deterministically."""
+    paths = _motion_paths(sources)[:max_motions]
     for mp in paths:
         try:
             sd, info = _motion(mp)
@@ -79,35 +132,21 @@ def cases(motions, parts, depths, radius):
         m = sd.motion
         if m.n_frames < 10:
             continue
-        P = m.positions  # (F,J,3) meters, stage axes
-        up = m.up
-        F = P.shape[0]
-        f = F // 2
-        centre = P[f].mean(axis=0)
-        for part in parts:
-            j = _joint(m.joints, part)
-            if j is None:
-                continue
-            x = P[f, j]
-            side = x - centre
-            side[up] = 0.0
-            if np.linalg.norm(side) < 1e-6:
-                side = np.zeros(3)
-                side[(up + 1) % 3] = 1.0
-            side /= np.linalg.norm(side)
-            for depth in depths:
-                c = x + side * (radius + BODY_R - depth)
-                yield (mp, info, f"{mp.stem}_{part}_d{int(round(depth * 100))}_still",
-                       [c], None)
-                # moving: the sphere comes in from 0.6 m further out and leaves again
-                secs = m.times / float(m.tcps)
-                t0 = secs[f]
-                ts, cs = [], []
-                for dt in (-0.5, -0.25, 0.0, 0.25, 0.5):
-                    k = int(np.argmin(np.abs(secs - (t0 + dt))))
-                    ts.append(float(m.times[k]))
-                    cs.append(c + side * 0.6 * abs(dt) / 0.5)
-                yield (mp, info, f"{mp.stem}_{part}_d{int(round(depth * 100))}_moving", cs, ts)
+        rng = np.random.default_rng([seed, sum(map(ord, mp.name))])
+        secs = m.times / float(m.tcps)
+        singles = [_single(rng, m, secs) for _ in range(n_single + 3)]
+        for label, sph in singles[:n_single]:
+            yield mp, info, f"{mp.stem}_{label}", [sph]
+        chest = _joint(m.joints, "chest")
+        hips = _joint(m.joints, "hips")
+        if chest is not None and hips is not None:
+            travel = m.positions[:, hips].copy()
+            travel[:, m.up] = 0
+            if np.linalg.norm(travel[-1] - travel[0]) > 1.0:
+                f = int(rng.integers(int(0.3 * m.n_frames), int(0.7 * m.n_frames)))
+                yield mp, info, f"{mp.stem}_ball_on_path@{f}", \
+                    [([m.positions[f, chest]], None, 0.2)]
+        yield mp, info, f"{mp.stem}_three_spheres", [s for _, s in singles[n_single:]]
 
 
 def run(stage, out):
@@ -119,38 +158,67 @@ def run(stage, out):
     return json.loads(report.read_text())["skeletons"][0]
 
 
+def row_of(name, sk) -> dict:
+    pm, me = sk["penetration_m"], sk["metrics"]
+    pl = me["plausibility"]
+    return {"case": name, "pen_before_cm": 100 * pm["before"]["max"],
+            "pen_after_cm": 100 * pm["after"]["max"], "slip_cm": 100 * me["foot_slip_m"]["max"],
+            "idle_mm": 1000 * me["idle_displacement_m"]["mean"], "accel": me["acceleration_ratio"],
+            "peak_accel": pl["peak_acceleration_ratio"], "peak_speed": pl["peak_speed_ratio"],
+            "hinge_frames": pl["hinge_reversal_frames"], "twist_deg": pl["twist_change_deg"]["max"],
+            "rom_deg": pl["rom_excess_deg"]["max"], "hips_drop_cm": 100 * pl["hips_drop_m"],
+            "bone_rel": me["bone_length_change"]["max_relative"], "iterations": sk["iterations"],
+            "notes": len(sk["notes"])}
+
+
+def summary(rows) -> list:
+    """Lines: how many cases meet each bound, all of them, and the defects never allowed."""
+    n = len(rows)
+    lines = ["| bound | cases met |", "|---|---|"]
+    ok_all = np.ones(n, bool)
+    for label, (key, lim) in BOUNDS.items():
+        ok = np.array([r[key] <= lim for r in rows], bool)
+        ok_all &= ok
+        lines.append(f"| {label} | {ok.sum()}/{n} ({100 * ok.mean():.0f} %) |")
+    lines.append(f"| **all bounds** | {ok_all.sum()}/{n} ({100 * ok_all.mean():.0f} %) |")
+    for label, (key, lim) in NEVER.items():
+        bad = sum(r[key] > lim for r in rows)
+        lines.append(f"| never: {label} | {bad} case(s) |")
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--motions", default=str(MOTIONS))
-    ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=list(PARTS))
-    ap.add_argument("--depth", nargs="+", type=float, default=[0.06, 0.12])
-    ap.add_argument("--radius", type=float, default=0.2)
+    ap.add_argument("--motions", nargs="+", default=[str(p) for p in MOTIONS])
+    ap.add_argument("--cases", type=int, default=4, help="single-sphere cases per motion")
+    ap.add_argument("--seed", type=int, default=14)
+    ap.add_argument("--quick", action="store_true", help="two motions, two cases each")
     ap.add_argument("--json", help="also write the rows as JSON")
     a = ap.parse_args(argv)
+    n, mm = (2, 2) if a.quick else (a.cases, None)
     rows = []
-    print("| case | pen. max before → after (cm) | foot slip max (cm) | idle disp. max (mm) "
-          "| accel. ratio | iterations | notes |")
-    print("|---|---|---|---|---|---|---|")
+    print("| case | pen. max before → after (cm) | foot slide (cm) | idle (mm) | mean accel. × "
+          "| peak accel. × | fastest × | hinge rev. frames | twist max (°) | ROM excess (°) "
+          "| hips drop (cm) | iterations | notes |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        for mp, info, name, cs, ts in cases(a.motions, a.parts, a.depth, a.radius):
-            stage = _stage(mp, info, tmp, name, cs, ts, a.radius)
+        gen = cases(a.motions, n, a.seed, mm)
+        for i, (mp, info, name, spheres) in enumerate(gen):
+            stage = write_spheres_shot(tmp / f"case{i}.usda", mp, info, spheres)
             sk = run(stage, tmp)
             if sk is None:
-                print(f"| {name} | error | | | | | |")
+                print(f"| {name} | error | | | | | | | | | | | |")
                 continue
-            pm = sk["penetration_m"]
-            me = sk["metrics"]
-            row = {"case": name, "pen_before_cm": 100 * pm["before"]["max"],
-                   "pen_after_cm": 100 * pm["after"]["max"],
-                   "foot_slip_cm": 100 * me["foot_slip_m"]["max"],
-                   "idle_mm": 1000 * me["idle_displacement_m"]["max"],
-                   "accel": me["acceleration_ratio"], "iterations": sk["iterations"],
-                   "notes": len(sk["notes"])}
-            rows.append(row)
-            print(f"| {name} | {row['pen_before_cm']:.1f} → {row['pen_after_cm']:.1f} "
-                  f"| {row['foot_slip_cm']:.2f} | {row['idle_mm']:.2f} | {row['accel']:.3f} "
-                  f"| {row['iterations']} | {'best effort' if row['notes'] else ''} |", flush=True)
+            r = row_of(name, sk)
+            rows.append(r)
+            print(f"| {name} | {r['pen_before_cm']:.1f} → {r['pen_after_cm']:.1f} "
+                  f"| {r['slip_cm']:.2f} | {r['idle_mm']:.2f} | {r['accel']:.2f} "
+                  f"| {r['peak_accel']:.2f} | {r['peak_speed']:.2f} | {r['hinge_frames']} "
+                  f"| {r['twist_deg']:.0f} | {r['rom_deg']:.0f} | {r['hips_drop_cm']:.1f} "
+                  f"| {r['iterations']} | {'best effort' if r['notes'] else ''} |", flush=True)
+    print()
+    print("\n".join(summary(rows)))
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0
