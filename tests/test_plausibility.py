@@ -141,3 +141,24 @@ def test_limits_straighten_a_reversed_knee_and_keep_a_good_pose():
             assert np.abs(L1 - L0).max() < 1e-9
     twisted = lim.apply(_world(KNEE, twist_deg=80.0))
     assert _measure(src, twisted)["twist_change_deg"]["max"] == pytest.approx(30.0, abs=0.1)
+
+
+def test_refit_refuses_a_reversed_knee_and_leaves_the_target_short():
+    """Targets that would bend the knee the other way: the plain refit follows them; with
+    the clip's limits it straightens the knee instead and the ankle stays short."""
+    from usdlattice.solve.pose import refit
+
+    src = _world(KNEE)
+    F = src.shape[0]
+    eye = np.repeat(np.eye(4)[None], F, 0)
+    Q = _world(-KNEE)[:, :, 3, :3]
+    chained = PARENTS >= 0
+    free = refit(src, Q, PARENTS, chained)
+    assert _measure(src, free)["hinge_reversal_frames"] > 40      # it did reverse
+    lim = Limits(src, eye, PARENTS, chained, NAMES)
+    kept = refit(src, Q, PARENTS, chained, limits=lim)
+    m = _measure(src, kept)
+    assert m["hinge_reversal_frames"] == 0
+    short = np.linalg.norm(kept[:, 3, 3, :3] - Q[:, 3], axis=-1)
+    reached = np.linalg.norm(free[:, 3, 3, :3] - Q[:, 3], axis=-1)
+    assert reached.max() < 1e-9 and short.max() > 0.1   # left short, and by how much is known

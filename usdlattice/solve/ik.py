@@ -215,7 +215,7 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
 
 
 def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta: np.ndarray,
-            offsets: np.ndarray | None = None):
+            offsets: np.ndarray | None = None, limits=None):
     """Pull ankles (and the feet below them) back to the source on planted frames.
 
     Parameters
@@ -230,6 +230,8 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         Blend weight per frame and chain: 1 = foot exactly at the source, 0 = untouched.
     offsets : (F,C,3) float, optional
         Where each plant goes relative to the source (:func:`plant_offsets`).
+    limits : usdlattice.solve.limits.Limits, optional
+        Joint limits the legs must obey; a plant out of reach within them is left short.
 
     Returns
     -------
@@ -279,4 +281,4 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         R3 = scale_rotation(R3, bs)
         rotate_subtree(Ws, subtree(parents, a), R3, Ws[:, a, 3, :3].copy())
         W[sel] = Ws
-    return W
+    return W if limits is None else limits.apply(W)

@@ -420,7 +420,8 @@ class RefitPlan:
 
 
 def refit(world: np.ndarray, Q: np.ndarray, parents: np.ndarray, chained: np.ndarray,
-          animated: np.ndarray | None = None, plan: RefitPlan | None = None) -> np.ndarray:
+          animated: np.ndarray | None = None, plan: RefitPlan | None = None,
+          limits=None) -> np.ndarray:
     """Refit world joint transforms to moved joint positions.
 
     Root to leaf: a free joint (a root, or a joint whose distance to its parent
@@ -446,6 +447,9 @@ def refit(world: np.ndarray, Q: np.ndarray, parents: np.ndarray, chained: np.nda
         Joints the animation drives; others keep their local rotation.
     plan : RefitPlan, optional
         Reuse a precomputed plan (same skeleton and source).
+    limits : usdlattice.solve.limits.Limits, optional
+        Joint limits the refit pose must obey (hinge side, twist, range of motion): a
+        target out of reach within them is left short.
 
     Returns
     -------
@@ -453,7 +457,8 @@ def refit(world: np.ndarray, Q: np.ndarray, parents: np.ndarray, chained: np.nda
     """
     if plan is None:
         plan = RefitPlan(world[:, :, 3, :3], parents, chained, animated)
-    return plan.solve(world, Q)
+    W = plan.solve(world, Q)
+    return W if limits is None else limits.apply(W)
 
 
 def decompose(M: np.ndarray):
