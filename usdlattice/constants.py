@@ -39,3 +39,13 @@ LEG_RESERVE = 0.005
 PLANT_SHIFT_MIN = 1e-4
 #: Alternating projections when a plant is moved to where its hip can reach it.
 PLANT_PROJECTIONS = 64
+
+#: Skinning works on chunks of frames whose blended matrices stay within this many bytes.
+SKIN_CHUNK_BYTES = 64 * 2**20
+#: Fitted capsule radius of a bone: this percentile of its skin points' distances to it.
+SKIN_RADIUS_PERCENTILE = 98.0
+#: Source frames (evenly spaced) over which capsules are fitted to the skin.
+SKIN_FIT_FRAMES = 64
+#: The broad phase's capsule holds a bone's farthest skin point times this factor
+#: (linear blend skinning moves points relative to their bone as joints bend).
+SKIN_REACH_FACTOR = 1.25

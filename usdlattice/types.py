@@ -148,3 +148,43 @@ class QAData:
     constraint_target: np.ndarray
     pinned: np.ndarray
     title: str = ""
+
+
+@dataclass
+class Skin:
+    """The meshes bound to one Skeleton, ready for linear blend skinning (meters).
+
+    A point's world position at a frame is
+    ``sum_i weights[v, i] * ([points[v], 1] @ inv_bind[joints[v, i]] @ world[joints[v, i]])``
+    with ``world`` the joint world transforms of :class:`Motion` (UsdSkel's LBS in
+    skeleton space, then the Skeleton's local-to-world).
+
+    Attributes
+    ----------
+    points : (V,3) float
+        Rest points with the ``geomBindTransform`` applied (skeleton space, meters).
+    joints : (V,k) int
+        Influencing joints, in the Skeleton's joint order.
+    weights : (V,k) float
+        Normalised weights (0 for unused slots).
+    inv_bind : (J,4,4) float
+        Inverse bind transforms (translation in meters).
+    meshes : list of str
+        Prim path of each mesh, in the order of ``points``.
+    counts : (M,) int
+        Points per mesh.
+    methods : list of str
+        UsdSkel skinning method per mesh (``classicLinear``; others are skinned as LBS).
+    """
+
+    points: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+    inv_bind: np.ndarray
+    meshes: list
+    counts: np.ndarray
+    methods: list
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points.shape[0])

@@ -1,0 +1,299 @@
+"""The skin as the body: linear blend skinning in NumPy, capsules fitted to it, and
+the depth of the skinned vertices inside the obstacles.
+
+:func:`skin_points` is UsdSkel's linear blend skinning (``UsdSkelSkinPointsLBS``)
+from the solver's joint world transforms, vectorised over frames x points x
+influences (blended matrices, frames in chunks of bounded memory).
+:class:`SkinBody` assigns every point to a rigid bone (the nearest bone ending at the
+joint that drives it most), fits a capsule radius per bone, and measures penetration
+on the true skinned points, frame by frame; the fitted capsules are only a broad phase
+(frames where no capsule reaching over its points comes near an obstacle are not
+skinned).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from usdlattice import constants as K
+from usdlattice.types import Skin
+
+from .body import segment_distance, sphere_gaps
+
+
+def _chunk(skin: Skin) -> int:
+    """Frames per skinning chunk so that one chunk's arrays stay within SKIN_CHUNK_BYTES."""
+    per_frame = max(skin.n_points, 1) * 8 * 16
+    return int(max(1, K.SKIN_CHUNK_BYTES // per_frame))
+
+
+def blend_matrix(skin: Skin):
+    """The skin's weights times its homogeneous rest points as one sparse matrix.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix, shape (V, 4J)
+        Entry ``(v, 4 j + c)`` is ``sum_i [joints[v, i] = j] weights[v, i] * [points[v], 1][c]``,
+        so that skinned points are this matrix times the stacked skinning matrices.
+    """
+    cached = getattr(skin, "_blend", None)
+    if cached is not None:
+        return cached
+    from scipy.sparse import csr_matrix
+
+    V, k = skin.joints.shape
+    J = skin.inv_bind.shape[0]
+    ph = np.concatenate([skin.points, np.ones((V, 1))], axis=1)             # (V,4)
+    rows = np.repeat(np.arange(V), k * 4)
+    cols = (4 * skin.joints[:, :, None] + np.arange(4)[None, None, :]).ravel()
+    vals = (skin.weights[:, :, None] * ph[:, None, :]).ravel()
+    A = csr_matrix((vals, (rows, cols)), shape=(V, 4 * J))  # duplicates are summed
+    A.sum_duplicates()
+    skin._blend = A
+    return A
+
+
+def skin_points(skin: Skin, world: np.ndarray) -> np.ndarray:
+    """Linear blend skinning (UsdSkel's ``classicLinear``).
+
+    ``x_v = sum_i w_vi [p_v, 1] @ inv_bind[j_vi] @ world[j_vi]``, for every frame at
+    once: one sparse (V, 4J) by dense (4J, 3F) product.
+
+    Parameters
+    ----------
+    skin : Skin
+    world : (F,J,4,4) float
+        Joint world transforms (meters, row vectors).
+
+    Returns
+    -------
+    (F,V,3) float
+        Skinned point positions, meters.
+    """
+    world = np.asarray(world, dtype=np.float64)
+    F, J = world.shape[:2]
+    S = np.matmul(skin.inv_bind[None], world)[:, :, :, :3]                # (F,J,4,3)
+    rhs = np.ascontiguousarray(S.transpose(1, 2, 0, 3)).reshape(4 * J, 3 * F)
+    out = blend_matrix(skin) @ rhs                                          # (V,3F)
+    return np.ascontiguousarray(out.reshape(-1, F, 3).transpose(1, 0, 2))
+
+
+def dominant_joints(skin: Skin) -> np.ndarray:
+    """The joint that weighs most on each point, ``(V,) int``."""
+    return skin.joints[np.arange(skin.n_points), np.argmax(skin.weights, axis=1)]
+
+
+def assign_bones(skin: Skin, X: np.ndarray, P: np.ndarray, bones: np.ndarray) -> np.ndarray:
+    """The bone each point belongs to: the nearest of the bones that end at its dominant
+    joint (the nearest bone of all when none does).
+
+    Parameters
+    ----------
+    skin : Skin
+    X : (V,3) float
+        Skinned points at one frame.
+    P : (J,3) float
+        Joint positions at that frame.
+    bones : (B,2) int
+
+    Returns
+    -------
+    (V,) int
+        Bone index per point (-1 without bones).
+    """
+    V = skin.n_points
+    if len(bones) == 0:
+        return np.full(V, -1, np.int64)
+    d, _ = segment_distance(X[:, None, :], P[bones[:, 0]][None], P[bones[:, 1]][None])  # (V,B)
+    dom = dominant_joints(skin)
+    incident = (bones[None, :, 0] == dom[:, None]) | (bones[None, :, 1] == dom[:, None])
+    near_inc = np.where(incident, d, np.inf)
+    has = incident.any(axis=1)
+    return np.where(has, np.argmin(near_inc, axis=1), np.argmin(d, axis=1)).astype(np.int64)
+
+
+@dataclass
+class SkinBody:
+    """A skin fitted to the rigid bones of one motion.
+
+    Attributes
+    ----------
+    skin : Skin
+    bones : (B,2) int
+    vbone : (V,) int
+        Bone of each point.
+    radius : (B,) float
+        Fitted capsule radius per bone: the ``SKIN_RADIUS_PERCENTILE`` percentile of its
+        points' distances to it over the source frames (0 for a bone without points).
+    reach : (B,) float
+        The farthest of its points from it over the source frames, times
+        ``SKIN_REACH_FACTOR``: a capsule of this radius holds all of the bone's skin (the
+        broad phase).
+    seconds : float
+        Time spent skinning so far.
+    """
+
+    skin: Skin
+    bones: np.ndarray
+    vbone: np.ndarray
+    radius: np.ndarray
+    reach: np.ndarray
+    seconds: float = 0.0
+    points_skinned: int = 0
+    _order: np.ndarray = field(default=None, repr=False)
+    _starts: np.ndarray = field(default=None, repr=False)
+    _has: np.ndarray = field(default=None, repr=False)
+
+    def __post_init__(self):
+        keep = np.flatnonzero(self.vbone >= 0)
+        self._order = keep[np.argsort(self.vbone[keep], kind="stable")]
+        vb = self.vbone[self._order]
+        B = len(self.bones)
+        self._has = np.bincount(vb, minlength=B) > 0 if B else np.zeros(0, bool)
+        self._starts = np.searchsorted(vb, np.arange(B))
+
+    def points(self, world: np.ndarray) -> np.ndarray:
+        """Skinned points, ``(F,V,3)`` (timed in ``seconds``)."""
+        t0 = time.perf_counter()
+        X = skin_points(self.skin, world)
+        self.seconds += time.perf_counter() - t0
+        self.points_skinned += X.shape[0] * X.shape[1]
+        return X
+
+    def _per_bone_max(self, val: np.ndarray) -> np.ndarray:
+        """Max over each bone's points: ``(F,V,...)`` -> ``(F,B,...)`` (-inf without points)."""
+        B = len(self.bones)
+        if B == 0 or self._order.size == 0:
+            return np.full((val.shape[0], B) + val.shape[2:], -np.inf)
+        v = val[:, self._order]
+        starts = np.minimum(self._starts, v.shape[1] - 1)
+        m = np.maximum.reduceat(v, starts, axis=1)
+        m[:, ~self._has] = -np.inf
+        return m
+
+    def near_frames(self, P: np.ndarray, centers: np.ndarray, radii: np.ndarray,
+                    margin: float) -> np.ndarray:
+        """Frames where some bone's reach capsule comes within ``margin`` of a sphere, ``(F,) bool``."""
+        g = sphere_gaps(P, self.bones, centers, radii, self.reach[:, None])
+        return (g.min(axis=(1, 2)) < margin) if g.size else np.zeros(P.shape[0], bool)
+
+    def penetration(self, world: np.ndarray, centers: np.ndarray, radii: np.ndarray,
+                    margin: float):
+        """Depth of the skin inside every sphere (plus ``margin``), per bone.
+
+        Parameters
+        ----------
+        world : (F,J,4,4) float
+        centers : (F,S,3) float
+        radii : (F,S) float
+            0 where a sphere is absent.
+        margin : float
+
+        Returns
+        -------
+        depth : (F,B,S) float
+            ``max(0, r_s + margin - |x - c_s|)`` over the bone's skinned points ``x``.
+        closest : (F,B,S) float
+            Parameter along the bone of the deepest point's projection.
+        """
+        P = world[:, :, 3, :3]
+        F, B, S = P.shape[0], len(self.bones), centers.shape[1]
+        depth = np.zeros((F, B, S))
+        par = np.zeros((F, B, S))
+        if B == 0 or S == 0:
+            return depth, par
+        fr = np.flatnonzero(self.near_frames(P, centers, radii, margin))
+        step = _chunk(self.skin)
+        for k in range(0, len(fr), step):
+            f = fr[k:k + step]
+            X = self.points(world[f])                                         # (n,V,3)
+            d = np.linalg.norm(X[:, :, None, :] - centers[f][:, None, :, :], axis=-1)  # (n,V,S)
+            dv = np.where(radii[f][:, None, :] > 0, radii[f][:, None, :] + margin - d, -np.inf)
+            m = np.maximum(self._per_bone_max(dv), 0.0)
+            depth[f] = m
+            for i, b, s in zip(*np.nonzero(m > 0)):
+                lo = self._starts[b]
+                hi = self._starts[b + 1] if b + 1 < B else self._order.size
+                v = self._order[lo + int(np.argmax(dv[i, self._order[lo:hi], s]))]
+                A, Bp = P[f[i], self.bones[b, 0]], P[f[i], self.bones[b, 1]]
+                _, s_par = segment_distance(X[i, v], A, Bp)
+                par[f[i], b, s] = s_par
+        return depth, par
+
+    def frame_penetration(self, world: np.ndarray, obstacles) -> np.ndarray:
+        """Deepest skinned point inside each obstacle per frame, ``(F,S+C)`` meters.
+
+        Exact on every frame the broad phase keeps (the others are 0); capsule obstacles
+        (other characters' bones) by point-to-segment distance.
+        """
+        depth, _ = self.penetration(world, obstacles.centers, obstacles.radii, 0.0)
+        out = [depth.max(axis=1) if depth.size else np.zeros((world.shape[0], obstacles.n_spheres))]
+        if obstacles.n_capsules:
+            F = world.shape[0]
+            cd = np.zeros((F, obstacles.n_capsules))
+            step = _chunk(self.skin)
+            for f0 in range(0, F, step):
+                X = self.points(world[f0:f0 + step])
+                caps = obstacles.capsules[f0:f0 + step]
+                d, _ = segment_distance(X[:, :, None, :], caps[:, None, :, 0], caps[:, None, :, 1])
+                cd[f0:f0 + step] = np.maximum(0.0, obstacles.capsule_radii[None, :] -
+                                              d.min(axis=1))
+            out.append(cd)
+        return np.concatenate(out, axis=1)
+
+    def report(self, joints: list) -> dict:
+        """The report's ``body`` entry (fitted radii by the bone's child joint name)."""
+        names = [str(joints[c]).split("/")[-1] for _, c in self.bones]
+        return {"kind": "skin", "meshes": len(self.skin.meshes), "vertices": self.skin.n_points,
+                "skinning_methods": sorted(set(self.skin.methods)),
+                "blend_shapes": "left out",
+                "radius_m_by_bone": {n: round(float(r), 5) for n, r in zip(names, self.radius)
+                                     if r > 0},
+                "points_skinned": int(self.points_skinned),
+                "skinning_s": round(self.seconds, 4)}
+
+
+def fit_skin(skin: Skin, world: np.ndarray, bones: np.ndarray) -> SkinBody:
+    """Fit a :class:`SkinBody` to a motion's rigid bones.
+
+    Parameters
+    ----------
+    skin : Skin
+    world : (F,J,4,4) float
+        The source motion's joint world transforms.
+    bones : (B,2) int
+
+    Returns
+    -------
+    SkinBody
+    """
+    t0 = time.perf_counter()
+    bones = np.asarray(bones, dtype=np.int64).reshape(-1, 2)
+    P = world[:, :, 3, :3]
+    B = len(bones)
+    F = world.shape[0]
+    sample = np.unique(np.linspace(0, F - 1, min(F, K.SKIN_FIT_FRAMES)).round().astype(np.int64))
+    X = skin_points(skin, world[sample])
+    vbone = assign_bones(skin, X[0], P[sample[0]], bones)
+    radius = np.zeros(B)
+    reach = np.zeros(B)
+    if B:
+        A = P[sample][:, bones[:, 0]]
+        Bp = P[sample][:, bones[:, 1]]
+        ok = vbone >= 0
+        vb = np.where(ok, vbone, 0)
+        d, _ = segment_distance(X, A[:, vb], Bp[:, vb])                      # (n,V)
+        for b in range(B):
+            sel = d[:, ok & (vbone == b)]
+            if sel.size:
+                radius[b] = float(np.percentile(sel, K.SKIN_RADIUS_PERCENTILE))
+                reach[b] = float(sel.max()) * K.SKIN_REACH_FACTOR
+    body = SkinBody(skin=skin, bones=bones, vbone=vbone, radius=radius, reach=reach)
+    body.seconds = time.perf_counter() - t0
+    body.points_skinned = X.shape[0] * X.shape[1]
+    return body
+
+
+__all__ = ["skin_points", "assign_bones", "dominant_joints", "SkinBody", "fit_skin"]

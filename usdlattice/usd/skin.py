@@ -1,0 +1,161 @@
+"""Read the meshes bound to a Skeleton (UsdSkel skinning) as NumPy arrays.
+
+Each bound point-based prim's rest points, joint influences (in the Skeleton's own
+joint order, whatever ``skel:joints`` the binding authors), ``geomBindTransform`` and
+skinning method are read through ``UsdSkel.Cache`` / ``UsdSkel.SkinningQuery``, so the
+skin is the one usdview or a renderer draws. Blend shapes are left out (the rest
+points are skinned as they are). :func:`usdskel_skinned_points` skins with UsdSkel's
+own ``ComputeSkinnedPoints``: the ground truth the NumPy skinning is tested against.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from usdlattice.types import Skin
+
+
+def _bindings(skel_prim):
+    """``(cache, skel_query, [skinning queries])`` of the meshes bound to ``skel_prim``."""
+    from pxr import Usd, UsdSkel
+
+    root = UsdSkel.Root.Find(skel_prim)
+    if not root:
+        return None, None, []
+    pred = Usd.TraverseInstanceProxies(Usd.PrimIsActive & Usd.PrimIsDefined & Usd.PrimIsLoaded
+                                       & ~Usd.PrimIsAbstract)
+    cache = UsdSkel.Cache()
+    cache.Populate(root, pred)
+    targets = []
+    for b in cache.ComputeSkelBindings(root, pred):
+        if b.GetSkeleton().GetPrim().GetPath() != skel_prim.GetPath():
+            continue
+        targets.extend(q for q in b.GetSkinningTargets() if q.HasJointInfluences())
+    return cache, cache.GetSkelQuery(UsdSkel.Skeleton(skel_prim)), targets
+
+
+def _rest_points(prim):
+    from pxr import Usd, UsdGeom
+
+    pb = UsdGeom.PointBased(prim)
+    if not pb:
+        return None
+    pts = pb.GetPointsAttr().Get(Usd.TimeCode.EarliestTime())
+    if pts is None or len(pts) == 0:
+        return None
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+
+
+def read_skin(skel_prim, joints: list, meters_per_unit: float, warn=None) -> Skin | None:
+    """The skin of one Skeleton: every bound mesh, concatenated.
+
+    Parameters
+    ----------
+    skel_prim : Usd.Prim
+        The Skeleton.
+    joints : list of str
+        The Skeleton's joint tokens (its order is the order of ``Skin.joints``).
+    meters_per_unit : float
+    warn : callable(str), optional
+        One line per mesh left out or approximated.
+
+    Returns
+    -------
+    Skin or None
+        None when no mesh with joint influences is bound to the Skeleton.
+    """
+    warn = warn or (lambda m: None)
+    _, skel_query, queries = _bindings(skel_prim)
+    if not queries or not skel_query:
+        return None
+    bind = np.array(skel_query.GetJointWorldBindTransforms(), dtype=np.float64).reshape(-1, 4, 4)
+    if bind.shape[0] != len(joints):
+        warn(f"{skel_prim.GetPath()}: bindTransforms do not match the joints; the skin is "
+             "left out (capsules are the body)")
+        return None
+    bind[:, 3, :3] *= meters_per_unit
+    inv_bind = np.linalg.inv(bind)
+    index = {str(j): i for i, j in enumerate(joints)}
+    pts_all, idx_all, w_all, names, counts, methods = [], [], [], [], [], []
+    kmax = max(int(q.GetNumInfluencesPerComponent()) for q in queries)
+    for q in queries:
+        prim = q.GetPrim()
+        pts = _rest_points(prim)
+        if pts is None:
+            continue
+        res = q.ComputeJointInfluences()
+        if not res:
+            continue
+        ji, jw = res
+        k = int(q.GetNumInfluencesPerComponent())
+        ji = np.asarray(ji, dtype=np.int64).reshape(-1, k)
+        jw = np.asarray(jw, dtype=np.float64).reshape(-1, k)
+        if q.IsRigidlyDeformed():
+            ji = np.repeat(ji[:1], len(pts), axis=0)
+            jw = np.repeat(jw[:1], len(pts), axis=0)
+        if len(ji) != len(pts):
+            warn(f"{prim.GetPath()}: {len(ji)} joint influences for {len(pts)} points; left "
+                 "out of the skin")
+            continue
+        order = q.GetJointOrder()
+        if order:  # the binding's own skel:joints: map to the Skeleton's order
+            remap = np.array([index.get(str(t), -1) for t in order], dtype=np.int64)
+            ok = (ji >= 0) & (ji < len(remap))
+            ji = np.where(ok, remap[np.clip(ji, 0, len(remap) - 1)], -1)
+        bad = (ji < 0) | (ji >= len(joints))
+        jw = np.where(bad, 0.0, jw)
+        ji = np.where(bad, 0, ji)
+        s = jw.sum(axis=1, keepdims=True)
+        jw = np.where(s > 0, jw / np.where(s > 0, s, 1.0), 0.0)  # UsdSkel normalises too
+        gbt = np.array(q.GetGeomBindTransform(), dtype=np.float64)
+        p = pts @ gbt[:3, :3] + gbt[3, :3]
+        method = str(q.GetSkinningMethod())
+        if method != "classicLinear":
+            warn(f"{prim.GetPath()}: skinning method {method} is approximated by linear blend "
+                 "skinning")
+        if q.HasBlendShapes():
+            warn(f"{prim.GetPath()}: blend shapes are left out of the skin")
+        if k < kmax:
+            ji = np.pad(ji, ((0, 0), (0, kmax - k)))
+            jw = np.pad(jw, ((0, 0), (0, kmax - k)))
+        pts_all.append(p * meters_per_unit)
+        idx_all.append(ji)
+        w_all.append(jw)
+        names.append(str(prim.GetPath()))
+        counts.append(len(p))
+        methods.append(method)
+    if not pts_all:
+        return None
+    return Skin(points=np.concatenate(pts_all), joints=np.concatenate(idx_all),
+                weights=np.concatenate(w_all), inv_bind=inv_bind, meshes=names,
+                counts=np.array(counts, dtype=np.int64), methods=methods)
+
+
+def usdskel_skinned_points(stage, skel_prim, times, meters_per_unit: float) -> np.ndarray:
+    """World positions (meters) of every bound mesh's points skinned by UsdSkel itself.
+
+    ``SkinningQuery.ComputeSkinnedPoints`` with the Skeleton's skinning transforms, then
+    the Skeleton's local-to-world; meshes in the order of :func:`read_skin`.
+
+    Returns
+    -------
+    (F,V,3) float
+    """
+    from pxr import Usd, UsdGeom, Vt
+
+    _, skel_query, queries = _bindings(skel_prim)
+    out = []
+    for t in times:
+        tc = Usd.TimeCode(float(t))
+        xf = skel_query.ComputeSkinningTransforms(tc)
+        S = np.array(UsdGeom.XformCache(tc).GetLocalToWorldTransform(skel_prim), dtype=np.float64)
+        frame = []
+        for q in queries:
+            pts = _rest_points(q.GetPrim())
+            if pts is None or not q.ComputeJointInfluences():
+                continue
+            arr = Vt.Vec3fArray.FromNumpy(pts.astype(np.float32))
+            q.ComputeSkinnedPoints(xf, arr, tc)
+            p = np.asarray(arr, dtype=np.float64)
+            frame.append((p @ S[:3, :3] + S[3, :3]) * meters_per_unit)
+        out.append(np.concatenate(frame))
+    return np.stack(out)
