@@ -86,3 +86,133 @@ def test_fitted_capsules_hold_the_skin():
     assert inside >= 0.95
     height = float(np.ptp(P[..., m.up]))
     assert 0.0 < body.radius.max() < 0.5 * height
+
+
+# --------------------------------------------------------------------------- the skin clears
+
+def _skin_after(shot, out, *extra):
+    """Apply (default body), return the report entry and the skinned mesh measured on the
+    written result: UsdSkel's own skinning of STEM.deformed.usda against the spheres."""
+    import json
+
+    from usdlattice.cli import main
+    from usdlattice.usd import read, scene
+    from usdlattice.usd.skin import usdskel_skinned_points
+
+    rep = out / "report.json"
+    assert main(["apply", str(shot), "--out", str(out), "--report", str(rep), "--quiet",
+                 *extra]) == 0
+    sk = json.loads(rep.read_text())["skeletons"][0]
+    deformed = out / (shot.stem + ".deformed.usda")
+    depths = {}
+    for which, path in (("before", shot), ("after", deformed)):
+        st = read.open_stage(str(path), [])
+        info = read.stage_info(st, str(path))
+        (sp, ap), = read.select_skeletons(st, str(path))[:1]
+        sd = read.read_skeleton(st, info, sp, ap)
+        X = usdskel_skinned_points(st, sp, sd.motion.times, info.meters_per_unit)
+        ob = scene.read_obstacles(st, info, sd.motion.times, None)
+        d = np.linalg.norm(X[:, :, None] - ob.centers[:, None], axis=-1)
+        depths[which] = float(np.max(np.where(ob.radii[:, None] > 0, ob.radii[:, None] - d, 0)))
+    return sk, depths
+
+
+def _plausible(sk):
+    m = sk["metrics"]
+    assert m["foot_slip_m"]["max"] <= 0.01
+    assert m["idle_displacement_m"]["mean"] <= 0.005
+    assert m["acceleration_ratio"] <= 1.25
+    assert m["bone_length_change"]["max_relative"] <= 1e-4
+
+
+def _sphere_shot(asset, dest, push_out=0.0, depth=0.04):
+    """A shot over ``asset`` with one sphere beside the outermost skin point of the middle
+    frame, ``depth`` (m) into the skin; with ``push_out`` the meshes are pushed out along
+    their vertex normals by that much (an ``over`` on their points)."""
+    from pxr import Sdf, Usd, UsdGeom, Vt
+
+    from usdlattice.solve.skin import skin_points
+    from usdlattice.usd import read, skin
+
+    src = Usd.Stage.Open(str(asset))
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    stage = Usd.Stage.Open(layer)
+    stage.GetRootLayer().subLayerPaths.append(str(asset))
+    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond",
+                "startTimeCode", "endTimeCode", "defaultPrim"):
+        if src.HasAuthoredMetadata(key):
+            stage.SetMetadata(key, src.GetMetadata(key))
+    path = str(dest)
+    stage.GetRootLayer().Export(path)
+    stage = Usd.Stage.Open(path)
+    info = read.stage_info(stage, path)
+    (sp, ap), = read.select_skeletons(stage, path)[:1]
+    if push_out:
+        sk0 = skin.read_skin(sp, [], 1.0)  # (joints unused for the meshes' paths)
+        for mp in (sk0.meshes if sk0 else []):
+            mesh = UsdGeom.Mesh(stage.GetPrimAtPath(mp))
+            P = np.asarray(mesh.GetPointsAttr().Get(Usd.TimeCode.EarliestTime()), float)
+            cnt = np.asarray(mesh.GetFaceVertexCountsAttr().Get())
+            idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
+            N = np.zeros_like(P)
+            start = 0
+            for c in cnt:  # fan triangulation, area-weighted normals
+                f = idx[start:start + c]
+                for k in range(1, c - 1):
+                    n = np.cross(P[f[k]] - P[f[0]], P[f[k + 1]] - P[f[0]])
+                    N[f[[0, k, k + 1]]] += n
+                start += c
+            N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+            mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(
+                (P + N * push_out / info.meters_per_unit).astype(np.float32)))
+    sd = read.read_skeleton(stage, info, sp, ap)
+    sk = skin.read_skin(sp, sd.motion.joints, info.meters_per_unit)
+    f = sd.motion.n_frames // 2
+    X = skin_points(sk, sd.motion.world[f:f + 1])[0]
+    height = float(np.ptp(X[:, info.up]))
+    r = 0.12 * height
+    mid = X.mean(axis=0)
+    horiz = [a for a in range(3) if a != info.up][0]
+    v = X[np.argmax(X[:, horiz])]           # the outermost point along one side
+    c = v.copy()
+    c[horiz] += r - depth
+    sph = UsdGeom.Sphere.Define(stage, "/Obstacles/Ball")
+    sph.CreateRadiusAttr(r / info.meters_per_unit)
+    sph.AddTranslateOp().Set(tuple(float(x) for x in c / info.meters_per_unit))
+    stage.GetRootLayer().Save()
+    assert np.linalg.norm(mid - c) > r  # the sphere is beside the body, not around it
+    return dest
+
+
+@requires_shared()
+def test_cesiumman_skin_clears_the_sphere(tmp_path):
+    sk, d = _skin_after(SHOTS / "cesiumman_arm_sphere.usda", tmp_path)
+    assert sk["body"]["kind"] == "skin" and sk["body"]["vertices"] > 1000
+    sp = sk["metrics"]["skin_penetration_m"]
+    assert d["before"] > 0.02 and sp["before"]["max"] == pytest.approx(d["before"], abs=1e-4)
+    assert d["after"] <= 0.01 and sp["after"]["max"] <= 0.01
+    _plausible(sk)
+
+
+@requires_shared()
+def test_riggedfigure_skin_clears_a_sphere(tmp_path):
+    shot = _sphere_shot(USDSKEL / "RiggedFigure.usdz", tmp_path / "rigged_sphere.usda")
+    sk, d = _skin_after(shot, tmp_path / "out")
+    assert sk["body"]["kind"] == "skin"
+    assert d["before"] > 0.02
+    assert d["after"] <= 0.01
+    _plausible(sk)
+
+
+@requires_shared()
+def test_bulky_skin_wider_than_the_body_radius_clears(tmp_path):
+    shot = _sphere_shot(SHOTS / "cesiumman_arm_sphere.usda", tmp_path / "bulky.usda",
+                        push_out=0.1, depth=0.06)
+    sk, d = _skin_after(shot, tmp_path / "skin")
+    assert d["before"] > 0.05
+    assert d["after"] <= 0.01          # the skin as the body clears it
+    assert sk["body"]["kind"] == "skin"
+    # the limbs' fitted radii are wider than the default body radius (0.08 m)
+    radii = sorted(sk["body"]["radius_m_by_bone"].values())
+    assert radii[len(radii) // 2] > 0.08 + 0.02
+    _plausible(sk)

@@ -32,6 +32,7 @@ class Options:
     obstacle_skeletons: list | None = None
     cell_size: float | None = None
     body_radius: float | None = None
+    body: str | None = None  # "skin" | "capsules"; None: the skin when meshes are bound
     margin: float | None = None
     method: str | None = None
     max_iterations: int | None = None
@@ -249,6 +250,9 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
     settings, eff, enabled = _settings_for(sd, opts, say.warn)
     _warn_coarse_lattice(sd.motion, settings, say.warn)
     t0 = time.perf_counter()
+    skin = _read_body(sd, opts, settings, say)
+    ts["read_skin"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     obst = obst_all = _read_obstacles(job, sd, settings, eff, opts, say)
     ts["obstacles"] = time.perf_counter() - t0
     if not enabled:
@@ -285,13 +289,44 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
                        settings.body_radius, sd.motion.up, res.ground, sd.motion.times,
                        job.info.tcps, res.in_body)
     ts["metrics"] = time.perf_counter() - t0
+    body_rep = {"kind": "capsules", "radius_m": settings.body_radius}
+    if skin is not None:
+        from usdlattice.solve.skin import fit_skin, skin_penetration
+
+        t0 = time.perf_counter()
+        fitted = res.body if res.body is not None else fit_skin(skin, sd.motion.world, res.bones)
+        metrics["skin_penetration_m"] = skin_penetration(fitted, sd.motion.world, res.world, obst)
+        ts["skin_metrics"] = time.perf_counter() - t0
+        if res.body is not None:
+            body_rep = res.body.report(sd.motion.joints)
     eff_out = {"cell_size_m": settings.cell_size, "body_radius_m": settings.body_radius,
                "margin_m": settings.margin, "method": settings.method,
                "max_iterations": settings.max_iterations, "solver": settings.solver}
     rep = _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts)
-    _summarize(sd, metrics, say)
+    rep["body"] = body_rep
+    _summarize(sd, metrics if body_rep["kind"] != "skin" else
+               dict(metrics, penetration_m=metrics["skin_penetration_m"]), say)
     return _Done(sd=sd, settings=settings, obstacles=obst, result=res, report=rep,
                  settings_out=eff_out, digest=_digest(sd, obst))
+
+
+def _read_body(sd, opts: Options, settings, say: _Say):
+    """The skin bound to the skeleton (None without one, or with ``--body capsules``); the
+    default method takes it as the body (``settings.skin``)."""
+    if opts.body == "capsules":
+        return None
+    from usdlattice.usd.skin import read_skin
+
+    skin = read_skin(sd.settings_prim, sd.motion.joints, sd.meters_per_unit, say.once)
+    if skin is None and opts.body == "skin":
+        raise SettingsError(f"{sd.motion.skeleton}: --body skin, but no mesh with joint "
+                            "influences is bound to this Skeleton; use --body capsules")
+    if skin is not None and settings.method == "default":
+        settings.skin = skin
+    elif skin is not None and opts.body == "skin":
+        say.once(f"{sd.motion.skeleton}: --method {settings.method} deforms with capsules of "
+                 "--body-radius; the skin is only measured")
+    return skin
 
 
 def _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts) -> dict:

@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"lattice cell edge in meters (default {K.CELL_SIZE})")
     a.add_argument("--body-radius", metavar="METERS", type=_meters,
                    help=f"capsule radius around the bones in meters (default {K.BODY_RADIUS})")
+    a.add_argument("--body", choices=["skin", "capsules"],
+                   help="the body that must clear the obstacles: the bound, skinned meshes "
+                        "(default when there are any) or capsules of --body-radius")
     a.add_argument("--margin", metavar="METERS", type=_nonneg_meters,
                    help=f"extra clearance in meters (default {K.MARGIN}; default method only)")
     a.add_argument("--method", choices=["default", "paper"],
@@ -179,7 +182,8 @@ def _cmd_apply(args) -> int:
 
     opts = Options(stage=args.stage, out=args.out, skeletons=args.skeletons,
                    obstacles=args.obstacles, obstacle_skeletons=args.obstacle_skeletons,
-                   cell_size=args.cell_size, body_radius=args.body_radius, margin=args.margin,
+                   cell_size=args.cell_size, body_radius=args.body_radius, body=args.body,
+                   margin=args.margin,
                    method=args.method, max_iterations=args.max_iterations, solver=args.solver,
                    max_vertices=args.max_vertices, jobs=args.jobs, ground=args.ground,
                    report=args.report,

@@ -29,6 +29,7 @@ class Settings:
     jobs: int = 0  # worker processes for the time windows; 0: one per available core
     ground: float | None = None
     ground_heights: object = None  # callable (x, z) -> height, for --ground meshes
+    skin: object = None  # usdlattice.types.Skin: the bound meshes are the body (default method)
 
 
 @dataclass
@@ -66,6 +67,8 @@ class Deformation:
     arap_solves: int = 1
     #: Processes that solved the lattices (see usdlattice.workers).
     jobs: int = 1
+    #: The skin fitted to the bones (usdlattice.solve.skin.SkinBody) when it was the body.
+    body: object = None
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

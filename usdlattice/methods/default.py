@@ -55,6 +55,7 @@ from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.feet import planted
 from usdlattice.solve.pose import refit
+from usdlattice.solve.skin import fit_skin, joint_reach
 from usdlattice.types import Motion, Obstacles
 
 from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
@@ -230,11 +231,12 @@ def _runs(mask: np.ndarray):
 class _Window:
     """One contact episode: its frames, lattice, targets and cached solvers."""
 
-    def __init__(self, frames, P, in_body, settings, up, ground):
+    def __init__(self, frames, P, in_body, settings, up, ground, body_radius=None):
         self.frames = frames
         sel = P[frames][:, in_body]
         lo, hi = sel.reshape(-1, 3).min(0), sel.reshape(-1, 3).max(0)
-        pad = settings.body_radius + 2 * settings.cell_size
+        rb = settings.body_radius if body_radius is None else body_radius
+        pad = rb + 2 * settings.cell_size
         self.lat = build(lo, hi, settings.cell_size, up, ground, pad=pad,
                          max_vertices=settings.max_vertices)
         self.V = self.lat.vertices()
@@ -339,7 +341,20 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     chained, in_body = joint_classes(P, motion.parents)
     ground = ground_height(P, in_body, up, settings)
     centers, radii = sphere_like(obstacles)
-    pen_before = frame_penetration(P, bones, obstacles, rb)
+    # the skin as the body: capsules that hold each bone's skin find the windows, the
+    # skinned points decide the depth (usdlattice.solve.skin)
+    skin = None if settings.skin is None else fit_skin(settings.skin, motion.world, bones)
+    rj = rb                       # body radius at the joints (anchors, nearness)
+    if skin is not None:
+        rb, rj = skin.reach[:, None], joint_reach(skin, motion.n_joints)[:, None]
+
+    def penetration(world_, cur_):
+        if skin is None:
+            return frame_penetration(cur_, bones, obstacles, rb)
+        return skin.frame_penetration(world_, obstacles)
+
+    rmax = float(np.max(rb)) if np.size(rb) else 0.0
+    pen_before = penetration(motion.world, P)
     animated = animated_mask(motion, anim_to_skel)
     notes = []
 
@@ -354,11 +369,11 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
         return Deformation(world=motion.world.copy(), Q=P.copy(), bones=bones, nonrigid=nonrigid,
                            chained=chained, in_body=in_body, solves=[solve], pen_before=pen_before,
                            pen_after=pen_before.copy(), ground=ground, iterations=0, notes=notes,
-                           timings=tm)
+                           timings=tm, body=skin)
     secs = motion.times / float(motion.tcps)
     w = temporal_weights(active, gap, secs)
-    windows = [_Window(fr, P, in_body, settings, up, ground) for fr in _runs(w > 0)]
-    jgap = _joint_gap(P, centers, radii, rb)
+    windows = [_Window(fr, P, in_body, settings, up, ground, rmax) for fr in _runs(w > 0)]
+    jgap = _joint_gap(P, centers, radii, rj)
     if ANCHOR_GAP >= 0:
         for win in windows:
             fr = win.frames
@@ -386,13 +401,17 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     residuals = []
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
-    push_cap = float(radii.max()) + rb + mg if radii.size else rb + mg
+    push_cap = float(radii.max()) + rmax + mg if radii.size else rmax + mg
     # workers fork here, each with a copy of the windows (see usdlattice.workers)
     pool = WindowPool(windows, settings.jobs)
     with pool:
         for it in range(max_it + 1):
             t0 = time.perf_counter()
-            depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
+            if skin is None:
+                depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
+            else:
+                depth, sparam = skin.penetration(world, centers, radii, mg)
+                tm["skin"] = skin.seconds
             # depth here already includes the margin (clearance)
             actual = depth - mg
             residuals.append(float(depth.max()) if depth.size else 0.0)
@@ -469,7 +488,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             if progress is not None:
                 progress("iterations", it + 1, max_it)
 
-    pen_after = frame_penetration(cur, bones, obstacles, rb)
+    pen_after = penetration(world, cur)
+    if skin is not None:
+        tm["skin"] = skin.seconds
     if pen_after.size and pen_after.max() > mg:
         f = int(np.argmax(pen_after.max(axis=1)))
         notes.append(f"best effort: {pen_after.max() * 100:.1f} cm of penetration remains (deepest "
@@ -492,7 +513,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                        in_body=in_body, solves=solves, pen_before=pen_before, pen_after=pen_after,
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
-                       jobs=pool.jobs)
+                       jobs=pool.jobs, body=skin)
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:

@@ -297,3 +297,39 @@ def fit_skin(skin: Skin, world: np.ndarray, bones: np.ndarray) -> SkinBody:
 
 
 __all__ = ["skin_points", "assign_bones", "dominant_joints", "SkinBody", "fit_skin"]
+
+
+def joint_reach(body: SkinBody, n_joints: int) -> np.ndarray:
+    """Body radius at each joint: the largest reach of the bones it ends, ``(J,) float``
+    (the largest reach of all for joints that end no bone)."""
+    r = np.zeros(n_joints)
+    for (a, b), x in zip(body.bones, body.reach):
+        r[a] = max(r[a], x)
+        r[b] = max(r[b], x)
+    if len(body.reach):
+        r[r == 0] = float(body.reach.max())
+    return r
+
+
+def skin_penetration(body: SkinBody, world_before: np.ndarray, world_after: np.ndarray,
+                     obstacles) -> dict:
+    """The skinned mesh's penetration before and after, as in the report.
+
+    Parameters
+    ----------
+    body : SkinBody
+    world_before, world_after : (F,J,4,4) float
+    obstacles : usdlattice.types.Obstacles
+
+    Returns
+    -------
+    dict
+        ``{"before": {"sum", "max", "frames"}, "after": {...}, "vertices": V}``: per frame and
+        obstacle the deepest skinned point (m), summed; the deepest; frames deeper than
+        ``PEN_FRAME_EPS``.
+    """
+    from .body import summarize
+
+    return {"before": summarize(body.frame_penetration(world_before, obstacles), K.PEN_FRAME_EPS),
+            "after": summarize(body.frame_penetration(world_after, obstacles), K.PEN_FRAME_EPS),
+            "vertices": body.skin.n_points}
