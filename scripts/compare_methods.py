@@ -22,7 +22,7 @@ def run(shot, method, solver, out):
     report = out / f"{shot.stem}.{method}.json"
     t0 = time.perf_counter()
     rc = cli(["apply", str(shot), "--out", str(out / method), "--report", str(report), "--quiet",
-              "--method", method, "--solver", solver, "--body-radius", "0.08"])
+              "--method", method, "--solver", solver, "--body-radius", "0.08", "--body", "capsules"])
     wall = time.perf_counter() - t0
     if rc != 0:
         raise SystemExit(f"apply failed on {shot}")

@@ -39,8 +39,9 @@ def source_hashes():
 
 def _apply(shot, out, *extra):
     report = out / "report.json"
+    # the capsule body on every shot (CesiumMan's skin as the body: tests/test_skin.py)
     rc = main(["apply", str(shot), "--out", str(out), "--report", str(report), "--quiet",
-               "--solver", SOLVER, *extra])
+               "--solver", SOLVER, "--body", "capsules", *extra])
     assert rc == 0
     return json.loads(report.read_text())
 

@@ -192,6 +192,15 @@ def test_cesiumman_skin_clears_the_sphere(tmp_path):
     assert d["before"] > 0.02 and sp["before"]["max"] == pytest.approx(d["before"], abs=1e-4)
     assert d["after"] <= 0.01 and sp["after"]["max"] <= 0.01
     _plausible(sk)
+    # `usdlattice evaluate` measures the skinned mesh the same way
+    from usdlattice.qa.evaluate import evaluate_stages
+
+    ev = evaluate_stages(str(SHOTS / "cesiumman_arm_sphere.usda"),
+                         str(tmp_path / "cesiumman_arm_sphere.deformed.usda"))["skeletons"][0]
+    for when in ("before", "after"):
+        for k in ("max", "sum"):
+            assert ev["skin_penetration_m"][when][k] == pytest.approx(sp[when][k], abs=1e-6)
+        assert ev["skin_penetration_m"][when]["frames"] == sp[when]["frames"]
 
 
 @requires_shared()

@@ -48,10 +48,11 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
             raise SkeletonError(f"{result}: has no {path} (or its animation {sd.anim.path}) to "
                                 "compare with the source")
         rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim).motion
-        res_P = rd.positions
+        res_W = rd.world
         if rd.n_frames != sd.motion.n_frames or not np.allclose(rd.times, sd.motion.times):
             # compare at the source's times
-            res_P = _resample(r_stage, r_info, r_skel, sd.motion.times)
+            res_W = _resample(r_stage, r_info, r_skel, sd.motion.times)
+        res_P = res_W[:, :, 3, :3]
         obst = scene.read_obstacles(s_stage, s_info, sd.motion.times, obstacles)
         P = sd.motion.positions
         bones, _ = rigid_bones(P, sd.motion.parents)
@@ -59,15 +60,28 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         ground = float(body_points(P, in_body)[..., sd.motion.up].min())
         m = evaluate(P, res_P, bones, obst, body_radius, sd.motion.up, ground, sd.motion.times,
                      s_info.tcps, in_body)
+        _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit)
         m.update({"skeleton": path, "frames": sd.motion.n_frames})
         out["skeletons"].append(m)
     return out
 
 
+def _measure_skin(m, skel_prim, sd, res_W, bones, obst, meters_per_unit):
+    """``m["skin_penetration_m"]``: the result's bound meshes (skinned with the source's and
+    the result's joints) against the obstacles, when meshes are bound."""
+    from usdlattice.solve.skin import fit_skin, skin_penetration
+    from usdlattice.usd.skin import read_skin
+
+    skin = read_skin(skel_prim, sd.motion.joints, meters_per_unit)
+    if skin is not None:
+        body = fit_skin(skin, sd.motion.world, bones)
+        m["skin_penetration_m"] = skin_penetration(body, sd.motion.world, res_W, obst)
+
+
 def _resample(stage, info, skel_prim, times):
     from usdlattice.usd.read import _sample_world
 
-    return _sample_world(stage, info, skel_prim, times)[:, :, 3, :3]
+    return _sample_world(stage, info, skel_prim, times)
 
 
 def format_table(result: dict) -> str:
@@ -82,6 +96,14 @@ def format_table(result: dict) -> str:
             f"  {'penetration sum (m)':<28}{b['sum']:>12.4f}{a['sum']:>12.4f}",
             f"  {'penetration max (m)':<28}{b['max']:>12.4f}{a['max']:>12.4f}",
             f"  {'frames > 5 mm':<28}{b['frames']:>12d}{a['frames']:>12d}",
+        ]
+        if "skin_penetration_m" in s:
+            sb, sa = s["skin_penetration_m"]["before"], s["skin_penetration_m"]["after"]
+            lines += [
+                f"  {'skin deepest vertex (m)':<28}{sb['max']:>12.4f}{sa['max']:>12.4f}",
+                f"  {'skin frames > 5 mm':<28}{sb['frames']:>12d}{sa['frames']:>12d}",
+            ]
+        lines += [
             f"  {'foot slip max (m)':<28}{'':>12}{s['foot_slip_m']['max']:>12.4f}",
             f"  {'plant shift max (m)':<28}{'':>12}{s['plant_shift_m']['max']:>12.4f}",
             f"  {'idle displacement (m)':<28}{'':>12}{s['idle_displacement_m']['mean']:>12.4f}",
