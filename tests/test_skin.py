@@ -125,63 +125,7 @@ def _plausible(sk):
     assert m["bone_length_change"]["max_relative"] <= 1e-4
 
 
-def _sphere_shot(asset, dest, push_out=0.0, depth=0.04):
-    """A shot over ``asset`` with one sphere beside the outermost skin point of the middle
-    frame, ``depth`` (m) into the skin; with ``push_out`` the meshes are pushed out along
-    their vertex normals by that much (an ``over`` on their points)."""
-    from pxr import Sdf, Usd, UsdGeom, Vt
-
-    from usdlattice.solve.skin import skin_points
-    from usdlattice.usd import read, skin
-
-    src = Usd.Stage.Open(str(asset))
-    layer = Sdf.Layer.CreateAnonymous(".usda")
-    stage = Usd.Stage.Open(layer)
-    stage.GetRootLayer().subLayerPaths.append(str(asset))
-    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond",
-                "startTimeCode", "endTimeCode", "defaultPrim"):
-        if src.HasAuthoredMetadata(key):
-            stage.SetMetadata(key, src.GetMetadata(key))
-    path = str(dest)
-    stage.GetRootLayer().Export(path)
-    stage = Usd.Stage.Open(path)
-    info = read.stage_info(stage, path)
-    (sp, ap), = read.select_skeletons(stage, path)[:1]
-    if push_out:
-        sk0 = skin.read_skin(sp, [], 1.0)  # (joints unused for the meshes' paths)
-        for mp in (sk0.meshes if sk0 else []):
-            mesh = UsdGeom.Mesh(stage.GetPrimAtPath(mp))
-            P = np.asarray(mesh.GetPointsAttr().Get(Usd.TimeCode.EarliestTime()), float)
-            cnt = np.asarray(mesh.GetFaceVertexCountsAttr().Get())
-            idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
-            N = np.zeros_like(P)
-            start = 0
-            for c in cnt:  # fan triangulation, area-weighted normals
-                f = idx[start:start + c]
-                for k in range(1, c - 1):
-                    n = np.cross(P[f[k]] - P[f[0]], P[f[k + 1]] - P[f[0]])
-                    N[f[[0, k, k + 1]]] += n
-                start += c
-            N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
-            mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(
-                (P + N * push_out / info.meters_per_unit).astype(np.float32)))
-    sd = read.read_skeleton(stage, info, sp, ap)
-    sk = skin.read_skin(sp, sd.motion.joints, info.meters_per_unit)
-    f = sd.motion.n_frames // 2
-    X = skin_points(sk, sd.motion.world[f:f + 1])[0]
-    height = float(np.ptp(X[:, info.up]))
-    r = 0.12 * height
-    mid = X.mean(axis=0)
-    horiz = [a for a in range(3) if a != info.up][0]
-    v = X[np.argmax(X[:, horiz])]           # the outermost point along one side
-    c = v.copy()
-    c[horiz] += r - depth
-    sph = UsdGeom.Sphere.Define(stage, "/Obstacles/Ball")
-    sph.CreateRadiusAttr(r / info.meters_per_unit)
-    sph.AddTranslateOp().Set(tuple(float(x) for x in c / info.meters_per_unit))
-    stage.GetRootLayer().Save()
-    assert np.linalg.norm(mid - c) > r  # the sphere is beside the body, not around it
-    return dest
+from skin_shots import sphere_shot as _sphere_shot  # noqa: E402  (scripts/skin_shots.py)
 
 
 @requires_shared()

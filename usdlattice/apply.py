@@ -311,16 +311,16 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
 
 
 def _read_body(sd, opts: Options, settings, say: _Say):
-    """The skin bound to the skeleton (None without one, or with ``--body capsules``); the
-    default method takes it as the body (``settings.skin``)."""
-    if opts.body == "capsules":
-        return None
+    """The skin bound to the skeleton (None without one), always measured; the default
+    method takes it as the body (``settings.skin``) unless ``--body capsules``."""
     from usdlattice.usd.skin import read_skin
 
     skin = read_skin(sd.settings_prim, sd.motion.joints, sd.meters_per_unit, say.once)
     if skin is None and opts.body == "skin":
         raise SettingsError(f"{sd.motion.skeleton}: --body skin, but no mesh with joint "
                             "influences is bound to this Skeleton; use --body capsules")
+    if opts.body == "capsules":
+        return skin
     if skin is not None and settings.method == "default":
         settings.skin = skin
     elif skin is not None and opts.body == "skin":
