@@ -149,6 +149,21 @@ def main(argv=None) -> int:
                       f"| {s.get('read', 0):.3f} | "
                       f"{s.get('constraints', 0):.3f} | {s.get('arap', 0):.3f} | "
                       f"{s.get('pose', 0):.3f} | {s.get('feet', 0):.3f} | {r['total_s']:.2f} |")
+        # the skin as the body against capsules, on the shots with bound meshes
+        print("\n## `apply` with the skin as the body against capsules (fresh process)\n")
+        print("| shot | body | wall (s) | slowest (s) | skinning (s) | iterations | skin / capsules |")
+        print("|---|---|---|---|---|---|---|")
+        for shot in shots:
+            if "cesiumman" not in shot.stem:
+                continue
+            rows = {b: bench_apply(shot, Path(tmp) / f"body_{b}", ["--body", b], a.runs)
+                    for b in ("capsules", "skin")}
+            if any("error" in r for r in rows.values()):
+                continue
+            for b, r in rows.items():
+                ratio = r["wall_s"] / rows["capsules"]["wall_s"]
+                print(f"| {r['shot']} | {b} | {r['wall_s']:.2f} | {r['wall_max_s']:.2f} | "
+                      f"{r['stages'].get('skin', 0):.3f} | {r['iterations']} | {ratio:.2f} |")
     return 0
 
 
