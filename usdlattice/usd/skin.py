@@ -15,7 +15,17 @@ from usdlattice.types import Skin
 
 
 def _bindings(skel_prim):
-    """``(cache, skel_query, [skinning queries])`` of the meshes bound to ``skel_prim``."""
+    """``(cache, skel_query, [skinning queries])`` of the meshes bound to ``skel_prim``.
+
+    USD's diagnostics here (a dangling ``skel:skeleton``, say) repeat what opening the
+    stage reported already, so they are kept out of the run's summary."""
+    from .read import captured_diagnostics
+
+    with captured_diagnostics([]):
+        return _find_bindings(skel_prim)
+
+
+def _find_bindings(skel_prim):
     from pxr import Usd, UsdSkel
 
     root = UsdSkel.Root.Find(skel_prim)
