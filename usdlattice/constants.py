@@ -79,3 +79,12 @@ ACCEL_RATIO_MAX = 1.25
 #: Largest drop of the hips below their source height (fraction of body height: 10 cm on a
 #: 1.7 m body).
 HIPS_DROP_FRAC = 0.06
+#: Skinning works on chunks of frames whose blended matrices stay within this many bytes.
+SKIN_CHUNK_BYTES = 64 * 2**20
+#: Fitted capsule radius of a bone: this percentile of its skin points' distances to it.
+SKIN_RADIUS_PERCENTILE = 98.0
+#: Source frames (evenly spaced) over which capsules are fitted to the skin.
+SKIN_FIT_FRAMES = 64
+#: The broad phase's capsule holds a bone's farthest skin point times this factor
+#: (linear blend skinning moves points relative to their bone as joints bend).
+SKIN_REACH_FACTOR = 1.25

@@ -67,9 +67,22 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
                                          sd.motion.parents, chained, in_body,
                                          sd.motion.times / float(s_info.tcps), sd.motion.up,
                                          ground, sd.motion.joints, rom_margin)
+        _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit)
         m.update({"skeleton": path, "frames": sd.motion.n_frames})
         out["skeletons"].append(m)
     return out
+
+
+def _measure_skin(m, skel_prim, sd, res_W, bones, obst, meters_per_unit):
+    """``m["skin_penetration_m"]``: the result's bound meshes (skinned with the source's and
+    the result's joints) against the obstacles, when meshes are bound."""
+    from usdlattice.solve.skin import fit_skin, skin_penetration
+    from usdlattice.usd.skin import read_skin
+
+    skin = read_skin(skel_prim, sd.motion.joints, meters_per_unit)
+    if skin is not None:
+        body = fit_skin(skin, sd.motion.world, bones)
+        m["skin_penetration_m"] = skin_penetration(body, sd.motion.world, res_W, obst)
 
 
 def _resample(stage, info, skel_prim, times):
@@ -90,6 +103,14 @@ def format_table(result: dict) -> str:
             f"  {'penetration sum (m)':<28}{b['sum']:>12.4f}{a['sum']:>12.4f}",
             f"  {'penetration max (m)':<28}{b['max']:>12.4f}{a['max']:>12.4f}",
             f"  {'frames > 5 mm':<28}{b['frames']:>12d}{a['frames']:>12d}",
+        ]
+        if "skin_penetration_m" in s:
+            sb, sa = s["skin_penetration_m"]["before"], s["skin_penetration_m"]["after"]
+            lines += [
+                f"  {'skin deepest vertex (m)':<28}{sb['max']:>12.4f}{sa['max']:>12.4f}",
+                f"  {'skin frames > 5 mm':<28}{sb['frames']:>12d}{sa['frames']:>12d}",
+            ]
+        lines += [
             f"  {'foot slip max (m)':<28}{'':>12}{s['foot_slip_m']['max']:>12.4f}",
             f"  {'plant shift max (m)':<28}{'':>12}{s['plant_shift_m']['max']:>12.4f}",
             f"  {'idle displacement (m)':<28}{'':>12}{s['idle_displacement_m']['mean']:>12.4f}",

@@ -1,0 +1,171 @@
+"""The skin as the body: reading bound meshes through UsdSkel, NumPy skinning checked
+against UsdSkel's own ComputeSkinnedPoints and Pixar's baked lbs result."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from helpers import SHARED, SHOTS, requires_shared
+
+USDSKEL = SHARED / "usdskel"
+
+
+def _read(path):
+    from usdlattice.usd import read, skin
+
+    st = read.open_stage(str(path), [])
+    info = read.stage_info(st, str(path))
+    (sp, ap), = read.select_skeletons(st, str(path))[:1]
+    sd = read.read_skeleton(st, info, sp, ap)
+    return st, info, sp, sd, skin.read_skin(sp, sd.motion.joints, info.meters_per_unit)
+
+
+@requires_shared()
+@pytest.mark.parametrize("name", ["shots/cesiumman_arm_sphere.usda", "usdskel/RiggedFigure.usdz",
+                                  "usdskel/lbs.usda"])
+def test_numpy_skinning_matches_usdskel(name):
+    from usdlattice.solve.skin import skin_points
+    from usdlattice.usd.skin import usdskel_skinned_points
+
+    st, info, sp, sd, sk = _read(SHARED / name)
+    assert sk is not None and sk.n_points > 0
+    X = skin_points(sk, sd.motion.world)
+    G = usdskel_skinned_points(st, sp, sd.motion.times, info.meters_per_unit)
+    size = float(np.ptp(G.reshape(-1, 3), axis=0).max())
+    assert X.shape == G.shape
+    assert np.abs(X - G).max() <= 1e-5 * size
+    # and the motion moves the skin (the check is not of a static pose)
+    assert np.abs(G - G[:1]).max() > 1e-3 * size
+
+
+@requires_shared()
+def test_numpy_skinning_matches_pixar_baked_lbs():
+    from pxr import Usd, UsdGeom
+
+    from usdlattice.solve.skin import skin_points
+
+    st, info, sp, sd, sk = _read(USDSKEL / "lbs.usda")
+    X = skin_points(sk, sd.motion.world) / info.meters_per_unit   # stage units
+    baked = Usd.Stage.Open(str(USDSKEL / "lbs.baked.usda"))
+    start = 0
+    checked = 0
+    for path, n in zip(sk.meshes, sk.counts):
+        prim = baked.GetPrimAtPath(path)
+        pts_attr = UsdGeom.PointBased(prim).GetPointsAttr()
+        for f, t in enumerate(sd.motion.times):
+            tc = Usd.TimeCode(float(t))
+            if not pts_attr.GetTimeSamples():
+                break
+            B = np.asarray(pts_attr.Get(tc), dtype=np.float64)
+            M = np.array(UsdGeom.XformCache(tc).GetLocalToWorldTransform(prim))
+            B = B @ M[:3, :3] + M[3, :3]
+            assert np.abs(X[f, start:start + n] - B).max() <= 1e-5 * max(np.ptp(B, axis=0).max(), 1)
+            checked += 1
+        start += n
+    assert checked >= len(sd.motion.times)
+
+
+@requires_shared()
+def test_fitted_capsules_hold_the_skin():
+    from usdlattice.solve.body import rigid_bones, segment_distance
+    from usdlattice.solve.skin import fit_skin, skin_points
+
+    _, _, _, sd, sk = _read(SHOTS / "cesiumman_arm_sphere.usda")
+    m = sd.motion
+    bones, _ = rigid_bones(m.positions, m.parents)
+    body = fit_skin(sk, m.world, bones)
+    assert np.all(body.vbone >= 0)
+    X = skin_points(sk, m.world)
+    P = m.positions
+    vb = body.vbone
+    d, _ = segment_distance(X, P[:, bones[vb, 0]], P[:, bones[vb, 1]])   # (F,V)
+    # every point within its bone's broad-phase reach at every frame; the fitted radius
+    # holds most of them and is a size of a limb, not of the body
+    assert np.all(d <= body.reach[vb][None] + 1e-9)
+    inside = (d <= body.radius[vb][None] + 1e-9).mean()
+    assert inside >= 0.95
+    height = float(np.ptp(P[..., m.up]))
+    assert 0.0 < body.radius.max() < 0.5 * height
+
+
+# --------------------------------------------------------------------------- the skin clears
+
+def _skin_after(shot, out, *extra):
+    """Apply (default body), return the report entry and the skinned mesh measured on the
+    written result: UsdSkel's own skinning of STEM.deformed.usda against the spheres."""
+    import json
+
+    from usdlattice.cli import main
+    from usdlattice.usd import read, scene
+    from usdlattice.usd.skin import usdskel_skinned_points
+
+    rep = out / "report.json"
+    assert main(["apply", str(shot), "--out", str(out), "--report", str(rep), "--quiet",
+                 *extra]) == 0
+    sk = json.loads(rep.read_text())["skeletons"][0]
+    deformed = out / (shot.stem + ".deformed.usda")
+    depths = {}
+    for which, path in (("before", shot), ("after", deformed)):
+        st = read.open_stage(str(path), [])
+        info = read.stage_info(st, str(path))
+        (sp, ap), = read.select_skeletons(st, str(path))[:1]
+        sd = read.read_skeleton(st, info, sp, ap)
+        X = usdskel_skinned_points(st, sp, sd.motion.times, info.meters_per_unit)
+        ob = scene.read_obstacles(st, info, sd.motion.times, None)
+        d = np.linalg.norm(X[:, :, None] - ob.centers[:, None], axis=-1)
+        depths[which] = float(np.max(np.where(ob.radii[:, None] > 0, ob.radii[:, None] - d, 0)))
+    return sk, depths
+
+
+def _plausible(sk):
+    m = sk["metrics"]
+    assert m["foot_slip_m"]["max"] <= 0.01
+    assert m["idle_displacement_m"]["mean"] <= 0.005
+    assert m["acceleration_ratio"] <= 1.25
+    assert m["bone_length_change"]["max_relative"] <= 1e-4
+
+
+from skin_shots import sphere_shot as _sphere_shot  # noqa: E402  (scripts/skin_shots.py)
+
+
+@requires_shared()
+def test_cesiumman_skin_clears_the_sphere(tmp_path):
+    sk, d = _skin_after(SHOTS / "cesiumman_arm_sphere.usda", tmp_path)
+    assert sk["body"]["kind"] == "skin" and sk["body"]["vertices"] > 1000
+    sp = sk["metrics"]["skin_penetration_m"]
+    assert d["before"] > 0.02 and sp["before"]["max"] == pytest.approx(d["before"], abs=1e-4)
+    assert d["after"] <= 0.01 and sp["after"]["max"] <= 0.01
+    _plausible(sk)
+    # `usdlattice evaluate` measures the skinned mesh the same way
+    from usdlattice.qa.evaluate import evaluate_stages
+
+    ev = evaluate_stages(str(SHOTS / "cesiumman_arm_sphere.usda"),
+                         str(tmp_path / "cesiumman_arm_sphere.deformed.usda"))["skeletons"][0]
+    for when in ("before", "after"):
+        for k in ("max", "sum"):
+            assert ev["skin_penetration_m"][when][k] == pytest.approx(sp[when][k], abs=1e-6)
+        assert ev["skin_penetration_m"][when]["frames"] == sp[when]["frames"]
+
+
+@requires_shared()
+def test_riggedfigure_skin_clears_a_sphere(tmp_path):
+    shot = _sphere_shot(USDSKEL / "RiggedFigure.usdz", tmp_path / "rigged_sphere.usda")
+    sk, d = _skin_after(shot, tmp_path / "out")
+    assert sk["body"]["kind"] == "skin"
+    assert d["before"] > 0.02
+    assert d["after"] <= 0.01
+    _plausible(sk)
+
+
+@requires_shared()
+def test_bulky_skin_wider_than_the_body_radius_clears(tmp_path):
+    shot = _sphere_shot(SHOTS / "cesiumman_arm_sphere.usda", tmp_path / "bulky.usda",
+                        push_out=0.1, depth=0.06)
+    sk, d = _skin_after(shot, tmp_path / "skin")
+    assert d["before"] > 0.05
+    assert d["after"] <= 0.01          # the skin as the body clears it
+    assert sk["body"]["kind"] == "skin"
+    # the limbs' fitted radii are wider than the default body radius (0.08 m)
+    radii = sorted(sk["body"]["radius_m_by_bone"].values())
+    assert radii[len(radii) // 2] > 0.08 + 0.02
+    _plausible(sk)
