@@ -634,3 +634,20 @@ def test_only_farm_imports_dask():
     assert not bad, "\n".join(bad)
     farm = [imp for imp, _ in _imports(PKG / "farm.py")]
     assert "distributed" in farm                          # the check can see an import
+
+
+def test_every_apply_option_is_a_batch_option_or_named_as_not_one():
+    """A new apply option that changes the layers must reach the shots and the
+    up-to-date check (apply.REQUEST_FIELDS); the rest are named here."""
+    from usdlattice.apply import REQUEST_FIELDS
+    from usdlattice.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    apply_dests = {a.dest for a in sub.choices["apply"]._actions}
+    batch_dests = {a.dest for a in sub.choices["batch"]._actions}
+    layers_unchanged = {"help", "stage", "out", "jobs", "report", "render", "movie", "force",
+                        "quiet", "debug"}
+    assert apply_dests - layers_unchanged == set(REQUEST_FIELDS)
+    assert set(REQUEST_FIELDS) | {"render", "quiet", "debug", "out", "jobs", "report",
+                                  "force"} <= batch_dests
+    assert "movie" not in batch_dests

@@ -22,9 +22,7 @@ A failed shot does not stop the others; the exit status is 1 if any failed.
 
 #: apply's options that batch takes as they are (the others are batch's own or, like
 #: --movie (one file) and --report (the batch's), do not apply to many shots).
-SHARED = ("skeletons", "obstacles", "obstacle_skeletons", "cell_size", "body_radius", "margin",
-          "method", "max_iterations", "solver", "max_vertices", "ground", "render", "quiet",
-          "debug")
+SHARED = ("render", "quiet", "debug")  # and every option of apply.REQUEST_FIELDS
 
 
 def add_parser(sub, apply_parser, positive_count) -> argparse.ArgumentParser:
@@ -47,8 +45,10 @@ def add_parser(sub, apply_parser, positive_count) -> argparse.ArgumentParser:
     b.add_argument("--force", action="store_true",
                    help="recompute shots that are up to date (and deform stages that contain "
                         "usdlattice output, as apply --force)")
+    from .apply import REQUEST_FIELDS
+
     for action in apply_parser._actions:  # argparse has no public way to share an option
-        if action.dest in SHARED:
+        if action.dest in SHARED or action.dest in REQUEST_FIELDS:
             b._add_action(action)
     return b
 
@@ -121,10 +121,9 @@ def _detail(e) -> str:
 def cmd_batch(args) -> int:
     from . import batch
 
-    options = {k: getattr(args, k) for k in ("skeletons", "obstacles", "obstacle_skeletons",
-                                              "cell_size", "body_radius", "margin", "method",
-                                              "max_iterations", "solver", "max_vertices",
-                                              "ground")}
+    from .apply import REQUEST_FIELDS
+
+    options = {k: getattr(args, k) for k in REQUEST_FIELDS}
     shots = batch.plan_shots(args.shots, args.out)
     lines = _Lines(args.quiet)
     try:

@@ -24,11 +24,13 @@ class Settings:
     margin: float = K.MARGIN
     method: str = "default"
     max_iterations: int = K.MAX_ITERATIONS
+    rom_margin: float = K.ROM_MARGIN_DEG  # degrees beyond the clip's own range of motion
     solver: str = "ours"
     max_vertices: int = K.MAX_VERTICES
     jobs: int = 0  # worker processes for the time windows; 0: one per available core
     ground: float | None = None
     ground_heights: object = None  # callable (x, z) -> height, for --ground meshes
+    skin: object = None  # usdlattice.types.Skin: the bound meshes are the body (default method)
 
 
 @dataclass
@@ -66,6 +68,8 @@ class Deformation:
     arap_solves: int = 1
     #: Processes that solved the lattices (see usdlattice.methods.workers).
     jobs: int = 1
+    #: The skin fitted to the bones (usdlattice.solve.skin.SkinBody) when it was the body.
+    body: object = None
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:
