@@ -163,7 +163,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
         ts = {}
         t0 = time.perf_counter()
         cb = None if progress is None else (lambda d, n=None: progress("read", d, None))
-        sd = read.read_skeleton(stage, info, skel_prim, anim_prim, cb)
+        sd = read.read_skeleton(stage, info, skel_prim, anim_prim, cb, warn=warn)
         ts["read"] = time.perf_counter() - t0
         settings, eff, enabled = _settings_for(sd, opts, warn)
         _warn_coarse_lattice(sd.motion, settings, warn)

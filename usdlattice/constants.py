@@ -39,3 +39,22 @@ LEG_RESERVE = 0.005
 PLANT_SHIFT_MIN = 1e-4
 #: Alternating projections when a plant is moved to where its hip can reach it.
 PLANT_PROJECTIONS = 64
+
+#: Unit roundoff of USD's scalar types (relative precision of one authored value):
+#: half 2^-11 (4.9e-4), float 2^-24 (6.0e-8), double 2^-53 (1.1e-16).
+PRECISION = {"half": 2.0 ** -11, "float": 2.0 ** -24, "double": 2.0 ** -53}
+#: The animation-values check (:func:`usdlattice.precision.anim_mismatch`): a composed
+#: entry may differ from UsdSkel's by this many ulps of the values it is made of (one
+#: ulp is twice the unit roundoff), relative to their magnitude...
+ANIM_VALUE_ULPS = 1.0
+#: ...plus this many ulps of float arithmetic (UsdSkel composes in float: 9 and 12 ulps
+#: measured on CesiumMan and RiggedFigure, whose quaternions are unit to 2-4 ulps).
+ANIM_ARITHMETIC_ULPS = 64.0
+#: A larger mismatch up to this relative size (quaternions stored with fewer digits
+#: than their type holds, or renormalised in a coarser type) warns; beyond it the
+#: values do not compose to UsdSkel's transforms and the animation is refused.
+ANIM_WARN_REL = 1e-2
+#: Recomposed world transforms (local times parent) agree with the originals to this
+#: relative size (of the transforms' magnitude, at least 1 m): float64 roundoff, far
+#: above it.
+RECOMPOSE_REL = 1e-9

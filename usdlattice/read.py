@@ -431,7 +431,8 @@ def _check_finite(name, arr, where):
         raise AnimationError(f"{where}: {name} contains NaN or inf; fix the animation data")
 
 
-def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -> SkeletonData:
+def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None,
+                  warn=None) -> SkeletonData:
     """World-space motion of one skeleton at every sample time of its animation.
 
     Parameters
@@ -441,6 +442,8 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
     skel_prim, anim_prim : Usd.Prim
     progress : callable, optional
         Called with the number of frames read so far.
+    warn : callable, optional
+        Receives one-line warnings (animation values off by more than their precision).
 
     Returns
     -------
@@ -507,6 +510,9 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
         raise SkeletonError(f"{spath}: restTransforms contains NaN or inf (joint {j}); fix the "
                             "Skeleton's restTransforms")
     rest_t, rest_r, rest_s = _decompose_rest(rest)
+    type_names = {n: (str(a.GetTypeName()) if a else "") for n, a in
+                  (("translations", tattr), ("rotations", rattr), ("scales", sattr))}
+    loose = None  # the worst mismatch beyond the types' precision (one warning)
     for f, t in enumerate(times):
         tc = Usd.TimeCode(t)
         vals = []
@@ -535,7 +541,9 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
             j = anim_joints[int(np.argmin(qn))]
             raise AnimationError(f"{apath}: zero or denormal rotation quaternion for joint {j} at "
                                  f"time {t:g}; fix the animation data")
-        _check_anim_values(anim_query, tc, tr[f], ro[f], sc[f], apath, t)
+        off = _check_anim_values(anim_query, tc, tr[f], ro[f], sc[f], apath, t, type_names)
+        if off is not None and (loose is None or off.rel > loose[0].rel):
+            loose = (off, t)
         xf = UsdGeom.XformCache(tc)
         # skeleton space times the Skeleton prim's own local-to-world: unlike
         # ComputeJointWorldTransforms this is also right for a Skeleton in an instance
@@ -560,8 +568,14 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None) -
             progress(f + 1)
     motion = Motion(skeleton=spath, animation=apath, times=times, joints=joints, parents=parents,
                     world=world, skel_world=skel_world, up=info.up, tcps=info.tcps)
-    type_names = {n: (str(a.GetTypeName()) if a else "") for n, a in
-                  (("translations", tattr), ("rotations", rattr), ("scales", sattr))}
+    if loose is not None and warn is not None:
+        off, t = loose
+        qn = float(np.abs(np.linalg.norm(ro, axis=-1) - 1.0).max(initial=0.0))
+        why = f"rotations are unit quaternions only to {qn:.2g}" if qn > off.tol / 4 else \
+            "beyond the precision of their types"
+        warn(f"{apath}: the animation values differ from UsdSkel's joint transforms by up to "
+             f"{off.rel:.2g} of their size ({off.part} of joint {anim_joints[off.joint]} at "
+             f"time {t:g}; their types allow {off.tol:.2g}: {why}); using UsdSkel's transforms")
     src = AnimSource(path=apath, joints=anim_joints, anim_to_skel=anim_to_skel, translations=tr,
                      rotations=ro, scales=sc, type_names=type_names)
     return SkeletonData(motion=motion, anim=src, rest_local=rest, meters_per_unit=mpu,
@@ -604,23 +618,32 @@ def _check_pose(world, skel_world, joints, spath, t, mpu):
 _IDENT = {3: np.zeros(3), 4: np.array([1.0, 0, 0, 0])}
 
 
-def _check_anim_values(anim_query, tc, t, q, s, apath, time):
-    """The components read must be what UsdSkel composes (else an override would differ)."""
+def _check_anim_values(anim_query, tc, t, q, s, apath, time, type_names=None):
+    """The components read must be what UsdSkel composes (else an override would differ).
+
+    Within the precision of the authored types (:mod:`usdlattice.precision`) returns
+    None; a small mismatch beyond it (data precision) returns the
+    :class:`~usdlattice.precision.Mismatch` for one warning; a larger one is refused.
+    """
     from .pose import compose
+    from .precision import anim_mismatch
 
     L = _matrices(anim_query.ComputeJointLocalTransforms(tc))
     if L.shape[0] != t.shape[0]:
         raise AnimationError(f"{apath}: UsdSkel cannot compute the animation at time {time:g} "
                              "(translations float3[], rotations quatf[], scales half3[] "
                              "expected); fix the attribute types")
-    M = compose(t, q, s)
-    tol = 1e-5 * max(1.0, float(np.abs(L[:, 3, :3]).max(initial=0.0)))
-    if not np.allclose(M, L, rtol=0.0, atol=tol):
+    worst = anim_mismatch(compose(t, q, s), L, t, s, type_names)
+    if worst.within_precision:
+        return None
+    if not worst.plausible:
         qn = np.abs(np.linalg.norm(q, axis=1) - 1.0)
         why = "rotations are not unit quaternions" if qn.max(initial=0.0) > 1e-4 else \
             "check the attribute types"
         raise AnimationError(f"{apath}: the animation values at time {time:g} do not compose to "
-                             f"UsdSkel's joint transforms ({why}); fix the animation data")
+                             f"UsdSkel's joint transforms (off by {worst.rel:.2g} of their size; "
+                             f"{why}); fix the animation data")
+    return worst
 
 
 def _decompose_rest(M: np.ndarray):
