@@ -54,7 +54,3 @@ ANIM_ARITHMETIC_ULPS = 64.0
 #: than their type holds, or renormalised in a coarser type) warns; beyond it the
 #: values do not compose to UsdSkel's transforms and the animation is refused.
 ANIM_WARN_REL = 1e-2
-#: Recomposed world transforms (local times parent) agree with the originals to this
-#: relative size (of the transforms' magnitude, at least 1 m): float64 roundoff, far
-#: above it.
-RECOMPOSE_REL = 1e-9
