@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench fuzz samples clean
+.PHONY: demo test bench fuzz samples client-check clean
 
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PY) -m venv $(VENV)
@@ -26,6 +26,24 @@ fuzz: $(STAMP)
 
 samples: $(STAMP)
 	$(BIN)/python scripts/make_samples.py
+
+# Blender (the bpy wheel, about 400 MB download, 1 GB installed) in its own venv; bpy 5.0
+# wheels are for Python 3.11 only. bpy bundles its own USD, so the check runs pxr here
+# and Blender there, in separate processes.
+CLIENT_VENV := .venv-client
+CLIENT_PY ?= $(shell command -v python3.11 2>/dev/null || echo $(PY))
+CLIENT_STAMP := $(CLIENT_VENV)/.installed
+BPY ?= bpy==5.0.1
+
+$(CLIENT_STAMP):
+	test -d $(CLIENT_VENV) || $(CLIENT_PY) -m venv $(CLIENT_VENV)
+	@$(CLIENT_VENV)/bin/python -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "make client-check: bpy 5.0 needs Python 3.11; rm -r $(CLIENT_VENV) and pass CLIENT_PY=/path/to/python3.11")'
+	$(CLIENT_VENV)/bin/python -m pip install -q --upgrade pip
+	$(CLIENT_VENV)/bin/python -m pip install -q '$(BPY)'
+	touch $(CLIENT_STAMP)
+
+client-check: $(STAMP) $(CLIENT_STAMP)
+	$(BIN)/python scripts/client_check.py --client-python $(CLIENT_VENV)/bin/python $(CLIENT_ARGS)
 
 clean:
 	rm -rf build

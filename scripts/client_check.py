@@ -6,7 +6,8 @@
 
 ``make client-check`` creates ``.venv-client`` (the ``bpy`` wheel: Blender as a Python
 module) and runs this script with the main ``.venv``. For each shot (default: every
-shot in ``../shared/data/shots``):
+shot in ``../shared/data/shots``, and the shot over the shared Blender export that
+``scripts/assets_table.py`` writes):
 
 1. ``usdlattice apply SHOT --out OUT/STEM`` (this environment's usdlattice, in a
    subprocess) writes ``STEM.deformed.usda``;
@@ -200,7 +201,14 @@ def main(argv=None):
     p.add_argument("--out", default=str(ROOT / "build" / "client-check"))
     p.add_argument("--json", help="also write the rows as JSON")
     a = p.parse_args(argv)
-    shots = [Path(s).resolve() for s in a.shots] or sorted(SHOTS.resolve().glob("*.usda"))
+    shots = [Path(s).resolve() for s in a.shots]
+    if not shots and SHOTS.is_dir():
+        # the shared shots, and the shot over the shared Blender export (Z-up, meters)
+        from assets_table import write_blender_walk_shot
+
+        Path(a.out).mkdir(parents=True, exist_ok=True)
+        shots = sorted(SHOTS.resolve().glob("*.usda")) + \
+            [write_blender_walk_shot(Path(a.out).resolve())]
     if not shots:
         print("client-check: error: no shots (../shared/data/shots is absent)", file=sys.stderr)
         return 1

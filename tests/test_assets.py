@@ -1,0 +1,203 @@
+"""Real assets of any layout (issue 13, parts 1 and 3), read in place from ../shared/data.
+
+* Every file under ``usdskel/`` and ``motions/`` with an animation reads without error
+  or warning, as UsdSkel composes it (lbs.usda too: no metersPerUnit authored), and
+  the facts the README's Assets table states (``scripts/assets_table.py``) hold.
+* A DCC export runs end to end: a shot over ``usdskel/blender_walk.usda`` (Blender 5.0.1:
+  no SkelRoot, Z-up, meters, time codes 1-195 at 24 per second, time-sampled xformOps
+  above the Skeleton) with the shared walk shot's sphere, in the export's frame, meets
+  the bounds tests/test_shots.py asserts for the shared shots.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import stagebuilder as sb
+from usdlattice import read
+from usdlattice.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+ASSETS = ["usdskel/CesiumMan.usdz", "usdskel/RiggedFigure.usdz", "usdskel/blender_walk.usda",
+          "usdskel/lbs.usda", "usdskel/lbs.baked.usda", "motions/bandai_walk.usda",
+          "motions/bandai_punch_left.usda", "motions/bandai_kick_spin.usda",
+          "motions/cmu_02_01_walk.usda"]
+#: (metersPerUnit, authored?, upAxis, timeCodesPerSecond, first and last time code, joints,
+#: skinned meshes), as the README's Assets table states them
+FACTS = {
+    "usdskel/CesiumMan.usdz": (1.0, True, "Y", 24.0, (1, 48), 19, 1),
+    "usdskel/RiggedFigure.usdz": (1.0, True, "Y", 24.0, (0, 30), 19, 1),
+    "usdskel/blender_walk.usda": (1.0, True, "Z", 24.0, (1, 195), 22, 0),
+    "usdskel/lbs.usda": (0.01, False, "Y", 24.0, (1, 30), 3, 7),
+    "usdskel/lbs.baked.usda": (0.01, False, "Y", 24.0, (1, 30), 3, 0),
+    "motions/bandai_walk.usda": (0.01, True, "Y", 30.0, (0, 194), 22, 0),
+    "motions/bandai_punch_left.usda": (0.01, True, "Y", 30.0, (0, 223), 22, 0),
+    "motions/bandai_kick_spin.usda": (0.01, True, "Y", 30.0, (0, 357), 22, 0),
+    "motions/cmu_02_01_walk.usda": (0.056444, True, "Y", 120.005, (0, 342), 31, 0),
+}
+
+
+def _assets_table():
+    spec = importlib.util.spec_from_file_location("assets_table", ROOT / "scripts" /
+                                                  "assets_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _shared_every(name):
+    return sb.need_shared(*name.split("/"))
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=_shared_every(n)) for n in ASSETS])
+def test_every_shared_asset_reads_as_usdskel_composes_it(name):
+    path = sb.shared(*name.split("/"))
+    stage = read.open_stage(str(path))
+    info = read.stage_info(stage, str(path))
+    (sk, an), = read.select_skeletons(stage, str(path))
+    warnings = []
+    sd = read.read_skeleton(stage, info, sk, an, warn=warnings.append)
+    assert warnings == []  # within the precision of the values' types
+    assert sd.anim.type_names == {"translations": "float3[]", "rotations": "quatf[]",
+                                  "scales": "half3[]"}
+    W, times = sb.usd_joint_world(str(path), sd.motion.skeleton)
+    np.testing.assert_array_equal(sd.motion.times, times)
+    np.testing.assert_allclose(sd.motion.world[..., 3, :3], W[..., 3, :3] * info.meters_per_unit,
+                               rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=_shared_every(n)) for n in ASSETS])
+def test_assets_table_facts(name):
+    row = _assets_table().describe(sb.shared(*name.split("/")))
+    mpu, authored, up, tcps, (t0, t1), joints, meshes = FACTS[name]
+    assert row["metersPerUnit"] == pytest.approx(mpu, rel=1e-12)
+    assert row["metersPerUnit_authored"] is authored
+    assert (row["upAxis"], row["timeCodesPerSecond"]) == (up, tcps)
+    assert row["times"] == [t0, t1] and row["joints"] == joints
+    assert row["skinned_meshes"] == meshes
+    # the values compose to UsdSkel's transforms within float arithmetic (1e-6 of their size)
+    assert row["mismatch_rel"] < 2e-6 and row["read_warnings"] == []
+
+
+@sb.need_shared("usdskel", "blender_walk.usda")
+def test_blender_export_layout_is_what_the_readme_says():
+    row = _assets_table().describe(sb.shared("usdskel", "blender_walk.usda"))
+    assert row["skel_root"] is False and row["xform_above"] == "time-sampled"
+    assert row["obstacles"] == 0
+
+
+@sb.need_shared("usdskel", "blender_walk.usda")
+@sb.need_shared("motions", "bandai_walk.usda")
+def test_blender_export_is_the_bandai_walk():
+    """Blender's BVH import (scale 0.01) and USD export kept the motion: the same joint
+    positions as the Bandai walk in cm/Y-up, to 2e-6 m (measured), once Y-up is Z-up."""
+    def positions(p):
+        stage = read.open_stage(str(p))
+        (sk, an), = read.select_skeletons(stage, str(p))
+        return read.read_skeleton(stage, read.stage_info(stage, str(p)), sk, an).motion
+
+    b = positions(sb.shared("usdskel", "blender_walk.usda"))
+    w = positions(sb.shared("motions", "bandai_walk.usda"))
+    np.testing.assert_array_equal(b.times, w.times + 1.0)
+    assert [j.split("/")[-1] for j in b.joints] == [j.split("/")[-1] for j in w.joints]
+    P = w.positions
+    np.testing.assert_allclose(b.positions, np.stack([P[..., 0], -P[..., 2], P[..., 1]], -1),
+                               rtol=0, atol=1e-5)
+    assert b.up == 2 and b.tcps == 24.0
+
+
+# --------------------------------------------------------------------------- the DCC shot
+def _hashes():
+    return {p: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sb.SHARED.rglob("*") if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def blender_shot(tmp_path_factory):
+    """The Blender walk with the shared walk shot's sphere, default and paper methods."""
+    if not sb.shared("usdskel", "blender_walk.usda").exists():
+        pytest.skip("real test data ../shared/data/usdskel/blender_walk.usda not found")
+    before = _hashes()
+    d = tmp_path_factory.mktemp("blender_walk")
+    shot = _assets_table().write_blender_walk_shot(d, sb.SHARED)
+    out = {"shot": shot, "dir": d, "hashes": before}
+    for method in ("default", "paper"):
+        report = d / f"{method}.json"
+        rc = main(["apply", str(shot), "--out", str(d / method), "--report", str(report),
+                   "--quiet", "--method", method])
+        assert rc == 0
+        out[method] = json.loads(report.read_text())
+    return out
+
+
+def test_blender_shot_is_the_shared_walk_shot_in_blender_units(blender_shot):
+    """The sphere is where the shared walk shot has it: the source penetrates it as
+    deeply (9.1 cm, 17 frames) although the clip is in meters, Z-up, from time 1."""
+    from pxr import Sdf
+
+    layer = Sdf.Layer.FindOrOpen(str(blender_shot["shot"]))
+    assert layer.pseudoRoot.GetInfo("metersPerUnit") == 1.0
+    assert layer.pseudoRoot.GetInfo("upAxis") == "Z"
+    assert layer.timeCodesPerSecond == 24 and layer.startTimeCode == 1
+    pen = blender_shot["default"]["skeletons"][0]["penetration_m"]["before"]
+    if sb.shared("shots", "walk_still_sphere.usda").exists():
+        d = blender_shot["dir"] / "shared"
+        assert main(["apply", str(sb.shared("shots", "walk_still_sphere.usda")), "--out", str(d),
+                     "--report", str(d / "r.json"), "--quiet"]) == 0
+        ref = json.loads((d / "r.json").read_text())["skeletons"][0]["penetration_m"]["before"]
+        assert pen["max"] == pytest.approx(ref["max"], abs=1e-4)
+        assert pen["frames"] == ref["frames"]
+    assert 0.08 < pen["max"] < 0.10 and pen["frames"] == 17
+
+
+def test_blender_shot_meets_the_shared_shots_bounds(blender_shot):
+    sk = blender_shot["default"]["skeletons"][0]
+    m = sk["metrics"]
+    assert sk["frames"] == 195 and sk["joints"] == 22
+    assert sk["penetration_m"]["before"]["max"] > 0.05
+    assert sk["penetration_m"]["after"]["max"] <= 0.01
+    assert m["foot_slip_m"]["max"] <= 0.01
+    assert m["idle_displacement_m"]["mean"] <= 0.005
+    assert m["acceleration_ratio"] <= 1.25
+    assert m["bone_length_change"]["max_relative"] < 1e-4
+    paper = blender_shot["paper"]["skeletons"][0]
+    assert paper["penetration_m"]["after"]["sum"] < 0.9 * paper["penetration_m"]["before"]["sum"]
+    assert paper["metrics"]["bone_length_change"]["max_relative"] < 1e-4
+
+
+def test_blender_shot_leaves_the_sources_unchanged(blender_shot):
+    assert _hashes() == blender_shot["hashes"]
+
+
+def test_blender_shot_reads_back_as_the_solver_left_it(blender_shot):
+    """STEM.deformed.usda read back with UsdSkel gives the solver's joints (1e-4 m); the
+    written layers keep the export's units, axis and time codes."""
+    from pxr import Sdf
+
+    from usdlattice.apply import _deform_canonical  # Z-up deforms in the internal Y-up frame
+    from usdlattice.avoid import Settings
+
+    shot = blender_shot["shot"]
+    stage = read.open_stage(str(shot))
+    info = read.stage_info(stage, str(shot))
+    (sk, an), = read.select_skeletons(stage, str(shot))
+    sd = read.read_skeleton(stage, info, sk, an)
+    res = _deform_canonical(sd.motion, read.read_obstacles(stage, info, sd.motion.times),
+                            Settings(), sd.anim.anim_to_skel, None)
+    root = blender_shot["default"]["outputs"]["root"]
+    st2 = read.open_stage(root)
+    sd2 = read.read_skeleton(st2, read.stage_info(st2, root),
+                             st2.GetPrimAtPath(sd.motion.skeleton), st2.GetPrimAtPath(sd.anim.path))
+    assert np.abs(sd2.motion.positions - res.world[:, :, 3, :3]).max() < 1e-4
+    np.testing.assert_array_equal(sd2.motion.times, np.arange(1.0, 196.0))
+    anim = Sdf.Layer.FindOrOpen(blender_shot["default"]["outputs"]["anim"])
+    assert anim.pseudoRoot.GetInfo("upAxis") == "Z"
+    assert anim.pseudoRoot.GetInfo("metersPerUnit") == 1.0
+    assert anim.timeCodesPerSecond == 24
+    assert list(anim.ListTimeSamplesForPath(f"{sd.anim.path}.rotations")) == \
+        list(np.arange(1.0, 196.0))
