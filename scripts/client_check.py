@@ -212,6 +212,8 @@ def main(argv=None):
     if not shots:
         print("client-check: error: no shots (../shared/data/shots is absent)", file=sys.stderr)
         return 1
+    # absolute, not resolved: the venv's python is a symlink to the base interpreter
+    a.client_python = os.path.abspath(a.client_python)
     if not Path(a.client_python).exists():
         print(f"client-check: error: {a.client_python} not found; run make client-check",
               file=sys.stderr)
