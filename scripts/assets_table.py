@@ -31,8 +31,8 @@ BLENDER_WALK_SPHERE = ((0.38, 0.0, 1.15), 0.25)
 def write_blender_walk_shot(out_dir, data=DATA) -> Path:
     """A shot over the shared Blender export: the walk sublayered untouched, plus the
     still sphere of the shared walk shot at the left shoulder's path (meters, Z-up)."""
-    from usdlattice import read
-    from usdlattice.samples import write_sphere_shot
+    from usdlattice.usd import read, scene
+    from samplegen import write_sphere_shot
 
     src = Path(data).joinpath(*BLENDER_WALK).resolve()
     stage = read.open_stage(str(src))
@@ -47,9 +47,9 @@ def describe(path) -> dict:
     import numpy as np
     from pxr import Usd, UsdGeom, UsdSkel
 
-    from usdlattice import read
-    from usdlattice.pose import compose
-    from usdlattice.precision import anim_mismatch
+    from usdlattice.usd import read, scene
+    from usdlattice.solve.pose import compose
+    from usdlattice.usd.precision import anim_mismatch
 
     path = str(path)
     stage = read.open_stage(path)
@@ -66,7 +66,7 @@ def describe(path) -> dict:
     warnings = []
     sd = read.read_skeleton(stage, info, skel_prim, anim_prim, warn=warnings.append)
     # obstacles as apply finds them (a sphere skinned by the skeleton is not one)
-    row["obstacles"] = len(read.read_obstacles(stage, info, sd.motion.times[:1]).names)
+    row["obstacles"] = len(scene.read_obstacles(stage, info, sd.motion.times[:1]).names)
     root = UsdSkel.Root.Find(skel_prim)
     above = []
     p = skel_prim.GetParent()

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import stagebuilder as sb
-from usdlattice import read
+from usdlattice.usd import read, scene
 from usdlattice.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -180,14 +180,14 @@ def test_blender_shot_reads_back_as_the_solver_left_it(blender_shot):
     from pxr import Sdf
 
     from usdlattice.apply import _deform_canonical  # Z-up deforms in the internal Y-up frame
-    from usdlattice.avoid import Settings
+    from usdlattice.methods import Settings
 
     shot = blender_shot["shot"]
     stage = read.open_stage(str(shot))
     info = read.stage_info(stage, str(shot))
     (sk, an), = read.select_skeletons(stage, str(shot))
     sd = read.read_skeleton(stage, info, sk, an)
-    res = _deform_canonical(sd.motion, read.read_obstacles(stage, info, sd.motion.times),
+    res = _deform_canonical(sd.motion, scene.read_obstacles(stage, info, sd.motion.times),
                             Settings(), sd.anim.anim_to_skel, None)
     root = blender_shot["default"]["outputs"]["root"]
     st2 = read.open_stage(root)

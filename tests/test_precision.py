@@ -19,10 +19,10 @@ import pytest
 
 import stagebuilder as sb
 from helpers import run_cli
-from usdlattice import read
+from usdlattice.usd import read, scene
 from usdlattice.constants import ANIM_WARN_REL
 from usdlattice.errors import AnimationError
-from usdlattice.precision import anim_mismatch, relative_tolerances, type_precision
+from usdlattice.usd.precision import anim_mismatch, relative_tolerances, type_precision
 
 SCHEMA_TYPES = {"translations": "float3[]", "rotations": "quatf[]", "scales": "half3[]"}
 
@@ -38,7 +38,7 @@ def robot(units=0.1, norm_error=0.0, seed=13, frames=24) -> sb.Clip:
     per unit), rotations far from identity, scales far from 1. The quaternions are then
     scaled by ``1 + e`` with ``e`` uniform in ``±norm_error`` per joint and frame.
     """
-    from usdlattice.pose import compose, decompose, quat_to_matrix
+    from usdlattice.solve.pose import compose, decompose, quat_to_matrix
 
     fig = sb.figure(times=np.arange(frames, dtype=float))
     W = fig.skel_space()  # (F,J,4,4) meters, identity frames
@@ -83,7 +83,7 @@ def usdskel_mismatch(path):
     and UsdSkel's local transforms: (absolute, relative to the values' size)."""
     from pxr import Usd, UsdSkel
 
-    from usdlattice.pose import compose
+    from usdlattice.solve.pose import compose
 
     stage = Usd.Stage.Open(str(path))
     anim = UsdSkel.Animation(stage.GetPrimAtPath("/Character/Skel/Anim"))
@@ -172,10 +172,10 @@ def test_float_robot_loads_quietly_and_deforms(tmp_path, capsys, norm_error, lo,
     # read back, the result is the solver's pose to 0.1 mm plus what UsdSkel's composition
     # of not-quite-unit quaternions moves: the mismatch times the body's size (1.7 m);
     # measured 1.6e-5 m and 3.1e-4 m
-    from usdlattice.avoid import Settings, deform
+    from usdlattice.methods import Settings, deform
 
     stage = read.open_stage(str(path))
-    obst = read.read_obstacles(stage, read.stage_info(stage, str(path)), sd.motion.times)
+    obst = scene.read_obstacles(stage, read.stage_info(stage, str(path)), sd.motion.times)
     res = deform(sd.motion, obst, Settings(), sd.anim.anim_to_skel)
     back, _ = _read(tmp_path / "out" / "robot.deformed.usda")
     assert np.abs(back.motion.positions - res.world[:, :, 3, :3]).max() <= 1e-4 + mis_rel * 1.7
@@ -287,7 +287,7 @@ def test_half_rotations_are_not_composed_by_usdskel(tmp_path, capsys):
 
 def test_check_is_relative_to_each_joints_values():
     """A joint with translations 1e4 times another's is judged against its own size."""
-    from usdlattice.pose import compose
+    from usdlattice.solve.pose import compose
 
     rng = np.random.default_rng(1)
     t = np.array([[0.01, 0.02, 0.0], [300.0, -120.0, 40.0]])

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constants import ZERO_BONE
+from usdlattice.constants import ZERO_BONE
 
 
 # --------------------------------------------------------------------------- quaternions
@@ -441,7 +441,7 @@ def refit(world: np.ndarray, Q: np.ndarray, parents: np.ndarray, chained: np.nda
     parents : (J,) int
         Parents come before children.
     chained : (J,) bool
-        See :func:`usdlattice.body.joint_classes`.
+        See :func:`usdlattice.solve.body.joint_classes`.
     animated : (J,) bool, optional
         Joints the animation drives; others keep their local rotation.
     plan : RefitPlan, optional

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .constants import ANIM_ARITHMETIC_ULPS, ANIM_VALUE_ULPS, ANIM_WARN_REL, PRECISION
+from usdlattice.constants import ANIM_ARITHMETIC_ULPS, ANIM_VALUE_ULPS, ANIM_WARN_REL, PRECISION
 
 
 def type_precision(type_name: str | None) -> float:
