@@ -8,7 +8,8 @@ the shot over the Blender export that ``write_blender_walk_shot`` writes (the sp
 (and whether it is authored), up axis, time codes per second and range, joints, the
 SkelAnimation's value types and how far they compose from UsdSkel's own joint
 transforms (relative, the reader's check), skinned meshes, sphere obstacles, and what ``usdlattice
-apply`` does with it (penetration before -> after, from its report). Nothing is edited
+apply`` does with it (the body's penetration before -> after, from its report: the
+bound skin's where meshes are bound, else the capsules'). Nothing is edited
 by hand.
 """
 from __future__ import annotations
@@ -120,8 +121,11 @@ def run_apply(path, out_dir) -> dict:
     out = {"exit": rc}
     if rc == 0 and report.exists():
         sk = json.loads(report.read_text())["skeletons"][0]
-        out.update({"pen_before_m": sk["penetration_m"]["before"]["max"],
-                    "pen_after_m": sk["penetration_m"]["after"]["max"],
+        # the body's penetration: the bound skin's where it is the body, else the capsules'
+        body = sk.get("body", {}).get("kind", "capsules")
+        pen = sk["metrics"]["skin_penetration_m"] if body == "skin" else sk["penetration_m"]
+        out.update({"body": body, "pen_before_m": pen["before"]["max"],
+                    "pen_after_m": pen["after"]["max"],
                     "foot_slip_m": sk["metrics"]["foot_slip_m"]["max"]})
     return out
 
@@ -175,7 +179,8 @@ def markdown(rs) -> str:
         elif r["obstacles"] == 0:
             res = "runs (no obstacles: unchanged)"
         else:
-            res = (f"runs: {a['pen_before_m'] * 100:.1f} -> {a['pen_after_m'] * 100:.1f} cm, "
+            res = (f"runs: {a['pen_before_m'] * 100:.1f} -> {a['pen_after_m'] * 100:.1f} cm"
+                   f"{' (skin)' if a['body'] == 'skin' else ''}, "
                    f"slip {a['foot_slip_m'] * 1000:.1f} mm")
         lines.append(f"| {r['name']} | {_layout(r)} | {mpu} | {r['upAxis']} | "
                      f"{r['times'][0]:g}-{r['times'][1]:g} @{r['timeCodesPerSecond']:g}/s "

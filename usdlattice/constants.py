@@ -1,10 +1,21 @@
-"""Tolerances and defaults, in one place (meters unless stated)."""
+"""Tolerances and defaults, in one place (meters unless stated).
+
+Lengths of the method are given for a character of ``REFERENCE_HEIGHT``; a character
+of another size uses them times its own height over it (:func:`usdlattice.solve.feet.length_scale`),
+so a 12 cm toy and a giant are treated alike. Those are marked "(scaled)" below.
+"""
+
+#: Height (m) of the tallest joint above the ground over the clip at which the lengths
+#: marked "(scaled)" are given (an adult's head joint; the shared clips measure 1.2-1.6 m).
+REFERENCE_HEIGHT = 1.5
 
 #: Default lattice cell edge (m), from the paper.
 CELL_SIZE = 0.1
 #: Default capsule radius around rigid bones (m).
 BODY_RADIUS = 0.08
-#: Default clearance margin added beyond sphere radius + body radius (m).
+#: Default clearance margin added beyond sphere radius + body radius (m), with the default
+#: body radius; with another ``--body-radius`` the default margin is ``MARGIN / BODY_RADIUS``
+#: of it (an eighth).
 MARGIN = 0.01
 #: Default avoidance iterations for the default method.
 MAX_ITERATIONS = 16
@@ -19,9 +30,10 @@ RIGID_REL_TOL = 1e-3
 RIGID_ABS_TOL = 1e-4
 #: Bones shorter than this (m) are zero-length: no capsule, no aim constraint.
 ZERO_BONE = 1e-4
-#: Penetration below this depth (m) counts as none when counting penetrating frames.
+#: Penetration below this depth (m, scaled) counts as none when counting penetrating frames.
 PEN_FRAME_EPS = 0.005
-#: Bodies farther than this (m) from every obstacle are "idle" for the idle-displacement metric.
+#: Bodies farther than this (m, scaled) from every obstacle are "idle" for the idle-displacement
+#: metric, and take no deformation in the default method.
 IDLE_DISTANCE = 0.25
 #: Displacements below this (m) are treated as no deformation (source values are kept verbatim).
 UNTOUCHED_EPS = 1e-7
@@ -29,21 +41,57 @@ UNTOUCHED_EPS = 1e-7
 PLANT_HEIGHT_FRAC = 0.06
 #: Foot plant detection: speed, in body heights per second.
 PLANT_SPEED_FRAC = 0.35
-#: Floor of the source's mean joint acceleration in the acceleration ratio (m/s^2).
+#: Floor of the source's mean joint acceleration in the acceleration ratio (m/s^2, scaled).
 ACCEL_FLOOR = 1.0
 
 #: Fraction of a leg's length kept in reserve when a plant must move so that its
 #: hip can reach it (a fully straight leg has no room for the IK).
 LEG_RESERVE = 0.005
-#: Plant offsets shorter than this (m) are dropped: the plant stays exactly.
+#: Plant offsets shorter than this (m, scaled) are dropped: the plant stays exactly.
 PLANT_SHIFT_MIN = 1e-4
+#: Penetration below this (m, scaled) gets no new target in the default method.
+TARGET_MIN_DEPTH = 1e-4
 #: Alternating projections when a plant is moved to where its hip can reach it.
 PLANT_PROJECTIONS = 64
 
+#: A knee or elbow counts as bent beyond this (degrees); a reversal needs both the source's
+#: and the result's bends beyond it.
+HINGE_BEND_DEG = 15.0
+#: A joint is a hinge by its motion when it bends beyond HINGE_BEND_DEG on at least this
+#: fraction of the clip, always to one side of one plane of its parent's frame.
+HINGE_MIN_FRACTION = 0.05
+#: ...its bend normals stay within acos(HINGE_PLANE_COS) of their mean (one plane), and it
+#: goes from nearly straight (at most HINGE_STRAIGHT_DEG) to flexed (HINGE_FLEX_DEG or more).
+HINGE_PLANE_COS = 0.9
+HINGE_STRAIGHT_DEG = 30.0
+HINGE_FLEX_DEG = 45.0
+#: A clamped hinge is kept this far (degrees) on its own side of its hinge plane.
+HINGE_EPS_DEG = 1.0
+#: Largest change (degrees) of a joint's twist about its own bone from the source's.
+TWIST_LIMIT_DEG = 30.0
+#: Default widening (degrees) of the clip's own range of motion (``--rom-margin``).
+ROM_MARGIN_DEG = 30.0
+#: Plausibility bounds of a result, as ratios to the source's own: largest one-frame joint
+#: acceleration, fastest joint speed (the mean acceleration bound is ACCEL_RATIO_MAX).
+PEAK_ACCEL_RATIO_MAX = 1.5
+PEAK_SPEED_RATIO_MAX = 1.5
+ACCEL_RATIO_MAX = 1.25
+#: Largest drop of the hips below their source height (fraction of body height: 10 cm on a
+#: 1.7 m body).
+HIPS_DROP_FRAC = 0.06
+#: Skinning works on chunks of frames whose blended matrices stay within this many bytes.
+SKIN_CHUNK_BYTES = 64 * 2**20
+#: Fitted capsule radius of a bone: this percentile of its skin points' distances to it.
+SKIN_RADIUS_PERCENTILE = 98.0
+#: Source frames (evenly spaced) over which capsules are fitted to the skin.
+SKIN_FIT_FRAMES = 64
+#: The broad phase's capsule holds a bone's farthest skin point times this factor
+#: (linear blend skinning moves points relative to their bone as joints bend).
+SKIN_REACH_FACTOR = 1.25
 #: Unit roundoff of USD's scalar types (relative precision of one authored value):
 #: half 2^-11 (4.9e-4), float 2^-24 (6.0e-8), double 2^-53 (1.1e-16).
 PRECISION = {"half": 2.0 ** -11, "float": 2.0 ** -24, "double": 2.0 ** -53}
-#: The animation-values check (:func:`usdlattice.precision.anim_mismatch`): a composed
+#: The animation-values check (:func:`usdlattice.usd.precision.anim_mismatch`): a composed
 #: entry may differ from UsdSkel's by this many ulps of the values it is made of (one
 #: ulp is twice the unit roundoff), relative to their magnitude...
 ANIM_VALUE_ULPS = 1.0

@@ -53,8 +53,9 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
 from usdlattice.solve.lattice import build, deform_points
-from usdlattice.solve.feet import planted
+from usdlattice.solve.feet import length_scale, planted
 from usdlattice.solve.pose import refit
+from usdlattice.solve.skin import fit_skin, joint_reach
 from usdlattice.types import Motion, Obstacles
 
 from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
@@ -109,11 +110,12 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
     return out
 
 
-#: Body joints farther than this from every obstacle surface (m) anchor their lattice
-#: cells at rest, so the deformation stays local (negative: off).
+#: Body joints farther than this from every obstacle surface (m, scaled with the
+#: character: see constants.REFERENCE_HEIGHT) anchor their lattice cells at rest, so the
+#: deformation stays local (negative: off).
 ANCHOR_GAP = 0.2
-#: Joints within this of an obstacle take the window's deformation in full; beyond
-#: IDLE_DISTANCE (0.25 m) not at all (see _nearness).
+#: Joints within this (m, scaled) of an obstacle take the window's deformation in full;
+#: beyond IDLE_DISTANCE (0.25 m, scaled) not at all (see _nearness).
 NEAR_GAP = 0.1
 #: Share of a plant's shortfall (the push its hip cannot follow) that the whole
 #: body moves by at the next iteration.
@@ -150,7 +152,7 @@ def _nearness(jgap, bones, g):
     Parameters
     ----------
     jgap : (F,J) float
-        Joint gaps (:func:`_joint_gap`).
+        Joint gaps (:func:`_joint_gap`), in units of a ``REFERENCE_HEIGHT`` character.
     bones : (B,2) int
     g : (F,B,S) float
         Capsule gaps (:func:`usdlattice.solve.body.sphere_gaps`).
@@ -184,7 +186,7 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> n
     ----------
     active : (F,) bool
     gap : (F,) float
-        Body-to-obstacle gap of the source (m).
+        Body-to-obstacle gap of the source (m, in units of a ``REFERENCE_HEIGHT`` character).
     secs : (F,) float
         Sample times in seconds.
 
@@ -230,11 +232,12 @@ def _runs(mask: np.ndarray):
 class _Window:
     """One contact episode: its frames, lattice, targets and cached solvers."""
 
-    def __init__(self, frames, P, in_body, settings, up, ground):
+    def __init__(self, frames, P, in_body, settings, up, ground, body_radius=None):
         self.frames = frames
         sel = P[frames][:, in_body]
         lo, hi = sel.reshape(-1, 3).min(0), sel.reshape(-1, 3).max(0)
-        pad = settings.body_radius + 2 * settings.cell_size
+        rb = settings.body_radius if body_radius is None else body_radius
+        pad = rb + 2 * settings.cell_size
         self.lat = build(lo, hi, settings.cell_size, up, ground, pad=pad,
                          max_vertices=settings.max_vertices)
         self.V = self.lat.vertices()
@@ -338,8 +341,24 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     bones, nonrigid = rigid_bones(P, motion.parents)
     chained, in_body = joint_classes(P, motion.parents)
     ground = ground_height(P, in_body, up, settings)
+    # every fixed length of the method is given for a REFERENCE_HEIGHT character: gaps are
+    # compared in those units (divided by scale), thresholds multiplied by it
+    scale = length_scale(P[:, in_body], up, ground)
     centers, radii = sphere_like(obstacles)
-    pen_before = frame_penetration(P, bones, obstacles, rb)
+    # the skin as the body: capsules that hold each bone's skin find the windows, the
+    # skinned points decide the depth (usdlattice.solve.skin)
+    skin = None if settings.skin is None else fit_skin(settings.skin, motion.world, bones)
+    rj = rb                       # body radius at the joints (anchors, nearness)
+    if skin is not None:
+        rb, rj = skin.reach[:, None], joint_reach(skin, motion.n_joints)[:, None]
+
+    def penetration(world_, cur_):
+        if skin is None:
+            return frame_penetration(cur_, bones, obstacles, rb)
+        return skin.frame_penetration(world_, obstacles)
+
+    rmax = float(np.max(rb)) if np.size(rb) else 0.0
+    pen_before = penetration(motion.world, P)
     animated = animated_mask(motion, anim_to_skel)
     notes = []
 
@@ -354,17 +373,17 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
         return Deformation(world=motion.world.copy(), Q=P.copy(), bones=bones, nonrigid=nonrigid,
                            chained=chained, in_body=in_body, solves=[solve], pen_before=pen_before,
                            pen_after=pen_before.copy(), ground=ground, iterations=0, notes=notes,
-                           timings=tm)
+                           timings=tm, body=skin)
     secs = motion.times / float(motion.tcps)
-    w = temporal_weights(active, gap, secs)
-    windows = [_Window(fr, P, in_body, settings, up, ground) for fr in _runs(w > 0)]
-    jgap = _joint_gap(P, centers, radii, rb)
+    w = temporal_weights(active, gap / scale, secs)
+    windows = [_Window(fr, P, in_body, settings, up, ground, rmax) for fr in _runs(w > 0)]
+    jgap = _joint_gap(P, centers, radii, rj)
     if ANCHOR_GAP >= 0:
         for win in windows:
             fr = win.frames
-            far = (jgap[fr] > ANCHOR_GAP) & in_body[None, :]
+            far = (jgap[fr] > ANCHOR_GAP * scale) & in_body[None, :]
             win.set_anchors(P[fr][far])
-    near = _nearness(jgap, bones, g)
+    near = _nearness(jgap / scale, bones, g / scale)
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
@@ -386,13 +405,17 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     residuals = []
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
-    push_cap = float(radii.max()) + rb + mg if radii.size else rb + mg
+    push_cap = float(radii.max()) + rmax + mg if radii.size else rmax + mg
     # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
     pool = WindowPool(windows, settings.jobs)
     with pool:
         for it in range(max_it + 1):
             t0 = time.perf_counter()
-            depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
+            if skin is None:
+                depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
+            else:
+                depth, sparam = skin.penetration(world, centers, radii, mg)
+                tm["skin"] = skin.seconds
             # depth here already includes the margin (clearance)
             actual = depth - mg
             residuals.append(float(depth.max()) if depth.size else 0.0)
@@ -408,7 +431,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 win.begin()
                 fr = win.frames
                 sub_depth = depth[fr]
-                ff, bb, ss = np.nonzero(sub_depth > 1e-4)
+                ff, bb, ss = np.nonzero(sub_depth > K.TARGET_MIN_DEPTH * scale)
                 for f_local, b, s in zip(ff, bb, ss):
                     f = fr[f_local]
                     if w[f] < 1.0 - 1e-9:
@@ -454,7 +477,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             if chains:
                 short = np.zeros((F, len(chains), 3))
                 offs = plant_offsets(world, motion.world, Q - P, chains, plants, up, beta,
-                                     short, cap=push_cap)
+                                     short, cap=push_cap, min_shift=K.PLANT_SHIFT_MIN * scale)
                 # the hips follow a plant that their legs cannot reach: next
                 # iteration, the body moves by part of what the plant lacks
                 s = short.sum(axis=1)
@@ -469,7 +492,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             if progress is not None:
                 progress("iterations", it + 1, max_it)
 
-    pen_after = frame_penetration(cur, bones, obstacles, rb)
+    pen_after = penetration(world, cur)
+    if skin is not None:
+        tm["skin"] = skin.seconds
     if pen_after.size and pen_after.max() > mg:
         f = int(np.argmax(pen_after.max(axis=1)))
         notes.append(f"best effort: {pen_after.max() * 100:.1f} cm of penetration remains (deepest "
@@ -492,7 +517,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                        in_body=in_body, solves=solves, pen_before=pen_before, pen_after=pen_after,
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
-                       jobs=pool.jobs)
+                       jobs=pool.jobs, body=skin)
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:
