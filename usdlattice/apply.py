@@ -285,7 +285,7 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
     ts = {}
     t0 = time.perf_counter()
     cb = None if progress is None else (lambda d, n=None: progress("read", d, None))
-    sd = read.read_skeleton(job.stage, job.info, skel_prim, anim_prim, cb)
+    sd = read.read_skeleton(job.stage, job.info, skel_prim, anim_prim, cb, warn=say.warn)
     ts["read"] = time.perf_counter() - t0
     settings, eff, enabled = _settings_for(sd, opts, say.warn)
     _warn_coarse_lattice(sd.motion, settings, say.warn)
