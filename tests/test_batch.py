@@ -228,9 +228,9 @@ def test_rerun_skips_up_to_date_shots_and_rewrites_nothing(tmp_path, capsys, mon
     assert r4.code == 0, r4.err
     fourth = json.loads((tmp_path / "r4.json").read_text())
     assert [(e["status"], e["reason"]) for e in fourth["shots"]] == [("ok", "other settings")] * 2
-    import usdlattice.batch as batch
+    import usdlattice.batch.shots as shots
 
-    monkeypatch.setattr(batch, "__version__", "9.9.9")
+    monkeypatch.setattr(shots, "__version__", "9.9.9")
     r5 = run_cli(capsys, [*argv, "--margin", "0.02", "--report", tmp_path / "r5.json"])
     fifth = json.loads((tmp_path / "r5.json").read_text())
     assert [e["reason"] for e in fifth["shots"]] == ["written by usdlattice 0.1.0"] * 2, r5.err
@@ -624,7 +624,7 @@ def test_dask_ctrl_c_cancels_and_keeps_finished_shots(cluster, tmp_path, capsys)
 
 
 def test_only_farm_imports_dask():
-    """Dask is an optional extra: no module but usdlattice/farm.py imports it (read from
+    """Dask is an optional extra: no module but usdlattice/batch/farm.py imports it (read from
     the sources, as tests/test_layout.py reads them)."""
     from test_layout import PKG, _imports
 
@@ -632,7 +632,7 @@ def test_only_farm_imports_dask():
            for p in sorted(PKG.rglob("*.py")) if p.name != "farm.py"
            for imp, line in _imports(p) if imp.split(".")[0] in ("dask", "distributed")]
     assert not bad, "\n".join(bad)
-    farm = [imp for imp, _ in _imports(PKG / "farm.py")]
+    farm = [imp for imp, _ in _imports(PKG / "batch" / "farm.py")]
     assert "distributed" in farm                          # the check can see an import
 
 

@@ -24,10 +24,11 @@ ALLOWED = {
     "usd": {"solve"},
     "methods": {"solve"},
     "qa": {"solve", "usd"},
+    "batch": {"usd", "apply"},  # batch runs the apply job on many shots
 }
 #: Shared top-level modules any subpackage may import.
 SHARED = {"usdlattice", "usdlattice.errors", "usdlattice.constants", "usdlattice.types"}
-FENCES = {"pxr": "usd", "pyvista": "qa", "vtk": "qa", "vtkmodules": "qa", "matplotlib": "qa",
+FENCES = {"dask": "batch", "distributed": "batch", "pxr": "usd", "pyvista": "qa", "vtk": "qa", "vtkmodules": "qa", "matplotlib": "qa",
           "imageio": "qa", "imageio_ffmpeg": "qa"}
 
 
@@ -37,6 +38,15 @@ def _module_name(path: Path, pkg: Path = PKG) -> str:
     if parts[-1] == "__init__":
         parts = parts[:-1]
     return ".".join(parts)
+
+
+def _is_module(dotted: str, pkg: Path) -> bool:
+    """Whether ``dotted`` names a module or subpackage of the package rooted at ``pkg``."""
+    parts = dotted.split(".")
+    if parts[0] != pkg.name:
+        return False
+    base = pkg.parent.joinpath(*parts)
+    return base.with_suffix(".py").is_file() or (base / "__init__.py").is_file()
 
 
 def _imports(path: Path, pkg: Path = PKG):
@@ -55,9 +65,13 @@ def _imports(path: Path, pkg: Path = PKG):
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module
-            yield mod, node.lineno
-            for a in node.names:  # ``from pkg import module``
-                yield f"{mod}.{a.name}", node.lineno
+            names = [f"{mod}.{a.name}" for a in node.names]
+            # ``from pkg import module`` imports that module; ``from mod import name`` the module
+            subs = [n for n in names if _is_module(n, pkg)]
+            if len(subs) < len(names):
+                yield mod, node.lineno
+            for n in subs:
+                yield n, node.lineno
 
 
 def _modules():
@@ -114,8 +128,8 @@ def test_subpackages_exist_by_role():
     for sub in ALLOWED:
         assert (PKG / sub / "__init__.py").is_file(), sub
     top = sorted(p.stem for p in PKG.glob("*.py"))
-    assert top == ["__init__", "__main__", "apply", "batch", "cli", "cli_batch", "constants",
-                   "errors", "farm", "types"], top
+    assert top == ["__init__", "__main__", "apply", "cli", "cli_batch", "constants",
+                   "errors", "types"], top
 
 
 def test_no_import_cycles():
@@ -167,4 +181,6 @@ def test_import_reader_sees_lazy_and_relative_imports(tmp_path, source, expect):
     f = tmp_path / "usdlattice" / "solve" / "probe.py"
     f.parent.mkdir(parents=True)
     f.write_text(source)
+    (tmp_path / "usdlattice" / "usd").mkdir()
+    (tmp_path / "usdlattice" / "usd" / "read.py").write_text("")
     assert expect in [imp for imp, _ in _imports(f, tmp_path / "usdlattice")]

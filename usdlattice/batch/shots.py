@@ -5,7 +5,7 @@ A batch is planned in the calling process (:func:`plan_shots`: globs and
 outputs are up to date are skipped there (:func:`up_to_date`, from the provenance
 ``apply`` records in every layer it writes), and the rest run, one
 :func:`run_shot` each, in local worker processes (:class:`LocalPool`) or on a Dask
-cluster (:mod:`usdlattice.farm`, the only module that imports Dask).
+cluster (:mod:`usdlattice.batch.farm`, the only module that imports Dask).
 
 :func:`run_shot` calls :func:`usdlattice.apply.run` with the shot's
 :class:`usdlattice.apply.Options`, so its three layers are the ones ``apply``
@@ -33,9 +33,9 @@ import warnings
 from collections import deque
 from dataclasses import dataclass
 
-from . import __version__
-from . import apply as _apply
-from .errors import OutputError, UsdLatticeError
+from usdlattice import __version__
+from usdlattice import apply as _apply
+from usdlattice.errors import OutputError, UsdLatticeError
 
 #: Times a shot is started again after the worker process running it stopped (local
 #: workers; on Dask the scheduler's ``distributed.scheduler.allowed-failures`` decides).

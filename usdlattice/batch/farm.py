@@ -2,7 +2,7 @@
 
 The only module that imports Dask (``pip install 'usdlattice[distributed]'``), and
 only when a batch is given a scheduler. Every shot is one task,
-:func:`usdlattice.batch.run_shot` on a worker, submitted with ``pure=False`` (a shot
+:func:`usdlattice.batch.shots.run_shot` on a worker, submitted with ``pure=False`` (a shot
 is run again when asked, never taken from a cache). The scheduler reschedules the
 tasks of a worker that is lost while running them (up to its
 ``distributed.scheduler.allowed-failures``, 3 by default); ``retries`` covers tasks
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import uuid
 
-from .errors import SettingsError
+from usdlattice.errors import SettingsError
 
 #: Extra attempts of a task that raised (a shot's own errors never raise).
 TASK_RETRIES = 2
@@ -35,7 +35,7 @@ def _dask():
 
 def _task(run_shot, job: dict) -> dict:
     """One shot on a Dask worker (named by its address in the report); ``run_shot`` is
-    :func:`usdlattice.batch.run_shot`, passed in (by reference) so this module needs no
+    :func:`usdlattice.batch.shots.run_shot`, passed in (by reference) so this module needs no
     import of the batch."""
     from distributed import get_worker
 
