@@ -27,19 +27,19 @@ SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 def run(monkeypatch, stage, out, warnings=None, **kw):
     """``apply.run`` that also returns, per skeleton, (motion, obstacles, deformation)."""
     deformed, motions = [], []
-    orig, orig_real = apply_mod.deform, apply_mod._realizable_world
+    orig, orig_canonical = apply_mod.deform, apply_mod._deform_canonical
 
     def capture(motion, obstacles, settings, anim_to_skel=None, progress=None):
         res = orig(motion, obstacles, settings, anim_to_skel, progress)
         deformed.append((obstacles, res))  # res ends up in stage axes (mapped in place)
         return res
 
-    def capture_sd(sd, world):
-        motions.append(sd.motion)  # the motion in stage axes, meters
-        return orig_real(sd, world)
+    def capture_motion(motion, *a, **k):
+        motions.append(motion)  # the motion in stage axes, meters
+        return orig_canonical(motion, *a, **k)
 
     monkeypatch.setattr(apply_mod, "deform", capture)
-    monkeypatch.setattr(apply_mod, "_realizable_world", capture_sd)
+    monkeypatch.setattr(apply_mod, "_deform_canonical", capture_motion)
     opts = {**FAST, **kw}
     rep = apply_mod.run(Options(stage=str(stage), out=None if out is None else str(out), **opts),
                         warn=None if warnings is None else warnings.append)
@@ -232,8 +232,8 @@ def test_round_trip_generated(tmp_path, monkeypatch, case):
 
 
 def test_undriven_root_joint_keeps_its_rest_transform(tmp_path, monkeypatch):
-    """A joint the animation does not hold cannot be moved by an override: the written
-    pose keeps it at rest and the solver's result is made to agree with the file."""
+    """A joint the animation does not hold cannot be moved by an override: the refit keeps
+    it at rest (no post-pass), so the solver's result is the file's."""
     clip = sb.figure(times=np.arange(12.0))
     order = list(range(1, clip.n_joints))  # no hips: the root takes its rest transform
     stage = sb.new_stage(tmp_path / "shot.usda")

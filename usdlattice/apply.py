@@ -301,13 +301,13 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
         obst = type(obst)(names=[], centers=np.zeros((sd.motion.n_frames, 0, 3)),
                           radii=np.zeros((sd.motion.n_frames, 0)))
     res = _deform_canonical(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
-    res.world, undriven = _realizable_world(sd, res.world)
+    undriven = _undriven_moved(sd, res)
     if undriven:
         say.warn(f"{sd.motion.skeleton}: joint(s) "
                  f"{', '.join(sd.motion.joints[j].split('/')[-1] for j in undriven[:5])} are not "
                  f"in the animation {sd.anim.path}, so they keep their rest transforms "
                  "(an override cannot move them)")
-    if not enabled or undriven:
+    if not enabled:
         # measure, report and render the pose that is written, against the real obstacles
         from usdlattice.solve.body import frame_penetration
 
@@ -585,46 +585,31 @@ def _enclosing_package(folder):
         p = up
 
 
-def _realizable_world(sd, world):
-    """The pose an override of the animation can express.
+def _undriven_moved(sd, res) -> list:
+    """Joints the SkelAnimation does not drive that the deformation asked to move.
 
-    Joints the SkelAnimation does not drive take the Skeleton's rest transforms
-    (UsdSkel.AnimMapper), so they keep their source local transforms; driven joints keep
-    the solver's world transforms (their locals are re-expressed against the parents).
+    Such joints take the Skeleton's rest transforms (UsdSkel.AnimMapper), so the pose
+    refit and the leg IK keep their source local transforms (:class:`RefitPlan`,
+    :func:`usdlattice.solve.ik.leg_chains`); this only finds the ones whose moved position
+    (``res.Q``) the written pose could not follow, for the warning.
 
     Returns
     -------
-    W : (F,J,4,4) float
-    moved : list of int
-        Undriven joints the solver had moved (now put back).
+    list of int
     """
-    from usdlattice.solve.pose import local_from_world
-
-    m = sd.motion
     a2s = sd.anim.anim_to_skel
-    driven = np.zeros(m.n_joints, bool)
+    driven = np.zeros(sd.motion.n_joints, bool)
     driven[a2s[a2s >= 0]] = True
     if driven.all():
-        return world, []
+        return []
     from usdlattice.solve.body import joint_classes
+    from usdlattice.solve.feet import length_scale
 
-    L_src = local_from_world(m.world, m.skel_world, m.parents)
-    L_sol = local_from_world(world, m.skel_world, m.parents)
-    chained, _ = joint_classes(m.positions, m.parents)
-    W = np.array(world, copy=True)
-    moved = []
-    for j, p in enumerate(m.parents):  # UsdSkel topology: parents before children
-        if driven[j]:
-            if p >= 0 and chained[j] and np.abs(W[:, p] - world[:, p]).max() > 1e-12:
-                # the parent was put back: hang from it with the solver's local transform so
-                # the rigid bone keeps its length (found by tests/test_fuzz.py)
-                W[:, j] = L_sol[:, j] @ W[:, p]
-            continue
-        Wj = L_src[:, j] @ (m.skel_world if p < 0 else W[:, p])
-        if np.abs(Wj - world[:, j]).max() > 1e-9:
-            moved.append(j)
-        W[:, j] = Wj
-    return W, moved
+    P = sd.motion.positions
+    _, in_body = joint_classes(P, sd.motion.parents)
+    tol = 1e-6 * length_scale(P[:, in_body] if in_body.any() else P, sd.motion.up, res.ground)
+    gap = np.abs(np.asarray(res.Q) - res.world[:, :, 3, :3]).max(axis=(0, 2))
+    return [int(j) for j in np.flatnonzero(~driven & (gap > tol))]
 
 
 def _rel_ids(ids, out_dir):

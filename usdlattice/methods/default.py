@@ -389,7 +389,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     # feet
     dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
     feet, plant = planted(P, up, settings.ground_heights or ground, dt, in_body)
-    chains = leg_chains(motion.parents, P, feet)
+    chains = leg_chains(motion.parents, P, feet, animated)
     beta = np.zeros((F, len(chains)))
     plants = np.zeros((F, len(chains)), bool)
     for c, (h, k, a) in enumerate(chains):

@@ -61,7 +61,8 @@ def scale_rotation(R: np.ndarray, beta: np.ndarray) -> np.ndarray:
     return quat_to_matrix(out)
 
 
-def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray):
+def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray,
+               animated: np.ndarray | None = None):
     """Two-bone chains (hip, knee, ankle) ending at the topmost foot joint of each leg.
 
     Parameters
@@ -70,6 +71,9 @@ def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray):
     P : (F,J,3) float
     feet : (J,) bool
         Joints that come near the ground.
+    animated : (J,) bool, optional
+        Joints the animation drives. A leg whose hip, knee or ankle (or a zero-length
+        joint between them) it does not drive has no chain: the IK could not move it.
 
     Returns
     -------
@@ -93,6 +97,13 @@ def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray):
         h = up_nonzero(k)
         if h < 0:
             continue
+        if animated is not None:
+            path, j = [], a
+            while j != h:
+                path.append(j)
+                j = parents[j]
+            if not np.all(np.asarray(animated)[path + [h]]):
+                continue
         # both bones must be rigid
         L1 = np.linalg.norm(P[:, k] - P[:, h], axis=-1)
         L2 = np.linalg.norm(P[:, a] - P[:, k], axis=-1)

@@ -362,10 +362,14 @@ class RefitPlan:
                 multi_c[i, :len(cs)] = cs
                 L = np.array([np.linalg.norm(P[:, c] - P[:, j], axis=-1).mean() for c in cs])
                 multi_w[i, :len(cs)] = 1.0 / np.maximum(L, ZERO_BONE)
-            ch = js[self.chained[js] & (self.parents[js] >= 0)]
-            free = js[~(self.chained[js] & (self.parents[js] >= 0))]
+            # a joint the animation does not drive keeps its source local transform (an
+            # override cannot change it): it hangs from its parent like a rigid child, or
+            # stays where it was at the root
+            hang = (self.chained[js] | ~self.animated[js]) & (self.parents[js] >= 0)
+            ch, free = js[hang], js[~hang]
+            keep = free[~self.animated[free]]
             self.levels.append((ch, free, single, single_c, np.array(multi, np.int64), multi_c,
-                                multi_w, inherit))
+                                multi_w, inherit, keep))
 
     def solve(self, world, Q):
         """Refit; see :func:`refit`.
@@ -384,12 +388,14 @@ class RefitPlan:
         T = np.empty((J + 1, F, 3, 3))
         T[J] = np.eye(3)
         newP = np.empty((J, F, 3))
-        for ch, free, single, single_c, multi, multi_c, multi_w, inherit in self.levels:
+        for ch, free, single, single_c, multi, multi_c, multi_w, inherit, keep in self.levels:
             if ch.size:
                 pp = par[ch]
                 newP[ch] = newP[pp] + np.einsum("nfj,nfji->nfi", D[ch], T[pp])
             if free.size:
                 newP[free] = Qj[free]
+            if keep.size:
+                newP[keep] = Pj[keep]
             if inherit.size:
                 T[inherit] = T[par[inherit]]
             if single.size:
@@ -444,7 +450,8 @@ def refit(world: np.ndarray, Q: np.ndarray, parents: np.ndarray, chained: np.nda
     chained : (J,) bool
         See :func:`usdlattice.solve.body.joint_classes`.
     animated : (J,) bool, optional
-        Joints the animation drives; others keep their local rotation.
+        Joints the animation drives; the others keep their source local transform
+        (rotation and translation: an override of the animation cannot change them).
     plan : RefitPlan, optional
         Reuse a precomputed plan (same skeleton and source).
     limits : usdlattice.solve.limits.Limits, optional
