@@ -347,7 +347,7 @@ def test_unanticipated_usd_exception(capfd, src, monkeypatch):
     def boom(*a, **k):
         Tf.RaiseRuntimeError("boom in USD")
 
-    monkeypatch.setattr(scene, "read_obstacles", boom)
+    monkeypatch.setattr(scene, "read_sphere_set", boom)  # what apply reads through
     _fails(capfd, _apply(_stage(src), src / "out"), r"^usdlattice: error: USD error \(.*boom in "
            r"USD\); check the stage, or rerun with --debug", src)
 

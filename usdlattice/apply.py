@@ -221,11 +221,21 @@ def _open_and_check(opts: Options, say: _Say) -> _Job:
 
 
 def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options, say: _Say):
-    """Spheres, other characters' capsules (``--obstacle-skeleton``) and the ground mesh."""
+    """Spheres near the body (the broad phase: solve/broadphase.py), other characters'
+    capsules (``--obstacle-skeleton``) and the ground mesh.
+
+    Returns the near obstacles, and a function giving the obstacles near either the
+    source or a result pose (for measuring the result against every sphere it reaches).
+    """
+    from usdlattice.solve import broadphase
     from usdlattice.usd import scene
 
     times = sd.motion.times
-    obst = scene.read_obstacles(job.stage, job.info, times, opts.obstacles, say.once)
+    P = sd.motion.positions
+    sset = scene.read_sphere_set(job.stage, job.info, times, opts.obstacles, say.once)
+    reach = broadphase.reach_for(P, sd.motion.up, settings.body_radius, settings.margin)
+    ids = sset.near(P, reach)
+    obst = sset.take(ids)
     if opts.obstacle_skeletons:
         caps, names = scene.read_capsule_obstacles(job.stage, job.info, times,
                                                   opts.obstacle_skeletons,
@@ -234,7 +244,17 @@ def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options,
         obst.capsule_radii = np.full(caps.shape[1], settings.body_radius)
     if eff.get("ground"):
         settings.ground_heights = scene.read_ground(job.stage, job.info, eff["ground"], times)
-    return obst
+
+    def near_result(Q):
+        more = np.union1d(ids, sset.near(Q, reach))
+        if more.size == ids.size:
+            return None
+        out = sset.take(more)
+        out.capsules, out.capsule_names = obst.capsules, obst.capsule_names
+        out.capsule_radii = obst.capsule_radii
+        return out
+
+    return obst, near_result
 
 
 def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, say: _Say) -> _Done:
@@ -249,7 +269,8 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
     settings, eff, enabled = _settings_for(sd, opts, say.warn)
     _warn_coarse_lattice(sd.motion, settings, say.warn)
     t0 = time.perf_counter()
-    obst = obst_all = _read_obstacles(job, sd, settings, eff, opts, say)
+    obst, near_result = _read_obstacles(job, sd, settings, eff, opts, say)
+    obst_all = obst
     ts["obstacles"] = time.perf_counter() - t0
     if not enabled:
         say.warn(f"{sd.motion.skeleton}: usdlattice:enabled is false; motion left unchanged")
@@ -263,7 +284,11 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
                  f"{', '.join(sd.motion.joints[j].split('/')[-1] for j in undriven[:5])} are not "
                  f"in the animation {sd.anim.path}, so they keep their rest transforms "
                  "(an override cannot move them)")
-    if not enabled or undriven:
+    # the result may come near spheres the source's broad phase left out
+    reached = near_result(res.world[:, :, 3, :3])
+    if reached is not None:
+        obst_all = reached
+    if not enabled or undriven or reached is not None:
         # measure, report and render the pose that is written, against the real obstacles
         from usdlattice.solve.body import frame_penetration
 

@@ -39,3 +39,10 @@ LEG_RESERVE = 0.005
 PLANT_SHIFT_MIN = 1e-4
 #: Alternating projections when a plant is moved to where its hip can reach it.
 PLANT_PROJECTIONS = 64
+
+#: Broad phase (solve/broadphase.py): frames per chunk of the body's swept bounds.
+#: Only the speed of the cull depends on it, never which spheres matter.
+BROADPHASE_CHUNK = 8
+#: Broad phase: room for the deformation to bring the body nearer a sphere, as a
+#: fraction of the body's height (added to body radius + margin + IDLE_DISTANCE).
+BROADPHASE_MOTION_FRAC = 0.5

@@ -4,9 +4,12 @@ All arrays are in meters, in the stage's axes, sampled at the motion's time code
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from usdlattice.errors import ObstacleError, SkeletonError
+from usdlattice.solve.broadphase import SphereSet
 from usdlattice.types import Obstacles
 
 from .read import _FAR, StageInfo, _parents, _predicate, _sample_world, _squash, _tf_detail, find_skeletons
@@ -14,7 +17,14 @@ from .read import _FAR, StageInfo, _parents, _predicate, _sample_world, _squash,
 
 def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=None,
                    skip_prims=()) -> Obstacles:
-    """Sphere obstacles sampled at ``times``.
+    """Sphere obstacles sampled at ``times`` (every sphere; see :func:`read_sphere_set`)."""
+    sset = read_sphere_set(stage, info, times, roots, warn, skip_prims)
+    return sset.take(np.arange(sset.n_spheres))
+
+
+def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=None,
+                    skip_prims=()) -> SphereSet:
+    """Sphere obstacles sampled at ``times``, still ones read and stored once.
 
     Parameters
     ----------
@@ -29,7 +39,9 @@ def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=N
 
     Returns
     -------
-    Obstacles
+    SphereSet
+        Cull it to the spheres near a body with :meth:`SphereSet.near` and
+        :meth:`SphereSet.take` before building dense arrays.
     """
     from pxr import Sdf, Usd, UsdGeom
 
@@ -64,14 +76,19 @@ def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=N
             continue
         spheres.append((prim, padding))
     F, S = len(times), len(spheres)
-    centers = np.zeros((F, S, 3))
-    radii = np.zeros((F, S))
+    still = np.ones(S, bool)
+    still_c, still_r = np.zeros((S, 3)), np.zeros(S)
+    moving = []  # ((F,3) centres, (F,) radii) of each varying sphere
+    vary_memo, vis_memo = {}, {}  # per ancestor path: siblings share their parents' answer
     for s, (prim, padding) in enumerate(spheres):
         path = str(prim.GetPath())
         sphere = UsdGeom.Sphere(prim)
         rattr = sphere.GetRadiusAttr()
-        varying = rattr.ValueMightBeTimeVarying() or _xform_might_vary(prim) or _vis_might_vary(prim)
+        varying = rattr.ValueMightBeTimeVarying() or _xform_might_vary(prim, vary_memo) or \
+            _vis_might_vary(prim, vis_memo)
         sample_times = times if varying else times[:1]
+        centers = np.zeros((len(sample_times), 1, 3))
+        radii = np.zeros((len(sample_times), 1))
         warned = False
         for f, t in enumerate(sample_times):
             tc = Usd.TimeCode(t)
@@ -82,7 +99,7 @@ def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=N
                 raise ObstacleError(f"{path}: sphere radius {r!r} at time {t:g} is not a number; "
                                     "fix the radius or leave the sphere out with --obstacles") \
                     from None
-            if not np.isfinite(r) or r <= 0:
+            if not math.isfinite(r) or r <= 0:
                 raise ObstacleError(f"{path}: sphere radius {r:g} at time {t:g} must be a positive "
                                     "finite number; fix the radius or leave the sphere out with "
                                     "--obstacles")
@@ -93,31 +110,56 @@ def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=N
                 raise ObstacleError(f"{path}: USD cannot compute the sphere's transform at time "
                                     f"{t:g} ({_squash(_tf_detail(exc))}); fix its xformOps or "
                                     "leave the sphere out with --obstacles") from None
-            if not np.all(np.isfinite(M)):
+            if not np.isfinite(M).all():
                 raise ObstacleError(f"{path}: non-finite (NaN or inf) transform at time {t:g}; fix "
                                     "its xformOps or leave the sphere out with --obstacles")
             # singular values: the ellipsoid's semi-axes per unit radius, also under shear
             # (a non-uniform parent scale of a rotated sphere)
-            scales = np.linalg.svd(M[:3, :3], compute_uv=False)
-            if np.min(scales) <= 1e-12 * max(float(np.max(scales)), 1e-300):
+            smin, smax = _scale_range(M[:3, :3])
+            if smin <= 1e-12 * max(smax, 1e-300):
                 raise ObstacleError(f"{path}: degenerate (zero) scale at time {t:g}; fix its "
                                     "xformOps or leave the sphere out with --obstacles")
-            if (np.max(scales) - np.min(scales)) > 1e-6 * np.max(scales) and not warned:
+            if (smax - smin) > 1e-6 * smax and not warned:
                 warn(f"{path}: non-uniform scale makes an ellipsoid; using its bounding sphere")
                 warned = True
             visible = UsdGeom.Imageable(prim).ComputeVisibility(tc) != UsdGeom.Tokens.invisible
-            centers[f, s] = M[3, :3] * mpu
-            radii[f, s] = (r * float(np.max(scales)) * mpu + padding) if visible else 0.0
-            if not (np.all(np.isfinite(centers[f, s])) and np.isfinite(radii[f, s])) \
-                    or np.abs(centers[f, s]).max() > _FAR or radii[f, s] > _FAR:
-                raise ObstacleError(f"{path}: the sphere at time {t:g} is {radii[f, s]:.3g} m "
-                                    f"wide at {np.abs(centers[f, s]).max():.3g} m from the "
+            c = M[3, :3] * mpu
+            rad = (r * smax * mpu + padding) if visible else 0.0
+            centers[f, 0], radii[f, 0] = c, rad
+            cmax = max(abs(v) for v in c.tolist())
+            if not (math.isfinite(cmax) and math.isfinite(rad)) or cmax > _FAR or rad > _FAR:
+                raise ObstacleError(f"{path}: the sphere at time {t:g} is {radii[f, 0]:.3g} m "
+                                    f"wide at {np.abs(centers[f, 0]).max():.3g} m from the "
                                     f"origin (metersPerUnit {mpu:g}); check metersPerUnit, the "
                                     "radius and the xformOps")
-        if not varying:
-            centers[:, s] = centers[0, s]
-            radii[:, s] = radii[0, s]
-    return Obstacles(names=[str(p.GetPath()) for p, _ in spheres], centers=centers, radii=radii)
+        if varying:
+            still[s] = False
+            moving.append((centers[:, 0], radii[:, 0]))
+        else:
+            still_c[s], still_r[s] = centers[0, 0], radii[0, 0]
+    mi = np.flatnonzero(~still)
+    mc = np.stack([c for c, _ in moving], axis=1) if moving else np.zeros((F, 0, 3))
+    mr = np.stack([r for _, r in moving], axis=1) if moving else np.zeros((F, 0))
+    return SphereSet(names=[str(p.GetPath()) for p, _ in spheres], n_frames=F, still=still,
+                     still_centers=still_c, still_radii=still_r, moving_index=mi,
+                     moving_centers=mc, moving_radii=mr)
+
+
+def _scale_range(A: np.ndarray):
+    """Smallest and largest singular value of a ``(3,3)`` matrix.
+
+    A rotation times a uniform scale (``A Aᵀ = s² I`` to 1e-12, the common case) is
+    answered without an SVD.
+    """
+    G = A @ A.T
+    d = np.diag(G)
+    top = float(d.max())
+    if top > 0 and float(np.abs(G - np.diag(d)).max()) <= 1e-12 * top \
+            and float(d.min()) >= top * (1 - 1e-12):
+        s = math.sqrt(top)
+        return s, s
+    sv = np.linalg.svd(A, compute_uv=False)
+    return float(sv.min()), float(sv.max())
 
 
 def _is_skinned(prim, caches: dict) -> bool:
@@ -136,30 +178,49 @@ def _is_skinned(prim, caches: dict) -> bool:
     return bool(q) and bool(q.HasJointInfluences())
 
 
-def _xform_might_vary(prim) -> bool:
+def _xform_might_vary(prim, memo=None) -> bool:
+    """The prim's or an ancestor's transform may vary in time (``memo``: path -> answer)."""
     from pxr import UsdGeom
 
-    p = prim
-    while p and not p.IsPseudoRoot():
+    def own(p):
         x = UsdGeom.Xformable(p)
-        if x and x.TransformMightBeTimeVarying():
-            return True
-        p = p.GetParent()
-    return False
+        return bool(x and x.TransformMightBeTimeVarying())
+
+    return _up_the_tree(prim, own, {} if memo is None else memo)
 
 
-def _vis_might_vary(prim) -> bool:
+def _vis_might_vary(prim, memo=None) -> bool:
+    """The prim's or an ancestor's visibility may vary in time (``memo``: path -> answer)."""
     from pxr import UsdGeom
 
-    p = prim
-    while p and not p.IsPseudoRoot():
+    def own(p):
         img = UsdGeom.Imageable(p)
-        if img:
-            a = img.GetVisibilityAttr()
-            if a and a.ValueMightBeTimeVarying():
-                return True
+        a = img.GetVisibilityAttr() if img else None
+        return bool(a and a.ValueMightBeTimeVarying())
+
+    return _up_the_tree(prim, own, {} if memo is None else memo)
+
+
+def _up_the_tree(prim, own, memo) -> bool:
+    """``own(p)`` for the prim or any ancestor below the pseudo-root, memoised by path."""
+    chain = []
+    p = prim
+    ans = False
+    while p and not p.IsPseudoRoot():
+        key = p.GetPath()
+        if key in memo:
+            ans = memo[key]
+            break
+        if own(p):
+            ans = True
+            break
+        chain.append(key)
         p = p.GetParent()
-    return False
+    if ans and p and not p.IsPseudoRoot():
+        memo.setdefault(p.GetPath(), True)
+    for key in chain:
+        memo[key] = ans
+    return ans
 
 
 def read_capsule_obstacles(stage, info: StageInfo, times: np.ndarray, skel_paths, radius: float,

@@ -1,0 +1,85 @@
+"""The broad phase (usdlattice/solve/broadphase.py): far spheres are culled, near ones
+never, and a crowd of far spheres changes nothing in the result."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from helpers import SHOTS, read_world, requires_shared
+from usdlattice.cli import main
+from usdlattice.solve.body import sphere_gaps
+from usdlattice.solve.broadphase import SphereSet, chunk_bounds, cull
+from usdlattice.types import Obstacles
+
+
+def _random_scene(rng, F=60, J=12, S=400, moving=100):
+    P = rng.normal(scale=0.3, size=(F, J, 3)) + np.linspace(0, 3, F)[:, None, None] * [1, 0, 0]
+    C = np.repeat(rng.uniform(-4, 7, size=(1, S, 3)), F, axis=0)
+    C[:, :moving] += np.linspace(-2, 2, F)[:, None, None] * rng.normal(size=(1, moving, 3))
+    R = np.repeat(rng.uniform(0.05, 0.4, size=(1, S)), F, axis=0)
+    R[: F // 3, moving:moving + 20] = 0.0  # some moving spheres invisible for a while
+    return P, Obstacles(names=[f"/S{i}" for i in range(S)], centers=C, radii=R)
+
+
+def test_every_sphere_within_reach_is_kept_and_far_ones_dropped():
+    """Brute force over bones, spheres and frames: every sphere whose capsule gap ever
+    falls within ``reach`` is kept (no false negative); the culled set is much
+    smaller than all of them, so the test could fail either way."""
+    rng = np.random.default_rng(3)
+    P, obst = _random_scene(rng)
+    bones = np.array([(j, j + 1) for j in range(P.shape[1] - 1)])
+    rb, reach = 0.08, 0.4
+    near, ids = cull(obst, P, reach + rb)
+    g = sphere_gaps(P, bones, obst.centers, obst.radii, rb).min(axis=(0, 1))
+    must = np.flatnonzero(g <= reach)
+    assert must.size > 10
+    assert set(must) <= set(ids)
+    assert ids.size < 0.6 * obst.n_spheres
+    # kept spheres keep their order and their values at every frame
+    np.testing.assert_array_equal(near.centers, obst.centers[:, ids])
+    np.testing.assert_array_equal(near.radii, obst.radii[:, ids])
+    # and the cull is tight to the chunk boxes: a dropped sphere is farther than reach
+    lo, hi = chunk_bounds(P, 8)
+    far = np.setdiff1d(np.arange(obst.n_spheres), ids)
+    ck = np.arange(P.shape[0]) // 8
+    d = np.linalg.norm(np.maximum(np.maximum(lo[ck][:, None] - obst.centers[:, far],
+                                             obst.centers[:, far] - hi[ck][:, None]), 0), axis=-1)
+    vis = obst.radii[:, far] > 0
+    assert np.all((d - obst.radii[:, far])[vis] > reach + rb)
+
+
+def test_sphere_set_round_trip():
+    rng = np.random.default_rng(4)
+    _, obst = _random_scene(rng, S=50, moving=10)
+    sset = SphereSet.from_obstacles(obst)
+    assert int((~sset.still).sum()) == 30  # 10 moving, 20 that blink
+    back = sset.take(np.arange(50))
+    np.testing.assert_array_equal(back.centers, obst.centers)
+    np.testing.assert_array_equal(back.radii, obst.radii)
+
+
+@requires_shared()
+def test_5000_far_spheres_give_the_same_joints(tmp_path):
+    """The kick with its two spheres, and the same shot with 5000 more small still
+    spheres that never come within 3 m of the body: same joints to 1e-6 m, same
+    penetration figures (the far spheres are culled before every stage)."""
+    from longtake import write_far_spheres
+
+    twin = SHOTS / "kick_two_spheres.usda"
+    crowd = write_far_spheres(twin, tmp_path / "kick_far.usda", n=5000, min_dist=3.0)
+    reps = {}
+    for name, shot in (("twin", twin), ("crowd", crowd)):
+        out = tmp_path / name
+        rep = out / "r.json"
+        assert main(["apply", str(shot), "--out", str(out), "--report", str(rep),
+                     "--quiet"]) == 0
+        reps[name] = (json.loads(rep.read_text())["skeletons"][0],
+                      read_world(out / f"{shot.stem}.deformed.usda")[0])
+    (a, Pa), (b, Pb) = reps["twin"], reps["crowd"]
+    assert a["penetration_m"]["before"]["max"] > 0.1
+    assert np.abs(Pa - Pb).max() <= 1e-6
+    for k in ("before", "after"):
+        assert b["penetration_m"][k]["sum"] == pytest.approx(a["penetration_m"][k]["sum"], abs=1e-9)
+    assert b["iterations"] == a["iterations"]
