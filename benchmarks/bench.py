@@ -6,6 +6,9 @@
 3. Whole ``usdlattice apply`` on each shared shot: wall time of the command in a
    fresh process (process start included) and the per-stage timings of ``--report``;
    also with ``--cell-size 0.05``.
+4. Cost with the work (``benchmarks/bench_cost.py``; ``--cost-only`` runs just these):
+   long takes, 5000 far spheres, and the whole ``apply`` against a straightforward
+   libigl single pass (``benchmarks/igl_reference.py``).
 
 Figures are measured on the machine that runs this; nothing is hard-coded.
 """
@@ -106,8 +109,16 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="skip libigl on 30x60x40")
     p.add_argument("--skip-arap", action="store_true")
     p.add_argument("--runs", type=int, default=3, help="fresh-process runs per apply row")
+    p.add_argument("--cost-only", action="store_true",
+                   help="only the cost tables (benchmarks/bench_cost.py: long takes, far "
+                        "spheres, the libigl single-pass reference)")
+    p.add_argument("--skip-cost", action="store_true", help="leave out the cost tables")
     a = p.parse_args(argv)
     print(f"machine: {machine()}\n")
+    if a.cost_only:
+        import bench_cost
+
+        return bench_cost.main(["--quick"] if a.quick else [])
     if not a.skip_arap:
         try:
             import bench_arap
@@ -149,6 +160,11 @@ def main(argv=None) -> int:
                       f"| {s.get('read', 0):.3f} | "
                       f"{s.get('constraints', 0):.3f} | {s.get('arap', 0):.3f} | "
                       f"{s.get('pose', 0):.3f} | {s.get('feet', 0):.3f} | {r['total_s']:.2f} |")
+    if not a.skip_cost:
+        import bench_cost
+
+        print()
+        bench_cost.main(["--quick"] if a.quick else [])
     return 0
 
 

@@ -83,3 +83,37 @@ def test_5000_far_spheres_give_the_same_joints(tmp_path):
     for k in ("before", "after"):
         assert b["penetration_m"][k]["sum"] == pytest.approx(a["penetration_m"][k]["sum"], abs=1e-9)
     assert b["iterations"] == a["iterations"]
+
+
+@requires_shared()
+def test_repeated_walk_windows_converge_on_their_own(tmp_path):
+    """The walk with its sphere, played 4 times in a row (scripts/longtake.py): four
+    windows, each cleared with the single clip's iterations, and each repetition
+    displaced as the single clip is (same lattice problem, shifted)."""
+    from longtake import write_repeated
+
+    walk = SHOTS / "walk_still_sphere.usda"
+    res = {}
+    for k in (1, 4):
+        shot = write_repeated(walk, tmp_path / f"walk_x{k}.usda", k)
+        out = tmp_path / f"o{k}"
+        assert main(["apply", str(shot), "--out", str(out), "--report", str(out / "r.json"),
+                     "--quiet"]) == 0
+        sk = json.loads((out / "r.json").read_text())["skeletons"][0]
+        src = read_world(shot)[0]
+        res[k] = (sk, read_world(out / f"{shot.stem}.deformed.usda")[0] - src)
+    (one, d1), (four, d4) = res[1], res[4]
+    assert one["penetration_m"]["before"]["max"] > 0.05
+    assert four["lattice"]["windows"] == 4
+    assert four["window_iterations"] == one["window_iterations"] * 4
+    assert four["penetration_m"]["after"]["max"] <= 0.01
+    assert four["penetration_m"]["before"]["sum"] == pytest.approx(
+        4 * one["penetration_m"]["before"]["sum"], rel=1e-3)
+    # each repetition gets the single clip's correction: the same up to the lattice's
+    # discretisation (the grid falls differently on a shifted body: measured 1.1 cm on
+    # two repetitions, 5e-5 m on the others, of a 10 cm correction)
+    n = d1.shape[0]
+    big = float(np.abs(d1).max())
+    assert big > 0.05
+    dev = [float(np.abs(d4[k * n:(k + 1) * n] - d1).max()) for k in range(4)]
+    assert max(dev) <= 0.2 * big, dev

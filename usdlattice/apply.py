@@ -335,6 +335,7 @@ def _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts) -> dict:
         "penetration_m": metrics["penetration_m"],
         "metrics": {k: v for k, v in metrics.items() if k != "penetration_m"},
         "iterations": res.iterations,
+        "window_iterations": list(res.window_iterations),
         "clearance_deficit_m_by_iteration": [round(r, 6) for r in res.residuals],
         "arap": {"factorisations": res.factorisations, "solves": res.arap_solves,
                  "jobs": res.jobs},

@@ -66,6 +66,8 @@ class Deformation:
     arap_solves: int = 1
     #: Processes that solved the lattices (see usdlattice.workers).
     jobs: int = 1
+    #: Per time window of the default method: iterations that gave it new targets.
+    window_iterations: list = field(default_factory=list)
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

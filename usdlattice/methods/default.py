@@ -247,6 +247,7 @@ class _Window:
         self.anchors = np.zeros(0, np.int64)
         self.dirty = False
         self.solves = 0
+        self.iterations = 0     # iterations that gave this window new targets
 
     def set_anchors(self, pts):
         """Pin (at rest) the cells holding these rest-space points, unless targeted."""
@@ -431,7 +432,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                     pts = np.stack([xs, As, Bs])
                     corners, _ = win.lat.locate(pts)
                     win.add(np.unique(corners.ravel()), delta, reuse=it > 0 and REUSE)
-                any_change |= win.commit()
+                if win.commit():
+                    win.iterations += 1
+                    any_change = True
             tm["constraints"] += time.perf_counter() - t0
             if not any_change:
                 break
@@ -470,12 +473,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 progress("iterations", it + 1, max_it)
 
     pen_after = frame_penetration(cur, bones, obstacles, rb)
-    if pen_after.size and pen_after.max() > mg:
-        f = int(np.argmax(pen_after.max(axis=1)))
-        notes.append(f"best effort: {pen_after.max() * 100:.1f} cm of penetration remains (deepest "
-                     f"at time {motion.times[f]:g}) after {iterations} iterations; the body may stay "
-                     "in the obstacle for much of the clip, or a leg be unable to reach where its "
-                     "plant must go (a larger --max-iterations may help)")
+    notes += window_notes(pen_after, windows, motion.times, mg, iterations)
     solves = []
     for win in windows:
         wt = np.zeros(F)
@@ -492,7 +490,51 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                        in_body=in_body, solves=solves, pen_before=pen_before, pen_after=pen_after,
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
-                       jobs=pool.jobs)
+                       jobs=pool.jobs, window_iterations=[int(w.iterations) for w in windows])
+
+
+def window_notes(pen_after, windows, times, margin, iterations):
+    """One best-effort note per time window that is still deeper than ``margin``.
+
+    Parameters
+    ----------
+    pen_after : (F,S) float
+        Deepest penetration per frame and obstacle of the result.
+    windows : list of _Window
+    times : (F,) float
+        Time codes.
+    margin : float
+    iterations : int
+        Iterations of the whole run (for penetration outside every window).
+
+    Returns
+    -------
+    list of str
+    """
+    notes = []
+    if not pen_after.size:
+        return notes
+    deep = pen_after.max(axis=1)
+    seen = np.zeros(len(deep), bool)
+    many = len(windows) > 1
+    for k, win in enumerate(windows):
+        fr = win.frames
+        seen[fr] = True
+        if deep[fr].max() <= margin:
+            continue
+        f = int(fr[np.argmax(deep[fr])])
+        where = (f"in window {k} (times {times[fr[0]]:g}-{times[fr[-1]]:g}) " if many else "")
+        notes.append(f"best effort: {deep[f] * 100:.1f} cm of penetration remains {where}(deepest "
+                     f"at time {times[f]:g}) after {win.iterations} iterations; the body may stay "
+                     "in the obstacle for much of the clip, or a leg be unable to reach where its "
+                     "plant must go (a larger --max-iterations may help)")
+    rest = np.where(seen, 0.0, deep)
+    if rest.max() > margin:
+        f = int(np.argmax(rest))
+        notes.append(f"best effort: {rest[f] * 100:.1f} cm of penetration remains outside the "
+                     f"deformed windows (deepest at time {times[f]:g}) after {iterations} "
+                     "iterations")
+    return notes
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:

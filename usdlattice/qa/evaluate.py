@@ -47,13 +47,18 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         if not r_skel or not r_anim:
             raise SkeletonError(f"{result}: has no {path} (or its animation {sd.anim.path}) to "
                                 "compare with the source")
+        from usdlattice.solve import broadphase
+
         rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim).motion
         res_P = rd.positions
         if rd.n_frames != sd.motion.n_frames or not np.allclose(rd.times, sd.motion.times):
             # compare at the source's times
             res_P = _resample(r_stage, r_info, r_skel, sd.motion.times)
-        obst = scene.read_obstacles(s_stage, s_info, sd.motion.times, obstacles)
         P = sd.motion.positions
+        # the broad phase: only spheres near the source or the result can count
+        sset = scene.read_sphere_set(s_stage, s_info, sd.motion.times, obstacles)
+        reach = broadphase.reach_for(P, sd.motion.up, body_radius, 0.0)
+        obst = sset.take(np.union1d(sset.near(P, reach), sset.near(res_P, reach)))
         bones, _ = rigid_bones(P, sd.motion.parents)
         _, in_body = joint_classes(P, sd.motion.parents)
         ground = float(body_points(P, in_body)[..., sd.motion.up].min())
