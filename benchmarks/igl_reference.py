@@ -42,9 +42,10 @@ def read(path):
     times = UsdSkel.Animation(anim).GetTranslationsAttr().GetTimeSamples()
     parents = np.array(q.GetTopology().GetParentIndices())
     spheres = [p for p in stage.Traverse() if p.IsA(UsdGeom.Sphere)]
-    P, C, R, M = [], [], [], []
+    P, C, R, M, SW = [], [], [], [], []
     for t in times:
         xf = UsdGeom.XformCache(t)
+        SW.append(np.array(xf.GetLocalToWorldTransform(skel), float))
         W = np.array(q.ComputeJointWorldTransforms(xf), float)
         P.append(W[:, 3, :3] * mpu)
         M.append(np.array(q.ComputeJointSkelTransforms(t), float))
@@ -55,10 +56,9 @@ def read(path):
             rs.append(UsdGeom.Sphere(s).GetRadiusAttr().Get(t) * np.linalg.norm(m[0, :3]) * mpu)
         C.append(cs)
         R.append(rs)
-    skel_world = np.array(UsdGeom.Xformable(skel).ComputeLocalToWorldTransform(times[0]), float)
     return dict(stage=stage, anim=anim, times=times, parents=parents, P=np.array(P),
                 C=np.array(C).reshape(len(times), -1, 3), R=np.array(R).reshape(len(times), -1),
-                skel=np.array(M), skel_world=skel_world, mpu=mpu, up=up)
+                skel=np.array(M), skel_world=np.array(SW), mpu=mpu, up=up)
 
 
 def lattice(lo, hi, h):
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     ap.add_argument("--body-radius", type=float, default=0.08)
     a = ap.parse_args(argv)
     import igl
-    from pxr import Gf, Sdf, Usd, UsdSkel, Vt
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
     t0 = time.perf_counter()
     d = read(a.shot)
@@ -166,8 +166,6 @@ def main(argv=None) -> int:
     U0[fixed] = b_pos
     U = np.asarray(igl.arap_solve(b_pos, data, U0))
     # per frame: joints through the lattice, then rotations refit root to leaf
-    Sw = d["skel_world"][:3, :3] * d["mpu"]   # skeleton space -> world (meters)
-    Sw_inv = np.linalg.inv(Sw)
     children = [np.flatnonzero(parents == j) for j in range(J)]
     anim = UsdSkel.Animation(d["anim"])
     order = list(UsdSkel.Animation(d["anim"]).GetJointsAttr().Get())
@@ -177,18 +175,27 @@ def main(argv=None) -> int:
     layer = Sdf.Layer.CreateNew(a.out)
     layer.subLayerPaths.append(a.shot)
     out = Usd.Stage.Open(layer)
+    src = d["stage"]
+    UsdGeom.SetStageMetersPerUnit(out, d["mpu"])
+    UsdGeom.SetStageUpAxis(out, UsdGeom.GetStageUpAxis(src))
+    out.SetTimeCodesPerSecond(src.GetTimeCodesPerSecond())
+    out.SetFramesPerSecond(src.GetFramesPerSecond())
+    out.SetStartTimeCode(src.GetStartTimeCode())
+    out.SetEndTimeCode(src.GetEndTimeCode())
     ov = UsdSkel.Animation(out.OverridePrim(d["anim"].GetPath()))
     rot_attr, tr_attr = ov.CreateRotationsAttr(), ov.CreateTranslationsAttr()
     for f, t in enumerate(d["times"]):
         Q = trilinear(V, n, h, lo, U, P[f])
         M = d["skel"][f]                           # (J,4,4) skeleton space, stage units
+        Sw_inv = np.linalg.inv(d["skel_world"][f][:3, :3] * d["mpu"])  # world m -> skel
+        T = d["skel_world"][f][3, :3] * d["mpu"]
         Rn = np.zeros((J, 3, 3))
         Pn = np.zeros((J, 3))
         for j in range(J):
             p = parents[j]
             Ro = M[j, :3, :3]
             if p < 0:
-                Pn[j] = (Q[j] - d["skel_world"][3, :3] * d["mpu"]) @ Sw_inv
+                Pn[j] = (Q[j] - T) @ Sw_inv
                 base = Ro
             else:
                 local = M[j] @ np.linalg.inv(M[p])
@@ -197,7 +204,7 @@ def main(argv=None) -> int:
             if len(children[j]):
                 c = children[j][0]
                 src = (M[c, 3, :3] - M[j, 3, :3]) @ np.linalg.inv(Ro) @ base  # with new parents
-                dst = (Q[c] - d["skel_world"][3, :3] * d["mpu"]) @ Sw_inv - Pn[j]
+                dst = (Q[c] - T) @ Sw_inv - Pn[j]
                 Rn[j] = base @ swing(src, dst) if np.linalg.norm(src) > 1e-9 else base
             else:
                 Rn[j] = base
@@ -205,7 +212,7 @@ def main(argv=None) -> int:
         ref_tr = anim.GetTranslationsAttr().Get(t)
         for k, j in enumerate(a2s):
             p = parents[j]
-            Lr = Rn[j] if p < 0 else Rn[j] @ Rn[p].T
+            Lr = Rn[j] if p < 0 else Rn[j] @ np.linalg.inv(Rn[p])
             Lr = Lr / np.linalg.norm(Lr, axis=1, keepdims=True)
             q = Gf.Matrix4d(Gf.Matrix3d(*Lr.ravel().tolist()), Gf.Vec3d(0)).ExtractRotationQuat()
             rots.append(Gf.Quatf(q))
