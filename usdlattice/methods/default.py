@@ -47,6 +47,7 @@ import time
 import numpy as np
 
 from usdlattice import constants as K
+from usdlattice.solve import broadphase
 from usdlattice.solve.arap import precompute_lattice
 from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
                    sphere_gaps)
@@ -248,6 +249,7 @@ class _Window:
         self.dirty = False
         self.solves = 0
         self.iterations = 0     # iterations that gave this window new targets
+        self.spheres = np.zeros(0, np.int64)  # the spheres near its frames (broad phase)
 
     def set_anchors(self, pts):
         """Pin (at rest) the cells holding these rest-space points, unless targeted."""
@@ -359,13 +361,17 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     secs = motion.times / float(motion.tcps)
     w = temporal_weights(active, gap, secs)
     windows = [_Window(fr, P, in_body, settings, up, ground) for fr in _runs(w > 0)]
-    jgap = _joint_gap(P, centers, radii, rb)
-    if ANCHOR_GAP >= 0:
-        for win in windows:
-            fr = win.frames
-            far = (jgap[fr] > ANCHOR_GAP) & in_body[None, :]
+    # the broad phase per window: each window looks only at the spheres near its frames
+    reach = broadphase.reach_for(P, up, rb, mg)
+    near = np.zeros(P.shape[:2])
+    for win in windows:
+        fr = win.frames
+        win.spheres = ids = broadphase.near_in_frames(P[fr], centers[fr], radii[fr], reach)
+        jgap = _joint_gap(P[fr], centers[fr][:, ids], radii[fr][:, ids], rb)
+        if ANCHOR_GAP >= 0:
+            far = (jgap > ANCHOR_GAP) & in_body[None, :]
             win.set_anchors(P[fr][far])
-    near = _nearness(jgap, bones, g)
+        near[fr] = _nearness(jgap, bones, g[fr][:, :, ids])
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
@@ -393,11 +399,18 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     with pool:
         for it in range(max_it + 1):
             t0 = time.perf_counter()
-            depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
-            # depth here already includes the margin (clearance)
-            actual = depth - mg
-            residuals.append(float(depth.max()) if depth.size else 0.0)
-            if it > 0 and (actual.size == 0 or actual.max() <= 0.0):
+            # per window, its frames against its near spheres; depth includes the margin
+            per_window, deficit, clear = [], 0.0, True
+            for win in windows:
+                fr, ids = win.frames, win.spheres
+                dw = capsule_penetration(cur[fr], bones, centers[fr][:, ids], radii[fr][:, ids],
+                                         rb + mg)
+                per_window.append(dw)
+                if dw[0].size:
+                    deficit = max(deficit, float(dw[0].max()))
+                    clear = clear and float(dw[0].max()) - mg <= 0.0
+            residuals.append(deficit)
+            if it > 0 and clear:
                 tm["constraints"] += time.perf_counter() - t0
                 break
             if it == max_it:
@@ -405,10 +418,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 break
             iterations = it + 1
             any_change = False
-            for win in windows:
+            for win, (sub_depth, sparam) in zip(windows, per_window):
                 win.begin()
                 fr = win.frames
-                sub_depth = depth[fr]
                 ff, bb, ss = np.nonzero(sub_depth > 1e-4)
                 for f_local, b, s in zip(ff, bb, ss):
                     f = fr[f_local]
@@ -416,9 +428,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                         continue
                     a_j, b_j = bones[b]
                     A, B = cur[f, a_j], cur[f, b_j]
-                    par = sparam[f, b, s]
+                    par = sparam[f_local, b, s]
                     x = A + par * (B - A)
-                    c = centers[f, s]
+                    c = centers[f, win.spheres[s]]
                     n = x - c
                     nn = np.linalg.norm(n)
                     if nn < 1e-9:

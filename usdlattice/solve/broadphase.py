@@ -201,6 +201,24 @@ def reach_for(P: np.ndarray, up: int, body_radius: float, margin: float) -> floa
     return float(body_radius + margin + K.IDLE_DISTANCE + K.BROADPHASE_MOTION_FRAC * height)
 
 
+def near_in_frames(P: np.ndarray, centers: np.ndarray, radii: np.ndarray, reach: float):
+    """Indices of the dense spheres ``(F,S)`` that come within ``reach`` of ``P``'s bounds.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+    centers : (F,S,3) float
+    radii : (F,S) float
+    reach : float
+
+    Returns
+    -------
+    (k,) int
+    """
+    return SphereSet.from_obstacles(Obstacles(names=[""] * radii.shape[1], centers=centers,
+                                              radii=radii)).near(P, reach)
+
+
 def cull(obstacles: Obstacles, P: np.ndarray, reach: float):
     """The obstacles with only the spheres near the body (capsule obstacles kept).
 
