@@ -117,3 +117,27 @@ def test_repeated_walk_windows_converge_on_their_own(tmp_path):
     assert big > 0.05
     dev = [float(np.abs(d4[k * n:(k + 1) * n] - d1).max()) for k in range(4)]
     assert max(dev) <= 0.2 * big, dev
+
+
+def test_best_effort_notes_are_per_window():
+    """A window still deeper than the margin gets its own note (its times, its own
+    iterations); a cleared window none; penetration outside every window one more."""
+    from types import SimpleNamespace
+
+    from usdlattice.methods.default import window_notes
+
+    F = 100
+    times = np.arange(F, dtype=float) + 1000
+    pen = np.zeros((F, 2))
+    pen[15, 0] = 0.004        # window 0: within the 1 cm margin
+    pen[62, 1] = 0.05         # window 1: 5 cm left
+    wins = [SimpleNamespace(frames=np.arange(10, 30), iterations=2),
+            SimpleNamespace(frames=np.arange(50, 80), iterations=7)]
+    notes = window_notes(pen, wins, times, 0.01, 9)
+    assert len(notes) == 1
+    assert "5.0 cm" in notes[0] and "window 1 (times 1050-1079)" in notes[0]
+    assert "time 1062" in notes[0] and "after 7 iterations" in notes[0]
+    pen[90, 0] = 0.03         # outside both windows
+    notes = window_notes(pen, wins, times, 0.01, 9)
+    assert len(notes) == 2 and "outside the deformed windows" in notes[1]
+    assert "3.0 cm" in notes[1] and "after 9 iterations" in notes[1]

@@ -338,7 +338,7 @@ def _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts) -> dict:
         "window_iterations": list(res.window_iterations),
         "clearance_deficit_m_by_iteration": [round(r, 6) for r in res.residuals],
         "arap": {"factorisations": res.factorisations, "solves": res.arap_solves,
-                 "jobs": res.jobs},
+                 "low_rank_updates": res.low_rank_updates, "jobs": res.jobs},
         "settings": eff_out,
         "notes": list(res.notes),
         "timings_s": {k: round(v, 4) for k, v in ts.items()},

@@ -68,6 +68,8 @@ class Deformation:
     jobs: int = 1
     #: Per time window of the default method: iterations that gave it new targets.
     window_iterations: list = field(default_factory=list)
+    #: Fixed-set changes served by a low-rank update of a cached factor (solve/lowrank.py).
+    low_rank_updates: int = 0
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

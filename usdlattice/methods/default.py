@@ -54,6 +54,7 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
 from usdlattice.solve.lattice import build, deform_points
+from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.feet import planted
 from usdlattice.solve.pose import refit
 from usdlattice.types import Motion, Obstacles
@@ -127,6 +128,9 @@ WARM_ITERATIONS = 2
 REUSE = True
 #: Over-relaxation of the residual corrections (iterations after the first).
 GAIN = 2.0
+#: Newly pinned lattice vertices update the cached factor (solve/lowrank.py) instead
+#: of re-factorising.
+LOW_RANK = True
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -250,6 +254,7 @@ class _Window:
         self.solves = 0
         self.iterations = 0     # iterations that gave this window new targets
         self.spheres = np.zeros(0, np.int64)  # the spheres near its frames (broad phase)
+        self.updates = 0        # low-rank updates of the cached factor (new pins)
 
     def set_anchors(self, pts):
         """Pin (at rest) the cells holding these rest-space points, unless targeted."""
@@ -296,8 +301,16 @@ class _Window:
         fixed = np.concatenate([idx, pinned])
         key = fixed.tobytes()
         if key not in self.solvers:
-            self.solvers = {key: precompute_lattice(self.lat, fixed, solver=self.settings.solver)}
-            self.factorisations += 1
+            prev = next(iter(self.solvers.values()), None)
+            base = getattr(prev, "base", prev)
+            if LOW_RANK and base is not None and MorePinned.applies(base, fixed):
+                # new pins on the cached factor (solve/lowrank.py), no re-factorisation
+                self.solvers = {key: MorePinned(base, fixed)}
+                self.updates += 1
+            else:
+                self.solvers = {key: precompute_lattice(self.lat, fixed,
+                                                        solver=self.settings.solver)}
+                self.factorisations += 1
         solver = self.solvers[key]
         # later solves start from the previous one: fewer local/global steps suffice
         solver.iterations = K.ARAP_ITERATIONS if self.solves == 0 else WARM_ITERATIONS
@@ -498,11 +511,13 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
         solves.append(LatticeSolve(lattice=win.lat, U=win.U, targets=tg, pinned=pinned, frames=wt))
     factorisations = int(sum(win.factorisations for win in windows))
     solves_n = int(sum(win.solves for win in windows))
+    updates = int(sum(win.updates for win in windows))
     return Deformation(world=world, Q=Q, bones=bones, nonrigid=nonrigid, chained=chained,
                        in_body=in_body, solves=solves, pen_before=pen_before, pen_after=pen_after,
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
-                       jobs=pool.jobs, window_iterations=[int(w.iterations) for w in windows])
+                       jobs=pool.jobs, window_iterations=[int(w.iterations) for w in windows],
+                       low_rank_updates=updates)
 
 
 def window_notes(pen_after, windows, times, margin, iterations):

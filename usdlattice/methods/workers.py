@@ -172,7 +172,7 @@ class WindowPool:
 
 
 #: Window attributes a worker sends back after a solve.
-_RESULT = ("U", "idx", "pinned", "tgt", "factorisations", "solves")
+_RESULT = ("U", "idx", "pinned", "tgt", "factorisations", "solves", "updates")
 
 
 def _serve(conn, windows):
