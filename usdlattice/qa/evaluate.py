@@ -114,7 +114,12 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
         s_anim = s_stage.GetPrimAtPath(sd.anim.path)
         if s_skel and s_anim:
             source_P = read.read_skeleton(s_stage, s_info, s_skel, s_anim).motion.positions
-    obst = scene.read_obstacles(stage, info, sd.motion.times)
+    from usdlattice.solve import broadphase
+
+    # the broad phase: the sheet shows the spheres near the source or the result
+    sset = scene.read_sphere_set(stage, info, sd.motion.times)
+    reach = broadphase.reach_for(source_P, sd.motion.up, body_radius, 0.0)
+    obst = sset.take(np.union1d(sset.near(source_P, reach), sset.near(sd.motion.positions, reach)))
     bones, _ = rigid_bones(source_P, sd.motion.parents)
     _, in_body = joint_classes(source_P, sd.motion.parents)
     from usdlattice.solve.body import frame_penetration

@@ -151,11 +151,15 @@ def _scale_range(A: np.ndarray):
     A rotation times a uniform scale (``A Aᵀ = s² I`` to 1e-12, the common case) is
     answered without an SVD.
     """
-    G = A @ A.T
-    d = np.diag(G)
-    top = float(d.max())
-    if top > 0 and float(np.abs(G - np.diag(d)).max()) <= 1e-12 * top \
-            and float(d.min()) >= top * (1 - 1e-12):
+    r0, r1, r2 = A.tolist()  # plain floats: far cheaper than NumPy on 3x3
+
+    def dot(u, v):
+        return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+    d = (dot(r0, r0), dot(r1, r1), dot(r2, r2))
+    top = max(d)
+    off = max(abs(dot(r0, r1)), abs(dot(r0, r2)), abs(dot(r1, r2)))
+    if top > 0 and off <= 1e-12 * top and min(d) >= top * (1 - 1e-12):
         s = math.sqrt(top)
         return s, s
     sv = np.linalg.svd(A, compute_uv=False)
