@@ -6,6 +6,7 @@ copied or written.
 
 - :func:`write_far_spheres`: the shot, plus ``n`` small still spheres that never come
   within ``min_dist`` of the body (the broad phase's case).
+- :func:`write_extra_sphere`: the shot plus one more (moving) sphere.
 - :func:`write_repeated`: the shot's clip (or a frame range of it) played ``reps``
   times in a row, the character's root carried forward by the clip's own horizontal
   travel each time, and the shot's spheres repeated with it (still spheres moved by
@@ -223,6 +224,29 @@ def write_repeated(shot, out, reps: int, frames=None) -> Path:
                         layer.SetTimeSample(op.path, float(t + k * period),
                                             Gf.Vec3d(*map(float, c + k * shift)))
     stage.GetRootLayer().Save()
+    return Path(out)
+
+
+def write_extra_sphere(shot, out, centres, times, radius: float) -> Path:
+    """The shot plus one more sphere ``/Extra/S0`` (radius ``radius`` m) moving through
+    ``centres`` (meters, stage axes) at time codes ``times`` (linear in between).
+
+    Returns
+    -------
+    Path
+        ``out``.
+    """
+    from pxr import Gf, Sdf, UsdGeom
+
+    src = _open(shot)
+    mpu = UsdGeom.GetStageMetersPerUnit(src)
+    stage = _new_stage(out, shot, _header(src, src.GetStartTimeCode(), src.GetEndTimeCode()))
+    layer = stage.GetRootLayer()
+    _sdf_prim(layer, "/Extra", "Scope")
+    _, op = _sdf_sphere(layer, "/Extra/S0", radius / mpu)
+    for t, c in zip(times, np.asarray(centres, float) / mpu):
+        layer.SetTimeSample(op.path, float(t), Gf.Vec3d(*map(float, c)))
+    layer.Save()
     return Path(out)
 
 

@@ -61,6 +61,7 @@ from usdlattice.types import Motion, Obstacles
 
 from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
                      pinned_vertices, sphere_like)
+from .windows import split_where_clear
 from .workers import WindowPool
 
 #: Ramp of the temporal blend, seconds (min, max).
@@ -373,7 +374,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                            timings=tm)
     secs = motion.times / float(motion.tcps)
     w = temporal_weights(active, gap, secs)
-    windows = [_Window(fr, P, in_body, settings, up, ground) for fr in _runs(w > 0)]
+    windows = [_Window(fr, P, in_body, settings, up, ground)
+               for run in _runs(w > 0) for fr in split_where_clear(run, active, gap)]
     # the broad phase per window: each window looks only at the spheres near its frames
     reach = broadphase.reach_for(P, up, rb, mg)
     near = np.zeros(P.shape[:2])
