@@ -9,6 +9,9 @@
 4. ``usdlattice batch`` over the shared shots: one vs two local workers, the rerun
    (every shot up to date), and, when Dask's distributed is installed, a scheduler
    and two one-thread workers started on 127.0.0.1 (``--batch-only``: just this).
+5. Cost with the work (``benchmarks/bench_cost.py``; ``--cost-only`` runs just these):
+   long takes, 5000 far spheres, and the whole ``apply`` against a straightforward
+   libigl single pass (``benchmarks/igl_reference.py``).
 
 Figures are measured on the machine that runs this; nothing is hard-coded.
 """
@@ -206,6 +209,10 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=3, help="fresh-process runs per apply row")
     p.add_argument("--batch-only", action="store_true",
                    help="only the usdlattice batch table")
+    p.add_argument("--cost-only", action="store_true",
+                   help="only the cost tables (benchmarks/bench_cost.py: long takes, far "
+                        "spheres, the libigl single-pass reference)")
+    p.add_argument("--skip-cost", action="store_true", help="leave out the cost tables")
     a = p.parse_args(argv)
     print(f"machine: {machine()}\n")
     if a.batch_only:
@@ -216,6 +223,10 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             print_batch(shots, Path(tmp))
         return 0
+    if a.cost_only:
+        import bench_cost
+
+        return bench_cost.main(["--quick"] if a.quick else [])
     if not a.skip_arap:
         try:
             import bench_arap
@@ -274,6 +285,11 @@ def main(argv=None) -> int:
                       f"{r['stages'].get('skin', 0):.3f} | {r['iterations']} | {ratio:.2f} |")
         print()
         print_batch(shots, Path(tmp) / "batch")
+    if not a.skip_cost:
+        import bench_cost
+
+        print()
+        bench_cost.main(["--quick"] if a.quick else [])
     return 0
 
 

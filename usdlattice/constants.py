@@ -102,3 +102,9 @@ ANIM_ARITHMETIC_ULPS = 64.0
 #: than their type holds, or renormalised in a coarser type) warns; beyond it the
 #: values do not compose to UsdSkel's transforms and the animation is refused.
 ANIM_WARN_REL = 1e-2
+#: Broad phase (solve/broadphase.py): frames per chunk of the body's swept bounds.
+#: Only the speed of the cull depends on it, never which spheres matter.
+BROADPHASE_CHUNK = 8
+#: Broad phase: room for the deformation to bring the body nearer a sphere, as a
+#: fraction of the body's height (added to body radius + margin + IDLE_DISTANCE).
+BROADPHASE_MOTION_FRAC = 0.5

@@ -47,6 +47,7 @@ import time
 import numpy as np
 
 from usdlattice import constants as K
+from usdlattice.solve import broadphase
 from usdlattice.solve.arap import precompute_lattice
 from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
                    sphere_gaps)
@@ -54,12 +55,14 @@ from usdlattice.solve.constraints import Targets
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.feet import length_scale, planted
+from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
 from usdlattice.types import Motion, Obstacles
 
 from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
                      pinned_vertices, sphere_like)
+from .windows import split_where_clear
 from .workers import WindowPool
 
 #: Ramp of the temporal blend, seconds (min, max).
@@ -128,6 +131,9 @@ WARM_ITERATIONS = 2
 REUSE = True
 #: Over-relaxation of the residual corrections (iterations after the first).
 GAIN = 2.0
+#: Newly pinned lattice vertices update the cached factor (solve/lowrank.py) instead
+#: of re-factorising.
+LOW_RANK = True
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -250,6 +256,9 @@ class _Window:
         self.anchors = np.zeros(0, np.int64)
         self.dirty = False
         self.solves = 0
+        self.iterations = 0     # iterations that gave this window new targets
+        self.spheres = np.zeros(0, np.int64)  # the spheres near its frames (broad phase)
+        self.updates = 0        # low-rank updates of the cached factor (new pins)
 
     def set_anchors(self, pts):
         """Pin (at rest) the cells holding these rest-space points, unless targeted."""
@@ -296,8 +305,16 @@ class _Window:
         fixed = np.concatenate([idx, pinned])
         key = fixed.tobytes()
         if key not in self.solvers:
-            self.solvers = {key: precompute_lattice(self.lat, fixed, solver=self.settings.solver)}
-            self.factorisations += 1
+            prev = next(iter(self.solvers.values()), None)
+            base = getattr(prev, "base", prev)
+            if LOW_RANK and base is not None and MorePinned.applies(base, fixed):
+                # new pins on the cached factor (solve/lowrank.py), no re-factorisation
+                self.solvers = {key: MorePinned(base, fixed)}
+                self.updates += 1
+            else:
+                self.solvers = {key: precompute_lattice(self.lat, fixed,
+                                                        solver=self.settings.solver)}
+                self.factorisations += 1
         solver = self.solvers[key]
         # later solves start from the previous one: fewer local/global steps suffice
         solver.iterations = K.ARAP_ITERATIONS if self.solves == 0 else WARM_ITERATIONS
@@ -376,14 +393,19 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                            timings=tm, body=skin)
     secs = motion.times / float(motion.tcps)
     w = temporal_weights(active, gap / scale, secs)
-    windows = [_Window(fr, P, in_body, settings, up, ground, rmax) for fr in _runs(w > 0)]
-    jgap = _joint_gap(P, centers, radii, rj)
-    if ANCHOR_GAP >= 0:
-        for win in windows:
-            fr = win.frames
-            far = (jgap[fr] > ANCHOR_GAP * scale) & in_body[None, :]
+    windows = [_Window(fr, P, in_body, settings, up, ground, rmax)
+               for run in _runs(w > 0) for fr in split_where_clear(run, active, gap / scale)]
+    # the broad phase per window: each window looks only at the spheres near its frames
+    reach = broadphase.reach_for(P, up, rmax, mg)
+    near = np.zeros(P.shape[:2])
+    for win in windows:
+        fr = win.frames
+        win.spheres = ids = broadphase.near_in_frames(P[fr], centers[fr], radii[fr], reach)
+        jgap = _joint_gap(P[fr], centers[fr][:, ids], radii[fr][:, ids], rj)
+        if ANCHOR_GAP >= 0:
+            far = (jgap > ANCHOR_GAP * scale) & in_body[None, :]
             win.set_anchors(P[fr][far])
-    near = _nearness(jgap / scale, bones, g / scale)
+        near[fr] = _nearness(jgap / scale, bones, g[fr][:, :, ids] / scale)
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
@@ -411,15 +433,23 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     with pool:
         for it in range(max_it + 1):
             t0 = time.perf_counter()
-            if skin is None:
-                depth, sparam = capsule_penetration(cur, bones, centers, radii, rb + mg)
-            else:
-                depth, sparam = skin.penetration(world, centers, radii, mg)
+            # per window, its frames against its near spheres; depth includes the margin
+            per_window, deficit, clear = [], 0.0, True
+            for win in windows:
+                fr, ids = win.frames, win.spheres
+                if skin is None:
+                    dw = capsule_penetration(cur[fr], bones, centers[fr][:, ids],
+                                             radii[fr][:, ids], rb + mg)
+                else:  # the skinned points decide the depth
+                    dw = skin.penetration(world[fr], centers[fr][:, ids], radii[fr][:, ids], mg)
+                per_window.append(dw)
+                if dw[0].size:
+                    deficit = max(deficit, float(dw[0].max()))
+                    clear = clear and float(dw[0].max()) - mg <= 0.0
+            if skin is not None:
                 tm["skin"] = skin.seconds
-            # depth here already includes the margin (clearance)
-            actual = depth - mg
-            residuals.append(float(depth.max()) if depth.size else 0.0)
-            if it > 0 and (actual.size == 0 or actual.max() <= 0.0):
+            residuals.append(deficit)
+            if it > 0 and clear:
                 tm["constraints"] += time.perf_counter() - t0
                 break
             if it == max_it:
@@ -427,10 +457,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 break
             iterations = it + 1
             any_change = False
-            for win in windows:
+            for win, (sub_depth, sparam) in zip(windows, per_window):
                 win.begin()
                 fr = win.frames
-                sub_depth = depth[fr]
                 ff, bb, ss = np.nonzero(sub_depth > K.TARGET_MIN_DEPTH * scale)
                 for f_local, b, s in zip(ff, bb, ss):
                     f = fr[f_local]
@@ -438,9 +467,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                         continue
                     a_j, b_j = bones[b]
                     A, B = cur[f, a_j], cur[f, b_j]
-                    par = sparam[f, b, s]
+                    par = sparam[f_local, b, s]
                     x = A + par * (B - A)
-                    c = centers[f, s]
+                    c = centers[f, win.spheres[s]]
                     n = x - c
                     nn = np.linalg.norm(n)
                     if nn < 1e-9:
@@ -454,7 +483,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                     pts = np.stack([xs, As, Bs])
                     corners, _ = win.lat.locate(pts)
                     win.add(np.unique(corners.ravel()), delta, reuse=it > 0 and REUSE)
-                any_change |= win.commit()
+                if win.commit():
+                    win.iterations += 1
+                    any_change = True
             tm["constraints"] += time.perf_counter() - t0
             if not any_change:
                 break
@@ -495,12 +526,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     pen_after = penetration(world, cur)
     if skin is not None:
         tm["skin"] = skin.seconds
-    if pen_after.size and pen_after.max() > mg:
-        f = int(np.argmax(pen_after.max(axis=1)))
-        notes.append(f"best effort: {pen_after.max() * 100:.1f} cm of penetration remains (deepest "
-                     f"at time {motion.times[f]:g}) after {iterations} iterations; the body may stay "
-                     "in the obstacle for much of the clip, or a leg be unable to reach where its "
-                     "plant must go (a larger --max-iterations may help)")
+    notes += window_notes(pen_after, windows, motion.times, mg, iterations)
     solves = []
     for win in windows:
         wt = np.zeros(F)
@@ -513,11 +539,57 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
         solves.append(LatticeSolve(lattice=win.lat, U=win.U, targets=tg, pinned=pinned, frames=wt))
     factorisations = int(sum(win.factorisations for win in windows))
     solves_n = int(sum(win.solves for win in windows))
+    updates = int(sum(win.updates for win in windows))
     return Deformation(world=world, Q=Q, bones=bones, nonrigid=nonrigid, chained=chained,
                        in_body=in_body, solves=solves, pen_before=pen_before, pen_after=pen_after,
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
-                       jobs=pool.jobs, body=skin)
+                       jobs=pool.jobs, body=skin, window_iterations=[int(w.iterations) for w in windows],
+                       low_rank_updates=updates)
+
+
+def window_notes(pen_after, windows, times, margin, iterations):
+    """One best-effort note per time window that is still deeper than ``margin``.
+
+    Parameters
+    ----------
+    pen_after : (F,S) float
+        Deepest penetration per frame and obstacle of the result.
+    windows : list of _Window
+    times : (F,) float
+        Time codes.
+    margin : float
+    iterations : int
+        Iterations of the whole run (for penetration outside every window).
+
+    Returns
+    -------
+    list of str
+    """
+    notes = []
+    if not pen_after.size:
+        return notes
+    deep = pen_after.max(axis=1)
+    seen = np.zeros(len(deep), bool)
+    many = len(windows) > 1
+    for k, win in enumerate(windows):
+        fr = win.frames
+        seen[fr] = True
+        if deep[fr].max() <= margin:
+            continue
+        f = int(fr[np.argmax(deep[fr])])
+        where = (f"in window {k} (times {times[fr[0]]:g}-{times[fr[-1]]:g}) " if many else "")
+        notes.append(f"best effort: {deep[f] * 100:.1f} cm of penetration remains {where}(deepest "
+                     f"at time {times[f]:g}) after {win.iterations} iterations; the body may stay "
+                     "in the obstacle for much of the clip, or a leg be unable to reach where its "
+                     "plant must go (a larger --max-iterations may help)")
+    rest = np.where(seen, 0.0, deep)
+    if rest.max() > margin:
+        f = int(np.argmax(rest))
+        notes.append(f"best effort: {rest[f] * 100:.1f} cm of penetration remains outside the "
+                     f"deformed windows (deepest at time {times[f]:g}) after {iterations} "
+                     "iterations")
+    return notes
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:

@@ -49,14 +49,19 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         if not r_skel or not r_anim:
             raise SkeletonError(f"{result}: has no {path} (or its animation {sd.anim.path}) to "
                                 "compare with the source")
+        from usdlattice.solve import broadphase
+
         rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim).motion
         res_W = rd.world
         if rd.n_frames != sd.motion.n_frames or not np.allclose(rd.times, sd.motion.times):
             # compare at the source's times
             res_W = _resample(r_stage, r_info, r_skel, sd.motion.times)
         res_P = res_W[:, :, 3, :3]
-        obst = scene.read_obstacles(s_stage, s_info, sd.motion.times, obstacles)
         P = sd.motion.positions
+        # the broad phase: only spheres near the source or the result can count
+        sset = scene.read_sphere_set(s_stage, s_info, sd.motion.times, obstacles)
+        reach = broadphase.reach_for(P, sd.motion.up, body_radius, 0.0)
+        obst = sset.take(np.union1d(sset.near(P, reach), sset.near(res_P, reach)))
         bones, _ = rigid_bones(P, sd.motion.parents)
         _, in_body = joint_classes(P, sd.motion.parents)
         ground = float(body_points(P, in_body)[..., sd.motion.up].min())
@@ -151,7 +156,12 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
         s_anim = s_stage.GetPrimAtPath(sd.anim.path)
         if s_skel and s_anim:
             source_P = read.read_skeleton(s_stage, s_info, s_skel, s_anim).motion.positions
-    obst = scene.read_obstacles(stage, info, sd.motion.times)
+    from usdlattice.solve import broadphase
+
+    # the broad phase: the sheet shows the spheres near the source or the result
+    sset = scene.read_sphere_set(stage, info, sd.motion.times)
+    reach = broadphase.reach_for(source_P, sd.motion.up, body_radius, 0.0)
+    obst = sset.take(np.union1d(sset.near(source_P, reach), sset.near(sd.motion.positions, reach)))
     bones, _ = rigid_bones(source_P, sd.motion.parents)
     _, in_body = joint_classes(source_P, sd.motion.parents)
     from usdlattice.solve.body import frame_penetration
