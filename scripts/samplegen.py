@@ -891,9 +891,11 @@ def _frame_times(n: int, fps: float, tcps: float) -> np.ndarray:
 
 
 def _write_character(stage, root_path: str, c: Clip, mpu: float, axes: np.ndarray,
-                     fps: float, tcps: float) -> None:
+                     fps: float, tcps: float, skin: dict | None = None) -> None:
     from pxr import Gf, Sdf, UsdSkel, Vt
 
+    if skin is not None:
+        _write_skin(stage, root_path, c, mpu, axes, **skin)
     c = _transform_root(c, axes, np.zeros(3), 1.0 / mpu)
     UsdSkel.Root.Define(stage, root_path)
     skel = UsdSkel.Skeleton.Define(stage, root_path + "/Skel")
@@ -927,6 +929,159 @@ def _write_character(stage, root_path: str, c: Clip, mpu: float, axes: np.ndarra
             sa.Set(Vt.Vec3hArray.FromNumpy(np.ascontiguousarray(sc[f])), float(tc))
 
 
+# --------------------------------------------------------------------------
+# The bound mesh (a simple skinned body)
+# --------------------------------------------------------------------------
+
+#: Body parts of the bound mesh: (joint the part follows, joint its tube runs to or None
+#: for a blob beyond the joint, half-width sideways, half-depth front to back (m),
+#: extension before its start and past its end (fractions of its length; a blob's
+#: length in meters), torso part).
+_BODY_PARTS = (
+    ("Hips", "Spine", 0.150, 0.100, 0.9, 0.0, True),
+    ("Spine", "Chest", 0.155, 0.100, 0.0, 0.0, True),
+    ("Chest", "Neck", 0.170, 0.105, 0.0, -0.1, True),
+    ("Neck", "Head", 0.050, 0.050, 0.0, 0.0, False),
+    ("Head", None, 0.090, 0.100, 0.0, 0.22, False),
+    ("Shoulder_L", "UpperArm_L", 0.050, 0.050, 0.0, 0.15, False),
+    ("UpperArm_L", "LowerArm_L", 0.050, 0.050, 0.0, 0.0, False),
+    ("LowerArm_L", "Hand_L", 0.040, 0.040, 0.0, 0.0, False),
+    ("Hand_L", None, 0.035, 0.045, 0.0, 0.16, False),
+    ("Shoulder_R", "UpperArm_R", 0.050, 0.050, 0.0, 0.15, False),
+    ("UpperArm_R", "LowerArm_R", 0.050, 0.050, 0.0, 0.0, False),
+    ("LowerArm_R", "Hand_R", 0.040, 0.040, 0.0, 0.0, False),
+    ("Hand_R", None, 0.035, 0.045, 0.0, 0.16, False),
+    ("UpperLeg_L", "LowerLeg_L", 0.075, 0.075, 0.0, 0.0, False),
+    ("LowerLeg_L", "Foot_L", 0.055, 0.055, 0.0, 0.0, False),
+    ("Foot_L", "Toe_L", 0.045, 0.025, 0.1, 0.3, False),
+    ("UpperLeg_R", "LowerLeg_R", 0.075, 0.075, 0.0, 0.0, False),
+    ("LowerLeg_R", "Foot_R", 0.055, 0.055, 0.0, 0.0, False),
+    ("Foot_R", "Toe_R", 0.045, 0.025, 0.1, 0.3, False),
+)
+
+#: Fraction of a tube's length over which its far end blends into the next joint.
+_BLEND = 0.3
+
+
+def body_mesh(c: Clip, bulk: float = 1.0, around: int = 8, rings: int = 4):
+    """A simple bound body for a clip's rest pose: an elliptic tube per bone (a blob
+    beyond the head and hands), smooth weights at the joints.
+
+    Each tube follows the joint it starts at; over its last ``_BLEND`` of length it
+    blends linearly into the joint it runs to (half and half at that joint), so the
+    skin bends smoothly at elbows and knees.
+
+    Parameters
+    ----------
+    c : Clip
+        Its rest pose (canonical frame, meters) is the bind pose.
+    bulk : float
+        Scale of the torso's cross-section (1: an average adult; 1.6: a bulky torso,
+        much wider than the default 8 cm body radius).
+    around, rings : int
+        Points around and rings along each part.
+
+    Returns
+    -------
+    points : (V,3) float
+        Bind-pose points, meters, in the clip's frame.
+    counts : (T,) int
+        Vertices per face (triangles at the caps, quads along).
+    indices : (sum(counts),) int
+    joints : (V,2) int
+        Influencing joints (Skeleton order).
+    weights : (V,2) float
+        Their weights (sum 1).
+    """
+    rest = c.rest_world_transforms()
+    P = rest[:, 3, :3]
+    idx = {t.split("/")[-1]: i for i, t in enumerate(c.joints)}
+    side = P[idx["UpperLeg_L"]] - P[idx["UpperLeg_R"]]
+    side /= np.linalg.norm(side)
+    pts, cnt, ind, jts, wts = [], [], [], [], []
+    th = np.linspace(0.0, 2 * np.pi, around, endpoint=False)
+    for a_name, b_name, rx, rz, e0, e1, torso in _BODY_PARTS:
+        a = idx[a_name]
+        if torso:
+            rx, rz = rx * bulk, rz * bulk
+        if b_name is None:            # a blob beyond a leaf: along its parent bone
+            d = P[a] - P[c.parents[a]]
+            A, B, b = P[a], P[a] + d / np.linalg.norm(d) * e1, a   # e1: its length (m)
+            e1 = 0.0
+        else:
+            b = idx[b_name]
+            A, B = P[a], P[b]
+        axis = B - A
+        L = np.linalg.norm(axis)
+        ax = axis / L
+        u = side - (side @ ax) * ax
+        if np.linalg.norm(u) < 1e-6:
+            u = np.array([0.0, 1.0, 0.0]) - ax[1] * ax
+        u /= np.linalg.norm(u)
+        v = np.cross(ax, u)
+        t = np.linspace(-e0, 1.0 + e1, rings)
+        base = sum(len(p) for p in pts)
+        ring = (A + np.outer(t, axis))[:, None, :] + (rx * np.cos(th))[None, :, None] * u \
+            + (rz * np.sin(th))[None, :, None] * v                         # (rings,around,3)
+        cap0 = A - e0 * axis - 0.5 * min(rx, rz) * ax
+        cap1 = A + (1 + e1) * axis + 0.5 * min(rx, rz) * ax
+        part = np.concatenate([ring.reshape(-1, 3), [cap0, cap1]])
+        tt = np.concatenate([np.repeat(t, around), [t[0], t[-1]]])
+        wb = np.clip((tt - (1.0 - _BLEND)) / _BLEND, 0.0, 1.0) * 0.5 if b != a else 0 * tt
+        pts.append(part)
+        jts.append(np.stack([np.full(len(part), a), np.full(len(part), b)], axis=1))
+        wts.append(np.stack([1.0 - wb, wb], axis=1))
+        r = lambda i, k: base + i * around + (k % around)  # noqa: E731
+        for i in range(rings - 1):
+            for k in range(around):
+                cnt.append(4)
+                ind += [r(i, k), r(i, k + 1), r(i + 1, k + 1), r(i + 1, k)]
+        c0, c1 = base + rings * around, base + rings * around + 1
+        for k in range(around):
+            cnt.append(3)
+            ind += [c0, r(0, k + 1), r(0, k)]
+            cnt.append(3)
+            ind += [c1, r(rings - 1, k), r(rings - 1, k + 1)]
+    return (np.concatenate(pts), np.array(cnt, np.int64), np.array(ind, np.int64),
+            np.concatenate(jts).astype(np.int64), np.concatenate(wts))
+
+
+def _write_skin(stage, root_path: str, c: Clip, mpu: float, axes: np.ndarray, bulk: float,
+                around: int = 8, rings: int = 4, pieces: int = 1) -> None:
+    """Bind :func:`body_mesh` to ``root_path``'s Skeleton (``skel:joints`` naming only the
+    joints it uses, ``primvars:skel:jointIndices`` / ``jointWeights``,
+    ``geomBindTransform``), as one Mesh ``Body`` or split into ``pieces`` Meshes."""
+    from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
+
+    pts, cnt, ind, jts, wts = body_mesh(c, bulk, around, rings)
+    pts = _round(pts @ axes.T / mpu)
+    used = np.unique(jts)
+    local = np.searchsorted(used, jts)
+    starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    face_of = np.split(np.arange(len(cnt)), pieces) if pieces > 1 else [np.arange(len(cnt))]
+    skel_path = Sdf.Path(root_path + "/Skel")
+    for n, faces in enumerate(face_of):
+        if not len(faces):
+            continue
+        fi = np.concatenate([ind[starts[f]:starts[f] + cnt[f]] for f in faces])
+        keep, remap = np.unique(fi, return_inverse=True)
+        name = "Body" if pieces == 1 else f"Body_{n:02d}"
+        mesh = UsdGeom.Mesh.Define(stage, f"{root_path}/{name}")
+        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts[keep].astype(np.float32)))
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray([int(x) for x in cnt[faces]]))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray([int(x) for x in remap]))
+        lo, hi = pts[keep].min(axis=0), pts[keep].max(axis=0)
+        mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]))
+        mesh.CreateDisplayColorAttr(Vt.Vec3fArray([Gf.Vec3f(0.75, 0.72, 0.68)]))
+        b = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+        b.CreateSkeletonRel().SetTargets([skel_path])
+        b.CreateJointsAttr(Vt.TokenArray([c.joints[j] for j in used]))
+        b.CreateJointIndicesPrimvar(False, 2).Set(Vt.IntArray([int(x) for x in local[keep].ravel()]))
+        b.CreateJointWeightsPrimvar(False, 2).Set(
+            Vt.FloatArray([float(x) for x in np.round(wts[keep], 6).ravel()]))
+        b.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+
+
 def _write_spheres(stage, spheres: Sequence[Sphere], mpu: float, axes: np.ndarray,
                    fps: float, tcps: float) -> None:
     from pxr import Gf, Sdf, UsdGeom, Vt
@@ -952,7 +1107,8 @@ def _write_spheres(stage, spheres: Sequence[Sphere], mpu: float, axes: np.ndarra
 
 def write_stage(path, characters, meters_per_unit: float = 1.0, up_axis: str = "Y",
                 fps: float | None = None, tcps: float | None = None,
-                obstacles: Sequence[Sphere] = (), default_prim: str | None = None):
+                obstacles: Sequence[Sphere] = (), default_prim: str | None = None,
+                skin: dict | None = None):
     """Write one or more characters (and sphere obstacles) to a new stage.
 
     Parameters
@@ -977,6 +1133,9 @@ def write_stage(path, characters, meters_per_unit: float = 1.0, up_axis: str = "
         Written as ``UsdGeom.Sphere`` prims under the Scope ``/Obstacles``.
     default_prim : str, optional
         Default: the first character's name.
+    skin : dict, optional
+        Bind a mesh to every character (:func:`body_mesh`; keys ``bulk``, ``around``,
+        ``rings``, ``pieces``); default: no mesh.
 
     Returns
     -------
@@ -1003,7 +1162,7 @@ def write_stage(path, characters, meters_per_unit: float = 1.0, up_axis: str = "
     stage.SetStartTimeCode(0.0)
     stage.SetEndTimeCode(float(_frame_times(n, fps, tcps)[-1]))
     for name, c in characters:
-        _write_character(stage, "/" + name, c, float(meters_per_unit), axes, fps, tcps)
+        _write_character(stage, "/" + name, c, float(meters_per_unit), axes, fps, tcps, skin)
     if obstacles:
         _write_spheres(stage, obstacles, float(meters_per_unit), axes, fps, tcps)
     stage.SetDefaultPrim(stage.GetPrimAtPath("/" + (default_prim or characters[0][0])))
@@ -1015,7 +1174,7 @@ def write_stage(path, characters, meters_per_unit: float = 1.0, up_axis: str = "
 
 def write_clip_stage(path, clip: Clip, meters_per_unit: float = 1.0, up_axis: str = "Y",
                      fps: float | None = None, tcps: float | None = None,
-                     obstacles: Sequence[Sphere] = ()):
+                     obstacles: Sequence[Sphere] = (), skin: dict | None = None):
     """Write one character as SkelRoot ``/Character`` (defaultPrim) plus obstacles.
 
     Parameters
@@ -1035,13 +1194,15 @@ def write_clip_stage(path, clip: Clip, meters_per_unit: float = 1.0, up_axis: st
         ``timeCodesPerSecond``; default ``fps``.
     obstacles : sequence of Sphere
         Centres in meters in the canonical frame (converted like the joints).
+    skin : dict, optional
+        A bound mesh (see :func:`write_stage`).
 
     Returns
     -------
     pxr.Usd.Stage
     """
     return write_stage(path, [("Character", clip)], meters_per_unit=meters_per_unit,
-                       up_axis=up_axis, fps=fps, tcps=tcps, obstacles=obstacles)
+                       up_axis=up_axis, fps=fps, tcps=tcps, obstacles=obstacles, skin=skin)
 
 
 # --------------------------------------------------------------------------
@@ -1091,6 +1252,10 @@ def sample_spheres(name: str, n_frames: int, fps: float) -> list:
     raise ValueError("unknown sample %r" % (name,))
 
 
+#: The bound mesh of the bundled samples' characters (:func:`body_mesh`).
+SAMPLE_SKIN = {"bulk": 1.0}
+
+
 def write_sample(name: str, path):
     """Write one bundled sample stage.
 
@@ -1102,7 +1267,8 @@ def write_sample(name: str, path):
         m, Z-up, 30 fps), ``"punch_moving_sphere"`` (punch, one sphere
         crossing the jab; m, Y-up, 24 fps) or ``"attack_two_characters"``
         (``/Defender`` idle at the origin, ``/Attacker`` jabbing at its
-        head/chest; m, Y-up, 30 fps).
+        head/chest; m, Y-up, 30 fps). Every character has a bound mesh
+        (:func:`body_mesh`, :data:`SAMPLE_SKIN`).
     path : str or Path
         Output ``.usda``.
 
@@ -1113,20 +1279,21 @@ def write_sample(name: str, path):
     if name == "walk_still_sphere":
         c = clip("walk", 30.0)
         return write_clip_stage(path, c, meters_per_unit=0.01, up_axis="Y",
-                                obstacles=sample_spheres(name, c.n_frames, c.fps))
+                                obstacles=sample_spheres(name, c.n_frames, c.fps), skin=SAMPLE_SKIN)
     if name == "twist_two_spheres":
         c = clip("twist", 30.0)
         return write_clip_stage(path, c, meters_per_unit=1.0, up_axis="Z",
-                                obstacles=sample_spheres(name, c.n_frames, c.fps))
+                                obstacles=sample_spheres(name, c.n_frames, c.fps), skin=SAMPLE_SKIN)
     if name == "punch_moving_sphere":
         c = clip("punch", 24.0)
         return write_clip_stage(path, c, meters_per_unit=1.0, up_axis="Y",
-                                obstacles=sample_spheres(name, c.n_frames, c.fps))
+                                obstacles=sample_spheres(name, c.n_frames, c.fps), skin=SAMPLE_SKIN)
     if name == "attack_two_characters":
         attacker = place(clip("punch", 30.0), ATTACKER_YAW, ATTACKER_OFFSET)
         defender = clip("idle", 30.0)
         return write_stage(path, [("Defender", defender), ("Attacker", attacker)],
-                           meters_per_unit=1.0, up_axis="Y", default_prim="Defender")
+                           meters_per_unit=1.0, up_axis="Y", default_prim="Defender",
+                           skin=SAMPLE_SKIN)
     raise ValueError("unknown sample %r (expected one of %s)" % (name, ", ".join(SAMPLE_NAMES)))
 
 

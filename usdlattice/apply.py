@@ -312,10 +312,14 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
         from usdlattice.solve.body import frame_penetration
 
         obst = obst_all
-        res.pen_before = frame_penetration(sd.motion.positions, res.bones, obst,
-                                           settings.body_radius)
-        res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
-                                          settings.body_radius)
+        if res.body is not None:   # the skin is the body: its depth
+            res.pen_before = res.body.frame_penetration(sd.motion.world, obst)
+            res.pen_after = res.body.frame_penetration(res.world, obst)
+        else:
+            res.pen_before = frame_penetration(sd.motion.positions, res.bones, obst,
+                                               settings.body_radius)
+            res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
+                                              settings.body_radius)
     for p, c, lo, hi in res.nonrigid:
         if p >= 0 and c >= 0:
             say.warn(f"{sd.motion.skeleton}: bone {sd.motion.joints[p].split('/')[-1]} -> "
@@ -665,11 +669,13 @@ def _write_report(path, report):
 
 
 def qa_data(sd, res, obstacles_centers, obstacles_radii, settings_body_radius, tcps, title=""):
-    """Assemble :class:`usdlattice.types.QAData` for the renderers."""
+    """Assemble :class:`usdlattice.types.QAData` for the renderers (the skinned mesh is
+    drawn where the skin was the body, ``res.body``)."""
     from .types import QAData
 
     sol = res.solves[0]
     V = sol.lattice.vertices()
+    skin = res.body.skin if getattr(res, "body", None) is not None else None
     return QAData(times=sd.motion.times, tcps=tcps, up=sd.motion.up, parents=sd.motion.parents,
                   bones=res.bones, body_radius=settings_body_radius, source=sd.motion.positions,
                   result=res.world[:, :, 3, :3], centers=obstacles_centers, radii=obstacles_radii,
@@ -679,7 +685,9 @@ def qa_data(sd, res, obstacles_centers, obstacles_radii, settings_body_radius, t
                   np.zeros(sd.motion.n_frames),
                   ground=res.ground, lattice_shape=sol.lattice.shape, lattice_rest=V,
                   lattice_deformed=sol.U, constraint_rest=V[sol.targets.index],
-                  constraint_target=sol.targets.position, pinned=V[sol.pinned], title=title)
+                  constraint_target=sol.targets.position, pinned=V[sol.pinned], title=title,
+                  skin=skin, source_world=sd.motion.world if skin is not None else None,
+                  result_world=res.world if skin is not None else None)
 
 
 def _render(opts, info, done, paths, out_dir):

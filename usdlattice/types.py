@@ -126,6 +126,12 @@ class QAData:
         Constraint segments (rest vertex -> target).
     pinned : (m,3) float
     title : str
+    skin : Skin, optional
+        The bound meshes; when given (with ``source_world`` and ``result_world``) the
+        body panels draw the skinned mesh instead of capsules.
+    source_world, result_world : (F,J,4,4) float, optional
+        Joint world transforms of the source and the result (meters), to skin the
+        shown frames (:func:`usdlattice.solve.skin.skin_points`).
     """
 
     times: np.ndarray
@@ -148,6 +154,15 @@ class QAData:
     constraint_target: np.ndarray
     pinned: np.ndarray
     title: str = ""
+    skin: "Skin | None" = None
+    source_world: np.ndarray | None = None
+    result_world: np.ndarray | None = None
+
+    @property
+    def has_skin(self) -> bool:
+        """True when the body panels draw the skinned mesh."""
+        return (self.skin is not None and self.source_world is not None
+                and self.result_world is not None and len(self.skin.faces) > 0)
 
 
 @dataclass
@@ -175,6 +190,9 @@ class Skin:
         Points per mesh.
     methods : list of str
         UsdSkel skinning method per mesh (``classicLinear``; others are skinned as LBS).
+    faces : (T,3) int
+        Triangles of the meshes (their faces fanned), indexing ``points``; only for
+        drawing (points of prims without faces are in no triangle).
     """
 
     points: np.ndarray
@@ -184,6 +202,7 @@ class Skin:
     meshes: list
     counts: np.ndarray
     methods: list
+    faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
     @property
     def n_points(self) -> int:

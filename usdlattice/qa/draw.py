@@ -61,13 +61,55 @@ def faces_vtk(tri, n_copies, n_pts):
     return np.hstack([np.full((len(f), 1), 3), f]).ravel()
 
 
+def vertex_normals(X, tri):
+    """Area-weighted vertex normals of a triangle mesh, ``(V,3)`` unit (0 off the mesh).
+
+    Parameters
+    ----------
+    X : (V,3) float
+    tri : (T,3) int
+    """
+    n = np.cross(X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]])  # (T,3)
+    N = np.zeros_like(X)
+    for k in range(3):
+        np.add.at(N, tri[:, k], n)
+    L = np.linalg.norm(N, axis=1, keepdims=True)
+    return N / np.where(L > 0, L, 1.0)
+
+
+def vertex_depth(X, centers, radii):
+    """Depth of each point inside the spheres (the deepest), ``(V,) float`` meters.
+
+    Parameters
+    ----------
+    X : (V,3) float
+    centers : (S,3) float
+    radii : (S,) float
+        0 for an absent sphere.
+    """
+    if len(radii) == 0:
+        return np.zeros(len(X))
+    d = np.linalg.norm(X[:, None, :] - centers[None], axis=-1)                # (V,S)
+    dv = np.where(radii[None] > 0, radii[None] - d, 0.0)
+    return np.maximum(dv.max(axis=1), 0.0)
+
+
 class BodyActors:
-    """Capsules, parent links and obstacle spheres of one body, updated per frame."""
+    """The body (the skinned mesh where ``qa`` has one, capsules otherwise), parent
+    links and obstacle spheres, updated per frame."""
 
     def __init__(self, pv, qa, with_body=True):
         self.qa = qa
         self.bones = np.asarray(qa.bones, dtype=np.int64).reshape(-1, 2)
-        if not with_body:
+        self.skin = None
+        if with_body and qa.has_skin:
+            self.skin = qa.skin
+            tri = np.asarray(qa.skin.faces, dtype=np.int64).reshape(-1, 3)
+            self.mesh = pv.PolyData(np.zeros((qa.skin.n_points, 3)),
+                                    np.hstack([np.full((len(tri), 1), 3), tri]).ravel())
+            self.mesh.point_data["rgb"] = np.zeros((qa.skin.n_points, 3), np.uint8)
+            self.tri = tri
+        if not with_body or self.skin is not None:
             self.bones = self.bones[:0]
         P0, top, tri = capsule_template()
         self.P0, self.top = P0, top
@@ -89,9 +131,29 @@ class BodyActors:
         self.lines = pv.PolyData(np.zeros((2 * nl, 3)), lines=cells)
         self.cmap = depth_cmap()
 
-    def set_frame(self, pos, f):
-        """Place the body ``pos`` ``(J,3)`` and the obstacles of frame ``f``."""
+    def set_frame(self, pos, f, world=None):
+        """Place the body and the obstacles of frame ``f``.
+
+        Parameters
+        ----------
+        pos : (J,3) float
+            Joint positions.
+        f : int
+        world : (J,4,4) float, optional
+            Joint world transforms, to skin the mesh (needed when it is drawn).
+        """
         qa = self.qa
+        if self.skin is not None:
+            from usdlattice.solve.skin import skin_points
+
+            X = skin_points(self.skin, np.asarray(world, float)[None])[0]
+            self.mesh.points = X
+            self.mesh.point_data["Normals"] = vertex_normals(X, self.tri)
+            self.mesh.point_data.active_normals_name = "Normals"
+            depth = vertex_depth(X, np.asarray(qa.centers[f], float).reshape(-1, 3),
+                                 np.asarray(qa.radii[f], float).reshape(-1))
+            self.mesh.point_data["rgb"] = to_rgb(self.cmap, depth, DEPTH_MAX)
+            self.mesh.point_data.active_scalars_name = "rgb"
         r = float(qa.body_radius)
         P0, top = self.P0, self.top
         if len(self.bones):
@@ -127,6 +189,10 @@ class BodyActors:
 
     def add_to(self, plotter):
         acts = []
+        if self.skin is not None:
+            acts.append(plotter.add_mesh(self.mesh, scalars="rgb", rgb=True, smooth_shading=True,
+                                         ambient=0.25, diffuse=0.8, specular=0.15,
+                                         show_scalar_bar=False, reset_camera=False))
         if len(self.bones):
             acts.append(plotter.add_mesh(self.caps, scalars="rgb", rgb=True, smooth_shading=True,
                                          ambient=0.25, diffuse=0.8, specular=0.15,

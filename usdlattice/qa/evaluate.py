@@ -85,6 +85,14 @@ def _measure_skin(m, skel_prim, sd, res_W, bones, obst, meters_per_unit):
         m["skin_penetration_m"] = skin_penetration(body, sd.motion.world, res_W, obst)
 
 
+def _skin_of(skel_prim, sd, meters_per_unit):
+    """The meshes bound to the Skeleton, when they have faces to draw (else None)."""
+    from usdlattice.usd.skin import read_skin
+
+    skin = read_skin(skel_prim, sd.motion.joints, meters_per_unit)
+    return skin if skin is not None and len(skin.faces) else None
+
+
 def _resample(stage, info, skel_prim, times):
     from usdlattice.usd.read import _sample_world
 
@@ -135,7 +143,10 @@ def format_table(result: dict) -> str:
 
 
 def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: float = 0.08):
-    """QA contact sheet of a stage, or of a ``STEM.deformed.usda`` against its source."""
+    """QA contact sheet of a stage, or of a ``STEM.deformed.usda`` against its source.
+
+    Where meshes are bound to the Skeleton the sheet draws the skinned mesh and its
+    penetration (the deepest skinned vertex); capsules of ``body_radius`` otherwise."""
     from usdlattice.types import QAData
     from usdlattice.usd import read, readback, scene
 
@@ -143,6 +154,7 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     skel_prim, anim_prim = sel[0]
     sd = read.read_skeleton(stage, info, skel_prim, anim_prim)
     source_P = sd.motion.positions
+    source_W = sd.motion.world
     src_path = readback.source_of(stage)
     if src_path is not None:
         s_stage = read.open_stage(src_path)
@@ -150,14 +162,23 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
         s_skel = s_stage.GetPrimAtPath(sd.motion.skeleton)
         s_anim = s_stage.GetPrimAtPath(sd.anim.path)
         if s_skel and s_anim:
-            source_P = read.read_skeleton(s_stage, s_info, s_skel, s_anim).motion.positions
+            source_W = read.read_skeleton(s_stage, s_info, s_skel, s_anim).motion.world
+            source_P = source_W[:, :, 3, :3]
     obst = scene.read_obstacles(stage, info, sd.motion.times)
     bones, _ = rigid_bones(source_P, sd.motion.parents)
     _, in_body = joint_classes(source_P, sd.motion.parents)
     from usdlattice.solve.body import frame_penetration
 
-    pb = frame_penetration(source_P, bones, obst, body_radius)
-    pa = frame_penetration(sd.motion.positions, bones, obst, body_radius)
+    skin = _skin_of(skel_prim, sd, info.meters_per_unit)
+    if skin is not None:    # the skinned mesh is the body: its depth, drawn per vertex
+        from usdlattice.solve.skin import fit_skin
+
+        fitted = fit_skin(skin, source_W, bones)
+        pb = fitted.frame_penetration(source_W, obst)
+        pa = fitted.frame_penetration(sd.motion.world, obst)
+    else:
+        pb = frame_penetration(source_P, bones, obst, body_radius)
+        pa = frame_penetration(sd.motion.positions, bones, obst, body_radius)
     ground = float(body_points(source_P, in_body)[..., sd.motion.up].min())
     lat = readback.read_lattice(stage, info.meters_per_unit, str(skel_prim.GetPath()))
     if lat is None:
@@ -177,7 +198,9 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
                 pen_after=pa.max(axis=1) if pa.size else np.zeros(F), ground=ground,
                 lattice_shape=shape, lattice_rest=rest, lattice_deformed=deformed,
                 constraint_rest=seg[:, 0], constraint_target=seg[:, 1], pinned=pinned,
-                title=os.path.basename(path))
+                title=os.path.basename(path), skin=skin,
+                source_world=source_W if skin is not None else None,
+                result_world=sd.motion.world if skin is not None else None)
     from . import render
 
     d = os.path.dirname(os.path.abspath(out))

@@ -11,9 +11,10 @@ pixels.
 
 Colours
 -------
-* Body capsules: by penetration depth of that bone into the nearest sphere,
-  grey for none (< 1 mm), then yellow -> dark red up to :data:`DEPTH_MAX` (10 cm;
-  deeper is drawn as 10 cm).
+* Body: the skinned mesh where the QA data has one (each vertex by its depth inside
+  the spheres), capsules otherwise (each by the depth of its bone into the nearest
+  sphere); grey for none (< 1 mm), then yellow -> dark red up to :data:`DEPTH_MAX`
+  (10 cm; deeper is drawn as 10 cm).
 * Obstacles: translucent blue spheres.
 * Joints that are not capsule bones: thin dark grey lines to their parents.
 * Lattice: rest layer thin grey, deformed layer from light to dark blue by vertex
@@ -76,6 +77,20 @@ def _check_qa(qa):
         raise ValueError(f"source {src.shape} and result {res.shape} must both be (F={F},J,3)")
     if len(qa.pen_before) != F or len(qa.pen_after) != F:
         raise ValueError("pen_before / pen_after must have one value per frame")
+
+
+def _bodies(qa):
+    """``((source positions, source world), (result positions, result world))``; the
+    world transforms only where the skinned mesh is drawn."""
+    if qa.has_skin:
+        return ((qa.source, qa.source_world), (qa.result, qa.result_world))
+    return ((qa.source, None), (qa.result, None))
+
+
+def _body_caption(qa):
+    if qa.has_skin:
+        return f"body: skinned mesh, {qa.skin.n_points} vertices"
+    return f"body radius {_fmt_cm(qa.body_radius)}"
 
 
 def _writable(path):
@@ -195,8 +210,8 @@ def contact_sheet(qa, path, frames=None, size=(1800, 1000)) -> list:
         body_acts = body.add_to(p) + add_ground(p, ground)
         p.enable_anti_aliasing("msaa", multi_samples=8)
         for col, (f, _) in enumerate(picks):
-            for row, pos in enumerate((qa.source, qa.result)):
-                body.set_frame(np.asarray(pos[f], float), f)
+            for row, (pos, wld) in enumerate(_bodies(qa)):
+                body.set_frame(np.asarray(pos[f], float), f, None if wld is None else wld[f])
                 cam.apply(p, pw / ph)
                 p.render()
                 images[row, col] = p.screenshot(return_img=True)
@@ -239,7 +254,7 @@ def contact_sheet(qa, path, frames=None, size=(1800, 1000)) -> list:
                  fontsize=_fit(19, title, W - 2 * pad, 0.62), weight="bold")
         S = qa.radii.shape[1] if np.ndim(qa.radii) == 2 else 0
         sub = (f"{len(qa.times)} frames, t = {float(qa.times[0]):g} to {float(qa.times[-1]):g} "
-               f"at {float(qa.tcps):g} time codes/s  ·  body radius {_fmt_cm(qa.body_radius)}  ·  "
+               f"at {float(qa.tcps):g} time codes/s  ·  {_body_caption(qa)}  ·  "
                f"{S} sphere{'s' if S != 1 else ''}  ·  deepest penetration "
                f"{_fmt_cm(np.max(qa.pen_before))} in the source, "
                f"{_fmt_cm(np.max(qa.pen_after))} in the result")
@@ -403,8 +418,8 @@ def movie(qa, path, fps=None, size=None) -> int:
         p.enable_anti_aliasing("msaa", multi_samples=4)
         for f in idx:
             pair = []
-            for pos in (qa.source, qa.result):
-                body.set_frame(np.asarray(pos[f], float), f)
+            for pos, wld in _bodies(qa):
+                body.set_frame(np.asarray(pos[f], float), f, None if wld is None else wld[f])
                 cam.apply(p, pw / ph)
                 p.render()
                 pair.append(p.screenshot(return_img=True))

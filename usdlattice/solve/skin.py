@@ -4,8 +4,8 @@ the depth of the skinned vertices inside the obstacles.
 :func:`skin_points` is UsdSkel's linear blend skinning (``UsdSkelSkinPointsLBS``)
 from the solver's joint world transforms, vectorised over frames x points x
 influences (blended matrices, frames in chunks of bounded memory).
-:class:`SkinBody` assigns every point to a rigid bone (the nearest bone ending at the
-joint that drives it most), fits a capsule radius per bone, and measures penetration
+:class:`SkinBody` assigns every point to a rigid bone (the nearest bone starting at the
+joint that drives it most, or ending at it for a leaf joint), fits a capsule radius per bone, and measures penetration
 on the true skinned points, frame by frame; the fitted capsules are only a broad phase
 (frames where no capsule reaching over its points comes near an obstacle are not
 skinned).
@@ -86,8 +86,10 @@ def dominant_joints(skin: Skin) -> np.ndarray:
 
 
 def assign_bones(skin: Skin, X: np.ndarray, P: np.ndarray, bones: np.ndarray) -> np.ndarray:
-    """The bone each point belongs to: the nearest of the bones that end at its dominant
-    joint (the nearest bone of all when none does).
+    """The bone each point belongs to: the nearest of the bones that start at its
+    dominant joint (the bones that joint's own transform carries); for a joint that
+    starts none (a leaf: a hand, the head) the nearest bone ending at it; the nearest
+    bone of all when neither exists.
 
     Parameters
     ----------
@@ -97,6 +99,7 @@ def assign_bones(skin: Skin, X: np.ndarray, P: np.ndarray, bones: np.ndarray) ->
     P : (J,3) float
         Joint positions at that frame.
     bones : (B,2) int
+        (parent, child) joint pairs.
 
     Returns
     -------
@@ -108,10 +111,12 @@ def assign_bones(skin: Skin, X: np.ndarray, P: np.ndarray, bones: np.ndarray) ->
         return np.full(V, -1, np.int64)
     d, _ = segment_distance(X[:, None, :], P[bones[:, 0]][None], P[bones[:, 1]][None])  # (V,B)
     dom = dominant_joints(skin)
-    incident = (bones[None, :, 0] == dom[:, None]) | (bones[None, :, 1] == dom[:, None])
-    near_inc = np.where(incident, d, np.inf)
-    has = incident.any(axis=1)
-    return np.where(has, np.argmin(near_inc, axis=1), np.argmin(d, axis=1)).astype(np.int64)
+    own = bones[None, :, 0] == dom[:, None]                                 # (V,B)
+    ends = bones[None, :, 1] == dom[:, None]
+    pick = np.where(own.any(axis=1)[:, None], own, ends)
+    has = pick.any(axis=1)
+    return np.where(has, np.argmin(np.where(pick, d, np.inf), axis=1),
+                    np.argmin(d, axis=1)).astype(np.int64)
 
 
 @dataclass

@@ -55,6 +55,29 @@ def _rest_points(prim):
     return np.asarray(pts, dtype=np.float64).reshape(-1, 3)
 
 
+def _triangles(prim, n_points: int) -> np.ndarray:
+    """A Mesh prim's faces as triangles (each face fanned from its first vertex),
+    ``(T,3) int``; none for other prims or faces that index beyond the points."""
+    from pxr import UsdGeom
+
+    mesh = UsdGeom.Mesh(prim)
+    if not mesh:
+        return np.zeros((0, 3), np.int64)
+    counts = mesh.GetFaceVertexCountsAttr().Get()
+    idx = mesh.GetFaceVertexIndicesAttr().Get()
+    if counts is None or idx is None or len(counts) == 0:
+        return np.zeros((0, 3), np.int64)
+    counts = np.asarray(counts, dtype=np.int64)
+    idx = np.asarray(idx, dtype=np.int64)
+    if counts.min() < 3 or counts.sum() != len(idx) or idx.min() < 0 or idx.max() >= n_points:
+        return np.zeros((0, 3), np.int64)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    face = np.repeat(np.arange(len(counts)), counts - 2)             # one row per triangle
+    k = np.arange(len(face)) - np.repeat(np.cumsum(counts - 2) - (counts - 2), counts - 2)
+    s = start[face]
+    return np.stack([idx[s], idx[s + k + 1], idx[s + k + 2]], axis=1)
+
+
 def read_skin(skel_prim, joints: list, meters_per_unit: float, warn=None) -> Skin | None:
     """The skin of one Skeleton: every bound mesh, concatenated.
 
@@ -85,7 +108,8 @@ def read_skin(skel_prim, joints: list, meters_per_unit: float, warn=None) -> Ski
     bind[:, 3, :3] *= meters_per_unit
     inv_bind = np.linalg.inv(bind)
     index = {str(j): i for i, j in enumerate(joints)}
-    pts_all, idx_all, w_all, names, counts, methods = [], [], [], [], [], []
+    pts_all, idx_all, w_all, names, counts, methods, tris = [], [], [], [], [], [], []
+    offset = 0
     kmax = max(int(q.GetNumInfluencesPerComponent()) for q in queries)
     for q in queries:
         prim = q.GetPrim()
@@ -127,6 +151,8 @@ def read_skin(skel_prim, joints: list, meters_per_unit: float, warn=None) -> Ski
         if k < kmax:
             ji = np.pad(ji, ((0, 0), (0, kmax - k)))
             jw = np.pad(jw, ((0, 0), (0, kmax - k)))
+        tris.append(_triangles(prim, len(p)) + offset)
+        offset += len(p)
         pts_all.append(p * meters_per_unit)
         idx_all.append(ji)
         w_all.append(jw)
@@ -137,7 +163,8 @@ def read_skin(skel_prim, joints: list, meters_per_unit: float, warn=None) -> Ski
         return None
     return Skin(points=np.concatenate(pts_all), joints=np.concatenate(idx_all),
                 weights=np.concatenate(w_all), inv_bind=inv_bind, meshes=names,
-                counts=np.array(counts, dtype=np.int64), methods=methods)
+                counts=np.array(counts, dtype=np.int64), methods=methods,
+                faces=np.concatenate(tris).astype(np.int64))
 
 
 def usdskel_skinned_points(stage, skel_prim, times, meters_per_unit: float) -> np.ndarray:
