@@ -78,6 +78,31 @@ def sphere_shot(asset, dest, push_out=0.0, depth=0.04):
     return dest
 
 
+#: The bulky sample character: torso cross-section scaled by this (samplegen.body_mesh).
+BULK = 1.7
+
+
+def bulky_sample_shot(dest, depth=0.06, bulk=BULK):
+    """The sample character standing (its idle clip) with a torso ``bulk`` times an
+    average adult's (half-depth 18 cm at the chest, far beyond the default 8 cm body
+    radius) and a still sphere (r 0.2 m) ``depth`` (m) into the front of its chest at
+    frame 0: capsules around the bones never reach it, the skin does."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import samplegen as sg
+
+    c = sg.clip("idle", 30.0)
+    pts, *_ = sg.body_mesh(c, bulk)
+    P = c.world_positions()[0]
+    chest = P[list(c.joints).index("Hips/Spine/Chest")]
+    band = np.abs(pts[:, 1] - (chest[1] + 0.1)) < 0.06
+    front = float(pts[band, 2].max())     # the chest's front at rest (facing +Z)
+    r = 0.2
+    center = np.array([chest[0], chest[1] + 0.1, front + r - depth])
+    sg.write_clip_stage(dest, c, meters_per_unit=1.0, up_axis="Y",
+                        obstacles=[sg.Sphere("Ball", r, center)], skin={"bulk": bulk})
+    return Path(dest)
+
+
 def skinned_depth(path) -> float:
     """Deepest point of the bound meshes inside a sphere over the clip (m), skinned by UsdSkel."""
     from usdlattice.usd import read, scene
@@ -103,7 +128,9 @@ def main():
               sphere_shot(SHARED / "usdskel" / "RiggedFigure.usdz", tmp / "rigged_sphere.usda")),
              ("CesiumMan pushed out 10 cm, two spheres",
               sphere_shot(SHARED / "shots" / "cesiumman_arm_sphere.usda", tmp / "bulky.usda",
-                          push_out=0.1, depth=0.06))]
+                          push_out=0.1, depth=0.06)),
+             (f"sample character, torso x{BULK}, sphere at its chest",
+              bulky_sample_shot(tmp / "bulky_sample.usda"))]
     print("| stage | body | mesh deepest vertex before → after (cm) | skin frames > 5 mm after "
           "| idle disp. (mm) | accel. ratio | foot slip (cm) | apply (s) | skinning (s) |")
     print("|---|---|---|---|---|---|---|---|---|")
