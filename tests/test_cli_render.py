@@ -240,7 +240,21 @@ def test_render_source_has_no_result_change(tmp_path, capsys, monkeypatch):
     assert frames == [45.0]
     np.testing.assert_array_equal(qa.source, qa.result)
     np.testing.assert_array_equal(qa.lattice_rest, qa.lattice_deformed)
-    assert qa.pen_before.max() == pytest.approx(0.0783518, abs=1e-6)   # README's sample depth
+    # the sample has a bound mesh: the sheet draws it and shows its deepest vertex, as
+    # UsdSkel skins it
+    assert qa.has_skin and len(qa.skin.faces) > 0
+    from usdlattice.usd import read, scene
+    from usdlattice.usd.skin import usdskel_skinned_points
+
+    st = read.open_stage(str(WALK), [])
+    info = read.stage_info(st, str(WALK))
+    (sp, _), = read.select_skeletons(st, str(WALK))
+    X = usdskel_skinned_points(st, sp, qa.times, info.meters_per_unit)
+    ob = scene.read_obstacles(st, info, qa.times, None)
+    d = np.linalg.norm(X[:, :, None] - ob.centers[:, None], axis=-1)
+    deepest = float(np.max(np.where(ob.radii[:, None] > 0, ob.radii[:, None] - d, 0.0)))
+    assert deepest > 0.02
+    assert qa.pen_before.max() == pytest.approx(deepest, abs=1e-5)
     assert np.prod(qa.lattice_shape) == len(qa.lattice_rest)
 
 

@@ -287,3 +287,87 @@ def test_movie_mp4_without_ffmpeg(qa, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)    # import fails
     with pytest.raises(OutputError, match="imageio-ffmpeg"):
         movie(qa, tmp_path / "m.mp4")
+
+
+def make_skinned_qa(n_frames: int = 20) -> QAData:
+    """:func:`make_qa` with a bound mesh: an open tube (radius 7 cm) along every bone,
+    its rings weighted linearly from the bone's parent joint to its child joint, so that
+    with translation-only joint transforms the tubes follow the stick figure."""
+    from usdlattice.qa.layout import bone_penetration  # noqa: F401
+    from usdlattice.solve.skin import skin_points
+    from usdlattice.types import Skin
+
+    qa = make_qa(n_frames)
+    around, rings, r = 12, 6, 0.07
+    th = np.linspace(0, 2 * np.pi, around, endpoint=False)
+    pts, jts, wts, tri = [], [], [], []
+    for a, b in BONES:
+        A, B = REST[a], REST[b]
+        d = (B - A) / np.linalg.norm(B - A)
+        u = np.cross(d, [1.0, 0, 0] if abs(d[0]) < 0.9 else [0, 1.0, 0])
+        u /= np.linalg.norm(u)
+        v = np.cross(d, u)
+        t = np.linspace(0, 1, rings)
+        base = sum(len(p) for p in pts)
+        ring = (A + np.outer(t, B - A))[:, None] + r * (np.cos(th)[None, :, None] * u
+                                                         + np.sin(th)[None, :, None] * v)
+        pts.append(ring.reshape(-1, 3))
+        tt = np.repeat(t, around)
+        jts.append(np.stack([np.full(len(tt), a), np.full(len(tt), b)], axis=1))
+        wts.append(np.stack([1 - tt, tt], axis=1))
+        for i in range(rings - 1):
+            for k in range(around):
+                p0, p1 = base + i * around + k, base + i * around + (k + 1) % around
+                tri += [[p0, p1, p1 + around], [p0, p1 + around, p0 + around]]
+    J = len(JOINTS)
+    bind = np.repeat(np.eye(4)[None], J, axis=0)
+    bind[:, 3, :3] = REST
+    skin = Skin(points=np.concatenate(pts), joints=np.concatenate(jts),
+                weights=np.concatenate(wts), inv_bind=np.linalg.inv(bind), meshes=["/Body"],
+                counts=np.array([sum(len(p) for p in pts)]), methods=["classicLinear"],
+                faces=np.array(tri, dtype=np.int64))
+
+    def world(pos):
+        W = np.repeat(np.repeat(np.eye(4)[None, None], pos.shape[0], 0), J, 1)
+        W[:, :, 3, :3] = pos
+        return W
+
+    qa.skin, qa.source_world, qa.result_world = skin, world(qa.source), world(qa.result)
+    for name, W in (("pen_before", qa.source_world), ("pen_after", qa.result_world)):
+        X = skin_points(skin, W)
+        d = np.linalg.norm(X[:, :, None] - qa.centers[:, None], axis=-1)
+        setattr(qa, name, np.maximum(0, np.where(qa.radii[:, None] > 0,
+                                                 qa.radii[:, None] - d, 0).max(axis=(1, 2))))
+    return qa
+
+
+def test_vertex_depth():
+    from usdlattice.qa.draw import vertex_depth
+
+    X = np.array([[0.0, 0, 0], [0.15, 0, 0], [1.0, 0, 0]])
+    c = np.array([[0.0, 0, 0], [0.2, 0, 0]])
+    np.testing.assert_allclose(vertex_depth(X, c, np.array([0.1, 0.0])), [0.1, 0.0, 0.0])
+    np.testing.assert_allclose(vertex_depth(X, c, np.array([0.1, 0.1])), [0.1, 0.05, 0.0])
+
+
+def test_contact_sheet_skinned_mesh(tmp_path, headless):
+    """With a skin the body panels show the skinned mesh coloured by each vertex's depth:
+    the source's deepest frame has depth-coloured (orange to red) pixels, the capsule
+    sheet of the same motion does not look the same."""
+    from usdlattice.qa.render import contact_sheet
+
+    qa = make_skinned_qa()
+    assert qa.has_skin and qa.pen_before.max() > 0.02
+    out = tmp_path / "skin.png"
+    shown = contact_sheet(qa, out)
+    assert float(qa.times[int(np.argmax(qa.pen_before))]) in shown
+    img = read_png(out).astype(int)
+    assert_not_blank(img)
+    H = img.shape[0]
+    top = img[: H // 2]          # the source row (and the title)
+    hot = (top[..., 0] > 180) & (top[..., 1] < 150) & (top[..., 2] < 90)
+    assert hot.sum() > 50, "no depth-coloured skin in the source row"
+    plain = tmp_path / "capsules.png"
+    contact_sheet(make_qa(), plain)
+    assert image_difference(img, read_png(plain))[0] > 2 * MEAN_TOL
+    check_image(out, "contact_sheet_skin.png")
