@@ -1058,7 +1058,7 @@ def _write_skin(stage, root_path: str, c: Clip, mpu: float, axes: np.ndarray, bu
     used = np.unique(jts)
     local = np.searchsorted(used, jts)
     starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-    face_of = np.split(np.arange(len(cnt)), pieces) if pieces > 1 else [np.arange(len(cnt))]
+    face_of = np.array_split(np.arange(len(cnt)), pieces)
     skel_path = Sdf.Path(root_path + "/Skel")
     for n, faces in enumerate(face_of):
         if not len(faces):

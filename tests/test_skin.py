@@ -8,6 +8,7 @@ import pytest
 from helpers import SHARED, SHOTS, requires_shared
 
 USDSKEL = SHARED / "usdskel"
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 
 def _read(path):
@@ -169,3 +170,41 @@ def test_bulky_skin_wider_than_the_body_radius_clears(tmp_path):
     radii = sorted(sk["body"]["radius_m_by_bone"].values())
     assert radii[len(radii) // 2] > 0.08 + 0.02
     _plausible(sk)
+
+
+def test_bulky_sample_torso_capsules_fail_the_skin_clears(tmp_path):
+    """The sample character with a torso 1.7x an average adult's (18 cm half-depth at the
+    chest) and a sphere 6 cm into its chest: 8 cm capsules around the bones never reach the
+    sphere and leave the mesh in it; the skin as the body clears it to <= 1 cm."""
+    from skin_shots import bulky_sample_shot
+
+    shot = bulky_sample_shot(tmp_path / "bulky_sample.usda")
+    cap, d_cap = _skin_after(shot, tmp_path / "capsules", "--body", "capsules")
+    assert cap["body"]["kind"] == "capsules"
+    assert d_cap["before"] > 0.05
+    assert d_cap["after"] > 0.01           # capsules leave the mesh in the sphere
+    sk, d = _skin_after(shot, tmp_path / "skin")
+    assert sk["body"]["kind"] == "skin"
+    assert d["before"] == pytest.approx(d_cap["before"])
+    assert d["after"] <= 0.01
+    # the torso's fitted radii are far wider than the default body radius
+    r = sk["body"]["radius_m_by_bone"]
+    assert max(r["Chest"], r["Neck"]) > 0.08 + 0.05
+    _plausible(sk)
+
+
+def test_mesh_faces_read_as_triangles():
+    """Skin.faces: every face of every bound Mesh fanned into triangles, indexing the
+    concatenated points (the sample's body: quads along, triangles at the caps)."""
+    from pxr import UsdGeom
+
+    path = ROOT / "samples" / "walk_still_sphere.usda"
+    st, info, sp, sd, sk = _read(path)
+    n_tri = 0
+    for m in sk.meshes:
+        counts = np.asarray(UsdGeom.Mesh(st.GetPrimAtPath(m)).GetFaceVertexCountsAttr().Get())
+        n_tri += int((counts - 2).sum())
+    assert sk.faces.shape == (n_tri, 3)
+    assert sk.faces.min() >= 0 and sk.faces.max() == sk.n_points - 1
+    # no degenerate triangle
+    assert all(len(set(f)) == 3 for f in sk.faces.tolist())
