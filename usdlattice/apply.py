@@ -340,7 +340,9 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
 
         t0 = time.perf_counter()
         fitted = res.body if res.body is not None else fit_skin(skin, sd.motion.world, res.bones)
-        metrics["skin_penetration_m"] = skin_penetration(fitted, sd.motion.world, res.world, obst)
+        metrics["skin_penetration_m"] = skin_penetration(   # the method measured the source
+            fitted, sd.motion.world, res.world, obst,
+            before=res.pen_before if res.body is not None else None)
         ts["skin_metrics"] = time.perf_counter() - t0
         if res.body is not None:
             body_rep = res.body.report(sd.motion.joints)

@@ -218,14 +218,29 @@ class SkinBody:
             dv = np.where(radii[f][:, None, :] > 0, radii[f][:, None, :] + margin - d, -np.inf)
             m = np.maximum(self._per_bone_max(dv), 0.0)
             depth[f] = m
-            for i, b, s in zip(*np.nonzero(m > 0)):
-                lo = self._starts[b]
-                hi = self._starts[b + 1] if b + 1 < B else self._order.size
-                v = self._order[lo + int(np.argmax(dv[i, self._order[lo:hi], s]))]
-                A, Bp = P[f[i], self.bones[b, 0]], P[f[i], self.bones[b, 1]]
-                _, s_par = segment_distance(X[i, v], A, Bp)
-                par[f[i], b, s] = s_par
+            ii, bb, ss = np.nonzero(m > 0)
+            if len(ii):       # the deepest point of each (frame, bone, sphere) in contact
+                pad = self._padded()                                          # (B,n_max)
+                vals = dv[ii[:, None], np.maximum(pad[bb], 0), ss[:, None]]
+                vals = np.where(pad[bb] >= 0, vals, -np.inf)
+                v = pad[bb, np.argmax(vals, axis=1)]
+                A = P[f[ii], self.bones[bb, 0]]
+                Bp = P[f[ii], self.bones[bb, 1]]
+                _, s_par = segment_distance(X[ii, v], A, Bp)
+                par[f[ii], bb, ss] = s_par
         return depth, par
+
+    def _padded(self) -> np.ndarray:
+        """Point indices of each bone, padded with -1, ``(B, n_max) int``."""
+        if getattr(self, "_pad", None) is None:
+            B = len(self.bones)
+            vb = self.vbone[self._order]
+            n = np.bincount(vb, minlength=B) if B else np.zeros(0, np.int64)
+            pad = np.full((B, max(int(n.max()) if B else 0, 1)), -1, np.int64)
+            col = np.arange(len(vb)) - self._starts[vb]
+            pad[vb, col] = self._order
+            self._pad = pad
+        return self._pad
 
     def frame_penetration(self, world: np.ndarray, obstacles) -> np.ndarray:
         """Deepest skinned point inside each obstacle per frame, ``(F,S+C)`` meters.
@@ -317,7 +332,7 @@ def joint_reach(body: SkinBody, n_joints: int) -> np.ndarray:
 
 
 def skin_penetration(body: SkinBody, world_before: np.ndarray, world_after: np.ndarray,
-                     obstacles) -> dict:
+                     obstacles, before: np.ndarray | None = None) -> dict:
     """The skinned mesh's penetration before and after, as in the report.
 
     Parameters
@@ -325,6 +340,9 @@ def skin_penetration(body: SkinBody, world_before: np.ndarray, world_after: np.n
     body : SkinBody
     world_before, world_after : (F,J,4,4) float
     obstacles : usdlattice.types.Obstacles
+    before : (F,S+C) float, optional
+        ``body.frame_penetration(world_before, obstacles)`` when already known (the
+        method measured it), so that it is not skinned again.
 
     Returns
     -------
@@ -335,6 +353,8 @@ def skin_penetration(body: SkinBody, world_before: np.ndarray, world_after: np.n
     """
     from .body import summarize
 
-    return {"before": summarize(body.frame_penetration(world_before, obstacles), K.PEN_FRAME_EPS),
+    if before is None:
+        before = body.frame_penetration(world_before, obstacles)
+    return {"before": summarize(before, K.PEN_FRAME_EPS),
             "after": summarize(body.frame_penetration(world_after, obstacles), K.PEN_FRAME_EPS),
             "vertices": body.skin.n_points}
