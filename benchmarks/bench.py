@@ -10,6 +10,12 @@
    (every shot up to date), and, when Dask's distributed is installed, a scheduler
    and two one-thread workers started on 127.0.0.1 (``--batch-only``: just this).
 
+5. The skin as the body against capsules (``--skin-only``: just this): ``apply --body skin``
+   and ``--body capsules`` on the shared CesiumMan shot and the bundled walk sample (the
+   ratio in the same run), and a generated 1300-frame, 60-mesh stage (the sample's idle
+   clip repeated, its body mesh at 24 x 10 points per part split into 60 bound meshes,
+   a still sphere at the left arm): wall time and the report's skinning time.
+
 Figures are measured on the machine that runs this; nothing is hard-coded.
 """
 from __future__ import annotations
@@ -101,7 +107,8 @@ def bench_apply(shot: Path, out: Path, extra=(), runs: int = 3):
     sk = rep["skeletons"][0]
     return {"shot": shot.stem, "wall_s": wall, "wall_max_s": done[-1][0], "frames": sk["frames"],
             "vertices": sk["lattice"]["vertices"], "iterations": sk["iterations"],
-            "stages": sk["timings_s"], "total_s": rep["timings_s"]["total"]}
+            "stages": sk["timings_s"], "total_s": rep["timings_s"]["total"],
+            "meshes": sk["body"].get("meshes", "-"), "skin_vertices": sk["body"].get("vertices", "-")}
 
 
 def _batch_run(args, out: Path, report: Path):
@@ -199,6 +206,55 @@ def print_batch(shots, tmp: Path):
     print()
 
 
+def long_skinned_stage(dest: Path, frames: int = 1300, meshes: int = 60) -> Path:
+    """The sample's idle clip repeated to ``frames``, its body mesh (24 points around, 10
+    rings per part) split into ``meshes`` bound meshes, a still sphere 4 cm into the left
+    forearm's skin."""
+    from dataclasses import replace
+
+    import samplegen as sg
+
+    c = sg.clip("idle", 30.0)
+    n = -(-frames // c.n_frames)
+    rep = lambda a: np.concatenate([a] * n)[:frames]  # noqa: E731
+    c = replace(c, translations=rep(c.translations), rotations=rep(c.rotations),
+                scales=rep(c.scales), contacts={k: rep(v) for k, v in c.contacts.items()})
+    P = c.world_positions()[0]
+    arm = P[[t.split("/")[-1] for t in c.joints].index("LowerArm_L")]
+    ball = sg.Sphere("Ball", 0.2, np.array([arm[0] + 0.05 + 0.2 - 0.04, arm[1], arm[2]]))
+    sg.write_clip_stage(dest, c, obstacles=[ball],
+                        skin={"bulk": 1.0, "around": 24, "rings": 10, "pieces": meshes})
+    return dest
+
+
+def print_skin(tmp: Path, runs: int):
+    """The table of `apply` with the skin against capsules (fresh processes)."""
+    shots = [SHOTS / "cesiumman_arm_sphere.usda", ROOT / "samples" / "walk_still_sphere.usda",
+             long_skinned_stage(tmp / "long_60_meshes.usda")]
+    print("## `apply` with the skin as the body against capsules (fresh process)\n")
+    print(f"Wall time: median and slowest of {runs} runs; skinning (s): the report's "
+          "`skin` (in the method) + `skin_metrics` (the report's mesh penetration).\n")
+    print("| shot | frames | meshes | vertices | body | wall (s) | slowest (s) | skinning (s) "
+          "| iterations | skin / capsules |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for shot in shots:
+        if not shot.is_file():
+            continue
+        rows = {b: bench_apply(shot, tmp / f"body_{b}", ["--body", b], runs)
+                for b in ("capsules", "skin")}
+        if any("error" in r for r in rows.values()):
+            print(f"| {shot.stem} | error: {[r.get('error') for r in rows.values()]} |")
+            continue
+        for b, r in rows.items():
+            ratio = r["wall_s"] / rows["capsules"]["wall_s"]
+            st = r["stages"]
+            print(f"| {r['shot']} | {r['frames']} | {r['meshes']} | {r['skin_vertices']} | {b} "
+                  f"| {r['wall_s']:.2f} | {r['wall_max_s']:.2f} "
+                  f"| {st.get('skin', 0) + st.get('skin_metrics', 0):.2f} | {r['iterations']} "
+                  f"| {ratio:.2f} |")
+    print()
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--quick", action="store_true", help="skip libigl on 30x60x40")
@@ -206,8 +262,14 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=3, help="fresh-process runs per apply row")
     p.add_argument("--batch-only", action="store_true",
                    help="only the usdlattice batch table")
+    p.add_argument("--skin-only", action="store_true",
+                   help="only the table of the skin against capsules")
     a = p.parse_args(argv)
     print(f"machine: {machine()}\n")
+    if a.skin_only:
+        with tempfile.TemporaryDirectory() as tmp:
+            print_skin(Path(tmp), a.runs)
+        return 0
     if a.batch_only:
         shots = sorted(SHOTS.glob("*.usda"))
         if not shots:
@@ -257,22 +319,8 @@ def main(argv=None) -> int:
                       f"| {s.get('read', 0):.3f} | "
                       f"{s.get('constraints', 0):.3f} | {s.get('arap', 0):.3f} | "
                       f"{s.get('pose', 0):.3f} | {s.get('feet', 0):.3f} | {r['total_s']:.2f} |")
-        # the skin as the body against capsules, on the shots with bound meshes
-        print("\n## `apply` with the skin as the body against capsules (fresh process)\n")
-        print("| shot | body | wall (s) | slowest (s) | skinning (s) | iterations | skin / capsules |")
-        print("|---|---|---|---|---|---|---|")
-        for shot in shots:
-            if "cesiumman" not in shot.stem:
-                continue
-            rows = {b: bench_apply(shot, Path(tmp) / f"body_{b}", ["--body", b], a.runs)
-                    for b in ("capsules", "skin")}
-            if any("error" in r for r in rows.values()):
-                continue
-            for b, r in rows.items():
-                ratio = r["wall_s"] / rows["capsules"]["wall_s"]
-                print(f"| {r['shot']} | {b} | {r['wall_s']:.2f} | {r['wall_max_s']:.2f} | "
-                      f"{r['stages'].get('skin', 0):.3f} | {r['iterations']} | {ratio:.2f} |")
         print()
+        print_skin(Path(tmp) / "skin", a.runs)
         print_batch(shots, Path(tmp) / "batch")
     return 0
 

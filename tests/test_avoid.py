@@ -71,7 +71,9 @@ def test_foot_ik_puts_planted_ankles_back_and_keeps_bones():
 def test_far_frames_are_bit_identical(tmp_path):
     stage = samples.write_sample("walk_still_sphere", str(tmp_path / "walk.usda"))
     del stage
-    rep = _report(tmp_path, tmp_path / "walk.usda")
+    # capsules: the window of the 8 cm body (the skin's broad phase, padded by the head's
+    # reach, takes a longer one)
+    rep = _report(tmp_path, tmp_path / "walk.usda", "--body", "capsules")
     from pxr import Sdf, Usd
 
     anim = Sdf.Layer.FindOrOpen(rep["outputs"]["anim"])
@@ -159,7 +161,7 @@ def test_default_beats_the_paper_on_every_sample(tmp_path):
     for name in ("walk_still_sphere", "twist_two_spheres", "punch_moving_sphere"):
         stage = tmp_path / f"{name}.usda"
         samples.write_sample(name, str(stage))
-        d = _report(tmp_path / name / "d", stage)["skeletons"][0]
+        d = _report(tmp_path / name / "d", stage, "--body", "capsules")["skeletons"][0]  # as the paper
         p = _report(tmp_path / name / "p", stage, "--method", "paper")["skeletons"][0]
         assert d["penetration_m"]["after"]["max"] <= 0.01, name
         assert d["penetration_m"]["after"]["sum"] < p["penetration_m"]["after"]["sum"], name
@@ -196,7 +198,9 @@ def test_ground_mesh_pins_vertices_at_or_below_it(tmp_path):
     base = _report(tmp_path / "flat" / "a", flat)["skeletons"][0]
     with_ground = _report(tmp_path / "flat" / "b", flat, "--ground", "/Ground")["skeletons"][0]
     assert with_ground["lattice"]["fixed"] >= base["lattice"]["fixed"]
-    assert with_ground["penetration_m"]["after"]["max"] <= 0.01
+    pen = (with_ground["metrics"]["skin_penetration_m"] if with_ground["body"]["kind"] == "skin"
+           else with_ground["penetration_m"])   # the body the run cleared
+    assert pen["after"]["max"] <= 0.01
 
     stepped = _ground_stage(tmp_path / "step", step=True)
     rep = _report(tmp_path / "step" / "b", stepped, "--ground", "/Ground")

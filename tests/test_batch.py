@@ -184,7 +184,10 @@ def test_local_batch_equals_apply_and_reports_every_shot(reference, tmp_path):
         assert e["path"] == str(s) and e["error"] is None and e["lost_workers"] == 0
         assert e["outputs"]["root"] == str(out / f"{s.stem}.deformed.usda")
         assert e["report"]["source"] == str(s)
-        assert e["report"]["skeletons"][0]["penetration_m"]["after"]["max"] < 0.01
+        sk = e["report"]["skeletons"][0]
+        pen = (sk["metrics"]["skin_penetration_m"] if sk["body"]["kind"] == "skin"
+               else sk["penetration_m"])     # the body the run cleared
+        assert pen["after"]["max"] < 0.01
         assert e["worker"].split(" pid ")[1].isdigit() and e["wall_s"] > 0
     t = rep["totals"]
     assert (t["shots"], t["ok"], t["failed"], t["skipped"]) == (2, 2, 0, 0)

@@ -131,6 +131,14 @@ def _pen_max(rep, when="before"):
     return rep["penetration_m"][when]["max"]
 
 
+def _body_pen_max(rep, when="before"):
+    """Deepest penetration of the body the run cleared (the skinned mesh where the skin
+    was the body, the capsules otherwise)."""
+    if rep.get("body", {}).get("kind") == "skin":
+        return rep["metrics"]["skin_penetration_m"][when]["max"]
+    return _pen_max(rep, when)
+
+
 # --------------------------------------------------------------------------- precedence
 def test_defaults_without_authored_settings(tmp_path, capsys):
     stage = make_shot(tmp_path)
@@ -192,7 +200,7 @@ def test_authored_method(tmp_path, capsys):
     # and the command line wins over it
     _, rep2 = apply(capsys, tmp_path, stage, "--method", "default", "--quiet", out="out2")
     assert rep2["method"] == "default"
-    assert _pen_max(rep2, "after") < 0.005
+    assert _body_pen_max(rep2, "after") < 0.005
 
 
 def test_authored_body_radius_margin_iterations(tmp_path, capsys):
