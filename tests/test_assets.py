@@ -179,16 +179,15 @@ def test_blender_shot_reads_back_as_the_solver_left_it(blender_shot):
     written layers keep the export's units, axis and time codes."""
     from pxr import Sdf
 
-    from usdlattice.apply import _deform_canonical  # Z-up deforms in the internal Y-up frame
-    from usdlattice.methods import Settings
+    from usdlattice.methods import Settings, deform
 
     shot = blender_shot["shot"]
     stage = read.open_stage(str(shot))
     info = read.stage_info(stage, str(shot))
     (sk, an), = read.select_skeletons(stage, str(shot))
     sd = read.read_skeleton(stage, info, sk, an)
-    res = _deform_canonical(sd.motion, scene.read_obstacles(stage, info, sd.motion.times),
-                            Settings(), sd.anim.anim_to_skel, None)
+    res = deform(sd.motion, scene.read_obstacles(stage, info, sd.motion.times), Settings(),
+                 sd.anim.anim_to_skel, None)
     root = blender_shot["default"]["outputs"]["root"]
     st2 = read.open_stage(root)
     sd2 = read.read_skeleton(st2, read.stage_info(st2, root),

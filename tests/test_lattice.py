@@ -86,3 +86,40 @@ def test_igl_arap_pinned_rest_stays_and_meets_constraints():
     U = s.solve(bc)
     assert np.allclose(U[fixed], bc, atol=1e-9)
     assert 0.0 < np.abs(U[:, 0] - V[:, 0]).max() <= 0.1 + 1e-6
+
+
+@pytest.mark.parametrize("solver", ["ours", "igl"])
+def test_z_up_lattice_is_the_y_up_one_in_stage_axes(solver):
+    """No stage is rotated: a Z-up lattice counts y from its +y end (grid frame
+    (x, up, x × up)), so the same box authored Y-up and Z-up gets the same vertices, the
+    same Kuhn tets and the same ARAP deformation, mapped by (x, y, z)_Y = (x, z, -y)_Z."""
+    from usdlattice.solve.arap import precompute_lattice
+
+    def to_y(P):  # Z-up stage axes -> the Y-up authoring of the same points
+        P = np.asarray(P, dtype=float)
+        return np.stack([P[..., 0], P[..., 2], -P[..., 1]], axis=-1)
+
+    lo_y, hi_y = np.array([-0.33, 0.0, -0.21]), np.array([0.41, 1.17, 0.52])
+    lat_y = build(lo_y, hi_y, 0.1, 1, 0.0, pad=0.05)
+    lo_z = np.array([lo_y[0], -hi_y[2], lo_y[1]])
+    hi_z = np.array([hi_y[0], -lo_y[2], hi_y[1]])
+    lat_z = build(lo_z, hi_z, 0.1, 2, 0.0, pad=0.05)
+    assert lat_y.mirror == -1 and lat_z.mirror == 1
+    Vy, Vz = lat_y.vertices(), to_y(lat_z.vertices())
+    key = {tuple(np.round(p, 9)): i for i, p in enumerate(Vy)}
+    corr = np.array([key[tuple(np.round(p, 9))] for p in Vz])       # Z vertex -> Y vertex
+    assert sorted(corr) == list(range(len(Vy)))
+    tets = lambda T: {tuple(sorted(t)) for t in T.tolist()}          # noqa: E731
+    assert tets(corr[lat_z.tets()]) == tets(lat_y.tets())
+    # the same pull on both: same deformation, in each stage's axes
+    mid = int(np.argmin(np.linalg.norm(Vy - 0.5 * (lo_y + hi_y), axis=1)))
+    fixed_y = np.r_[lat_y.bottom(), mid]
+    bc_y = Vy[fixed_y].copy()
+    bc_y[-1] += (0.12, 0.05, -0.08)
+    inv = np.argsort(corr)                                           # Y vertex -> Z vertex
+    fixed_z = inv[fixed_y]
+    from_y = lambda P: np.stack([P[..., 0], -P[..., 2], P[..., 1]], axis=-1)  # noqa: E731
+    U_y = precompute_lattice(lat_y, fixed_y, solver=solver).solve(bc_y)
+    U_z = precompute_lattice(lat_z, fixed_z, solver=solver).solve(from_y(bc_y))
+    assert float(np.abs(U_y - Vy).max()) > 0.05
+    assert float(np.abs(to_y(U_z)[inv] - U_y).max()) < 1e-6

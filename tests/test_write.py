@@ -27,19 +27,15 @@ SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 def run(monkeypatch, stage, out, warnings=None, **kw):
     """``apply.run`` that also returns, per skeleton, (motion, obstacles, deformation)."""
     deformed, motions = [], []
-    orig, orig_canonical = apply_mod.deform, apply_mod._deform_canonical
+    orig = apply_mod.deform
 
     def capture(motion, obstacles, settings, anim_to_skel=None, progress=None):
         res = orig(motion, obstacles, settings, anim_to_skel, progress)
-        deformed.append((obstacles, res))  # res ends up in stage axes (mapped in place)
+        motions.append(motion)              # the motion in stage axes, meters
+        deformed.append((obstacles, res))
         return res
 
-    def capture_motion(motion, *a, **k):
-        motions.append(motion)  # the motion in stage axes, meters
-        return orig_canonical(motion, *a, **k)
-
     monkeypatch.setattr(apply_mod, "deform", capture)
-    monkeypatch.setattr(apply_mod, "_deform_canonical", capture_motion)
     opts = {**FAST, **kw}
     rep = apply_mod.run(Options(stage=str(stage), out=None if out is None else str(out), **opts),
                         warn=None if warnings is None else warnings.append)
@@ -271,32 +267,6 @@ def test_sublayer_with_other_time_codes_per_second(tmp_path, monkeypatch):
     got = d.GetPrimAtPath("/Character/Skel/Anim").GetAttribute("rotations").GetTimeSamples()
     np.testing.assert_allclose(got, stage_times)
     round_trip(rep, cap, src)
-
-
-def test_lattice_mapped_to_z_up_axes():
-    """A lattice solved in the internal Y-up frame, renumbered as a Z-up stage's grid."""
-    from usdlattice.methods import LatticeSolve
-    from usdlattice.solve.constraints import Targets
-    from usdlattice.solve.lattice import Lattice
-
-    lat = Lattice(origin=np.array([-0.3, 0.0, -0.2]), h=0.1, shape=(4, 5, 3), up=1)
-    V = lat.vertices()
-    rng = np.random.default_rng(0)
-    U = V + rng.normal(scale=0.01, size=V.shape)
-    tg = Targets(index=np.array([3, 17, 40]), position=U[[3, 17, 40]], frame=np.array([0, 1, 2]))
-    sol = LatticeSolve(lattice=lat, U=U, targets=tg, pinned=lat.bottom(), frames=np.ones(3))
-    R = apply_mod._Y_TO_Z
-    out = apply_mod._solve_to_stage(sol, R)
-    assert out.lattice.up == 2 and out.lattice.shape == (4, 3, 5)
-    Vs = out.lattice.vertices()
-    # the same points in stage axes, each vertex keeping its displacement
-    key = lambda A: A[np.lexsort(np.round(A, 6).T[::-1])]  # noqa: E731
-    np.testing.assert_allclose(key(Vs), key(V @ R.T), atol=1e-12)
-    lat_idx = {tuple(np.round(p, 6)): i for i, p in enumerate(V @ R.T)}
-    for i, p in enumerate(Vs):
-        np.testing.assert_allclose(out.U[i], U[lat_idx[tuple(np.round(p, 6))]] @ R.T)
-    np.testing.assert_allclose(out.U[out.targets.index], out.targets.position)
-    np.testing.assert_array_equal(np.sort(out.pinned), out.lattice.bottom())
 
 
 def _eyes_clip():

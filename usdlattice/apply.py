@@ -321,7 +321,7 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
         settings.method = "paper"
         obst = type(obst)(names=[], centers=np.zeros((sd.motion.n_frames, 0, 3)),
                           radii=np.zeros((sd.motion.n_frames, 0)))
-    res = _deform_canonical(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
+    res = deform(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
     undriven = _undriven_moved(sd, res)
     if undriven:
         say.warn(f"{sd.motion.skeleton}: joint(s) "
@@ -531,78 +531,6 @@ def _check_report_path(path, sources):
     if not os.access(parent, os.W_OK | os.X_OK):
         raise OutputError(f"--report {path}: the folder {parent} is not writable; choose another "
                           "path")
-
-
-#: Column-convention rotation from the internal (Y-up) frame to a Z-up stage: +90 degrees
-#: about X, (x, y, z) -> (x, -z, y), the usual Y-up <-> Z-up conversion.
-_Y_TO_Z = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
-
-
-def _deform_canonical(motion, obst, settings, anim_to_skel, progress):
-    """``deform`` in one internal frame for every up axis.
-
-    The lattice is axis-aligned and its cubes are split into tetrahedra along one
-    diagonal, so its result depends on which way the axes point. A Z-up stage is
-    therefore deformed in the Y-up frame it converts to (+90 degrees about X), and the
-    result mapped back: the same motion authored Y-up or Z-up deforms the same.
-    """
-    if motion.up != 2:
-        return deform(motion, obst, settings, anim_to_skel, progress)
-    from dataclasses import replace
-
-    R = _Y_TO_Z
-    R4 = np.eye(4)
-    R4[:3, :3] = R          # row vectors: p_internal = p_stage @ R
-    m_int = replace(motion, world=motion.world @ R4, skel_world=motion.skel_world @ R4, up=1)
-    o_int = replace(obst, centers=np.asarray(obst.centers) @ R,
-                    capsules=np.asarray(obst.capsules) @ R if np.size(obst.capsules)
-                    else obst.capsules)
-    ground_heights = settings.ground_heights
-    if ground_heights is not None:
-        settings.ground_heights = type(ground_heights)(ground_heights.tris @ R, 1)
-    try:
-        res = deform(m_int, o_int, settings, anim_to_skel, progress)
-    finally:
-        settings.ground_heights = ground_heights
-    res.world = res.world @ R4.T
-    res.Q = np.asarray(res.Q) @ R.T
-    res.solves = [_solve_to_stage(sol, R) for sol in res.solves]
-    return res
-
-
-def _solve_to_stage(sol, R):
-    """A lattice solve of the internal frame as the same grid in stage axes (``R`` a signed
-    permutation): vertices renumbered in the stage grid's own C order."""
-    from dataclasses import replace
-
-    from usdlattice.solve.lattice import Lattice
-
-    lat = sol.lattice
-    shp = np.asarray(lat.shape)
-    n = int(np.prod(shp))
-    perm = [int(np.flatnonzero(R[a])[0]) for a in range(3)]     # internal axis of stage axis a
-    sign = [float(R[a, perm[a]]) for a in range(3)]
-    origin = np.empty(3)
-    for a in range(3):
-        b = perm[a]
-        far = lat.origin[b] + lat.h * (shp[b] - 1)
-        origin[a] = lat.origin[b] if sign[a] > 0 else -far
-    G = np.arange(n).reshape(tuple(shp)).transpose(perm)
-    for a in range(3):
-        if sign[a] < 0:
-            G = np.flip(G, axis=a)
-    order = G.ravel()                         # internal index of each stage vertex
-    inv = np.empty(n, dtype=np.int64)
-    inv[order] = np.arange(n)
-    up = perm.index(lat.up)
-    lat_s = Lattice(origin=origin, h=lat.h, shape=tuple(int(shp[b]) for b in perm), up=up)
-    tg = sol.targets
-    idx = inv[np.asarray(tg.index, dtype=np.int64)]
-    srt = np.argsort(idx, kind="stable")
-    targets = replace(tg, index=idx[srt], position=(np.asarray(tg.position) @ R.T)[srt],
-                      frame=np.asarray(tg.frame)[srt])
-    return replace(sol, lattice=lat_s, U=(np.asarray(sol.U) @ R.T)[order], targets=targets,
-                   pinned=np.sort(inv[np.asarray(sol.pinned, dtype=np.int64)]))
 
 
 def _enclosing_package(folder):

@@ -136,8 +136,7 @@ class GridArap:
         Same as ``GridArap(lat.vertices(), lat.tets(), fixed, iterations)``
         without building the tetrahedra or recognising the grid in them.
         """
-        return cls(lat.vertices(), None, fixed, iterations,
-                   grid=(lat.shape, np.broadcast_to(np.asarray(lat.h, dtype=np.float64), (3,))))
+        return cls(lat.vertices(), None, fixed, iterations, grid=(lat.shape, lat.step))
 
     def _setup_stencil(self, is_free):
         """Kuhn lattice: stencil Laplacian straight into the solver's order.
@@ -289,7 +288,7 @@ def _kuhn_grid(V, T):
     if nx < 2 or ny < 2:
         return None
     h = np.array([V[nyz, 0] - p0[0], V[nz, 1] - p0[1], V[1, 2] - p0[2]])
-    if not np.all(h > 0):
+    if not np.all(h != 0):  # a mirrored lattice counts one axis down
         return None
     axes = [p0[a] + h[a] * np.arange(s) for a, s in enumerate((nx, ny, nz))]
     tol = 1e-9 * float(np.abs(h).max() * max(nx, ny, nz) + np.abs(p0).max())
@@ -349,7 +348,9 @@ class _KuhnLocal:
         C = cs[0] * cs[1] * cs[2]
         self.C = C
         self.m = 6 * C
-        self.vol = float(np.prod(self.h)) / 6.0
+        # signed spacings (a mirrored lattice counts one axis down): gradient columns
+        # divide by them, volumes and weights are unsigned
+        self.vol = abs(float(np.prod(self.h))) / 6.0
         self.uniform = bool(np.all(self.h == self.h[0]))
         # (path p, step s): axis a and offset (in cells) of the edge it crosses
         self.steps = []

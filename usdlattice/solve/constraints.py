@@ -39,8 +39,9 @@ class Targets:
 
 def box_vertices(lat: Lattice, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Flat indices of lattice vertices inside an axis-aligned box, ``(k,) int``."""
-    g0 = np.ceil((lo - lat.origin) / lat.h - 1e-9).astype(np.int64)
-    g1 = np.floor((hi - lat.origin) / lat.h + 1e-9).astype(np.int64)
+    a, b = (lo - lat.origin) / lat.step, (hi - lat.origin) / lat.step  # grid coordinates
+    g0 = np.ceil(np.minimum(a, b) - 1e-9).astype(np.int64)
+    g1 = np.floor(np.maximum(a, b) + 1e-9).astype(np.int64)
     shape = np.asarray(lat.shape)
     g0 = np.clip(g0, 0, shape - 1)
     g1 = np.clip(g1, 0, shape - 1)

@@ -3,8 +3,16 @@
 The lattice is an axis-aligned grid of cubes of edge ``h`` (meters). Vertices are
 numbered in C order, ``index = (i * ny + j) * nz + k`` for grid coordinates
 ``(i, j, k)``; ``shape`` is the vertex count along each axis. Each cube is split
-into six tetrahedra along its main diagonal (the Freudenthal/Kuhn split), which
-conforms across neighbouring cubes.
+into six tetrahedra along its main diagonal in grid coordinates (the
+Freudenthal/Kuhn split), which conforms across neighbouring cubes.
+
+A split along one diagonal is not symmetric under a reflection, so the same motion
+authored Y-up and Z-up would deform differently if the grid simply followed the
+stage's axes. The grid coordinates therefore follow one frame for every up axis,
+the right-handed ``(x, up, x × up)``: for a Y-up stage that is ``(x, y, z)``; for a
+Z-up stage ``(x, z, -y)``, so its grid counts along y from the +y end
+(``Lattice.mirror``). The tets, ARAP and trilinear weights then see the same grid
+whichever way the stage is up; no stage is ever rotated.
 """
 from __future__ import annotations
 
@@ -36,12 +44,24 @@ class Lattice:
         Vertex count along x, y, z.
     up : int
         Index of the up axis (1 for Y-up, 2 for Z-up).
+    mirror : int
+        Axis whose grid coordinate counts from its high end down (-1: none); see the
+        module docstring. ``origin`` is then the vertex at that axis's high end.
     """
 
     origin: np.ndarray
     h: float
     shape: tuple
     up: int
+    mirror: int = -1
+
+    @property
+    def step(self) -> np.ndarray:
+        """Signed spacing along each axis, ``(3,) float`` (``-h`` on the mirrored one)."""
+        s = np.full(3, float(self.h))
+        if self.mirror >= 0:
+            s[self.mirror] = -s[self.mirror]
+        return s
 
     @property
     def n_vertices(self) -> int:
@@ -61,7 +81,7 @@ class Lattice:
         """
         axes = [np.arange(s, dtype=float) for s in self.shape]
         g = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        return self.origin[None, :] + self.h * g
+        return self.origin[None, :] + self.step * g
 
     def index(self, ijk: np.ndarray) -> np.ndarray:
         """Flat vertex index of grid coordinates ``ijk`` ``(...,3) int``."""
@@ -122,7 +142,7 @@ class Lattice:
             Trilinear weights, summing to 1.
         """
         P = np.asarray(P, dtype=float)
-        g = (P - self.origin) / self.h
+        g = (P - self.origin) / self.step
         cells = np.asarray(self.cell_shape)
         c = np.clip(np.floor(g).astype(np.int64), 0, cells - 1)
         t = g - c
@@ -135,7 +155,7 @@ class Lattice:
 
     def grid_coords(self, P: np.ndarray) -> np.ndarray:
         """Continuous grid coordinates ``(...,3)`` of points (vertex units)."""
-        return (np.asarray(P, dtype=float) - self.origin) / self.h
+        return (np.asarray(P, dtype=float) - self.origin) / self.step
 
 
 def build(lo: np.ndarray, hi: np.ndarray, h: float, up: int, ground: float,
@@ -160,6 +180,8 @@ def build(lo: np.ndarray, hi: np.ndarray, h: float, up: int, ground: float,
     Returns
     -------
     Lattice
+        On a Z-up stage its grid counts along y from the +y end (``mirror = 1``): the
+        grid frame is ``(x, up, x × up)`` for every up axis (module docstring).
     """
     if not (np.isfinite(h) and h > 0):
         raise SettingsError(f"cell size must be a positive number of meters, got {h!r}")
@@ -192,7 +214,12 @@ def build(lo: np.ndarray, hi: np.ndarray, h: float, up: int, ground: float,
             raise SettingsError(f"{what}; a lattice needs at least 8 vertices, raise "
                                 "--max-vertices")
         raise SettingsError(f"{what}; use --cell-size {suggest:g} or larger")
-    return Lattice(origin=origin, h=float(h), shape=tuple(int(v) for v in n), up=int(up))
+    mirror = -1
+    if int(up) == 2:  # x × z = -y: the grid's third axis runs toward -y
+        mirror = 1
+        origin[1] += (n[1] - 1) * h
+    return Lattice(origin=origin, h=float(h), shape=tuple(int(v) for v in n), up=int(up),
+                   mirror=mirror)
 
 
 def _fitting_cell_size(size: np.ndarray, h: float, max_vertices: int):
