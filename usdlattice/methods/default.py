@@ -241,10 +241,14 @@ class _Window:
     def __init__(self, frames, P, in_body, settings, up, ground, body_radius=None):
         self.frames = frames
         sel = P[frames][:, in_body]
-        lo, hi = sel.reshape(-1, 3).min(0), sel.reshape(-1, 3).max(0)
-        rb = settings.body_radius if body_radius is None else body_radius
-        pad = rb + 2 * settings.cell_size
-        self.lat = build(lo, hi, settings.cell_size, up, ground, pad=pad,
+        # the box of the body: each joint padded by its own body radius (one radius for
+        # capsules; a fitted skin's reach differs per joint), the bottom on the ground
+        r = np.asarray(settings.body_radius if body_radius is None else body_radius, float)
+        if r.ndim:
+            r = r.reshape(-1)[in_body][None, :, None]
+        lo, hi = (sel - r).reshape(-1, 3).min(0), (sel + r).reshape(-1, 3).max(0)
+        lo[up] = sel[..., up].min()
+        self.lat = build(lo, hi, settings.cell_size, up, ground, pad=2 * settings.cell_size,
                          max_vertices=settings.max_vertices)
         self.V = self.lat.vertices()
         self.disp = {}          # vertex -> accumulated displacement (3,)
@@ -393,7 +397,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                            timings=tm, body=skin)
     secs = motion.times / float(motion.tcps)
     w = temporal_weights(active, gap / scale, secs)
-    windows = [_Window(fr, P, in_body, settings, up, ground, rmax)
+    windows = [_Window(fr, P, in_body, settings, up, ground, rj)
                for run in _runs(w > 0) for fr in split_where_clear(run, active, gap / scale)]
     # the broad phase per window: each window looks only at the spheres near its frames
     reach = broadphase.reach_for(P, up, rmax, mg)
