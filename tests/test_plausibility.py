@@ -140,7 +140,8 @@ def test_limits_straighten_a_reversed_knee_and_keep_a_good_pose():
             L1 = np.linalg.norm(fixed[:, j, 3, :3] - fixed[:, p, 3, :3], axis=-1)
             assert np.abs(L1 - L0).max() < 1e-9
     twisted = lim.apply(_world(KNEE, twist_deg=80.0))
-    assert _measure(src, twisted)["twist_change_deg"]["max"] == pytest.approx(30.0, abs=0.1)
+    assert _measure(src, twisted)["twist_change_deg"]["max"] == pytest.approx(
+        K.TWIST_LIMIT_DEG - K.LIMIT_SLACK_DEG, abs=0.1)
 
 
 def test_refit_refuses_a_reversed_knee_and_leaves_the_target_short():

@@ -71,6 +71,15 @@ HINGE_EPS_DEG = 1.0
 TWIST_LIMIT_DEG = 30.0
 #: Default widening (degrees) of the clip's own range of motion (``--rom-margin``).
 ROM_MARGIN_DEG = 30.0
+#: The default method enforces the limits smoothly in time: a clamp's correction is spread
+#: (dilated, then low-passed) over this many seconds, and re-clamped LIMIT_PASSES times.
+LIMIT_SMOOTH_S = 0.08
+LIMIT_PASSES = 4
+#: Limits are clamped this far (degrees) inside their bound (twist).
+LIMIT_SLACK_DEG = 1.0
+#: The leg IK turns a planted foot back to its source orientation, but its ankle's twist
+#: about the foot bone changes by no more than this (degrees; see solve.ik._keep_foot_twist).
+FOOT_TWIST_DEG = 15.0
 #: Plausibility bounds of a result, as ratios to the source's own: largest one-frame joint
 #: acceleration, fastest joint speed (the mean acceleration bound is ACCEL_RATIO_MAX).
 PEAK_ACCEL_RATIO_MAX = 1.5

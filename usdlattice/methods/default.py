@@ -53,6 +53,7 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
 from usdlattice.solve.lattice import build, deform_points
+from usdlattice.solve.limits import Limits
 from usdlattice.solve.feet import length_scale, planted
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
@@ -397,6 +398,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
         plants[:, c] = plant[:, sub].any(axis=1)
         beta[:, c] = _blend_plants(plants[:, c].astype(float), secs)
 
+    # the clip's own joint limits, enforced smoothly in time after every refit
+    limits = Limits(motion.world, motion.skel_world, motion.parents, chained, motion.joints,
+                    settings.rom_margin, animated)
     body_pts = np.flatnonzero(in_body)
     world = motion.world.copy()
     Q = P.copy()
@@ -472,6 +476,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             if np.any(follow):
                 Q[:, body_pts] += follow[:, None, :]
             world = refit(motion.world, Q, motion.parents, chained, animated)
+            world = _limit(limits, world, Q != P, secs)
             tm["pose"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             if chains:
@@ -518,6 +523,25 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
                        jobs=pool.jobs, body=skin)
+
+
+def _limit(limits, world, moved, secs):
+    """The clip's joint limits enforced smoothly in time
+    (:meth:`usdlattice.solve.limits.Limits.smooth_apply`) on the frames the deformation
+    moved and those within the smoothing's reach of them; other frames are untouched."""
+    fm = np.any(moved, axis=tuple(range(1, moved.ndim)))
+    if not fm.any():
+        return world
+    dt = float(np.median(np.diff(secs))) if len(secs) > 1 else 1.0
+    reach = int(np.ceil(3.0 * K.LIMIT_SMOOTH_S / max(dt, 1e-9))) + 1
+    idx = np.flatnonzero(fm)
+    sel = np.zeros(len(fm), bool)
+    for s, e in zip(idx[np.r_[True, np.diff(idx) > 1]], idx[np.r_[np.diff(idx) > 1, True]]):
+        sel[max(s - reach, 0):e + reach + 1] = True
+    fr = np.flatnonzero(sel)
+    out = world.copy()
+    out[fr] = limits.take(fr).smooth_apply(world[fr], secs[fr])
+    return out
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:

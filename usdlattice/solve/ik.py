@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from usdlattice.constants import LEG_RESERVE, PLANT_PROJECTIONS, PLANT_SHIFT_MIN, ZERO_BONE
+from usdlattice.constants import (FOOT_TWIST_DEG, LEG_RESERVE, PLANT_PROJECTIONS, PLANT_SHIFT_MIN,
+                                  ZERO_BONE)
 from .pose import matrix_to_quat, polar, quat_to_matrix, swing
 
 
@@ -219,6 +220,48 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
     return out
 
 
+def _keep_foot_twist(Ws: np.ndarray, Wsrc: np.ndarray, parents: np.ndarray, k: int, a: int) -> None:
+    """Undo, in place, the ankle's twist about its own foot bone beyond ``FOOT_TWIST_DEG``.
+
+    Turning a foot back to its source orientation on a shin that swung or twisted
+    (a moved plant, a hip pushed aside) wrings the ankle about the foot: its local
+    rotation's twist about the foot bone changes by the shin's roll. That part of the
+    turn is taken back, about the foot bone's own axis, so the toes stay where they were.
+
+    Parameters
+    ----------
+    Ws, Wsrc : (F,J,4,4) float
+        Result (modified) and source world matrices of the same frames.
+    parents : (J,) int
+    k, a : int
+        Knee and ankle.
+    """
+    from .limits import quat_exp, quat_mul, twist_angle
+
+    kids = [c for c in range(len(parents)) if parents[c] == a and
+            np.linalg.norm(Wsrc[:, c, 3, :3] - Wsrc[:, a, 3, :3], axis=-1).mean() > ZERO_BONE]
+    if not kids or parents[a] != k:
+        return
+    v = np.mean([Wsrc[:, c, 3, :3] - Wsrc[:, a, 3, :3] for c in kids], axis=0)     # (F,3) world
+    b = np.einsum("fj,fji->fi", v, np.linalg.inv(Wsrc[:, a, :3, :3]))               # ankle frame
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+
+    def local_q(W):
+        Lm = W[:, a, :3, :3] @ np.linalg.inv(W[:, k, :3, :3])
+        return matrix_to_quat(polar(np.swapaxes(Lm, -1, -2)))
+
+    d = quat_mul(local_q(Wsrc) * np.array([1.0, -1.0, -1.0, -1.0]), local_q(Ws))
+    tw = twist_angle(d, b)
+    lim = np.radians(FOOT_TWIST_DEG)
+    excess = tw - np.clip(tw, -lim, lim)
+    if not np.any(excess):
+        return
+    bw = np.einsum("fj,fji->fi", b, Ws[:, a, :3, :3])
+    bw = bw / np.maximum(np.linalg.norm(bw, axis=-1, keepdims=True), 1e-12)
+    R = quat_to_matrix(quat_exp(-excess[:, None] * bw))
+    rotate_subtree(Ws, subtree(parents, a), R, Ws[:, a, 3, :3].copy())
+
+
 def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta: np.ndarray,
             offsets: np.ndarray | None = None, limits=None):
     """Pull ankles (and the feet below them) back to the source on planted frames.
@@ -268,8 +311,8 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         # a straight leg has no bend plane: use the source knee's
         src_pole = W_src[sel, k, 3, :3] - W_src[sel, h, 3, :3]
         src_pole = src_pole - np.einsum("fi,fi->f", src_pole, e)[:, None] * e
-        pole = np.where(pn > 1e-6, pole / np.maximum(pn, 1e-12),
-                        src_pole / np.maximum(np.linalg.norm(src_pole, axis=-1, keepdims=True), 1e-12))
+        src_pole = src_pole / np.maximum(np.linalg.norm(src_pole, axis=-1, keepdims=True), 1e-12)
+        pole = np.where(pn > 1e-6, pole / np.maximum(pn, 1e-12), src_pole)
         cos_a = np.clip((l1 ** 2 + d ** 2 - l2 ** 2) / (2 * l1 * d), -1, 1)
         sin_a = np.sqrt(1 - cos_a ** 2)
         Knew = H + l1[:, None] * (cos_a[:, None] * e + sin_a[:, None] * pole)
@@ -286,5 +329,6 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         R3 = polar(A_src @ np.linalg.inv(A_cur))
         R3 = scale_rotation(R3, bs)
         rotate_subtree(Ws, subtree(parents, a), R3, Ws[:, a, 3, :3].copy())
+        _keep_foot_twist(Ws, W_src[sel], parents, k, a)
         W[sel] = Ws
     return W if limits is None else limits.apply(W)

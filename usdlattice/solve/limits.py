@@ -36,8 +36,26 @@ def local_rotations(W: np.ndarray, skel_world: np.ndarray, parents: np.ndarray):
         Their rotations (column convention, reflection and scale removed).
     """
     L = local_from_world(W, skel_world, parents)
-    R = polar(np.swapaxes(L[..., :3, :3], -1, -2))
+    R = _rotations(np.swapaxes(L[..., :3, :3], -1, -2))
     return L, R
+
+
+def _rotations(M: np.ndarray) -> np.ndarray:
+    """:func:`usdlattice.solve.pose.polar` of ``(...,3,3)`` matrices that are mostly a
+    rotation times a positive per-axis scale (``R @ diag(s)``): those are read off by
+    normalising their columns; the SVD is left for the others (shear, mirrors)."""
+    n = np.linalg.norm(M, axis=-2, keepdims=True)
+    R = M / np.maximum(n, 1e-300)
+    G = np.swapaxes(R, -1, -2) @ R
+    e = np.abs(G - np.eye(3)).max(axis=(-1, -2))
+    for _ in range(2):  # Bjorck steps to the nearest rotation (float32 data is off by 1e-7)
+        R = R @ (1.5 * np.eye(3) - 0.5 * G)
+        G = np.swapaxes(R, -1, -2) @ R
+    det = np.linalg.det(R)
+    bad = (e > 1e-3) | (det < 0.5) | (n.min(axis=(-1, -2)) < 1e-12)
+    if np.any(bad):
+        R[bad] = polar(M[bad])
+    return R
 
 
 def _unit(v, eps=1e-12):
@@ -200,6 +218,10 @@ class Limits:
         self.chained = np.asarray(chained, bool)
         self.limited = self.chained & (self.parents >= 0) & animated
         self.axes = bone_axes(L, self.parents, P)
+        self.bone_len = np.zeros(J)
+        has = self.parents >= 0
+        self.bone_len[has] = np.linalg.norm(P[:, has] - P[:, self.parents[has]], axis=-1).mean(0)
+        self._aim = None
         self.hinges, self.hinge_axis = find_hinges(L, R, self.parents, P, names)
         _, self.src_normal = bends(L, R, self.axes, self.hinges)
         self.src_bend, _ = bends(L, R, self.axes, self.hinges)
@@ -212,7 +234,16 @@ class Limits:
         m = np.radians(rom_margin_deg)
         self.lo = r.min(axis=0) - m
         self.hi = r.max(axis=0) + m
-        self.twist_limit = np.radians(K.TWIST_LIMIT_DEG)
+        # clamped a little inside the bound, so that the measure (and round-off) keeps it
+        self.twist_limit = np.radians(K.TWIST_LIMIT_DEG - K.LIMIT_SLACK_DEG)
+
+    def take(self, frames: np.ndarray) -> "Limits":
+        """The same limits on a subset of the frames (per-frame arrays sliced)."""
+        out = object.__new__(Limits)
+        out.__dict__.update(self.__dict__)
+        for k in ("skel_world", "R_src", "q_src", "src_normal", "src_bend"):
+            setattr(out, k, getattr(self, k)[frames])
+        return out
 
     def _rel(self, q):
         """Rotation vectors of local rotations about each joint's mean, ``(F,J,3)``."""
@@ -225,18 +256,34 @@ class Limits:
         ex = np.maximum(r - self.hi, self.lo - r).max(axis=-1)
         return np.maximum(ex, 0.0)
 
-    def apply(self, W: np.ndarray) -> np.ndarray:
+    def _aim_child(self):
+        """Each joint's one child bone with length that it aims (-1: none or several), ``(J,)``."""
+        if getattr(self, "_aim", None) is None:
+            J = len(self.parents)
+            kids = [[] for _ in range(J)]
+            for c, p in enumerate(self.parents):
+                if p >= 0 and self.chained[c] and self.bone_len[c] > K.ZERO_BONE:
+                    kids[p].append(c)
+            self._aim = np.array([k[0] if len(k) == 1 else -1 for k in kids], np.int64)
+        return self._aim
+
+    def apply(self, W: np.ndarray, aim: np.ndarray | None = None) -> np.ndarray:
         """The pose nearest ``W`` (joint by joint, root to leaf) that obeys the limits.
 
         Each limited joint's local rotation is clamped into the range of motion, its twist
         change to ``TWIST_LIMIT_DEG``, and a hinge whose bend flips side is straightened
         onto its hinge plane; the subtree hangs from the clamped joint with its own local
-        transforms, so a target the limits keep out of reach is left short. Frames and
-        joints that obey already are returned bit for bit.
+        transforms, so a target the limits keep out of reach is left short. With ``aim``,
+        a limited joint whose parent the limits moved first turns (the minimal swing) to
+        aim its one child bone back at that child's position in ``aim``, and is then
+        clamped itself: the chain below a clamped joint re-aims at what it reached, level
+        by level. Frames and joints that obey already are returned bit for bit.
 
         Parameters
         ----------
         W : (F,J,4,4) float
+        aim : (F,J,3) float, optional
+            Positions the children re-aim at (usually ``W``'s own joints).
 
         Returns
         -------
@@ -249,8 +296,21 @@ class Limits:
         out = W.copy()
         changed = np.zeros((F, J), bool)
         sign = np.array([1.0, -1.0, -1.0, -1.0])
+        aim_child = self._aim_child() if aim is not None else None
         for j in range(J):
             p = int(self.parents[j])
+            if aim is not None and p >= 0 and self.limited[j] and aim_child[j] >= 0 \
+                    and changed[:, p].any():
+                f = changed[:, p]
+                c = aim_child[j]
+                Wh = L[f, j] @ out[f, p]                     # hung from the moved parent
+                pos = Wh[:, 3, :3]
+                u = np.einsum("fj,fji->fi", L[f, c, 3, :3], Wh[:, :3, :3])
+                S = swing(u, aim[f, c] - pos)
+                Wh[:, :3, :3] = Wh[:, :3, :3] @ np.swapaxes(S, -1, -2)
+                L[f, j] = Wh @ np.linalg.inv(out[f, p])
+                R[f, j] = polar(np.swapaxes(L[f, j, :3, :3], -1, -2))
+                q[f, j] = matrix_to_quat(R[f, j])
             if p >= 0 and changed[:, p].any() and not self.limited[j]:
                 f = changed[:, p]
                 if not self.chained[j]:
@@ -300,6 +360,15 @@ class Limits:
                     s2 = _unit(s[rev] + (eps - sm[rev])[:, None] * m[rev])
                     Rn[rev] = swing(s[rev], s2) @ Rn[rev]
                     bad |= rev
+                    # the swing may have moved the twist a little: clamp it again
+                    qr = matrix_to_quat(Rn[rev])
+                    d = quat_mul(self.q_src[rev, j] * sign, qr)
+                    tw = twist_angle(d, b[None])
+                    over = np.abs(tw) > self.twist_limit
+                    if over.any():
+                        fix = np.clip(tw[over], -self.twist_limit, self.twist_limit) - tw[over]
+                        qr[over] = quat_mul(qr[over], quat_exp(b[None] * fix[:, None]))
+                        Rn[np.flatnonzero(rev)[over]] = quat_to_matrix(qr[over])
             pc = changed[:, p] if p >= 0 else np.zeros(F, bool)
             f = bad | pc
             if not f.any():
@@ -312,6 +381,133 @@ class Limits:
             changed[f, j] = True
         return out
 
+    def local_deltas(self, W_from: np.ndarray, W_to: np.ndarray) -> np.ndarray:
+        """Rotation vectors (joint frame) taking each joint's local rotation in ``W_from``
+        to that in ``W_to``, ``(F,J,3)`` (radians; zero where equal)."""
+        _, R0 = local_rotations(W_from, self.skel_world, self.parents)
+        _, R1 = local_rotations(W_to, self.skel_world, self.parents)
+        q0, q1 = matrix_to_quat(R0), matrix_to_quat(R1)
+        d = quat_log(quat_mul(q0 * np.array([1.0, -1.0, -1.0, -1.0]), q1))
+        d[:, ~self.limited] = 0.0
+        return d
 
-__all__ = ["Limits", "local_rotations", "find_hinges", "bends", "bone_axes", "twist_angle",
+    def rotate_locals(self, W: np.ndarray, D: np.ndarray, LR=None) -> np.ndarray:
+        """``W`` with each limited joint's local rotation turned by ``exp(D)`` (joint frame),
+        children hanging with their own local transforms (free joints keep their place).
+
+        Parameters
+        ----------
+        W : (F,J,4,4) float
+        D : (F,J,3) float
+            Rotation vectors, radians.
+        LR : tuple, optional
+            ``local_rotations(W, ...)`` when known.
+
+        Returns
+        -------
+        (F,J,4,4) float
+        """
+        L, R = local_rotations(W, self.skel_world, self.parents) if LR is None else LR
+        F, J = W.shape[:2]
+        out = W.copy()
+        changed = np.zeros((F, J), bool)
+        turn = np.linalg.norm(D, axis=-1) > 0
+        for j in range(J):
+            p = int(self.parents[j])
+            pc = changed[:, p] if p >= 0 else np.zeros(F, bool)
+            if not self.chained[j] or p < 0:
+                continue
+            tj = turn[:, j] & self.limited[j]
+            f = pc | tj
+            if not f.any():
+                continue
+            Lj = L[f, j].copy()
+            if tj.any():
+                Rn = R[f, j] @ quat_to_matrix(quat_exp(D[f, j]))
+                Lj[:, :3, :3] = Lj[:, :3, :3] @ R[f, j] @ np.swapaxes(Rn, -1, -2)
+            out[f, j] = Lj @ out[f, p]
+            changed[f, j] = True
+        return out
+
+    def smooth_apply(self, W: np.ndarray, secs: np.ndarray, sigma_s: float = K.LIMIT_SMOOTH_S,
+                     passes: int = K.LIMIT_PASSES) -> np.ndarray:
+        """The limits enforced smoothly in time.
+
+        The per-frame clamp (:meth:`apply`, children re-aiming at ``W``'s joints) starts and
+        stops abruptly, which pops. Its correction of each joint's local rotation is spread
+        in time instead (:func:`spread_in_time`, a Gaussian of ``sigma_s``); the result is
+        clamped again, and what that re-clamp still changes is spread the same way and
+        added, ``passes`` times: the correction grows toward the clamp's while staying
+        smooth. The last per-frame clamp makes the bounds hold exactly; it has little left
+        to do.
+
+        Parameters
+        ----------
+        W : (F,J,4,4) float
+        secs : (F,) float
+            Sample times, seconds.
+        sigma_s : float
+            Seconds.
+        passes : int
+
+        Returns
+        -------
+        (F,J,4,4) float
+        """
+        aim = W[:, :, 3, :3]
+        out = self.apply(W, aim=aim)
+        if W.shape[0] < 3 or sigma_s <= 0:
+            return out
+        LR = local_rotations(W, self.skel_world, self.parents)
+        qW = matrix_to_quat(LR[1])
+        conj = np.array([1.0, -1.0, -1.0, -1.0])
+        D = np.zeros(W.shape[:2] + (3,))
+        for _ in range(max(int(passes), 0)):
+            # the clamp's remaining correction: from the input's local rotations (W's turned
+            # by D) to the clamped pose's
+            _, Ro = local_rotations(out, self.skel_world, self.parents)
+            d = quat_log(quat_mul(quat_mul(qW, quat_exp(D)) * conj, matrix_to_quat(Ro)))
+            d[:, ~self.limited] = 0.0
+            if not np.any(np.abs(d) > 1e-12):
+                break
+            D = D + spread_in_time(d, secs, sigma_s)
+            out = self.apply(self.rotate_locals(W, D, LR), aim=aim)
+        return out
+
+
+def spread_in_time(d: np.ndarray, secs: np.ndarray, sigma_s: float) -> np.ndarray:
+    """Spread per-frame corrections over their neighbours: a Gaussian low-pass of
+    ``sigma_s`` (truncated at 3 sigma, zero-padded); frames farther than 3 sigma from any
+    correction stay exactly zero. (Taking each frame's largest neighbouring correction
+    first, to keep peaks, made pops: the chosen neighbour jumps.)
+
+    Parameters
+    ----------
+    d : (F,J,3) float
+    secs : (F,) float
+    sigma_s : float
+        Seconds.
+
+    Returns
+    -------
+    (F,J,3) float
+    """
+    F = d.shape[0]
+    dt = float(np.median(np.diff(secs))) if F > 1 else 1.0
+    sig = sigma_s / max(dt, 1e-9)
+    if F < 3 or sig < 0.3:
+        return d
+    radius = int(3.0 * sig + 0.5)
+    taps = np.arange(-radius, radius + 1)
+    kern = np.exp(-0.5 * (taps / sig) ** 2)
+    kern /= kern.sum()
+    pad = np.zeros((radius,) + d.shape[1:])
+    ext = np.concatenate([pad, d, pad])
+    out = np.zeros_like(d)
+    for k, wk in zip(taps, kern):
+        out += wk * ext[radius + k:radius + k + F]
+    return out
+
+
+__all__ = ["Limits", "spread_in_time", "local_rotations", "find_hinges", "bends", "bone_axes", "twist_angle",
            "quat_log", "quat_exp", "quat_mul"]
