@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import samplegen as samples
+from usdlattice import constants as K
 from usdlattice.methods.default import smooth_in_time, temporal_weights
 from usdlattice.cli import main
 from usdlattice.solve.ik import foot_ik, leg_chains
@@ -32,6 +33,32 @@ def test_temporal_weights_are_one_on_contact_zero_far_and_ramp_smoothly():
     # monotone ramps, no step larger than a smoothstep over >= 0.2 s allows
     assert np.all(np.diff(w[:50]) >= -1e-12) and np.all(np.diff(w[60:]) <= 1e-12)
     assert np.abs(np.diff(w)).max() <= 1.5 / (0.2 * 30) + 1e-9
+
+
+def test_ramps_grow_with_the_displacement_they_carry():
+    F = 400
+    secs = np.arange(F) / 30.0
+    active = np.zeros(F, bool)
+    active[190:210] = True
+    gap = np.full(F, 1.0)
+    gap[185:215] = 0.0
+    speed, accel = 4.0, 40.0   # the performer's fastest joint (m/s), largest accel. (m/s^2)
+    spans, added = [], []
+    for d in (0.02, 0.1, 0.3, 0.6):
+        w = temporal_weights(active, gap, secs, np.where(active, d, 0.0), speed, accel)
+        assert np.all(w[active] == 1.0)
+        spans.append(int(np.count_nonzero(w > 0)))
+        # what the fade adds to a joint carried by d: speed and acceleration (m/s, m/s^2)
+        v = np.diff(d * w) * 30.0
+        a = np.diff(v) * 30.0
+        added.append((np.abs(v).max() / speed, np.abs(a).max() / accel))
+    assert spans == sorted(spans) and spans[-1] > spans[0]
+    # shallow: the gap sets the ramp (0.2-0.5 s), as without a depth
+    assert np.array_equal(temporal_weights(active, gap, secs, np.where(active, 0.02, 0.0),
+                                           speed, accel), temporal_weights(active, gap, secs))
+    # deep: within the shares of the performer's speed and acceleration (discretisation aside)
+    for dv, da in added:
+        assert dv <= K.RAMP_SPEED_FRAC * 1.1 and da <= K.RAMP_ACCEL_FRAC * 1.2
 
 
 def test_smoothing_is_local_and_keeps_far_frames_exact():

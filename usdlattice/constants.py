@@ -75,6 +75,12 @@ ROM_MARGIN_DEG = 30.0
 #: (dilated, then low-passed) over this many seconds, and re-clamped LIMIT_PASSES times.
 LIMIT_SMOOTH_S = 0.08
 LIMIT_PASSES = 4
+#: A fade of the default method adds at most these shares of the source's fastest joint
+#: speed and largest joint acceleration (solve.timing.ramp_seconds): a larger detour
+#: starts earlier and ends later, up to RAMP_MAX_S seconds.
+RAMP_SPEED_FRAC = 0.25
+RAMP_ACCEL_FRAC = 0.25
+RAMP_MAX_S = 1.5
 #: Limits are clamped this far (degrees) inside their bound (twist).
 LIMIT_SLACK_DEG = 1.0
 #: The leg IK turns a planted foot back to its source orientation, but its ankle's twist

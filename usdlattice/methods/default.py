@@ -57,6 +57,7 @@ from usdlattice.solve.limits import Limits
 from usdlattice.solve.feet import length_scale, planted
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
+from usdlattice.solve.timing import peak_kinematics, ramp_seconds
 from usdlattice.types import Motion, Obstacles
 
 from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
@@ -176,12 +177,17 @@ def _smoothstep(x):
     return x * x * (3 - 2 * x)
 
 
-def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> np.ndarray:
+def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
+                     depth: np.ndarray | None = None, speed: float = 0.0,
+                     accel: float = 0.0) -> np.ndarray:
     """Per-frame blend weight of the deformation.
 
     1 on active frames; outside them a smoothstep ramp whose length is the time
     until the body is farther than ``IDLE_DISTANCE`` from every obstacle, clamped
-    to ``RAMP_S``.
+    to ``RAMP_S``, or, when longer, the time the run's largest displacement needs to
+    fade in and out at the performer's own pace
+    (:func:`usdlattice.solve.timing.ramp_seconds`, at most ``RAMP_MAX_S``): a larger
+    detour starts earlier and ends later.
 
     Parameters
     ----------
@@ -190,6 +196,12 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> n
         Body-to-obstacle gap of the source (m, in units of a ``REFERENCE_HEIGHT`` character).
     secs : (F,) float
         Sample times in seconds.
+    depth : (F,) float, optional
+        Displacement the deformation must carry at each frame (the missing clearance;
+        m, same units as ``gap``); without it the ramps do not depend on it.
+    speed, accel : float
+        The source's fastest joint (m/s) and largest joint acceleration (m/s^2), same
+        units.
 
     Returns
     -------
@@ -204,13 +216,15 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> n
     starts = idx[np.r_[True, np.diff(idx) > 1]]
     ends = idx[np.r_[np.diff(idx) > 1, True]]
     for s, e in zip(starts, ends):
+        carry = 0.0 if depth is None else float(np.max(depth[s:e + 1]))
+        need = min(ramp_seconds(carry, speed, accel), K.RAMP_MAX_S)
         for edge, step in ((s, -1), (e, 1)):
             # ramp length: until the gap exceeds IDLE_DISTANCE, within RAMP_S
             j = edge
             while 0 <= j + step < F and gap[j + step] < K.IDLE_DISTANCE:
                 j += step
             t_far = abs(secs[j] - secs[edge])
-            ramp = float(np.clip(t_far, *RAMP_S))
+            ramp = max(float(np.clip(t_far, *RAMP_S)), need)
             k = edge + step
             while 0 <= k < F:
                 dtk = abs(secs[k] - secs[edge])
@@ -376,7 +390,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                            pen_after=pen_before.copy(), ground=ground, iterations=0, notes=notes,
                            timings=tm, body=skin)
     secs = motion.times / float(motion.tcps)
-    w = temporal_weights(active, gap / scale, secs)
+    v_src, a_src = peak_kinematics(P[:, in_body] if np.any(in_body) else P, secs)
+    w = temporal_weights(active, gap / scale, secs, np.maximum(mg - gap, 0.0) / scale,
+                         v_src / scale, a_src / scale)
     windows = [_Window(fr, P, in_body, settings, up, ground, rmax) for fr in _runs(w > 0)]
     jgap = _joint_gap(P, centers, radii, rj)
     if ANCHOR_GAP >= 0:

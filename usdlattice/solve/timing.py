@@ -1,0 +1,65 @@
+"""How long a ramp must be to carry a displacement at the performer's own pace.
+
+A smoothstep ramp of amplitude ``D`` over ``T`` seconds has its largest speed
+``1.5 D / T`` and its largest acceleration ``6 D / T**2``. The default method's fades
+(:func:`usdlattice.methods.default.temporal_weights`) are made long enough that what
+they add stays within a share (``constants.RAMP_SPEED_FRAC``, ``RAMP_ACCEL_FRAC``) of the
+source's own fastest joint and largest joint acceleration. NumPy only.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from usdlattice import constants as K
+
+
+def peak_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
+    """Largest one-frame joint speed and acceleration of a motion.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+        Joint positions (m).
+    secs : (F,) float
+        Sample times, seconds.
+
+    Returns
+    -------
+    speed : float
+        m/s (0 with fewer than 2 frames).
+    accel : float
+        m/s^2 (0 with fewer than 3 frames).
+    """
+    if P.shape[0] < 2:
+        return 0.0, 0.0
+    h = np.maximum(np.diff(secs), 1e-9)
+    v = np.diff(P, axis=0) / h[:, None, None]
+    speed = float(np.linalg.norm(v, axis=-1).max()) if v.size else 0.0
+    if P.shape[0] < 3:
+        return speed, 0.0
+    a = 2 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None, None]
+    return speed, float(np.linalg.norm(a, axis=-1).max()) if a.size else 0.0
+
+
+def ramp_seconds(displacement: float, speed: float, accel: float) -> float:
+    """Shortest smoothstep ramp (s) that carries ``displacement`` (m) adding no more than
+    ``RAMP_SPEED_FRAC * speed`` (m/s) and ``RAMP_ACCEL_FRAC * accel`` (m/s^2).
+
+    Parameters
+    ----------
+    displacement : float
+        m (0 or less: 0).
+    speed, accel : float
+        The source's fastest joint (m/s) and largest acceleration (m/s^2); a
+        non-positive one sets no bound.
+    """
+    d = max(float(displacement), 0.0)
+    t = 0.0
+    if d > 0 and speed > 0:
+        t = max(t, 1.5 * d / (K.RAMP_SPEED_FRAC * speed))
+    if d > 0 and accel > 0:
+        t = max(t, float(np.sqrt(6.0 * d / (K.RAMP_ACCEL_FRAC * accel))))
+    return t
+
+
+__all__ = ["peak_kinematics", "ramp_seconds"]
