@@ -425,6 +425,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     residuals = []
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
+    held = np.zeros(F)          # how far the joint limits hold each frame back (m)
     push_cap = float(radii.max()) + rmax + mg if radii.size else rmax + mg
     # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
     pool = WindowPool(windows, settings.jobs)
@@ -492,7 +493,11 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             if np.any(follow):
                 Q[:, body_pts] += follow[:, None, :]
             world = refit(motion.world, Q, motion.parents, chained, animated)
+            refit_world = world
             world = _limit(limits, world, Q != P, secs)
+            # how far the limits hold each frame's body back from the refit pose (m)
+            held = np.linalg.norm(world[:, body_pts, 3, :3] - refit_world[:, body_pts, 3, :3],
+                                  axis=-1).max(axis=1) if body_pts.size else np.zeros(F)
             tm["pose"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             if chains:
@@ -516,7 +521,17 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     pen_after = penetration(world, cur)
     if skin is not None:
         tm["skin"] = skin.seconds
-    if pen_after.size and pen_after.max() > mg:
+    if pen_after.size and pen_after.max() > mg and held_back(pen_after, held, mg):
+        f = int(np.argmax(pen_after.max(axis=1)))
+        notes.append(f"plausibility before clearance: {pen_after.max() * 100:.1f} cm of penetration "
+                     f"remains (deepest at time {motion.times[f]:g}; "
+                     f"{int(np.sum(pen_after.max(axis=1) > mg))} frames deeper than the margin) "
+                     "because clearing it would bend a knee or elbow the wrong way, twist a limb "
+                     f"by more than {K.TWIST_LIMIT_DEG:g} degrees or leave the clip's range of "
+                     f"motion (+{settings.rom_margin:g} degrees): the joint limits hold the body "
+                     f"back by up to {held.max() * 100:.1f} cm there, and the motion is kept "
+                     "plausible")
+    elif pen_after.size and pen_after.max() > mg:
         f = int(np.argmax(pen_after.max(axis=1)))
         notes.append(f"best effort: {pen_after.max() * 100:.1f} cm of penetration remains (deepest "
                      f"at time {motion.times[f]:g}) after {iterations} iterations; the body may stay "
@@ -539,6 +554,23 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
                        jobs=pool.jobs, body=skin)
+
+
+def held_back(pen: np.ndarray, held: np.ndarray, margin: float) -> bool:
+    """Whether the joint limits are why penetration remains: on the frames still deeper
+    than ``margin``, the limits held the body back (``held``, m) by more than the missing
+    clearance's remainder would need (at least the margin).
+
+    Parameters
+    ----------
+    pen : (F,S) float
+        Remaining penetration per frame and obstacle (m).
+    held : (F,) float
+        Largest joint displacement the limits caused per frame (m).
+    margin : float
+    """
+    deep = pen.max(axis=1) > margin
+    return bool(np.any(deep) and np.max(held[deep]) > max(margin, 1e-9))
 
 
 def _limit(limits, world, moved, secs):
