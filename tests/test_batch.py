@@ -184,7 +184,10 @@ def test_local_batch_equals_apply_and_reports_every_shot(reference, tmp_path):
         assert e["path"] == str(s) and e["error"] is None and e["lost_workers"] == 0
         assert e["outputs"]["root"] == str(out / f"{s.stem}.deformed.usda")
         assert e["report"]["source"] == str(s)
-        assert e["report"]["skeletons"][0]["penetration_m"]["after"]["max"] < 0.01
+        sk = e["report"]["skeletons"][0]
+        pen = (sk["metrics"]["skin_penetration_m"] if sk["body"]["kind"] == "skin"
+               else sk["penetration_m"])     # the body the run cleared
+        assert pen["after"]["max"] < 0.01
         assert e["worker"].split(" pid ")[1].isdigit() and e["wall_s"] > 0
     t = rep["totals"]
     assert (t["shots"], t["ok"], t["failed"], t["skipped"]) == (2, 2, 0, 0)
@@ -228,9 +231,9 @@ def test_rerun_skips_up_to_date_shots_and_rewrites_nothing(tmp_path, capsys, mon
     assert r4.code == 0, r4.err
     fourth = json.loads((tmp_path / "r4.json").read_text())
     assert [(e["status"], e["reason"]) for e in fourth["shots"]] == [("ok", "other settings")] * 2
-    import usdlattice.batch as batch
+    import usdlattice.batch.shots as shots
 
-    monkeypatch.setattr(batch, "__version__", "9.9.9")
+    monkeypatch.setattr(shots, "__version__", "9.9.9")
     r5 = run_cli(capsys, [*argv, "--margin", "0.02", "--report", tmp_path / "r5.json"])
     fifth = json.loads((tmp_path / "r5.json").read_text())
     assert [e["reason"] for e in fifth["shots"]] == ["written by usdlattice 0.1.0"] * 2, r5.err
@@ -624,7 +627,7 @@ def test_dask_ctrl_c_cancels_and_keeps_finished_shots(cluster, tmp_path, capsys)
 
 
 def test_only_farm_imports_dask():
-    """Dask is an optional extra: no module but usdlattice/farm.py imports it (read from
+    """Dask is an optional extra: no module but usdlattice/batch/farm.py imports it (read from
     the sources, as tests/test_layout.py reads them)."""
     from test_layout import PKG, _imports
 
@@ -632,7 +635,7 @@ def test_only_farm_imports_dask():
            for p in sorted(PKG.rglob("*.py")) if p.name != "farm.py"
            for imp, line in _imports(p) if imp.split(".")[0] in ("dask", "distributed")]
     assert not bad, "\n".join(bad)
-    farm = [imp for imp, _ in _imports(PKG / "farm.py")]
+    farm = [imp for imp, _ in _imports(PKG / "batch" / "farm.py")]
     assert "distributed" in farm                          # the check can see an import
 
 

@@ -262,11 +262,21 @@ def _open_and_check(opts: Options, say: _Say) -> _Job:
 
 
 def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options, say: _Say):
-    """Spheres, other characters' capsules (``--obstacle-skeleton``) and the ground mesh."""
+    """Spheres near the body (the broad phase: solve/broadphase.py), other characters'
+    capsules (``--obstacle-skeleton``) and the ground mesh.
+
+    Returns the near obstacles, and a function giving the obstacles near either the
+    source or a result pose (for measuring the result against every sphere it reaches).
+    """
+    from usdlattice.solve import broadphase
     from usdlattice.usd import scene
 
     times = sd.motion.times
-    obst = scene.read_obstacles(job.stage, job.info, times, opts.obstacles, say.once)
+    P = sd.motion.positions
+    sset = scene.read_sphere_set(job.stage, job.info, times, opts.obstacles, say.once)
+    reach = broadphase.reach_for(P, sd.motion.up, settings.body_radius, settings.margin)
+    ids = sset.near(P, reach)
+    obst = sset.take(ids)
     if opts.obstacle_skeletons:
         caps, names = scene.read_capsule_obstacles(job.stage, job.info, times,
                                                   opts.obstacle_skeletons,
@@ -275,7 +285,17 @@ def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options,
         obst.capsule_radii = np.full(caps.shape[1], settings.body_radius)
     if eff.get("ground"):
         settings.ground_heights = scene.read_ground(job.stage, job.info, eff["ground"], times)
-    return obst
+
+    def near_result(Q):
+        more = np.union1d(ids, sset.near(Q, reach))
+        if more.size == ids.size:
+            return None
+        out = sset.take(more)
+        out.capsules, out.capsule_names = obst.capsules, obst.capsule_names
+        out.capsule_radii = obst.capsule_radii
+        return out
+
+    return obst, near_result
 
 
 def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, say: _Say) -> _Done:
@@ -285,7 +305,7 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
     ts = {}
     t0 = time.perf_counter()
     cb = None if progress is None else (lambda d, n=None: progress("read", d, None))
-    sd = read.read_skeleton(job.stage, job.info, skel_prim, anim_prim, cb)
+    sd = read.read_skeleton(job.stage, job.info, skel_prim, anim_prim, cb, warn=say.warn)
     ts["read"] = time.perf_counter() - t0
     settings, eff, enabled = _settings_for(sd, opts, say.warn)
     _warn_coarse_lattice(sd.motion, settings, say.warn)
@@ -293,7 +313,8 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
     skin = _read_body(sd, opts, settings, say)
     ts["read_skin"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    obst = obst_all = _read_obstacles(job, sd, settings, eff, opts, say)
+    obst, near_result = _read_obstacles(job, sd, settings, eff, opts, say)
+    obst_all = obst
     ts["obstacles"] = time.perf_counter() - t0
     if not enabled:
         say.warn(f"{sd.motion.skeleton}: usdlattice:enabled is false; motion left unchanged")
@@ -301,21 +322,29 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
         obst = type(obst)(names=[], centers=np.zeros((sd.motion.n_frames, 0, 3)),
                           radii=np.zeros((sd.motion.n_frames, 0)))
     res = _deform_canonical(sd.motion, obst, settings, sd.anim.anim_to_skel, progress)
-    res.world, undriven = _realizable_world(sd, res.world)
+    undriven = _undriven_moved(sd, res)
     if undriven:
         say.warn(f"{sd.motion.skeleton}: joint(s) "
                  f"{', '.join(sd.motion.joints[j].split('/')[-1] for j in undriven[:5])} are not "
                  f"in the animation {sd.anim.path}, so they keep their rest transforms "
                  "(an override cannot move them)")
-    if not enabled or undriven:
+    # the result may come near spheres the source's broad phase left out
+    reached = near_result(res.world[:, :, 3, :3])
+    if reached is not None:
+        obst_all = reached
+    if not enabled or reached is not None:
         # measure, report and render the pose that is written, against the real obstacles
         from usdlattice.solve.body import frame_penetration
 
         obst = obst_all
-        res.pen_before = frame_penetration(sd.motion.positions, res.bones, obst,
-                                           settings.body_radius)
-        res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
-                                          settings.body_radius)
+        if res.body is not None:   # the skin is the body: its depth
+            res.pen_before = res.body.frame_penetration(sd.motion.world, obst)
+            res.pen_after = res.body.frame_penetration(res.world, obst)
+        else:
+            res.pen_before = frame_penetration(sd.motion.positions, res.bones, obst,
+                                               settings.body_radius)
+            res.pen_after = frame_penetration(res.world[:, :, 3, :3], res.bones, obst,
+                                              settings.body_radius)
     for p, c, lo, hi in res.nonrigid:
         if p >= 0 and c >= 0:
             say.warn(f"{sd.motion.skeleton}: bone {sd.motion.joints[p].split('/')[-1]} -> "
@@ -336,7 +365,9 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
 
         t0 = time.perf_counter()
         fitted = res.body if res.body is not None else fit_skin(skin, sd.motion.world, res.bones)
-        metrics["skin_penetration_m"] = skin_penetration(fitted, sd.motion.world, res.world, obst)
+        metrics["skin_penetration_m"] = skin_penetration(   # the method measured the source
+            fitted, sd.motion.world, res.world, obst,
+            before=res.pen_before if res.body is not None else None)
         ts["skin_metrics"] = time.perf_counter() - t0
         if res.body is not None:
             body_rep = res.body.report(sd.motion.joints)
@@ -397,9 +428,10 @@ def _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts) -> dict:
         "penetration_m": metrics["penetration_m"],
         "metrics": {k: v for k, v in metrics.items() if k != "penetration_m"},
         "iterations": res.iterations,
+        "window_iterations": list(res.window_iterations),
         "clearance_deficit_m_by_iteration": [round(r, 6) for r in res.residuals],
         "arap": {"factorisations": res.factorisations, "solves": res.arap_solves,
-                 "jobs": res.jobs},
+                 "low_rank_updates": res.low_rank_updates, "jobs": res.jobs},
         "settings": eff_out,
         "notes": list(res.notes),
         "timings_s": {k: round(v, 4) for k, v in ts.items()},
@@ -585,46 +617,31 @@ def _enclosing_package(folder):
         p = up
 
 
-def _realizable_world(sd, world):
-    """The pose an override of the animation can express.
+def _undriven_moved(sd, res) -> list:
+    """Joints the SkelAnimation does not drive that the deformation asked to move.
 
-    Joints the SkelAnimation does not drive take the Skeleton's rest transforms
-    (UsdSkel.AnimMapper), so they keep their source local transforms; driven joints keep
-    the solver's world transforms (their locals are re-expressed against the parents).
+    Such joints take the Skeleton's rest transforms (UsdSkel.AnimMapper), so the pose
+    refit and the leg IK keep their source local transforms (:class:`RefitPlan`,
+    :func:`usdlattice.solve.ik.leg_chains`); this only finds the ones whose moved position
+    (``res.Q``) the written pose could not follow, for the warning.
 
     Returns
     -------
-    W : (F,J,4,4) float
-    moved : list of int
-        Undriven joints the solver had moved (now put back).
+    list of int
     """
-    from usdlattice.solve.pose import local_from_world
-
-    m = sd.motion
     a2s = sd.anim.anim_to_skel
-    driven = np.zeros(m.n_joints, bool)
+    driven = np.zeros(sd.motion.n_joints, bool)
     driven[a2s[a2s >= 0]] = True
     if driven.all():
-        return world, []
+        return []
     from usdlattice.solve.body import joint_classes
+    from usdlattice.solve.feet import length_scale
 
-    L_src = local_from_world(m.world, m.skel_world, m.parents)
-    L_sol = local_from_world(world, m.skel_world, m.parents)
-    chained, _ = joint_classes(m.positions, m.parents)
-    W = np.array(world, copy=True)
-    moved = []
-    for j, p in enumerate(m.parents):  # UsdSkel topology: parents before children
-        if driven[j]:
-            if p >= 0 and chained[j] and np.abs(W[:, p] - world[:, p]).max() > 1e-12:
-                # the parent was put back: hang from it with the solver's local transform so
-                # the rigid bone keeps its length (found by tests/test_fuzz.py)
-                W[:, j] = L_sol[:, j] @ W[:, p]
-            continue
-        Wj = L_src[:, j] @ (m.skel_world if p < 0 else W[:, p])
-        if np.abs(Wj - world[:, j]).max() > 1e-9:
-            moved.append(j)
-        W[:, j] = Wj
-    return W, moved
+    P = sd.motion.positions
+    _, in_body = joint_classes(P, sd.motion.parents)
+    tol = 1e-6 * length_scale(P[:, in_body] if in_body.any() else P, sd.motion.up, res.ground)
+    gap = np.abs(np.asarray(res.Q) - res.world[:, :, 3, :3]).max(axis=(0, 2))
+    return [int(j) for j in np.flatnonzero(~driven & (gap > tol))]
 
 
 def _rel_ids(ids, out_dir):
@@ -665,11 +682,13 @@ def _write_report(path, report):
 
 
 def qa_data(sd, res, obstacles_centers, obstacles_radii, settings_body_radius, tcps, title=""):
-    """Assemble :class:`usdlattice.types.QAData` for the renderers."""
+    """Assemble :class:`usdlattice.types.QAData` for the renderers (the skinned mesh is
+    drawn where the skin was the body, ``res.body``)."""
     from .types import QAData
 
     sol = res.solves[0]
     V = sol.lattice.vertices()
+    skin = res.body.skin if getattr(res, "body", None) is not None else None
     return QAData(times=sd.motion.times, tcps=tcps, up=sd.motion.up, parents=sd.motion.parents,
                   bones=res.bones, body_radius=settings_body_radius, source=sd.motion.positions,
                   result=res.world[:, :, 3, :3], centers=obstacles_centers, radii=obstacles_radii,
@@ -679,7 +698,9 @@ def qa_data(sd, res, obstacles_centers, obstacles_radii, settings_body_radius, t
                   np.zeros(sd.motion.n_frames),
                   ground=res.ground, lattice_shape=sol.lattice.shape, lattice_rest=V,
                   lattice_deformed=sol.U, constraint_rest=V[sol.targets.index],
-                  constraint_target=sol.targets.position, pinned=V[sol.pinned], title=title)
+                  constraint_target=sol.targets.position, pinned=V[sol.pinned], title=title,
+                  skin=skin, source_world=sd.motion.world if skin is not None else None,
+                  result_world=res.world if skin is not None else None)
 
 
 def _render(opts, info, done, paths, out_dir):
