@@ -59,7 +59,7 @@ from usdlattice.solve.feet import length_scale, planted
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
-from usdlattice.solve.timing import peak_kinematics, ramp_seconds
+from usdlattice.solve.timing import frame_kinematics, ramp_seconds
 from usdlattice.types import Motion, Obstacles
 
 from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
@@ -184,8 +184,7 @@ def _smoothstep(x):
 
 
 def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
-                     depth: np.ndarray | None = None, speed: float = 0.0,
-                     accel: float = 0.0) -> np.ndarray:
+                     depth: np.ndarray | None = None, speed=0.0, accel=0.0) -> np.ndarray:
     """Per-frame blend weight of the deformation.
 
     1 on active frames; outside them a smoothstep ramp whose length is the time
@@ -205,9 +204,10 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
     depth : (F,) float, optional
         Displacement the deformation must carry at each frame (the missing clearance;
         m, same units as ``gap``); without it the ramps do not depend on it.
-    speed, accel : float
+    speed, accel : float or (F,) float
         The source's fastest joint (m/s) and largest joint acceleration (m/s^2), same
-        units.
+        units: per frame (:func:`usdlattice.solve.timing.frame_kinematics`), the largest
+        within ``RAMP_MAX_S`` of a run counts for its ramps.
 
     Returns
     -------
@@ -223,7 +223,10 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
     ends = idx[np.r_[np.diff(idx) > 1, True]]
     for s, e in zip(starts, ends):
         carry = 0.0 if depth is None else float(np.max(depth[s:e + 1]))
-        need = min(ramp_seconds(carry, speed, accel), K.RAMP_MAX_S)
+        around = (secs >= secs[s] - K.RAMP_MAX_S) & (secs <= secs[e] + K.RAMP_MAX_S)
+        v_ref = float(np.max(np.broadcast_to(speed, (F,))[around]))
+        a_ref = float(np.max(np.broadcast_to(accel, (F,))[around]))
+        need = min(ramp_seconds(carry, v_ref, a_ref), K.RAMP_MAX_S)
         for edge, step in ((s, -1), (e, 1)):
             # ramp length: until the gap exceeds IDLE_DISTANCE, within RAMP_S
             j = edge
@@ -407,7 +410,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                            pen_after=pen_before.copy(), ground=ground, iterations=0, notes=notes,
                            timings=tm, body=skin)
     secs = motion.times / float(motion.tcps)
-    v_src, a_src = peak_kinematics(P[:, in_body] if np.any(in_body) else P, secs)
+    v_src, a_src = frame_kinematics(P[:, in_body] if np.any(in_body) else P, secs)
     w = temporal_weights(active, gap / scale, secs, np.maximum(mg - gap, 0.0) / scale,
                          v_src / scale, a_src / scale)
     windows = [_Window(fr, P, in_body, settings, up, ground, rmax)
@@ -659,9 +662,10 @@ def _limit(limits, world, moved, secs):
     sel = np.zeros(len(fm), bool)
     for s, e in zip(idx[np.r_[True, np.diff(idx) > 1]], idx[np.r_[np.diff(idx) > 1, True]]):
         sel[max(s - reach, 0):e + reach + 1] = True
-    fr = np.flatnonzero(sel)
     out = world.copy()
-    out[fr] = limits.take(fr).smooth_apply(world[fr], secs[fr])
+    # each stretch of touched frames on its own: the low-pass must not run across a gap
+    for fr in _runs(sel):
+        out[fr] = limits.take(fr).smooth_apply(world[fr], secs[fr])
     return out
 
 

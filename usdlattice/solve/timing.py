@@ -41,6 +41,39 @@ def peak_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
     return speed, float(np.linalg.norm(a, axis=-1).max()) if a.size else 0.0
 
 
+def frame_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
+    """Per frame, the fastest joint's speed and the largest joint acceleration.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+        Joint positions (m).
+    secs : (F,) float
+
+    Returns
+    -------
+    speed : (F,) float
+        m/s: the larger of the one-frame speeds into and out of each frame.
+    accel : (F,) float
+        m/s^2 (the end frames take their neighbour's).
+    """
+    F = P.shape[0]
+    speed, accel = np.zeros(F), np.zeros(F)
+    if F < 2:
+        return speed, accel
+    h = np.maximum(np.diff(secs), 1e-9)
+    v = np.diff(P, axis=0) / h[:, None, None]
+    vm = np.linalg.norm(v, axis=-1).max(axis=1)                   # (F-1,)
+    speed[:-1] = vm
+    speed[1:] = np.maximum(speed[1:], vm)
+    if F >= 3:
+        a = 2 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None, None]
+        am = np.linalg.norm(a, axis=-1).max(axis=1)               # (F-2,) at frames 1..F-2
+        accel[1:-1] = am
+        accel[0], accel[-1] = am[0], am[-1]
+    return speed, accel
+
+
 def ramp_seconds(displacement: float, speed: float, accel: float) -> float:
     """Shortest smoothstep ramp (s) that carries ``displacement`` (m) adding no more than
     ``RAMP_SPEED_FRAC * speed`` (m/s) and ``RAMP_ACCEL_FRAC * accel`` (m/s^2).
@@ -62,4 +95,4 @@ def ramp_seconds(displacement: float, speed: float, accel: float) -> float:
     return t
 
 
-__all__ = ["peak_kinematics", "ramp_seconds"]
+__all__ = ["peak_kinematics", "frame_kinematics", "ramp_seconds"]
