@@ -54,10 +54,12 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
 from usdlattice.solve.lattice import build, deform_points
+from usdlattice.solve.limits import Limits
 from usdlattice.solve.feet import length_scale, planted
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
+from usdlattice.solve.timing import frame_kinematics, ramp_seconds
 from usdlattice.types import Motion, Obstacles
 
 from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
@@ -134,6 +136,8 @@ GAIN = 2.0
 #: Newly pinned lattice vertices update the cached factor (solve/lowrank.py) instead
 #: of re-factorising.
 LOW_RANK = True
+#: Enforce the clip's own joint limits after every refit (solve/limits.py).
+LIMITS = True
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -181,12 +185,16 @@ def _smoothstep(x):
     return x * x * (3 - 2 * x)
 
 
-def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> np.ndarray:
+def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
+                     depth: np.ndarray | None = None, speed=0.0, accel=0.0) -> np.ndarray:
     """Per-frame blend weight of the deformation.
 
     1 on active frames; outside them a smoothstep ramp whose length is the time
     until the body is farther than ``IDLE_DISTANCE`` from every obstacle, clamped
-    to ``RAMP_S``.
+    to ``RAMP_S``, or, when longer, the time the run's largest displacement needs to
+    fade in and out at the performer's own pace
+    (:func:`usdlattice.solve.timing.ramp_seconds`, at most ``RAMP_MAX_S``): a larger
+    detour starts earlier and ends later.
 
     Parameters
     ----------
@@ -195,6 +203,13 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> n
         Body-to-obstacle gap of the source (m, in units of a ``REFERENCE_HEIGHT`` character).
     secs : (F,) float
         Sample times in seconds.
+    depth : (F,) float, optional
+        Displacement the deformation must carry at each frame (the missing clearance;
+        m, same units as ``gap``); without it the ramps do not depend on it.
+    speed, accel : float or (F,) float
+        The source's fastest joint (m/s) and largest joint acceleration (m/s^2), same
+        units: per frame (:func:`usdlattice.solve.timing.frame_kinematics`), the largest
+        within ``RAMP_MAX_S`` of a run counts for its ramps.
 
     Returns
     -------
@@ -209,13 +224,18 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray) -> n
     starts = idx[np.r_[True, np.diff(idx) > 1]]
     ends = idx[np.r_[np.diff(idx) > 1, True]]
     for s, e in zip(starts, ends):
+        carry = 0.0 if depth is None else float(np.max(depth[s:e + 1]))
+        around = (secs >= secs[s] - K.RAMP_MAX_S) & (secs <= secs[e] + K.RAMP_MAX_S)
+        v_ref = float(np.max(np.broadcast_to(speed, (F,))[around]))
+        a_ref = float(np.max(np.broadcast_to(accel, (F,))[around]))
+        need = min(ramp_seconds(carry, v_ref, a_ref), K.RAMP_MAX_S)
         for edge, step in ((s, -1), (e, 1)):
             # ramp length: until the gap exceeds IDLE_DISTANCE, within RAMP_S
             j = edge
             while 0 <= j + step < F and gap[j + step] < K.IDLE_DISTANCE:
                 j += step
             t_far = abs(secs[j] - secs[edge])
-            ramp = float(np.clip(t_far, *RAMP_S))
+            ramp = max(float(np.clip(t_far, *RAMP_S)), need)
             k = edge + step
             while 0 <= k < F:
                 dtk = abs(secs[k] - secs[edge])
@@ -396,7 +416,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                            pen_after=pen_before.copy(), ground=ground, iterations=0, notes=notes,
                            timings=tm, body=skin)
     secs = motion.times / float(motion.tcps)
-    w = temporal_weights(active, gap / scale, secs)
+    v_src, a_src = frame_kinematics(P[:, in_body] if np.any(in_body) else P, secs)
+    w = temporal_weights(active, gap / scale, secs, np.maximum(mg - gap, 0.0) / scale,
+                         v_src / scale, a_src / scale)
     windows = [_Window(fr, P, in_body, settings, up, ground, rj)
                for run in _runs(w > 0) for fr in split_where_clear(run, active, gap / scale)]
     # the broad phase per window: each window looks only at the spheres near its frames
@@ -423,6 +445,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
         plants[:, c] = plant[:, sub].any(axis=1)
         beta[:, c] = _blend_plants(plants[:, c].astype(float), secs)
 
+    # the clip's own joint limits, enforced smoothly in time after every refit
+    limits = Limits(motion.world, motion.skel_world, motion.parents, chained, motion.joints,
+                    settings.rom_margin, animated)
     body_pts = np.flatnonzero(in_body)
     world = motion.world.copy()
     Q = P.copy()
@@ -431,6 +456,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     residuals = []
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
+    held = np.zeros(F)          # how far the joint limits hold each frame back (m)
     push_cap = float(radii.max()) + rmax + mg if radii.size else rmax + mg
     # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
     pool = WindowPool(windows, settings.jobs)
@@ -507,6 +533,12 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
             if np.any(follow):
                 Q[:, body_pts] += follow[:, None, :]
             world = refit(motion.world, Q, motion.parents, chained, animated)
+            refit_world = world
+            if LIMITS:
+                world = _limit(limits, world, Q != P, secs)
+            # how far the limits hold each frame's body back from the refit pose (m)
+            held = np.linalg.norm(world[:, body_pts, 3, :3] - refit_world[:, body_pts, 3, :3],
+                                  axis=-1).max(axis=1) if body_pts.size else np.zeros(F)
             tm["pose"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             if chains:
@@ -530,7 +562,18 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     pen_after = penetration(world, cur)
     if skin is not None:
         tm["skin"] = skin.seconds
-    notes += window_notes(pen_after, windows, motion.times, mg, iterations)
+    if pen_after.size and pen_after.max() > mg and held_back(pen_after, held, mg):
+        f = int(np.argmax(pen_after.max(axis=1)))
+        notes.append(f"plausibility before clearance: {pen_after.max() * 100:.1f} cm of penetration "
+                     f"remains (deepest at time {motion.times[f]:g}; "
+                     f"{int(np.sum(pen_after.max(axis=1) > mg))} frames deeper than the margin) "
+                     "because clearing it would bend a knee or elbow the wrong way, twist a limb "
+                     f"by more than {K.TWIST_LIMIT_DEG:g} degrees or leave the clip's range of "
+                     f"motion (+{settings.rom_margin:g} degrees): the joint limits hold the body "
+                     f"back by up to {held.max() * 100:.1f} cm there, and the motion is kept "
+                     "plausible")
+    else:
+        notes += window_notes(pen_after, windows, motion.times, mg, iterations)
     solves = []
     for win in windows:
         wt = np.zeros(F)
@@ -594,6 +637,43 @@ def window_notes(pen_after, windows, times, margin, iterations):
                      f"deformed windows (deepest at time {times[f]:g}) after {iterations} "
                      "iterations")
     return notes
+
+
+def held_back(pen: np.ndarray, held: np.ndarray, margin: float) -> bool:
+    """Whether the joint limits are why penetration remains: on the frames still deeper
+    than ``margin``, the limits held the body back (``held``, m) by more than the missing
+    clearance's remainder would need (at least the margin).
+
+    Parameters
+    ----------
+    pen : (F,S) float
+        Remaining penetration per frame and obstacle (m).
+    held : (F,) float
+        Largest joint displacement the limits caused per frame (m).
+    margin : float
+    """
+    deep = pen.max(axis=1) > margin
+    return bool(np.any(deep) and np.max(held[deep]) > max(margin, 1e-9))
+
+
+def _limit(limits, world, moved, secs):
+    """The clip's joint limits enforced smoothly in time
+    (:meth:`usdlattice.solve.limits.Limits.smooth_apply`) on the frames the deformation
+    moved and those within the smoothing's reach of them; other frames are untouched."""
+    fm = np.any(moved, axis=tuple(range(1, moved.ndim)))
+    if not fm.any():
+        return world
+    dt = float(np.median(np.diff(secs))) if len(secs) > 1 else 1.0
+    reach = int(np.ceil(3.0 * K.LIMIT_SMOOTH_S / max(dt, 1e-9))) + 1
+    idx = np.flatnonzero(fm)
+    sel = np.zeros(len(fm), bool)
+    for s, e in zip(idx[np.r_[True, np.diff(idx) > 1]], idx[np.r_[np.diff(idx) > 1, True]]):
+        sel[max(s - reach, 0):e + reach + 1] = True
+    out = world.copy()
+    # each stretch of touched frames on its own: the low-pass must not run across a gap
+    for fr in _runs(sel):
+        out[fr] = limits.take(fr).smooth_apply(world[fr], secs[fr])
+    return out
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:
