@@ -184,3 +184,32 @@ def test_import_reader_sees_lazy_and_relative_imports(tmp_path, source, expect):
     (tmp_path / "usdlattice" / "usd").mkdir()
     (tmp_path / "usdlattice" / "usd" / "read.py").write_text("")
     assert expect in [imp for imp, _ in _imports(f, tmp_path / "usdlattice")]
+
+
+def test_readme_layout_table_names_every_module():
+    """Documentation that matches the code: the README's layout table names every module
+    of the package (by file name, in its subpackage's row) and every script and benchmark."""
+    readme = (PKG.parent / "README.md").read_text()
+    table = readme[readme.index("## Layout of the code"):readme.index("## Tests")]
+    rows = {}
+    for line in table.splitlines():
+        if line.startswith("| `"):
+            rows[line.split("|")[1].strip()] = line
+    missing = []
+    for p in sorted(PKG.rglob("*.py")):
+        rel = p.relative_to(PKG.parent)
+        if p.name in ("__init__.py", "__main__.py"):
+            continue
+        if len(rel.parts) == 2:      # top level: named in a row of its own
+            ok = any(f"`{p.name}`" in r or f"`usdlattice/{p.name}`" in r for r in rows.values())
+        else:
+            key = next((k for k in rows if k.startswith(f"`usdlattice/{rel.parts[1]}/`")
+                        or f"`usdlattice/{rel.parts[1]}/`" in k), None)
+            ok = key is not None and f"`{p.name}`" in rows[key]
+        if not ok:
+            missing.append(str(rel))
+    for folder in ("scripts", "benchmarks"):
+        row = next((r for k, r in rows.items() if k.startswith(f"`{folder}/`")), "")
+        missing += [f"{folder}/{p.name}" for p in sorted((PKG.parent / folder).glob("*.py"))
+                    if f"`{p.name}`" not in row]
+    assert not missing, "not in the README's layout table: " + ", ".join(missing)
