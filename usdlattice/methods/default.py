@@ -54,7 +54,7 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
 from usdlattice.solve.lattice import build, deform_points
-from usdlattice.solve.limits import Limits
+from usdlattice.solve.limits import Limits, spread_in_time
 from usdlattice.solve.feet import length_scale, planted
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
@@ -90,29 +90,11 @@ def smooth_in_time(disp: np.ndarray, secs: np.ndarray) -> np.ndarray:
     (F,J,3) float
         Exactly zero on frames farther than 3 sigma from any displaced frame.
     """
-    F = disp.shape[0]
-    if F < 3 or SMOOTH_S <= 0:
+    if SMOOTH_S <= 0:
         return disp
-    dt = float(np.median(np.diff(secs))) if F > 1 else 1.0
-    sigma = SMOOTH_S / max(dt, 1e-9)
-    if sigma < 0.3:
-        return disp
-    radius = int(3.0 * sigma + 0.5)
-    taps = np.arange(-radius, radius + 1)
-    kernel = np.exp(-0.5 * (taps / sigma) ** 2)
-    kernel /= kernel.sum()
-    # zero-padded convolution along time (numpy only: no scipy.ndimage import)
-    pad = np.zeros((radius,) + disp.shape[1:])
-    ext = np.concatenate([pad, disp, pad])
-    out = np.zeros_like(disp)
-    for k, wk in zip(taps, kernel):
-        out += wk * ext[radius + k:radius + k + F]
-    moved = np.any(disp != 0, axis=(1, 2)).astype(np.int64)
-    csum = np.concatenate([[0], np.cumsum(np.concatenate([np.zeros(radius, np.int64), moved,
-                                                           np.zeros(radius, np.int64)]))])
-    near = (csum[2 * radius + 1:2 * radius + 1 + F] - csum[:F]) > 0
-    out[~near] = 0.0
-    return out
+    # the zero-padded Gaussian of solve/limits.py: a frame with no displaced frame within
+    # 3 sigma sums only zeros, so it stays exactly zero
+    return spread_in_time(disp, secs, SMOOTH_S)
 
 
 #: Body joints farther than this from every obstacle surface (m, scaled with the
