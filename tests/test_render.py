@@ -241,6 +241,39 @@ def test_penetration_plot(qa, tmp_path):
     check_image(out, "penetration_plot.png")
 
 
+def test_penetration_plot_marks_plausibility_defects(qa, tmp_path):
+    """Frames with a reversed hinge, a twisted limb or a pop (the report's
+    metrics.plausibility.frames) are marked along the time axis, one row per kind, counted
+    in the legend; without defects nothing is drawn."""
+    from dataclasses import replace
+
+    from matplotlib.figure import Figure
+
+    from usdlattice.qa.plot import draw_penetration
+    from usdlattice.qa.style import seconds
+
+    t = seconds(qa)
+    marked = replace(qa, defects={"hinge": [3, 4, 5], "twist": [], "pop": [7, 999]})
+    fig = Figure()
+    ax = fig.add_subplot()
+    draw_penetration(ax, marked)
+    rows = {c.get_label(): c.get_offsets() for c in ax.collections if c.get_label().startswith(("reversed", "twisted", "pop"))}
+    assert set(rows) == {"reversed hinge (3)", "pop (1)"}          # out-of-range frame dropped
+    np.testing.assert_allclose(rows["reversed hinge (3)"][:, 0], t[[3, 4, 5]])
+    np.testing.assert_allclose(rows["pop (1)"][:, 0], t[[7]])
+    labels = [x.get_text() for x in ax.get_legend().get_texts()]
+    assert "reversed hinge (3)" in labels and "pop (1)" in labels
+    fig2 = Figure()
+    ax2 = fig2.add_subplot()
+    draw_penetration(ax2, qa)
+    assert not [c for c in ax2.collections if c.get_label().startswith(("reversed", "pop"))]
+    out = tmp_path / "marked.png"
+    from usdlattice.qa.plot import penetration_plot
+
+    penetration_plot(marked, out)
+    assert_not_blank(read_png(out), min_std=10.0, min_colors=50)
+
+
 def test_movie_gif(qa, tmp_path, headless):
     import imageio.v3 as iio
 

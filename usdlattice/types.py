@@ -132,6 +132,10 @@ class QAData:
     source_world, result_world : (F,J,4,4) float, optional
         Joint world transforms of the source and the result (meters), to skin the
         shown frames (:func:`usdlattice.solve.skin.skin_points`).
+    defects : dict, optional
+        Frame indices of the result's plausibility defects, ``{"hinge": [...], "twist":
+        [...], "pop": [...]}`` (the report's ``metrics.plausibility.frames``): marked on
+        the penetration plot.
     """
 
     times: np.ndarray
@@ -157,6 +161,7 @@ class QAData:
     skin: "Skin | None" = None
     source_world: np.ndarray | None = None
     result_world: np.ndarray | None = None
+    defects: dict | None = None
 
     @property
     def has_skin(self) -> bool:

@@ -54,6 +54,34 @@ def active_intervals(qa) -> list:
     return out
 
 
+#: Plausibility defects marked along the time axis: (key, label, colour, marker, height).
+DEFECT_MARKS = (("hinge", "reversed hinge", "#7048e8", "v", 0.06),
+                ("twist", "twisted limb", "#e8590c", "D", 0.11),
+                ("pop", "pop", "#c2255c", "*", 0.16))
+
+
+def draw_defects(ax, qa, t):
+    """Mark the result's frames with a reversed hinge, a twisted limb or a pop
+    (``qa.defects``) as a row of symbols each near the bottom of the plot.
+
+    Returns
+    -------
+    list
+        Legend handles, one per kind of defect present.
+    """
+    handles = []
+    defects = getattr(qa, "defects", None) or {}
+    for key, label, color, marker, y in DEFECT_MARKS:
+        frames = np.asarray(defects.get(key, ()), dtype=np.int64)
+        frames = frames[(frames >= 0) & (frames < len(t))]
+        if frames.size:
+            h = ax.scatter(t[frames], np.full(frames.size, y), s=28, marker=marker, color=color,
+                           transform=ax.get_xaxis_transform(), zorder=5, clip_on=False,
+                           label=f"{label} ({frames.size})")
+            handles.append(h)
+    return handles
+
+
 def draw_penetration(ax, qa, marks=None, legend_fontsize=10, compact=False):
     """Draw the penetration curves on a matplotlib Axes.
 
@@ -90,6 +118,7 @@ def draw_penetration(ax, qa, marks=None, legend_fontsize=10, compact=False):
                   label="after" if compact else "after (result)")
     lt = ax.axhline(100 * PEN_FRAME_EPS, color="#868e96", lw=1.0, ls="--", zorder=2,
                     label=f"{100 * PEN_FRAME_EPS:g} cm threshold")
+    defect_handles = draw_defects(ax, qa, t)
     if marks:
         for k, f in enumerate(marks):
             ax.axvline(t[f], color="#495057", lw=1.0, ls=":", zorder=2)
@@ -106,8 +135,8 @@ def draw_penetration(ax, qa, marks=None, legend_fontsize=10, compact=False):
     ax.grid(True, color="#e9ecef", lw=0.8, zorder=1)
     ax.set_axisbelow(True)
     extra = sum(1 for r in runs_all if r) - len(handles)
-    labels = [h.get_label() for h in [lb, la, lt] + handles]
-    hs = [lb, la, lt] + handles
+    labels = [h.get_label() for h in [lb, la, lt] + handles + defect_handles]
+    hs = [lb, la, lt] + handles + defect_handles
     if extra > 0:
         from matplotlib.patches import Patch
 
@@ -115,7 +144,7 @@ def draw_penetration(ax, qa, marks=None, legend_fontsize=10, compact=False):
         labels.append(f"+{extra} more spheres")
     if compact:     # above the axes, leaving the plot area to the curves
         ax.legend(hs, labels, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False,
-                  fontsize=legend_fontsize, ncol=len(hs), borderaxespad=0.1,
+                  fontsize=legend_fontsize, ncol=min(len(hs), 7), borderaxespad=0.1,
                   handlelength=1.5, columnspacing=1.0, handletextpad=0.4)
     else:
         ax.legend(hs, labels, loc="upper center", fontsize=legend_fontsize, framealpha=0.92,
