@@ -326,7 +326,6 @@ def make_skinned_qa(n_frames: int = 20) -> QAData:
     """:func:`make_qa` with a bound mesh: an open tube (radius 7 cm) along every bone,
     its rings weighted linearly from the bone's parent joint to its child joint, so that
     with translation-only joint transforms the tubes follow the stick figure."""
-    from usdlattice.qa.layout import bone_penetration  # noqa: F401
     from usdlattice.solve.skin import skin_points
     from usdlattice.types import Skin
 
