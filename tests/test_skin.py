@@ -96,25 +96,16 @@ def _skin_after(shot, out, *extra):
     written result: UsdSkel's own skinning of STEM.deformed.usda against the spheres."""
     import json
 
+    from skin_shots import skinned_depth  # scripts/skin_shots.py: the README table's measure
+
     from usdlattice.cli import main
-    from usdlattice.usd import read, scene
-    from usdlattice.usd.skin import usdskel_skinned_points
 
     rep = out / "report.json"
     assert main(["apply", str(shot), "--out", str(out), "--report", str(rep), "--quiet",
                  *extra]) == 0
     sk = json.loads(rep.read_text())["skeletons"][0]
     deformed = out / (shot.stem + ".deformed.usda")
-    depths = {}
-    for which, path in (("before", shot), ("after", deformed)):
-        st = read.open_stage(str(path), [])
-        info = read.stage_info(st, str(path))
-        (sp, ap), = read.select_skeletons(st, str(path))[:1]
-        sd = read.read_skeleton(st, info, sp, ap)
-        X = usdskel_skinned_points(st, sp, sd.motion.times, info.meters_per_unit)
-        ob = scene.read_obstacles(st, info, sd.motion.times, None)
-        d = np.linalg.norm(X[:, :, None] - ob.centers[:, None], axis=-1)
-        depths[which] = float(np.max(np.where(ob.radii[:, None] > 0, ob.radii[:, None] - d, 0)))
+    depths = {which: skinned_depth(path) for which, path in (("before", shot), ("after", deformed))}
     return sk, depths
 
 
