@@ -375,3 +375,16 @@ def run_cli(capsys, argv) -> Result:
         code = exc.code if isinstance(exc.code, int) else 1
     cap = capsys.readouterr()
     return Result(code=code, out=cap.out, err=cap.err)
+
+
+def assert_shared_shot_bounds(sk: dict):
+    """The default method's bounds on a shared shot, from one skeleton's report entry: it
+    penetrated (> 5 cm) and now clears to 1 cm, feet slide at most 1 cm, idle frames move
+    at most 5 mm on average, mean acceleration at most 1.25x, bones keep their lengths."""
+    m = sk["metrics"]
+    assert sk["penetration_m"]["before"]["max"] > 0.05
+    assert sk["penetration_m"]["after"]["max"] <= 0.01
+    assert m["foot_slip_m"]["max"] <= 0.01
+    assert m["idle_displacement_m"]["mean"] <= 0.005
+    assert m["acceleration_ratio"] <= 1.25
+    assert m["bone_length_change"]["max_relative"] < 1e-4

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import stagebuilder as sb
+from helpers import assert_shared_shot_bounds
 from usdlattice.usd import read, scene
 from usdlattice.cli import main
 
@@ -157,14 +158,8 @@ def test_blender_shot_is_the_shared_walk_shot_in_blender_units(blender_shot):
 
 def test_blender_shot_meets_the_shared_shots_bounds(blender_shot):
     sk = blender_shot["default"]["skeletons"][0]
-    m = sk["metrics"]
     assert sk["frames"] == 195 and sk["joints"] == 22
-    assert sk["penetration_m"]["before"]["max"] > 0.05
-    assert sk["penetration_m"]["after"]["max"] <= 0.01
-    assert m["foot_slip_m"]["max"] <= 0.01
-    assert m["idle_displacement_m"]["mean"] <= 0.005
-    assert m["acceleration_ratio"] <= 1.25
-    assert m["bone_length_change"]["max_relative"] < 1e-4
+    assert_shared_shot_bounds(sk)
     paper = blender_shot["paper"]["skeletons"][0]
     assert paper["penetration_m"]["after"]["sum"] < 0.9 * paper["penetration_m"]["before"]["sum"]
     assert paper["metrics"]["bone_length_change"]["max_relative"] < 1e-4

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import assert_shared_shot_bounds
 from usdlattice.cli import main
 
 import os
@@ -68,14 +69,7 @@ def test_paper_single_pass_reduces_penetration(results, shot):
 
 @pytest.mark.parametrize("shot", [s.stem for s in SHOTS])
 def test_default_method_meets_the_bounds(results, shot):
-    sk = results[shot]["default"]["skeletons"][0]
-    m = sk["metrics"]
-    assert sk["penetration_m"]["before"]["max"] > 0.05
-    assert sk["penetration_m"]["after"]["max"] <= 0.01
-    assert m["foot_slip_m"]["max"] <= 0.01
-    assert m["idle_displacement_m"]["mean"] <= 0.005
-    assert m["acceleration_ratio"] <= 1.25
-    assert m["bone_length_change"]["max_relative"] < 1e-4
+    assert_shared_shot_bounds(results[shot]["default"]["skeletons"][0])
 
 
 def test_walk_paper_pass_drops_sum_by_a_third(results):
