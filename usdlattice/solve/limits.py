@@ -267,6 +267,99 @@ class Limits:
             self._aim = np.array([k[0] if len(k) == 1 else -1 for k in kids], np.int64)
         return self._aim
 
+    def _levels(self):
+        """The joints by tree depth, root first (joints of one level are independent)."""
+        if getattr(self, "_lev", None) is None:
+            J = len(self.parents)
+            depth = np.zeros(J, np.int64)
+            for j, p in enumerate(self.parents):
+                depth[j] = depth[p] + 1 if p >= 0 else 0
+            self._lev = [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)] \
+                if J else []
+        return self._lev
+
+    def _clamp(self, ff, jj, q, R, t):
+        """The per-frame clamp of limited joints ``jj`` at frames ``ff`` (flat pairs): range
+        of motion, twist about the bone, hinge side. Every step is row by row, so a pair
+        gives the same bits whatever else is in the batch.
+
+        Parameters
+        ----------
+        ff, jj : (N,) int
+        q : (N,4) float
+            Local rotations.
+        R : (N,3,3) float
+            The same as matrices.
+        t : (N,3) float
+            Local translations (the upper bone, parent frame).
+
+        Returns
+        -------
+        bad : (N,) bool
+            Pairs the clamp changes.
+        Rn : (N,3,3) float
+            Clamped rotations (``R``'s rows where not ``bad``).
+        """
+        sign = np.array([1.0, -1.0, -1.0, -1.0])
+        # range of motion
+        r = quat_log(quat_mul(self.q_mean[jj] * sign, q))
+        rc = np.clip(r, self.lo[jj], self.hi[jj])
+        bad = np.any(rc != r, axis=-1)
+        qn = q.copy()
+        if bad.any():
+            qn[bad] = quat_mul(self.q_mean[jj[bad]], quat_exp(rc[bad]))
+        # twist about the bone
+        b = self.axes[jj]
+        has = np.any(b != 0, axis=-1)
+        if has.any():
+            d = quat_mul(self.q_src[ff, jj] * sign, qn)
+            tw = twist_angle(d, b)
+            over = (np.abs(tw) > self.twist_limit) & has
+            if over.any():
+                fix = np.clip(tw[over], -self.twist_limit, self.twist_limit) - tw[over]
+                qt = quat_exp(b[over] * fix[:, None])
+                qn[over] = quat_mul(qn[over], qt)   # twist about b in the joint frame
+                bad |= over
+        Rn = R.copy()
+        if bad.any():
+            Rn[bad] = quat_to_matrix(qn[bad])
+        # hinge side
+        if self.hinges.size:
+            hidx = np.full(len(self.parents), -1, np.int64)
+            hidx[self.hinges] = np.arange(self.hinges.size)
+            hi = hidx[jj]
+            rows = np.flatnonzero(hi >= 0)
+            if rows.size:
+                i = hi[rows]
+                fr = ff[rows]
+                bh = b[rows]
+                tt = _unit(t[rows])
+                s = np.matmul(Rn[rows], bh[..., None])[..., 0]
+                nref = np.where((self.src_bend[fr, i] > np.radians(K.HINGE_BEND_DEG))[:, None],
+                                self.src_normal[fr, i], self.hinge_axis[i])
+                m = _unit(np.cross(nref, tt))
+                sm = np.sum(s * m, axis=-1)
+                eps = np.sin(np.radians(K.HINGE_EPS_DEG))
+                rev = sm < eps
+                # only a real flip (the bend beyond the plane), not a straight limb
+                bend = np.arccos(np.clip(np.sum(s * tt, axis=-1), -1, 1))
+                rev &= bend > np.radians(K.HINGE_EPS_DEG)
+                if rev.any():
+                    rr = rows[rev]
+                    s2 = _unit(s[rev] + (eps - sm[rev])[:, None] * m[rev])
+                    Rn[rr] = swing(s[rev], s2) @ Rn[rr]
+                    bad[rr] = True
+                    # the swing may have moved the twist a little: clamp it again
+                    qr = matrix_to_quat(Rn[rr])
+                    d = quat_mul(self.q_src[ff[rr], jj[rr]] * sign, qr)
+                    tw = twist_angle(d, bh[rev])
+                    over = np.abs(tw) > self.twist_limit
+                    if over.any():
+                        fix = np.clip(tw[over], -self.twist_limit, self.twist_limit) - tw[over]
+                        qr[over] = quat_mul(qr[over], quat_exp(bh[rev][over] * fix[:, None]))
+                        Rn[rr[over]] = quat_to_matrix(qr[over])
+        return bad, Rn
+
     def apply(self, W: np.ndarray, aim: np.ndarray | None = None) -> np.ndarray:
         """The pose nearest ``W`` (joint by joint, root to leaf) that obeys the limits.
 
@@ -279,6 +372,10 @@ class Limits:
         clamped itself: the chain below a clamped joint re-aims at what it reached, level
         by level. Frames and joints that obey already are returned bit for bit.
 
+        The clamp runs on every limited joint of every frame at once, then again only on
+        the (frame, joint) pairs a re-aim turned; the joints of one tree level are
+        handled together. Each pair's arithmetic is the same as joint by joint.
+
         Parameters
         ----------
         W : (F,J,4,4) float
@@ -289,97 +386,112 @@ class Limits:
         -------
         (F,J,4,4) float
         """
-        L, R = local_rotations(W, self.skel_world, self.parents)
-        q = matrix_to_quat(R)
+        return self._apply(W, aim)[0]
+
+    def _state(self, W, prev=None, moved=None, clamp=True):
+        """What :meth:`apply` reads off a pose: local matrices ``L``, rotations ``R`` and
+        their quaternions ``q`` (:func:`local_rotations`), and the clamp of every limited
+        joint (``bad``, ``Rn``: :meth:`_clamp`).
+
+        With ``prev``, the state of a pose that ``W`` equals except on the (frame, joint)
+        pairs ``moved`` (F,J), only the pairs whose joint or parent moved are computed
+        again: every value is a function of its pair's own matrices, so the others are
+        the same bits. ``clamp=False`` leaves ``bad`` and ``Rn`` out (``None``).
+        """
+        par = self.parents
+        if prev is None:
+            L, R = local_rotations(W, self.skel_world, par)
+            q = matrix_to_quat(R)
+            if not clamp:
+                return L, R, q, None, None
+            F, J = W.shape[:2]
+            bad = np.zeros((F, J), bool)
+            Rn = R.copy()
+            lim = np.flatnonzero(self.limited)
+            if lim.size:
+                ff = np.repeat(np.arange(F), lim.size)
+                jj = np.tile(lim, F)
+                bad[ff, jj], Rn[ff, jj] = self._clamp(ff, jj, q[ff, jj], R[ff, jj],
+                                                       L[ff, jj, 3, :3])
+            return L, R, q, bad, Rn
+        L, R, q = (a.copy() for a in prev[:3])
+        redo = moved.copy()
+        has = par >= 0
+        redo[:, has] |= moved[:, par[has]]
+        f, j = np.nonzero(redo)
+        if f.size:
+            p = par[j]
+            P = np.where((p >= 0)[:, None, None], W[f, np.maximum(p, 0)], self.skel_world[f])
+            Lp = W[f, j] @ np.linalg.inv(P)
+            L[f, j] = Lp
+            R[f, j] = Rp = _rotations(np.swapaxes(Lp[..., :3, :3], -1, -2))
+            q[f, j] = matrix_to_quat(Rp)
+        if not clamp:
+            return L, R, q, None, None
+        bad, Rn = prev[3].copy(), prev[4].copy()
+        if f.size:
+            Rn[f, j] = R[f, j]
+            bad[f, j] = False
+            k = self.limited[j]
+            if k.any():
+                fk, jk = f[k], j[k]
+                bad[fk, jk], Rn[fk, jk] = self._clamp(fk, jk, q[fk, jk], R[fk, jk],
+                                                       L[fk, jk, 3, :3])
+        return L, R, q, bad, Rn
+
+    def _apply(self, W, aim=None, state=None):
+        """:meth:`apply`, and the (frame, joint) pairs it changed ``(F,J)``; ``state``:
+        :meth:`_state` of ``W`` when known (not changed here)."""
+        L, R, q, bad, Rn = (a.copy() for a in (self._state(W) if state is None else state))
         F, J = W.shape[:2]
-        hinge_of = {int(j): i for i, j in enumerate(self.hinges)}
         out = W.copy()
         changed = np.zeros((F, J), bool)
-        sign = np.array([1.0, -1.0, -1.0, -1.0])
+        par = self.parents
         aim_child = self._aim_child() if aim is not None else None
-        for j in range(J):
-            p = int(self.parents[j])
-            if aim is not None and p >= 0 and self.limited[j] and aim_child[j] >= 0 \
-                    and changed[:, p].any():
-                f = changed[:, p]
-                c = aim_child[j]
-                Wh = L[f, j] @ out[f, p]                     # hung from the moved parent
-                pos = Wh[:, 3, :3]
-                u = np.einsum("fj,fji->fi", L[f, c, 3, :3], Wh[:, :3, :3])
-                S = swing(u, aim[f, c] - pos)
-                Wh[:, :3, :3] = Wh[:, :3, :3] @ np.swapaxes(S, -1, -2)
-                L[f, j] = Wh @ np.linalg.inv(out[f, p])
-                R[f, j] = polar(np.swapaxes(L[f, j, :3, :3], -1, -2))
-                q[f, j] = matrix_to_quat(R[f, j])
-            if p >= 0 and changed[:, p].any() and not self.limited[j]:
-                f = changed[:, p]
-                if not self.chained[j]:
-                    continue  # a free joint keeps its place
-                out[f, j] = L[f, j] @ out[f, p]
+        for js in self._levels():
+            js = js[par[js] >= 0]
+            if not js.size or not changed[:, par[js]].any():
+                # only the clamp itself can move this level
+                js = js[self.limited[js]]
+                if not js.size or not bad[:, js].any():
+                    continue
+            pj = par[js]
+            limj = self.limited[js]
+            if aim is not None:
+                sel = limj & (aim_child[js] >= 0)
+                f, k = np.nonzero(changed[:, pj[sel]])
+                if f.size:
+                    j = js[sel][k]
+                    p = par[j]
+                    c = aim_child[j]
+                    Wh = L[f, j] @ out[f, p]                     # hung from the moved parent
+                    pos = Wh[:, 3, :3]
+                    u = np.einsum("fj,fji->fi", L[f, c, 3, :3], Wh[:, :3, :3])
+                    S = swing(u, aim[f, c] - pos)
+                    Wh[:, :3, :3] = Wh[:, :3, :3] @ np.swapaxes(S, -1, -2)
+                    L[f, j] = Wh @ np.linalg.inv(out[f, p])
+                    R[f, j] = polar(np.swapaxes(L[f, j, :3, :3], -1, -2))
+                    q[f, j] = matrix_to_quat(R[f, j])
+                    b, r = self._clamp(f, j, q[f, j], R[f, j], L[f, j, 3, :3])
+                    bad[f, j] = b
+                    Rn[f, j] = r
+            # a chained joint the limits leave alone hangs from its moved parent; a free
+            # one keeps its place
+            sel = ~limj & self.chained[js]
+            f, k = np.nonzero(changed[:, pj[sel]])
+            if f.size:
+                j = js[sel][k]
+                out[f, j] = L[f, j] @ out[f, par[j]]
                 changed[f, j] = True
-                continue
-            if not self.limited[j]:
-                continue
-            qj = q[:, j]
-            # range of motion
-            r = quat_log(quat_mul(self.q_mean[j] * sign, qj))
-            rc = np.clip(r, self.lo[j], self.hi[j])
-            bad = np.any(rc != r, axis=-1)
-            qn = qj.copy()
-            if bad.any():
-                qn[bad] = quat_mul(self.q_mean[j][None], quat_exp(rc[bad]))
-            # twist about the bone
-            b = self.axes[j]
-            if np.any(b):
-                d = quat_mul(self.q_src[:, j] * sign, qn)
-                tw = twist_angle(d, b[None])
-                over = np.abs(tw) > self.twist_limit
-                if over.any():
-                    fix = np.clip(tw[over], -self.twist_limit, self.twist_limit) - tw[over]
-                    qt = quat_exp(b[None] * fix[:, None])
-                    qn[over] = quat_mul(qn[over], qt)   # twist about b in the joint frame
-                    bad |= over
-            Rn = R[:, j].copy()
-            if bad.any():
-                Rn[bad] = quat_to_matrix(qn[bad])
-            # hinge side
-            if j in hinge_of:
-                i = hinge_of[j]
-                t = _unit(L[:, j, 3, :3])
-                s = Rn @ b
-                nref = np.where((self.src_bend[:, i] > np.radians(K.HINGE_BEND_DEG))[:, None],
-                                self.src_normal[:, i], self.hinge_axis[i][None])
-                m = _unit(np.cross(nref, t))
-                sm = np.sum(s * m, axis=-1)
-                eps = np.sin(np.radians(K.HINGE_EPS_DEG))
-                rev = sm < eps
-                # only a real flip (the bend beyond the plane), not a straight limb
-                bend = np.arccos(np.clip(np.sum(s * t, axis=-1), -1, 1))
-                rev &= bend > np.radians(K.HINGE_EPS_DEG)
-                if rev.any():
-                    s2 = _unit(s[rev] + (eps - sm[rev])[:, None] * m[rev])
-                    Rn[rev] = swing(s[rev], s2) @ Rn[rev]
-                    bad |= rev
-                    # the swing may have moved the twist a little: clamp it again
-                    qr = matrix_to_quat(Rn[rev])
-                    d = quat_mul(self.q_src[rev, j] * sign, qr)
-                    tw = twist_angle(d, b[None])
-                    over = np.abs(tw) > self.twist_limit
-                    if over.any():
-                        fix = np.clip(tw[over], -self.twist_limit, self.twist_limit) - tw[over]
-                        qr[over] = quat_mul(qr[over], quat_exp(b[None] * fix[:, None]))
-                        Rn[np.flatnonzero(rev)[over]] = quat_to_matrix(qr[over])
-            pc = changed[:, p] if p >= 0 else np.zeros(F, bool)
-            f = bad | pc
-            if not f.any():
-                continue
-            L3 = L[f, j, :3, :3] @ R[f, j] @ np.swapaxes(Rn[f], -1, -2)
-            Lj = L[f, j].copy()
-            Lj[:, :3, :3] = L3
-            parentW = out[f, p] if p >= 0 else self.skel_world[f]
-            out[f, j] = Lj @ parentW
-            changed[f, j] = True
-        return out
+            f, k = np.nonzero(bad[:, js[limj]] | changed[:, pj[limj]])
+            if f.size:
+                j = js[limj][k]
+                L3 = L[f, j, :3, :3] @ R[f, j] @ np.swapaxes(Rn[f, j], -1, -2)
+                Lj = L[f, j].copy()
+                Lj[:, :3, :3] = L3
+                out[f, j] = Lj @ out[f, par[j]]
+                changed[f, j] = True
+        return out, changed
 
     def local_deltas(self, W_from: np.ndarray, W_to: np.ndarray) -> np.ndarray:
         """Rotation vectors (joint frame) taking each joint's local rotation in ``W_from``
@@ -407,27 +519,34 @@ class Limits:
         -------
         (F,J,4,4) float
         """
+        return self._rotate(W, D, LR)[0]
+
+    def _rotate(self, W, D, LR=None):
+        """:meth:`rotate_locals`, and the (frame, joint) pairs it changed ``(F,J)``."""
         L, R = local_rotations(W, self.skel_world, self.parents) if LR is None else LR
         F, J = W.shape[:2]
+        par = self.parents
         out = W.copy()
         changed = np.zeros((F, J), bool)
-        turn = np.linalg.norm(D, axis=-1) > 0
-        for j in range(J):
-            p = int(self.parents[j])
-            pc = changed[:, p] if p >= 0 else np.zeros(F, bool)
-            if not self.chained[j] or p < 0:
+        turn = (np.linalg.norm(D, axis=-1) > 0) & self.limited[None]
+        jturn = turn.any(axis=0)  # (the joint-by-joint form turned every frame it touched)
+        for js in self._levels():
+            js = js[(par[js] >= 0) & self.chained[js]]
+            if not js.size:
                 continue
-            tj = turn[:, j] & self.limited[j]
-            f = pc | tj
-            if not f.any():
+            f, k = np.nonzero(changed[:, par[js]] | turn[:, js])
+            if not f.size:
                 continue
+            j = js[k]
             Lj = L[f, j].copy()
-            if tj.any():
-                Rn = R[f, j] @ quat_to_matrix(quat_exp(D[f, j]))
-                Lj[:, :3, :3] = Lj[:, :3, :3] @ R[f, j] @ np.swapaxes(Rn, -1, -2)
-            out[f, j] = Lj @ out[f, p]
+            t = jturn[j]
+            if t.any():
+                ft, jt = f[t], j[t]
+                Rn = R[ft, jt] @ quat_to_matrix(quat_exp(D[ft, jt]))
+                Lj[t, :3, :3] = Lj[t, :3, :3] @ R[ft, jt] @ np.swapaxes(Rn, -1, -2)
+            out[f, j] = Lj @ out[f, par[j]]
             changed[f, j] = True
-        return out
+        return out, changed
 
     def smooth_apply(self, W: np.ndarray, secs: np.ndarray, sigma_s: float = K.LIMIT_SMOOTH_S,
                      passes: int = K.LIMIT_PASSES) -> np.ndarray:
@@ -455,23 +574,40 @@ class Limits:
         (F,J,4,4) float
         """
         aim = W[:, :, 3, :3]
-        out = self.apply(W, aim=aim)
+        st0 = self._state(W)
+        out0, ch0 = self._apply(W, aim, st0)
         if W.shape[0] < 3 or sigma_s <= 0:
-            return out
-        LR = local_rotations(W, self.skel_world, self.parents)
-        qW = matrix_to_quat(LR[1])
+            return out0
+        if not ch0.any():
+            return out0  # nothing clamped: the correction below is exactly zero
+        # Each pass re-clamps only the frames that D turns, and reads again only the joints
+        # a turn or a clamp moved: the clamp works frame by frame and a joint's local
+        # rotation depends on its own and its parent's matrices, so the rest keeps the
+        # first clamp's values bit for bit.
+        qW = st0[2]
+        Ro0 = self._state(out0, st0, ch0, clamp=False)[1]
+        Ro = Ro0
+        out = out0
         conj = np.array([1.0, -1.0, -1.0, -1.0])
         D = np.zeros(W.shape[:2] + (3,))
         for _ in range(max(int(passes), 0)):
             # the clamp's remaining correction: from the input's local rotations (W's turned
             # by D) to the clamped pose's
-            _, Ro = local_rotations(out, self.skel_world, self.parents)
             d = quat_log(quat_mul(quat_mul(qW, quat_exp(D)) * conj, matrix_to_quat(Ro)))
             d[:, ~self.limited] = 0.0
             if not np.any(np.abs(d) > 1e-12):
                 break
             D = D + spread_in_time(d, secs, sigma_s)
-            out = self.apply(self.rotate_locals(W, D, LR), aim=aim)
+            act = np.any((np.linalg.norm(D, axis=-1) > 0) & self.limited[None], axis=1)
+            sub = self if act.all() else self.take(act)
+            sta = tuple(a[act] for a in st0)
+            Wa, cha = sub._rotate(W[act], D[act], sta[:2])
+            stw = sub._state(Wa, sta, cha)
+            oa, cho = sub._apply(Wa, aim[act], stw)
+            out = out0.copy()
+            out[act] = oa
+            Ro = Ro0.copy()
+            Ro[act] = sub._state(oa, stw, cho, clamp=False)[1]
         return out
 
 
