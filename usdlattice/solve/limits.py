@@ -19,7 +19,7 @@ import re
 import numpy as np
 
 from usdlattice import constants as K
-from .pose import local_from_world, matrix_to_quat, polar, quat_to_matrix, swing
+from .pose import _cross, local_from_world, matrix_to_quat, polar, quat_to_matrix, swing
 
 #: Name fragments (lower case) of knee and elbow joints, besides the geometric test.
 HINGE_NAMES = re.compile(r"knee|elbow|lowerleg|lowerarm|forearm|shin|calf|(left|right)leg$")
@@ -65,11 +65,17 @@ def _unit(v, eps=1e-12):
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton products of (w, x, y, z) quaternions, ``(...,4)``."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
     aw, av = a[..., :1], a[..., 1:]
     bw, bv = b[..., :1], b[..., 1:]
-    w = aw * bw - np.sum(av * bv, axis=-1, keepdims=True)
-    v = aw * bv + bw * av + np.cross(av, bv)
-    return np.concatenate([w, v], axis=-1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(aw * bw, np.sum(av * bv, axis=-1, keepdims=True), out=out[..., :1])
+    v = out[..., 1:]
+    np.multiply(aw, bv, out=v)
+    v += bw * av
+    v += _cross(av, bv)   # the same products and differences as np.cross
+    return out
 
 
 def quat_log(q: np.ndarray) -> np.ndarray:
@@ -325,9 +331,10 @@ class Limits:
             Rn[bad] = quat_to_matrix(qn[bad])
         # hinge side
         if self.hinges.size:
-            hidx = np.full(len(self.parents), -1, np.int64)
-            hidx[self.hinges] = np.arange(self.hinges.size)
-            hi = hidx[jj]
+            if getattr(self, "_hidx", None) is None:
+                self._hidx = np.full(len(self.parents), -1, np.int64)
+                self._hidx[self.hinges] = np.arange(self.hinges.size)
+            hi = self._hidx[jj]
             rows = np.flatnonzero(hi >= 0)
             if rows.size:
                 i = hi[rows]
@@ -530,6 +537,11 @@ class Limits:
         changed = np.zeros((F, J), bool)
         turn = (np.linalg.norm(D, axis=-1) > 0) & self.limited[None]
         jturn = turn.any(axis=0)  # (the joint-by-joint form turned every frame it touched)
+        # the turns' matrices of every frame of those joints, row by row
+        tj = np.flatnonzero(jturn)
+        E = np.zeros((F, J, 3, 3))
+        if tj.size:
+            E[:, tj] = quat_to_matrix(quat_exp(D[:, tj]))
         for js in self._levels():
             js = js[(par[js] >= 0) & self.chained[js]]
             if not js.size:
@@ -542,7 +554,7 @@ class Limits:
             t = jturn[j]
             if t.any():
                 ft, jt = f[t], j[t]
-                Rn = R[ft, jt] @ quat_to_matrix(quat_exp(D[ft, jt]))
+                Rn = R[ft, jt] @ E[ft, jt]
                 Lj[t, :3, :3] = Lj[t, :3, :3] @ R[ft, jt] @ np.swapaxes(Rn, -1, -2)
             out[f, j] = Lj @ out[f, par[j]]
             changed[f, j] = True
