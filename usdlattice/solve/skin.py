@@ -167,6 +167,23 @@ class SkinBody:
         self.points_skinned += X.shape[0] * X.shape[1]
         return X
 
+    def _points_by_bone(self, world: np.ndarray) -> np.ndarray:
+        """The skinned points of the bones, bone by bone (``_order``), coordinate-major:
+        ``(V',3,F)``. Each is the same sparse row times the same columns as in
+        :func:`skin_points`, so the same bits; only the layout differs (no transposed
+        copy, contiguous coordinates). Timed like :meth:`points`."""
+        t0 = time.perf_counter()
+        world = np.asarray(world, dtype=np.float64)
+        F, J = world.shape[:2]
+        if getattr(self, "_blend_ord", None) is None:
+            self._blend_ord = blend_matrix(self.skin)[self._order]
+        S = np.matmul(self.skin.inv_bind[None], world)[:, :, :, :3]           # (F,J,4,3)
+        rhs = np.ascontiguousarray(S.transpose(1, 2, 3, 0)).reshape(4 * J, 3 * F)
+        X = (self._blend_ord @ rhs).reshape(-1, 3, F)                           # (V',3,F)
+        self.seconds += time.perf_counter() - t0
+        self.points_skinned += F * self.skin.n_points
+        return X
+
     def _per_bone_max(self, val: np.ndarray) -> np.ndarray:
         """Max over each bone's points: ``(F,V,...)`` -> ``(F,B,...)`` (-inf without points)."""
         B = len(self.bones)
@@ -210,25 +227,56 @@ class SkinBody:
         if B == 0 or S == 0:
             return depth, par
         fr = np.flatnonzero(self.near_frames(P, centers, radii, margin))
+        if self._order.size == 0:
+            return depth, par
         step = _chunk(self.skin)
+        starts = np.minimum(self._starts, self._order.size - 1)
+        pad = self._padded_pos()                                              # (B,n_max)
         for k in range(0, len(fr), step):
             f = fr[k:k + step]
-            X = self.points(world[f])                                         # (n,V,3)
-            d = np.linalg.norm(X[:, :, None, :] - centers[f][:, None, :, :], axis=-1)  # (n,V,S)
-            dv = np.where(radii[f][:, None, :] > 0, radii[f][:, None, :] + margin - d, -np.inf)
-            m = np.maximum(self._per_bone_max(dv), 0.0)
+            # the bones' points in bone order, point-major (V',...) throughout; the
+            # distance is np.linalg.norm's: the squares summed x, y, z in that order
+            X = self._points_by_bone(world[f])                                # (V',3,n)
+            c = centers[f].transpose(2, 0, 1)                                 # (3,n,S)
+            dx = X[:, 0, :, None] - c[0][None]                                # (V',n,S)
+            d2 = dx * dx
+            dx = X[:, 1, :, None] - c[1][None]
+            d2 += dx * dx
+            dx = X[:, 2, :, None] - c[2][None]
+            d2 += dx * dx
+            dv = np.sqrt(d2, out=d2)
+            r = radii[f][None]                                                # (1,n,S)
+            np.subtract(r + margin, dv, out=dv)
+            off = r <= 0
+            if off.any():
+                dv[:, off[0]] = -np.inf
+            m = np.maximum.reduceat(dv, starts, axis=0)                      # (B,n,S)
+            m[~self._has] = -np.inf
+            m = np.maximum(np.moveaxis(m, 0, 1), 0.0)
             depth[f] = m
             ii, bb, ss = np.nonzero(m > 0)
             if len(ii):       # the deepest point of each (frame, bone, sphere) in contact
-                pad = self._padded()                                          # (B,n_max)
-                vals = dv[ii[:, None], np.maximum(pad[bb], 0), ss[:, None]]
+                vals = dv[np.maximum(pad[bb], 0), ii[:, None], ss[:, None]]
                 vals = np.where(pad[bb] >= 0, vals, -np.inf)
                 v = pad[bb, np.argmax(vals, axis=1)]
                 A = P[f[ii], self.bones[bb, 0]]
                 Bp = P[f[ii], self.bones[bb, 1]]
-                _, s_par = segment_distance(X[ii, v], A, Bp)
+                _, s_par = segment_distance(X[v, :, ii], A, Bp)
                 par[f[ii], bb, ss] = s_par
         return depth, par
+
+    def _padded_pos(self) -> np.ndarray:
+        """:meth:`_padded` as positions in ``_order`` (bone order), ``(B, n_max) int``."""
+        if getattr(self, "_pad_pos", None) is None:
+            pad = self._padded()
+            pos = np.full(pad.shape, -1, np.int64)
+            B = len(self.bones)
+            n = np.bincount(self.vbone[self._order], minlength=B) if B else np.zeros(0, np.int64)
+            col = np.arange(pad.shape[1])[None, :]
+            ok = col < n[:, None]
+            pos[ok] = (self._starts[:, None] + col)[ok]
+            self._pad_pos = pos
+        return self._pad_pos
 
     def _padded(self) -> np.ndarray:
         """Point indices of each bone, padded with -1, ``(B, n_max) int``."""
