@@ -48,9 +48,10 @@ def _rotations(M: np.ndarray) -> np.ndarray:
     R = M / np.maximum(n, 1e-300)
     G = np.swapaxes(R, -1, -2) @ R
     e = np.abs(G - np.eye(3)).max(axis=(-1, -2))
-    for _ in range(2):  # Bjorck steps to the nearest rotation (float32 data is off by 1e-7)
-        R = R @ (1.5 * np.eye(3) - 0.5 * G)
-        G = np.swapaxes(R, -1, -2) @ R
+    # two Bjorck steps to the nearest rotation (float32 data is off by 1e-7)
+    R = R @ (1.5 * np.eye(3) - 0.5 * G)
+    G = np.swapaxes(R, -1, -2) @ R
+    R = R @ (1.5 * np.eye(3) - 0.5 * G)
     det = np.linalg.det(R)
     bad = (e > 1e-3) | (det < 0.5) | (n.min(axis=(-1, -2)) < 1e-12)
     if np.any(bad):
@@ -229,8 +230,7 @@ class Limits:
         self.bone_len[has] = np.linalg.norm(P[:, has] - P[:, self.parents[has]], axis=-1).mean(0)
         self._aim = None
         self.hinges, self.hinge_axis = find_hinges(L, R, self.parents, P, names)
-        _, self.src_normal = bends(L, R, self.axes, self.hinges)
-        self.src_bend, _ = bends(L, R, self.axes, self.hinges)
+        self.src_bend, self.src_normal = bends(L, R, self.axes, self.hinges)
         # range of motion: per-axis box of rotation vectors about the mean rotation
         q = self.q_src
         q = np.where(np.sum(q * q[:1], axis=-1, keepdims=True) < 0, -q, q)

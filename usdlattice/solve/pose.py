@@ -137,9 +137,11 @@ def local_from_world(W: np.ndarray, skel_world: np.ndarray, parents: np.ndarray)
     L : (F,J,4,4) float
         ``W[j] = L[j] @ W[parent]`` (``skel_world`` for roots).
     """
-    P = np.where(parents[None, :, None, None] >= 0, W[:, np.maximum(parents, 0)],
-                 skel_world[:, None])
-    return W @ np.linalg.inv(P)
+    parents = np.asarray(parents)
+    # each parent's inverse once (joints that share a parent share it)
+    up, idx = np.unique(parents, return_inverse=True)
+    P = np.where(up[None, :, None, None] >= 0, W[:, np.maximum(up, 0)], skel_world[:, None])
+    return W @ np.linalg.inv(P)[:, idx.reshape(-1)]
 
 
 # --------------------------------------------------------------------------- rotations
