@@ -395,7 +395,7 @@ class Limits:
         """
         return self._apply(W, aim)[0]
 
-    def _state(self, W, prev=None, moved=None, clamp=True, LR=None):
+    def _state(self, W, prev=None, moved=None, clamp=True):
         """What :meth:`apply` reads off a pose: local matrices ``L``, rotations ``R`` and
         their quaternions ``q`` (:func:`local_rotations`), and the clamp of every limited
         joint (``bad``, ``Rn``: :meth:`_clamp`).
@@ -404,12 +404,6 @@ class Limits:
         pairs ``moved`` (F,J), only the pairs whose joint or parent moved are computed
         again: every value is a function of its pair's own matrices, so the others are
         the same bits. ``clamp=False`` leaves ``bad`` and ``Rn`` out (``None``).
-
-        ``LR``: ``W``'s local matrices and rotations, their pairs set anew ``(F,J)`` bool),
-        as the pass that moved the pose set them (a joint hung from its parent with a
-        local matrix of known rotation; ``prev``'s elsewhere): only free joints below a
-        moved parent are then read off ``W``, and the quaternions and the clamp follow on
-        the pairs set anew.
         """
         par = self.parents
         if prev is None:
@@ -427,19 +421,10 @@ class Limits:
                 bad[ff, jj], Rn[ff, jj] = self._clamp(ff, jj, q[ff, jj], R[ff, jj],
                                                        L[ff, jj, 3, :3])
             return L, R, q, bad, Rn
+        L, R, q = (a.copy() for a in prev[:3])
+        redo = moved.copy()
         has = par >= 0
-        if LR is None:
-            L, R, q = (a.copy() for a in prev[:3])
-            redo = moved.copy()
-            redo[:, has] |= moved[:, par[has]]
-            upd = redo
-        else:
-            L, R, new = LR
-            q = prev[2].copy()
-            redo = np.zeros_like(moved)
-            redo[:, has] = moved[:, par[has]]
-            redo &= ~moved              # free joints below a moved parent
-            upd = new | redo
+        redo[:, has] |= moved[:, par[has]]
         f, j = np.nonzero(redo)
         if f.size:
             p = par[j]
@@ -447,14 +432,7 @@ class Limits:
             Lp = W[f, j] @ np.linalg.inv(P)
             L[f, j] = Lp
             R[f, j] = Rp = _rotations(np.swapaxes(Lp[..., :3, :3], -1, -2))
-            if LR is None:
-                q[f, j] = matrix_to_quat(Rp)
-        if LR is not None:
-            f, j = np.nonzero(upd)
-            if not clamp:
-                return L, R, None, None, None
-            if f.size:
-                q[f, j] = matrix_to_quat(R[f, j])
+            q[f, j] = matrix_to_quat(Rp)
         if not clamp:
             return L, R, q, None, None
         bad, Rn = prev[3].copy(), prev[4].copy()
@@ -469,11 +447,9 @@ class Limits:
         return L, R, q, bad, Rn
 
     def _apply(self, W, aim=None, state=None):
-        """:meth:`apply`, the (frame, joint) pairs it changed ``(F,J)``, and the result's
-        local matrices and rotations as set here (``W``'s where unchanged); ``state``:
+        """:meth:`apply`, and the (frame, joint) pairs it changed ``(F,J)``; ``state``:
         :meth:`_state` of ``W`` when known (not changed here)."""
         L, R, q, bad, Rn = (a.copy() for a in (self._state(W) if state is None else state))
-        Lk, Rk = L.copy(), R.copy()
         F, J = W.shape[:2]
         out = W.copy()
         changed = np.zeros((F, J), bool)
@@ -522,10 +498,7 @@ class Limits:
                 Lj[:, :3, :3] = L3
                 out[f, j] = Lj @ out[f, par[j]]
                 changed[f, j] = True
-                Lk[f, j] = Lj
-                Rk[f, j] = Rn[f, j]
-        # every pair set here has a local matrix set anew (hung ones keep theirs)
-        return out, changed, Lk, Rk, changed & self.limited[None]
+        return out, changed
 
     def local_deltas(self, W_from: np.ndarray, W_to: np.ndarray) -> np.ndarray:
         """Rotation vectors (joint frame) taking each joint's local rotation in ``W_from``
@@ -556,15 +529,12 @@ class Limits:
         return self._rotate(W, D, LR)[0]
 
     def _rotate(self, W, D, LR=None):
-        """:meth:`rotate_locals`, the (frame, joint) pairs it changed ``(F,J)``, and the
-        result's local matrices and rotations as set here (``W``'s where unchanged)."""
+        """:meth:`rotate_locals`, and the (frame, joint) pairs it changed ``(F,J)``."""
         L, R = local_rotations(W, self.skel_world, self.parents) if LR is None else LR
         F, J = W.shape[:2]
         par = self.parents
         out = W.copy()
         changed = np.zeros((F, J), bool)
-        Lk, Rk = L.copy(), R.copy()
-        new = np.zeros((F, J), bool)
         turn = (np.linalg.norm(D, axis=-1) > 0) & self.limited[None]
         jturn = turn.any(axis=0)  # (the joint-by-joint form turned every frame it touched)
         # the turns' matrices of every frame of those joints, row by row
@@ -586,12 +556,9 @@ class Limits:
                 ft, jt = f[t], j[t]
                 Rn = R[ft, jt] @ E[ft, jt]
                 Lj[t, :3, :3] = Lj[t, :3, :3] @ R[ft, jt] @ np.swapaxes(Rn, -1, -2)
-                Rk[ft, jt] = Rn
-                new[ft, jt] = True
             out[f, j] = Lj @ out[f, par[j]]
             changed[f, j] = True
-            Lk[f, j] = Lj
-        return out, changed, Lk, Rk, new
+        return out, changed
 
     def smooth_apply(self, W: np.ndarray, secs: np.ndarray, sigma_s: float = K.LIMIT_SMOOTH_S,
                      passes: int = K.LIMIT_PASSES) -> np.ndarray:
@@ -620,7 +587,7 @@ class Limits:
         """
         aim = W[:, :, 3, :3]
         st0 = self._state(W)
-        out0, ch0, L0, R0, n0 = self._apply(W, aim, st0)
+        out0, ch0 = self._apply(W, aim, st0)
         if W.shape[0] < 3 or sigma_s <= 0:
             return out0
         if not ch0.any():
@@ -630,31 +597,29 @@ class Limits:
         # rotation depends on its own and its parent's matrices, so the rest keeps the
         # first clamp's values bit for bit.
         qW = st0[2]
-        Ro0 = self._state(out0, st0, ch0, clamp=False, LR=(L0, R0, n0))[1]
+        Ro0 = self._state(out0, st0, ch0, clamp=False)[1]
         Ro = Ro0
         out = out0
         conj = np.array([1.0, -1.0, -1.0, -1.0])
         D = np.zeros(W.shape[:2] + (3,))
-        lim = np.flatnonzero(self.limited)
         for _ in range(max(int(passes), 0)):
             # the clamp's remaining correction: from the input's local rotations (W's turned
             # by D) to the clamped pose's
-            d = np.zeros_like(D)
-            d[:, lim] = quat_log(quat_mul(quat_mul(qW[:, lim], quat_exp(D[:, lim])) * conj,
-                                          matrix_to_quat(Ro[:, lim])))
+            d = quat_log(quat_mul(quat_mul(qW, quat_exp(D)) * conj, matrix_to_quat(Ro)))
+            d[:, ~self.limited] = 0.0
             if not np.any(np.abs(d) > 1e-12):
                 break
             D = D + spread_in_time(d, secs, sigma_s)
             act = np.any((np.linalg.norm(D, axis=-1) > 0) & self.limited[None], axis=1)
             sub = self if act.all() else self.take(act)
             sta = tuple(a[act] for a in st0)
-            Wa, cha, La, Ra, na = sub._rotate(W[act], D[act], sta[:2])
-            stw = sub._state(Wa, sta, cha, LR=(La, Ra, na))
-            oa, cho, Lo, Rl, no = sub._apply(Wa, aim[act], stw)
+            Wa, cha = sub._rotate(W[act], D[act], sta[:2])
+            stw = sub._state(Wa, sta, cha)
+            oa, cho = sub._apply(Wa, aim[act], stw)
             out = out0.copy()
             out[act] = oa
             Ro = Ro0.copy()
-            Ro[act] = sub._state(oa, stw, cho, clamp=False, LR=(Lo, Rl, no))[1]
+            Ro[act] = sub._state(oa, stw, cho, clamp=False)[1]
         return out
 
 
