@@ -602,11 +602,13 @@ class Limits:
         out = out0
         conj = np.array([1.0, -1.0, -1.0, -1.0])
         D = np.zeros(W.shape[:2] + (3,))
+        lim = np.flatnonzero(self.limited)
         for _ in range(max(int(passes), 0)):
             # the clamp's remaining correction: from the input's local rotations (W's turned
             # by D) to the clamped pose's
-            d = quat_log(quat_mul(quat_mul(qW, quat_exp(D)) * conj, matrix_to_quat(Ro)))
-            d[:, ~self.limited] = 0.0
+            d = np.zeros_like(D)
+            d[:, lim] = quat_log(quat_mul(quat_mul(qW[:, lim], quat_exp(D[:, lim])) * conj,
+                                          matrix_to_quat(Ro[:, lim])))
             if not np.any(np.abs(d) > 1e-12):
                 break
             D = D + spread_in_time(d, secs, sigma_s)
