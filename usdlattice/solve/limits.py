@@ -59,8 +59,14 @@ def _rotations(M: np.ndarray) -> np.ndarray:
     return R
 
 
+def _norm(v, keepdims=False):
+    """``np.linalg.norm(v, axis=-1)`` of a float array, without its checks: the same
+    square root of the same reduction (bit for bit)."""
+    return np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=keepdims))
+
+
 def _unit(v, eps=1e-12):
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = _norm(v, keepdims=True)
     return v / np.maximum(n, eps)
 
 
@@ -82,7 +88,7 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def quat_log(q: np.ndarray) -> np.ndarray:
     """Rotation vectors (axis times angle, radians, angle in [0, pi]) of quaternions, ``(...,3)``."""
     q = np.where(q[..., :1] < 0, -q, q)
-    s = np.linalg.norm(q[..., 1:], axis=-1)
+    s = _norm(q[..., 1:])
     ang = 2.0 * np.arctan2(s, q[..., 0])
     k = np.where(s > 1e-12, ang / np.maximum(s, 1e-12), 2.0)
     return q[..., 1:] * k[..., None]
@@ -90,7 +96,7 @@ def quat_log(q: np.ndarray) -> np.ndarray:
 
 def quat_exp(r: np.ndarray) -> np.ndarray:
     """Unit quaternions of rotation vectors, ``(...,4)``."""
-    ang = np.linalg.norm(r, axis=-1)
+    ang = _norm(r)
     h = 0.5 * ang
     k = np.where(ang > 1e-12, np.sin(h) / np.maximum(ang, 1e-12), 0.5)
     return np.concatenate([np.cos(h)[..., None], r * k[..., None]], axis=-1)
@@ -344,7 +350,7 @@ class Limits:
                 s = np.matmul(Rn[rows], bh[..., None])[..., 0]
                 nref = np.where((self.src_bend[fr, i] > np.radians(K.HINGE_BEND_DEG))[:, None],
                                 self.src_normal[fr, i], self.hinge_axis[i])
-                m = _unit(np.cross(nref, tt))
+                m = _unit(_cross(nref, tt))
                 sm = np.sum(s * m, axis=-1)
                 eps = np.sin(np.radians(K.HINGE_EPS_DEG))
                 rev = sm < eps
@@ -535,7 +541,7 @@ class Limits:
         par = self.parents
         out = W.copy()
         changed = np.zeros((F, J), bool)
-        turn = (np.linalg.norm(D, axis=-1) > 0) & self.limited[None]
+        turn = (_norm(D) > 0) & self.limited[None]
         jturn = turn.any(axis=0)  # (the joint-by-joint form turned every frame it touched)
         # the turns' matrices of every frame of those joints, row by row
         tj = np.flatnonzero(jturn)
@@ -612,7 +618,7 @@ class Limits:
             if not np.any(np.abs(d) > 1e-12):
                 break
             D = D + spread_in_time(d, secs, sigma_s)
-            act = np.any((np.linalg.norm(D, axis=-1) > 0) & self.limited[None], axis=1)
+            act = np.any((_norm(D) > 0) & self.limited[None], axis=1)
             sub = self if act.all() else self.take(act)
             sta = tuple(a[act] for a in st0)
             Wa, cha = sub._rotate(W[act], D[act], sta[:2])
