@@ -23,10 +23,18 @@ from usdlattice.types import Skin
 from .body import segment_distance, sphere_gaps
 
 
-def _chunk(skin: Skin) -> int:
-    """Frames per skinning chunk so that one chunk's arrays stay within SKIN_CHUNK_BYTES."""
+def _chunk(skin: Skin, cap: int | None = None) -> int:
+    """Frames per skinning chunk so that one chunk's arrays stay within SKIN_CHUNK_BYTES
+    (and ``cap`` bytes)."""
     per_frame = max(skin.n_points, 1) * 8 * 16
-    return int(max(1, K.SKIN_CHUNK_BYTES // per_frame))
+    budget = K.SKIN_CHUNK_BYTES if cap is None else min(K.SKIN_CHUNK_BYTES, cap)
+    return int(max(1, budget // per_frame))
+
+
+#: Bytes of one chunk of :meth:`SkinBody.penetration`: smaller chunks keep its arrays in
+#: cache (20 frames of the 6414-point stage instead of 81: about 20 % faster); every value
+#: is per point and frame, so the result is the same bits for any chunk.
+PENETRATION_CHUNK_BYTES = 16 * 2**20
 
 
 def blend_matrix(skin: Skin):
@@ -229,7 +237,7 @@ class SkinBody:
         fr = np.flatnonzero(self.near_frames(P, centers, radii, margin))
         if self._order.size == 0:
             return depth, par
-        step = _chunk(self.skin)
+        step = _chunk(self.skin, PENETRATION_CHUNK_BYTES)
         starts = np.minimum(self._starts, self._order.size - 1)
         pad = self._padded_pos()                                              # (B,n_max)
         for k in range(0, len(fr), step):
