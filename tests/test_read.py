@@ -495,20 +495,36 @@ def test_spheres_from_referenced_and_sublayered_layers(tmp_path):
 
 
 def test_still_sphere_is_read_once_moving_sphere_every_sample(tmp_path, monkeypatch):
+    """Cost grows with what is animated: a still sphere's transform is computed once, a
+    moving one's at every sample (through one ``UsdGeom.XformCache`` per time), and only
+    the sphere whose transform varies asks for it again."""
     from pxr import UsdGeom
 
     def build(stage):
         sb.add_sphere(stage, "/Obstacles/Still", center=(0, 100, 0), radius=10)
         sb.add_sphere(stage, "/Obstacles/Moving", center={0: (0, 0, 0), 4: (0, 0, 100)},
                       radius=10)
+        sb.add_sphere(stage, "/Obstacles/Growing", center=(0, 0, 300), radius={0: 10, 4: 20})
 
     st, info, times = _obstacle_stage(tmp_path, build)
     calls = {}
-    real = UsdGeom.Xformable
+    real_cache, real_xf = UsdGeom.XformCache, UsdGeom.Xformable
 
-    class Counting:
+    class CountingCache:
+        def __init__(self, *a):
+            self._c = real_cache(*a)
+
+        def GetLocalToWorldTransform(self, prim):
+            p = str(prim.GetPath())
+            calls[p] = calls.get(p, 0) + 1
+            return self._c.GetLocalToWorldTransform(prim)
+
+        def __getattr__(self, name):
+            return getattr(self._c, name)
+
+    class CountingXformable:  # the per-prim path must not be taken for spheres
         def __init__(self, prim):
-            self._x = real(prim)
+            self._x = real_xf(prim)
             self._p = str(prim.GetPath())
 
         def ComputeLocalToWorldTransform(self, tc):
@@ -521,17 +537,20 @@ def test_still_sphere_is_read_once_moving_sphere_every_sample(tmp_path, monkeypa
         def __bool__(self):
             return bool(self._x)
 
-    def factory(prim):
-        return Counting(prim) if prim.IsA(UsdGeom.Sphere) else real(prim)
-
-    monkeypatch.setattr(UsdGeom, "Xformable", factory)
+    monkeypatch.setattr(UsdGeom, "XformCache", CountingCache)
+    monkeypatch.setattr(UsdGeom, "Xformable", CountingXformable)
     try:
         obst = scene.read_obstacles(st, info, times)
     finally:
-        monkeypatch.setattr(UsdGeom, "Xformable", real)
-    assert calls == {"/Obstacles/Still": 1, "/Obstacles/Moving": len(times)}
+        monkeypatch.setattr(UsdGeom, "XformCache", real_cache)
+        monkeypatch.setattr(UsdGeom, "Xformable", real_xf)
+    assert calls == {"/Obstacles/Still": 1, "/Obstacles/Moving": len(times),
+                     "/Obstacles/Growing": 1}
     s = obst.names.index("/Obstacles/Still")
     np.testing.assert_allclose(obst.centers[:, s], np.tile([0, 1.0, 0], (5, 1)))
+    g = obst.names.index("/Obstacles/Growing")
+    np.testing.assert_allclose(obst.centers[:, g], np.tile([0, 0, 3.0], (5, 1)))
+    np.testing.assert_allclose(obst.radii[:, g], 0.1 + 0.1 * times / 4)
 
 
 def test_bad_radius_is_refused(tmp_path):

@@ -42,14 +42,18 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
     SphereSet
         Cull it to the spheres near a body with :meth:`SphereSet.near` and
         :meth:`SphereSet.take` before building dense arrays.
-    """
-    from pxr import Sdf, Usd, UsdGeom
 
-    try:
-        from .settings import obstacle_settings
-    except ImportError:  # pragma: no cover - settings module not built yet
-        def obstacle_settings(prim):
-            return True, 0.0
+    Notes
+    -----
+    The cost grows with what is animated, not with frames x spheres: a sphere's
+    radius, transform and visibility are each read once (at the first time) unless
+    that value (or, for the transform and visibility, an ancestor's) might vary in
+    time; only those are read per frame, all spheres' transforms at one time through
+    one ``UsdGeom.XformCache`` (ancestors computed once), and the checks and the
+    conversion to meters run on NumPy arrays. Subtrees outside ``roots`` or inside
+    ``skip_prims`` are pruned from the traversal.
+    """
+    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
     warn = warn or (lambda msg: None)
     mpu = info.meters_per_unit
@@ -58,91 +62,341 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
             p = stage.GetPrimAtPath(r) if Sdf.Path.IsValidPathString(r) else None
             if not p or not p.IsValid():
                 raise ObstacleError(f"--obstacles {r}: no such prim on the stage")
-    spheres = []
-    skin_caches = {}
-    for prim in stage.Traverse(_predicate()):
-        if not prim.IsA(UsdGeom.Sphere):
+    times = np.asarray(times, dtype=np.float64).reshape(-1)
+    F = len(times)
+    found = _find_spheres(stage, roots, skip_prims, warn)
+    S = len(found)
+    names = [sp.path for sp in found]
+    r_vary = np.array([sp.r_vary for sp in found], bool)
+    x_vary = np.array([sp.x_vary for sp in found], bool)
+    v_vary = np.array([sp.v_vary for sp in found], bool)
+    varying = r_vary | x_vary | v_vary
+    errs = {}  # (sphere, time) -> ("radius", raw value) or ("transform", Tf error)
+
+    # every value that does not vary: read once, at the first time
+    t0 = float(times[0]) if F else 0.0
+    tc0 = Usd.TimeCode(t0) if F else Usd.TimeCode.Default()
+    xc = UsdGeom.XformCache(tc0)
+    M0 = np.full((S, 4, 4), np.nan)
+    R0 = np.full(S, np.nan)
+    V0 = np.ones(S, bool)
+    ids = np.flatnonzero(~x_vary)
+    M0[ids] = _world_matrices(xc, found, ids, t0, errs)
+    ids = np.flatnonzero(~r_vary)
+    R0[ids] = _radii(found, ids, tc0, t0, errs)
+    ids = np.flatnonzero(~v_vary)
+    V0[ids] = _visible_once(found, ids, tc0)
+    # the varying spheres at every time, only what varies read again
+    mi = np.flatnonzero(varying)
+    Mm = np.repeat(M0[mi][None], F, axis=0)
+    Rm = np.repeat(R0[mi][None], F, axis=0)
+    Vm = np.repeat(V0[mi][None], F, axis=0)
+    jx, jr, jv = (np.flatnonzero(a[mi]) for a in (x_vary, r_vary, v_vary))
+    xs = [found[s].prim for s in mi[jx].tolist()]
+    rs = [found[s].radius for s in mi[jr].tolist()]
+    vs = [UsdGeom.Imageable(found[s].prim) for s in mi[jv].tolist()]
+    mats, raw_r, vis = [], [], []
+    dead = [False] * len(xs)  # a sphere whose transform failed is not asked again
+    nan = Gf.Matrix4d(float("nan"))
+    inv = UsdGeom.Tokens.invisible
+    xc_t = UsdGeom.XformCache()  # one cache, moved from time to time
+    for t in times.tolist():
+        tc = Usd.TimeCode(t)
+        if xs:
+            xc_t.SetTime(tc)
+            for k, prim in enumerate(xs):
+                if dead[k]:
+                    mats.append(nan)
+                    continue
+                try:
+                    mats.append(xc_t.GetLocalToWorldTransform(prim))
+                except Exception as exc:  # noqa: BLE001 - Tf.ErrorException
+                    errs[(int(mi[jx[k]]), t)] = ("transform", exc)
+                    dead[k] = True
+                    mats.append(nan)
+        for a in rs:
+            raw_r.append(a.Get(tc))
+        for img in vs:
+            vis.append(img.ComputeVisibility(tc) != inv)
+    if xs:
+        Mm[:, jx] = np.array(Vt.Matrix4dArray(mats), np.float64).reshape(F, len(xs), 4, 4)
+    if rs:
+        who = np.broadcast_to(mi[jr], (F, len(rs))).ravel().tolist()
+        when = np.repeat(times, len(rs)).tolist()
+        Rm[:, jr] = np.array([_radius_value(r, s, t, errs) for r, s, t in
+                              zip(raw_r, who, when)], np.float64).reshape(F, len(rs))
+    if vs:
+        Vm[:, jv] = np.array(vis, bool).reshape(F, len(vs))
+
+    # checks and meters on arrays: the still spheres as one sample, the varying ones as F
+    pad = np.array([sp.padding for sp in found], np.float64)
+    si = np.flatnonzero(~varying)
+    groups = [(si, times[:1] if F else np.zeros(1), M0[si][None], R0[si][None], V0[si][None]),
+              (mi, times, Mm, Rm, Vm)]
+    checked = [_check_samples(idx, gt, M, R, V, pad[idx], mpu, errs)
+               for idx, gt, M, R, V in groups]
+    # USD reads a sphere at a time: warnings up to the first sphere that fails, then its error
+    first = S
+    for (idx, *_), ck in zip(groups, checked):
+        bad = np.flatnonzero(ck["first_bad"] < ck["kind"].shape[0])
+        if bad.size:
+            first = min(first, int(idx[bad].min()))
+    warned = np.zeros(S, bool)
+    for (idx, *_), ck in zip(groups, checked):
+        warned[idx] = ck["warn"]
+    for s in np.flatnonzero(warned[:first + 1]).tolist():
+        warn(f"{names[s]}: non-uniform scale makes an ellipsoid; using its bounding sphere")
+    if first < S:
+        g = 0 if not varying[first] else 1
+        idx, gt = groups[g][0], groups[g][1]
+        j = int(np.searchsorted(idx, first))
+        ck = checked[g]
+        f = int(ck["first_bad"][j])
+        raise _sample_error(names[first], float(gt[f]), int(ck["kind"][f, j]),
+                            float(groups[g][3][f, j]), ck["centers"][f, j], ck["radii"][f, j],
+                            mpu, errs.get((first, float(gt[f]))))
+    still = ~varying
+    still_c, still_r = np.zeros((S, 3)), np.zeros(S)
+    still_c[si], still_r[si] = checked[0]["centers"][0], checked[0]["radii"][0]
+    return SphereSet(names=names, n_frames=F, still=still, still_centers=still_c,
+                     still_radii=still_r, moving_index=mi,
+                     moving_centers=checked[1]["centers"], moving_radii=checked[1]["radii"])
+
+
+class _Sphere:
+    """One sphere prim found by :func:`_find_spheres`: what might vary (its own radius,
+    xformOps or visibility, or an ancestor's transform or visibility) and its padding."""
+
+    __slots__ = ("prim", "path", "parent", "authored", "radius", "padding", "r_vary",
+                 "x_vary", "v_vary")
+
+
+class _Parent:
+    """What the spheres under one parent prim share (computed once per parent)."""
+
+    __slots__ = ("prim", "x_vary", "v_vary", "skel_root", "invisible")
+
+    def __init__(self, prim, vary_memo, vis_memo):
+        from pxr import UsdSkel
+
+        self.prim = prim
+        self.x_vary = _xform_might_vary(prim, vary_memo)
+        self.v_vary = _vis_might_vary(prim, vis_memo)
+        root = None if prim.IsPseudoRoot() else UsdSkel.Root.Find(prim)
+        self.skel_root = root if root else None
+        self.invisible = None  # at the first time, filled by _visible_once
+
+
+def _find_spheres(stage, roots, skip_prims, warn) -> list:
+    """Enabled, unskinned sphere prims in traversal order (:class:`_Sphere`).
+
+    One ``Usd.PrimRange`` over the stage; subtrees outside every root (and not above
+    one) and subtrees of ``skip_prims`` are pruned. What spheres share with their
+    siblings (ancestors' animation and visibility, the SkelRoot) is looked up once per
+    parent; a sphere's own attributes are asked about only when authored.
+    """
+    from pxr import Usd, UsdGeom
+
+    from .settings import OBSTACLE_ENABLED, OBSTACLE_PADDING, obstacle_settings
+
+    skip = [str(s) for s in skip_prims]
+    roots = [str(r) for r in roots] if roots else []
+    inside = [r.rstrip("/") + "/" for r in roots]
+    sphere_type = UsdGeom.Sphere
+    Xformable = UsdGeom.Xformable
+    out, skin_caches, parents, vary_memo, vis_memo = [], {}, {}, {}, {}
+    it = iter(Usd.PrimRange.Stage(stage, _predicate()))
+    for prim in it:
+        if skip or roots:
+            path = str(prim.GetPath())
+            if any(path == s or path.startswith(s + "/") for s in skip):
+                it.PruneChildren()
+                continue
+            if roots and not any(path == r or path.startswith(i) for r, i in zip(roots, inside)):
+                if not any(i.startswith(path + "/") for i in inside):
+                    it.PruneChildren()  # neither inside a root nor above one
+                continue
+        if not prim.IsA(sphere_type):
             continue
-        path = str(prim.GetPath())
-        if roots and not any(path == r or path.startswith(r.rstrip("/") + "/") for r in roots):
-            continue
-        if any(path == s or path.startswith(s + "/") for s in skip_prims):
-            continue
-        if _is_skinned(prim, skin_caches):
+        sdf_path = prim.GetPath()
+        path = str(sdf_path)
+        pkey = sdf_path.GetParentPath()
+        parent = parents.get(pkey)
+        if parent is None:
+            parent = parents[pkey] = _Parent(prim.GetParent(), vary_memo, vis_memo)
+        if parent.skel_root is not None and _is_skinned(prim, skin_caches, parent.skel_root):
             warn(f"{path}: skinned by a skeleton (part of a character), not an obstacle")
             continue
-        enabled, padding = obstacle_settings(prim)
-        if not enabled:
-            continue
-        spheres.append((prim, padding))
-    F, S = len(times), len(spheres)
-    still = np.ones(S, bool)
-    still_c, still_r = np.zeros((S, 3)), np.zeros(S)
-    moving = []  # ((F,3) centres, (F,) radii) of each varying sphere
-    vary_memo, vis_memo = {}, {}  # per ancestor path: siblings share their parents' answer
-    for s, (prim, padding) in enumerate(spheres):
-        path = str(prim.GetPath())
-        sphere = UsdGeom.Sphere(prim)
-        rattr = sphere.GetRadiusAttr()
-        varying = rattr.ValueMightBeTimeVarying() or _xform_might_vary(prim, vary_memo) or \
-            _vis_might_vary(prim, vis_memo)
-        sample_times = times if varying else times[:1]
-        centers = np.zeros((len(sample_times), 1, 3))
-        radii = np.zeros((len(sample_times), 1))
-        warned = False
-        for f, t in enumerate(sample_times):
-            tc = Usd.TimeCode(t)
-            r = rattr.Get(tc)
-            try:
-                r = 1.0 if r is None else float(r)
-            except (TypeError, ValueError):
-                raise ObstacleError(f"{path}: sphere radius {r!r} at time {t:g} is not a number; "
-                                    "fix the radius or leave the sphere out with --obstacles") \
-                    from None
-            if not math.isfinite(r) or r <= 0:
-                raise ObstacleError(f"{path}: sphere radius {r:g} at time {t:g} must be a positive "
-                                    "finite number; fix the radius or leave the sphere out with "
-                                    "--obstacles")
-            try:
-                M = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc),
-                             dtype=np.float64)
-            except Exception as exc:  # noqa: BLE001 - Tf.ErrorException: e.g. a bad xformOpOrder
-                raise ObstacleError(f"{path}: USD cannot compute the sphere's transform at time "
-                                    f"{t:g} ({_squash(_tf_detail(exc))}); fix its xformOps or "
-                                    "leave the sphere out with --obstacles") from None
-            if not np.isfinite(M).all():
-                raise ObstacleError(f"{path}: non-finite (NaN or inf) transform at time {t:g}; fix "
-                                    "its xformOps or leave the sphere out with --obstacles")
-            # singular values: the ellipsoid's semi-axes per unit radius, also under shear
-            # (a non-uniform parent scale of a rotated sphere)
-            smin, smax = _scale_range(M[:3, :3])
-            if smin <= 1e-12 * max(smax, 1e-300):
-                raise ObstacleError(f"{path}: degenerate (zero) scale at time {t:g}; fix its "
-                                    "xformOps or leave the sphere out with --obstacles")
-            if (smax - smin) > 1e-6 * smax and not warned:
-                warn(f"{path}: non-uniform scale makes an ellipsoid; using its bounding sphere")
-                warned = True
-            visible = UsdGeom.Imageable(prim).ComputeVisibility(tc) != UsdGeom.Tokens.invisible
-            c = M[3, :3] * mpu
-            rad = (r * smax * mpu + padding) if visible else 0.0
-            centers[f, 0], radii[f, 0] = c, rad
-            cmax = max(abs(v) for v in c.tolist())
-            if not (math.isfinite(cmax) and math.isfinite(rad)) or cmax > _FAR or rad > _FAR:
-                raise ObstacleError(f"{path}: the sphere at time {t:g} is {radii[f, 0]:.3g} m "
-                                    f"wide at {np.abs(centers[f, 0]).max():.3g} m from the "
-                                    f"origin (metersPerUnit {mpu:g}); check metersPerUnit, the "
-                                    "radius and the xformOps")
-        if varying:
-            still[s] = False
-            moving.append((centers[:, 0], radii[:, 0]))
+        authored = prim.GetAuthoredPropertyNames()
+        if OBSTACLE_ENABLED in authored or OBSTACLE_PADDING in authored:
+            enabled, padding = obstacle_settings(prim)
+            if not enabled:
+                continue
         else:
-            still_c[s], still_r[s] = centers[0, 0], radii[0, 0]
-    mi = np.flatnonzero(~still)
-    mc = np.stack([c for c, _ in moving], axis=1) if moving else np.zeros((F, 0, 3))
-    mr = np.stack([r for _, r in moving], axis=1) if moving else np.zeros((F, 0))
-    return SphereSet(names=[str(p.GetPath()) for p, _ in spheres], n_frames=F, still=still,
-                     still_centers=still_c, still_radii=still_r, moving_index=mi,
-                     moving_centers=mc, moving_radii=mr)
+            padding = 0.0  # nothing authored: the defaults (enabled, no padding)
+        sp = _Sphere()
+        sp.prim, sp.path, sp.parent, sp.authored, sp.padding = prim, path, parent, authored, padding
+        # not authored: the schema's fallback (radius 1, no ops, inherited), which is still
+        sp.radius = prim.GetAttribute("radius") if "radius" in authored else None
+        sp.r_vary = sp.radius is not None and sp.radius.ValueMightBeTimeVarying()
+        sp.x_vary = parent.x_vary or ("xformOpOrder" in authored and
+                                      Xformable(prim).TransformMightBeTimeVarying())
+        sp.v_vary = parent.v_vary or ("visibility" in authored and
+                                      prim.GetAttribute("visibility").ValueMightBeTimeVarying())
+        out.append(sp)
+    return out
+
+
+def _world_matrices(xc, found, ids, t, errs, failed=None) -> np.ndarray:
+    """``(len(ids),4,4)`` local-to-world matrices from one ``XformCache`` (at time ``t``);
+    a sphere USD cannot compute is NaN and its error goes to ``errs[(sphere, t)]``."""
+    from pxr import Gf, Vt
+
+    mats = []
+    for s in ids.tolist():
+        try:
+            mats.append(xc.GetLocalToWorldTransform(found[s].prim))
+        except Exception as exc:  # noqa: BLE001 - Tf.ErrorException: e.g. a bad xformOpOrder
+            errs[(s, t)] = ("transform", exc)
+            if failed is not None:
+                failed.add(s)
+            mats.append(Gf.Matrix4d(float("nan")))
+    if not mats:
+        return np.zeros((0, 4, 4))
+    return np.array(Vt.Matrix4dArray(mats), dtype=np.float64).reshape(-1, 4, 4)
+
+
+def _radii(found, ids, tc, t, errs) -> np.ndarray:
+    """Radius (stage units) of spheres ``ids`` at ``tc``; see :func:`_radius_value`."""
+    out = np.empty(len(ids))
+    for k, s in enumerate(ids.tolist()):
+        attr = found[s].radius
+        out[k] = 1.0 if attr is None else _radius_value(attr.Get(tc), s, t, errs)
+    return out
+
+
+def _radius_value(r, s, t, errs) -> float:
+    """An authored radius as a float (the schema's 1 when none); NaN where it is not a
+    number (the value goes to ``errs[(s, t)]``)."""
+    try:
+        return 1.0 if r is None else float(r)
+    except (TypeError, ValueError):
+        errs[(s, t)] = ("radius", r)
+        return float("nan")
+
+
+def _visible_once(found, ids, tc) -> np.ndarray:
+    """Computed visibility of spheres ``ids`` at ``tc``, as ``UsdGeomImageable::ComputeVisibility``
+    (invisible if the prim or an ancestor says so), each parent's computed once."""
+    from pxr import UsdGeom
+
+    inv = UsdGeom.Tokens.invisible
+    out = np.ones(len(ids), bool)
+    for k, s in enumerate(ids.tolist()):
+        sp = found[s]
+        if "visibility" in sp.authored and sp.prim.GetAttribute("visibility").Get(tc) == inv:
+            out[k] = False
+            continue
+        p = sp.parent
+        if p.invisible is None:
+            p.invisible = (not p.prim.IsPseudoRoot() and
+                           UsdGeom.Imageable(p.prim).ComputeVisibility(tc) == inv)
+        out[k] = not p.invisible
+    return out
+
+
+# failure kinds of one sample, in the order they are checked
+_OK, _R_TYPE, _R_VALUE, _TX_ERROR, _TX_NONFINITE, _TX_DEGENERATE, _FAR_OUT = range(7)
+
+
+def _check_samples(idx, gt, M, R, V, pad, mpu, errs) -> dict:
+    """Check and convert ``(n,k)`` samples of the spheres ``idx`` at times ``gt``.
+
+    Returns ``kind`` (n,k) (``_OK`` or the first check failed), ``first_bad`` (k,) (first
+    failing sample per sphere, n if none), ``warn`` (k,) (a non-uniform scale met before
+    or at the first failure), ``centers`` (n,k,3) and ``radii`` (n,k) in meters.
+    """
+    n, k = R.shape
+    rtype, txe = np.zeros((n, k), bool), np.zeros((n, k), bool)
+    if errs:
+        col = {int(s): j for j, s in enumerate(idx.tolist())}
+        row = {float(t): f for f, t in enumerate(gt.tolist())}
+        for (s, t), (what, _) in errs.items():
+            j, f = col.get(s), row.get(t)
+            if j is not None and f is not None:
+                (rtype if what == "radius" else txe)[f, j] = True
+    rv = ~rtype & (~np.isfinite(R) | ~(R > 0))
+    kind = np.zeros((n, k), np.int8)
+    kind[txe] = _TX_ERROR
+    kind[rv] = _R_VALUE
+    kind[rtype] = _R_TYPE
+    fill = kind == _OK
+    fin = np.isfinite(M).all(axis=(2, 3))
+    kind[fill & ~fin] = _TX_NONFINITE
+    fill &= fin
+    smin, smax = _scale_ranges(np.where(fill[..., None, None], M, 0.0)[..., :3, :3])
+    deg = fill & (smin <= 1e-12 * np.maximum(smax, 1e-300))
+    kind[deg] = _TX_DEGENERATE
+    fill &= ~deg
+    nonuni = fill & ((smax - smin) > 1e-6 * smax)
+    with np.errstate(over="ignore", invalid="ignore"):
+        C = M[..., 3, :3] * mpu
+        rad = np.where(V, R * smax * mpu + pad, 0.0)
+        cmax = np.abs(C).max(axis=-1)
+    far = fill & (~(np.isfinite(cmax) & np.isfinite(rad)) | (cmax > _FAR) | (rad > _FAR))
+    kind[far] = _FAR_OUT
+    bad = kind != _OK
+    first_bad = np.where(bad.any(axis=0), bad.argmax(axis=0), n)
+    upto = np.arange(n)[:, None] <= first_bad[None, :]
+    return {"kind": kind, "first_bad": first_bad, "warn": (nonuni & upto).any(axis=0),
+            "centers": C, "radii": rad}
+
+
+def _sample_error(path, t, kind, r, c, rad, mpu, err) -> ObstacleError:
+    """The error of one failed sample (``kind`` as :func:`_check_samples`)."""
+    if kind == _R_TYPE:
+        return ObstacleError(f"{path}: sphere radius {err[1]!r} at time {t:g} is not a number; "
+                             "fix the radius or leave the sphere out with --obstacles")
+    if kind == _R_VALUE:
+        return ObstacleError(f"{path}: sphere radius {r:g} at time {t:g} must be a positive "
+                             "finite number; fix the radius or leave the sphere out with "
+                             "--obstacles")
+    if kind == _TX_ERROR:
+        return ObstacleError(f"{path}: USD cannot compute the sphere's transform at time "
+                             f"{t:g} ({_squash(_tf_detail(err[1]))}); fix its xformOps or "
+                             "leave the sphere out with --obstacles")
+    if kind == _TX_NONFINITE:
+        return ObstacleError(f"{path}: non-finite (NaN or inf) transform at time {t:g}; fix "
+                             "its xformOps or leave the sphere out with --obstacles")
+    if kind == _TX_DEGENERATE:
+        return ObstacleError(f"{path}: degenerate (zero) scale at time {t:g}; fix its "
+                             "xformOps or leave the sphere out with --obstacles")
+    return ObstacleError(f"{path}: the sphere at time {t:g} is {rad:.3g} m wide at "
+                         f"{np.abs(c).max():.3g} m from the origin (metersPerUnit {mpu:g}); "
+                         "check metersPerUnit, the radius and the xformOps")
+
+
+def _scale_ranges(A: np.ndarray):
+    """:func:`_scale_range` of every ``(...,3,3)`` matrix at once (the same arithmetic)."""
+    shape = A.shape[:-2]
+    A = A.reshape(-1, 3, 3)
+    r0, r1, r2 = A[:, 0], A[:, 1], A[:, 2]
+
+    def dot(u, v):
+        return u[:, 0] * v[:, 0] + u[:, 1] * v[:, 1] + u[:, 2] * v[:, 2]
+
+    d = np.stack([dot(r0, r0), dot(r1, r1), dot(r2, r2)], axis=1)
+    top = d.max(axis=1) if len(d) else np.zeros(0)
+    off = np.maximum(np.maximum(np.abs(dot(r0, r1)), np.abs(dot(r0, r2))), np.abs(dot(r1, r2)))
+    uni = (top > 0) & (off <= 1e-12 * top) & (d.min(axis=1) >= top * (1 - 1e-12)) \
+        if len(d) else np.zeros(0, bool)
+    smin = np.sqrt(np.where(uni, top, 0.0))
+    smax = smin.copy()
+    rest = np.flatnonzero(~uni)
+    if rest.size:
+        sv = np.linalg.svd(A[rest], compute_uv=False)
+        smin[rest], smax[rest] = sv.min(axis=1), sv.max(axis=1)
+    return smin.reshape(shape), smax.reshape(shape)
 
 
 def _scale_range(A: np.ndarray):
@@ -166,11 +420,12 @@ def _scale_range(A: np.ndarray):
     return float(sv.min()), float(sv.max())
 
 
-def _is_skinned(prim, caches: dict) -> bool:
-    """A gprim UsdSkel skins (moves with a skeleton), as UsdSkel's own skinning query says."""
+def _is_skinned(prim, caches: dict, root=None) -> bool:
+    """A gprim UsdSkel skins (moves with a skeleton), as UsdSkel's own skinning query says
+    (``root``: the prim's SkelRoot when already known)."""
     from pxr import UsdSkel
 
-    root = UsdSkel.Root.Find(prim)
+    root = root or UsdSkel.Root.Find(prim)
     if not root:
         return False
     key = str(root.GetPrim().GetPath())
