@@ -141,3 +141,38 @@ def test_best_effort_notes_are_per_window():
     notes = window_notes(pen, wins, times, 0.01, 9)
     assert len(notes) == 2 and "outside the deformed windows" in notes[1]
     assert "3.0 cm" in notes[1] and "after 9 iterations" in notes[1]
+
+
+def test_direct_and_kd_tree_still_tests_agree(monkeypatch):
+    """Small sets of still spheres are tested against every chunk box directly (no
+    scipy.spatial import); large ones through a cKDTree: the same spheres either way."""
+    from usdlattice.solve import broadphase
+
+    rng = np.random.default_rng(5)
+    for S, F in ((3, 40), (400, 60), (3000, 200)):
+        P = rng.normal(scale=0.3, size=(F, 10, 3)) + np.linspace(0, 3, F)[:, None, None] * [1, 0, 0]
+        C = rng.uniform(-4, 7, size=(S, 3))
+        R = rng.uniform(0.05, 0.4, size=S)
+        lo, hi = chunk_bounds(P, 8)
+        got = {}
+        for pairs in (0, 10 ** 12):
+            monkeypatch.setattr(broadphase, "DIRECT_PAIRS", pairs)
+            got[pairs] = broadphase._near_still(C, R, lo, hi, 0.4)
+        np.testing.assert_array_equal(got[0], got[10 ** 12])
+        assert 0 < got[0].size < S or S == 3
+
+
+def test_a_few_still_spheres_do_not_import_scipy_spatial():
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np\n"
+            "from usdlattice.solve.broadphase import SphereSet\n"
+            "s = SphereSet(names=['/a', '/b'], n_frames=30, still=np.ones(2, bool),\n"
+            "              still_centers=np.array([[0., 1, 0], [9, 9, 9]]), still_radii=np.ones(2),\n"
+            "              moving_index=np.zeros(0, int), moving_centers=np.zeros((30, 0, 3)),\n"
+            "              moving_radii=np.zeros((30, 0)))\n"
+            "assert list(s.near(np.zeros((30, 4, 3)), 0.5)) == [0]\n"
+            "print('scipy.spatial' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

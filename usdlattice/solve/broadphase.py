@@ -146,8 +146,22 @@ def _box_distance(c, lo, hi):
     return np.linalg.norm(np.maximum(np.maximum(lo - c, c - hi), 0.0), axis=-1)
 
 
+#: Up to this many (sphere, chunk) pairs the still spheres are tested against every chunk
+#: box directly (blocks of NumPy, the same test): no KD-tree to build, and no
+#: ``scipy.spatial`` to import (60-100 ms of a fresh process).
+DIRECT_PAIRS = 1_000_000
+
+
 def _near_still(C, R, lo, hi, reach):
     """Indices into ``C`` of still spheres within ``reach`` of any chunk box."""
+    if len(C) * len(lo) <= DIRECT_PAIRS:
+        hit = np.zeros(len(C), bool)
+        step = max(1, 65536 // max(len(lo), 1))
+        for s0 in range(0, len(C), step):  # bounded temporaries
+            c = C[s0:s0 + step, None, :]
+            d = _box_distance(c, lo[None], hi[None])
+            hit[s0:s0 + step] = (d - R[s0:s0 + step, None] <= reach).any(axis=1)
+        return np.flatnonzero(hit)
     from scipy.spatial import cKDTree
 
     tree = cKDTree(C)
