@@ -288,7 +288,7 @@ def main(argv=None) -> int:
     if a.cost_only:
         import bench_cost
 
-        return bench_cost.main(["--quick"] if a.quick else [])
+        return bench_cost.main(["--quick"] if a.quick else ["--runs", str(a.runs)])
     if not a.skip_arap:
         try:
             import bench_arap
@@ -337,7 +337,7 @@ def main(argv=None) -> int:
         import bench_cost
 
         print()
-        bench_cost.main(["--quick"] if a.quick else [])
+        bench_cost.main(["--quick"] if a.quick else ["--runs", str(a.runs)])
     return 0
 
 

@@ -50,7 +50,30 @@ def apply(shot: Path, out: Path, extra=()):
     wall, rss = run_rss(cmd)
     r = json.loads(rep.read_text())
     return {"wall": wall, "rss": rss, "sk": r["skeletons"][0], "total": r["timings_s"]["total"],
+            "open": r["timings_s"].get("open", 0.0),
             "deformed": out / f"{shot.stem}.deformed.usda"}
+
+
+def runs_of(shots_outs, runs: int):
+    """``runs`` fresh-process applies of every ``(shot, out, extra)``, interleaved round by
+    round (so a slow spell of the shared machine hits every row alike). Returns, per
+    shot, the median-wall run's dict plus ``walls``/``totals`` (every run)."""
+    got = [[] for _ in shots_outs]
+    for _ in range(runs):
+        for k, (shot, out, extra) in enumerate(shots_outs):
+            got[k].append(apply(shot, out, extra))
+    return [_median_run(rs) for rs in got]
+
+
+def _median_run(rs):
+    walls = [r["wall"] for r in rs]
+    i = int(np.argsort(walls)[(len(walls) - 1) // 2])
+    r = dict(rs[i])
+    r["walls"], r["totals"] = walls, [x["total"] for x in rs]
+    r["wall"], r["total"] = float(np.median(walls)), float(np.median(r["totals"]))
+    r["work"] = float(np.median([x["total"] - x["open"] for x in rs]))
+    r["rss"] = max(x["rss"] for x in rs)
+    return r
 
 
 def joints(path):
@@ -67,15 +90,22 @@ def _row(name, frames, r, base=None):
     pen = sk["penetration_m"]
     ratio = f"{r['wall'] / base['wall']:.2f}" if base else "1"
     return (f"| {name} | {frames} | {sk['lattice'].get('windows', 1)} | {sk['iterations']} | "
-            f"{r['wall']:.2f} | {ratio} | {r['total']:.2f} | {1000 * r['total'] / frames:.2f} | "
+            f"{r['wall']:.2f} | {min(r['walls']):.2f}–{max(r['walls']):.2f} | {ratio} | "
+            f"{r['total']:.2f} | {1000 * r['total'] / frames:.2f} | "
+            f"{1000 * r['work'] / frames:.2f} | "
             f"{r['rss']:.0f} | {100 * pen['before']['max']:.1f} → {100 * pen['after']['max']:.2f} |")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true",
-                    help="frames rows up to 8x only, no dense take, reference on two shots")
+                    help="frames rows up to 8x only, no dense take, reference on two shots, "
+                         "one run per row unless --runs")
+    ap.add_argument("--runs", type=int, default=None,
+                    help="fresh-process runs per row, interleaved; medians (default 3, "
+                         "--quick 1)")
     a = ap.parse_args(argv)
+    runs = a.runs or (1 if a.quick else 3)
     from longtake import write_far_spheres, write_repeated
 
     walk = SHOTS / "walk_still_sphere.usda"
@@ -87,57 +117,106 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         print("## Cost with the work (fresh processes, `--jobs 1`)\n")
         print("Generated from the shared shots by `scripts/longtake.py` in a temporary folder; "
-              "ratio = wall over the first row of its group; per frame = in-process total "
-              "over frames.\n")
-        print("| shot | frames | windows | iterations | wall (s) | ratio | in-process (s) "
-              "| per frame (ms) | peak RSS (MB) | pen. max before → after (cm) |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+              f"{runs} run(s) per row, interleaved round by round; wall and in-process total "
+              "are medians; ratio = median wall over the first row's of its group; per frame "
+              "= median in-process total over frames; peak RSS the largest of the runs.\n")
+        print("| shot | frames | windows | iterations | wall (s) | wall range (s) | ratio "
+              "| in-process (s) | per frame (ms) | per frame without `open` (ms) "
+              "| peak RSS (MB) | pen. max before → after (cm) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
         reps = (1, 2, 4, 8) if a.quick else (1, 2, 4, 8, 16)
-        base = None
-        for k in reps:
-            shot = write_repeated(walk, tmp / f"walk_x{k}.usda", k)
-            r = apply(shot, tmp / f"o_walk{k}")
-            print(_row(f"walk ×{k}", r["sk"]["frames"], r, base), flush=True)
-            base = base or r
+        shots = [(write_repeated(walk, tmp / f"walk_x{k}.usda", k), tmp / f"o_walk{k}", ())
+                 for k in reps]
+        rows = runs_of(shots, runs)
+        for k, r in zip(reps, rows):
+            print(_row(f"walk ×{k}", r["sk"]["frames"], r, rows[0] if k > 1 else None),
+                  flush=True)
+        per_frame = [1000 * r["total"] / r["sk"]["frames"] for r in rows]
+        per_work = [1000 * r["work"] / r["sk"]["frames"] for r in rows]
         if not a.quick:
             single = write_repeated(walk, tmp / "dense_x1.usda", 1, (46, 148))
             dense = write_repeated(walk, tmp / "dense_x32.usda", 32, (46, 148))
-            r1 = apply(single, tmp / "o_d1")
+            r1, r32 = runs_of([(single, tmp / "o_d1", ()), (dense, tmp / "o_d32", ())], runs)
             print(_row("walk 46–148 ×1", r1["sk"]["frames"], r1), flush=True)
-            r32 = apply(dense, tmp / "o_d32")
             print(_row("walk 46–148 ×32", r32["sk"]["frames"], r32, r1), flush=True)
         far = write_far_spheres(kick, tmp / "kick_far.usda", n=5000, min_dist=3.0)
-        r2 = apply(kick, tmp / "o_k2")
+        r2, rf = runs_of([(kick, tmp / "o_k2", ()), (far, tmp / "o_kf", ())], runs)
         print(_row("kick, 2 spheres", r2["sk"]["frames"], r2), flush=True)
-        rf = apply(far, tmp / "o_kf")
         print(_row("kick, 2 + 5000 far spheres", rf["sk"]["frames"], rf, r2), flush=True)
         dev = float(np.abs(joints(r2["deformed"]) - joints(rf["deformed"])).max())
-        print(f"\nkick with 5000 far spheres vs its 2-sphere twin: joints differ by {dev:.1e} m "
-              "at most.\n")
+        rounds = [f / t for f, t in zip(rf["walls"], r2["walls"])]
+        lo_f, hi_f = min(per_frame), max(per_frame)
+        lo_w, hi_w = min(per_work), max(per_work)
+        print(f"\nCost per frame, walk ×1 → ×{reps[-1]} ({rows[0]['sk']['frames']} → "
+              f"{rows[-1]['sk']['frames']} frames, medians of {runs}): in-process total "
+              f"{lo_f:.2f}–{hi_f:.2f} ms, largest over smallest {hi_f / lo_f:.2f}; without the "
+              f"report's `open` stage (the one-off `pxr.Usd` import and stage open, "
+              f"{min(r['open'] for r in rows):.2f}–{max(r['open'] for r in rows):.2f} s) "
+              f"{lo_w:.2f}–{hi_w:.2f} ms, largest over smallest {hi_w / lo_w:.2f} "
+              "(goal: flat within 25 %).")
+        print(f"\nKick with 5000 far spheres vs its 2-sphere twin: {rf['wall'] / r2['wall']:.2f}× "
+              f"(median walls; per round {', '.join(f'{x:.2f}' for x in rounds)}; goal ≤ 1.3×); "
+              f"joints differ by {dev:.1e} m at most (goal ≤ 1e-6 m).\n")
 
         print("## Whole `apply` against a straightforward libigl single pass\n")
         print("`benchmarks/igl_reference.py`: the paper's pass as a user would write it (pxr "
               "reads per frame, per-frame constraint loops, `igl.arap`, a per-frame refit, "
-              "the rotations written back); both in fresh processes, same run.\n")
+              "the rotations written back); both in fresh processes (process start and "
+              f"imports counted for both), {runs} run(s) each, reference and `apply` "
+              "alternating; medians.\n")
         print("| shot | reference (s) | reference pen. after (cm) | `apply` (s) "
-              "| `apply` pen. after (cm) | ratio |")
-        print("|---|---|---|---|---|---|")
+              "| `apply` pen. after (cm) | ratio | worst round |")
+        print("|---|---|---|---|---|---|---|")
         shots = sorted(SHOTS.glob("*.usda"))
         if a.quick:
             shots = [walk, kick]
         for shot in shots:
             ref_out = tmp / f"ref_{shot.stem}.usda"
-            t_ref, _ = run_rss([sys.executable, str(ROOT / "benchmarks" / "igl_reference.py"),
+            t_ref, ours = [], []
+            for _ in range(runs):
+                t, _ = run_rss([sys.executable, str(ROOT / "benchmarks" / "igl_reference.py"),
                                 str(shot), str(ref_out)])
+                t_ref.append(t)
+                ours.append(apply(shot, tmp / f"o_{shot.stem}"))
             ev = subprocess.run([sys.executable, "-m", "usdlattice", "evaluate", str(shot),
                                  str(ref_out), "--json"], capture_output=True, text=True)
             ref_pen = json.loads(ev.stdout)["skeletons"][0]["penetration_m"]["after"]["max"] \
                 if ev.returncode == 0 else float("nan")
-            r = apply(shot, tmp / f"o_{shot.stem}")
-            print(f"| {shot.stem} | {t_ref:.2f} | {100 * ref_pen:.1f} | {r['wall']:.2f} | "
-                  f"{100 * r['sk']['penetration_m']['after']['max']:.2f} | "
-                  f"{r['wall'] / t_ref:.2f} |", flush=True)
+            r = _median_run(ours)
+            ratios = [o["wall"] / t for o, t in zip(ours, t_ref)]
+            print(f"| {shot.stem} | {np.median(t_ref):.2f} | {100 * ref_pen:.1f} | "
+                  f"{r['wall']:.2f} | {100 * r['sk']['penetration_m']['after']['max']:.2f} | "
+                  f"{r['wall'] / np.median(t_ref):.2f} | {max(ratios):.2f} |", flush=True)
+        _startup_table(walk, tmp, runs)
     return 0
+
+
+def _startup_table(shot: Path, tmp: Path, runs: int):
+    """What a fresh process costs before any work: the interpreter, the imports a run
+    needs, and the rest of the wall (``apply``'s in-process total and the exit)."""
+    imports = ("import numpy, scipy.linalg, scipy.sparse, igl; "
+               "from pxr import Usd, UsdGeom, UsdSkel, Sdf, Gf, Vt")
+    ours = ("import usdlattice.cli, usdlattice.apply, usdlattice.usd.read, usdlattice.usd.write, "
+            "usdlattice.usd.scene, usdlattice.usd.skin, usdlattice.qa.evaluate; "
+            "from pxr import Usd, UsdGeom, UsdSkel, Sdf, Gf, Vt")
+    rows = {"python -c pass": [sys.executable, "-c", "pass"],
+            "import numpy": [sys.executable, "-c", "import numpy"],
+            "import numpy + pxr (Usd, UsdGeom, UsdSkel, Sdf, Gf, Vt)":
+                [sys.executable, "-c", "import numpy; from pxr import Usd, UsdGeom, UsdSkel, "
+                                       "Sdf, Gf, Vt"],
+            "… + scipy.linalg, scipy.sparse, igl (the reference's and ours' libraries)":
+                [sys.executable, "-c", imports],
+            "every usdlattice module an `apply` imports": [sys.executable, "-c", ours]}
+    got = {k: [] for k in rows}
+    for _ in range(max(runs, 3)):
+        for k, cmd in rows.items():
+            got[k].append(run_rss(cmd)[0])
+    print(f"\nFresh-process floor on this machine (wall, median of {max(runs, 3)}):\n")
+    print("| process | wall (s) |")
+    print("|---|---|")
+    for k, v in got.items():
+        print(f"| {k} | {np.median(v):.2f} |")
+    print()
 
 
 if __name__ == "__main__":
