@@ -9,7 +9,8 @@ all of them.
 The body's motion is cut into chunks of ``BROADPHASE_CHUNK`` frames; each chunk's
 bounds are the box of all joints over its frames. Still spheres (one centre for the
 whole clip, the common case) sit in a :class:`scipy.spatial.cKDTree` queried once
-per chunk; moving spheres are tested chunk by chunk against their own swept boxes.
+per chunk (up to :data:`DIRECT_PAIRS` sphere-chunk pairs they are tested against
+every chunk box directly, the same test without the tree); moving spheres are tested chunk by chunk against their own swept boxes.
 Memory is ``O(frames x joints + still spheres + frames x moving spheres)``, and the
 dense ``(F,S,3)`` arrays are built for the near spheres only (:meth:`SphereSet.take`).
 
