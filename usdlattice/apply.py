@@ -14,11 +14,29 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from typing import TYPE_CHECKING
+
 from . import __version__
 from . import constants as K
-from usdlattice.methods import Settings, deform
 from .errors import AlreadyDeformedError, OutputError, SettingsError
-from usdlattice.qa.metrics import evaluate
+
+if TYPE_CHECKING:  # the methods (and SciPy under them) load when a job runs, not on import
+    from usdlattice.methods import Settings
+
+
+def deform(motion, obstacles, settings, anim_to_skel=None, progress=None):
+    """:func:`usdlattice.methods.deform`, imported when first called: ``usdlattice --help``,
+    ``evaluate`` and usage errors do not load the methods and SciPy."""
+    from usdlattice.methods import deform as _deform
+
+    return _deform(motion, obstacles, settings, anim_to_skel, progress)
+
+
+def evaluate(*args, **kwargs):
+    """:func:`usdlattice.qa.metrics.evaluate`, imported when first called."""
+    from usdlattice.qa.metrics import evaluate as _evaluate
+
+    return _evaluate(*args, **kwargs)
 
 
 @dataclass
@@ -120,6 +138,8 @@ def _settings_for(sd, opts: Options, warn) -> tuple:
                method=opts.method, max_iterations=opts.max_iterations, ground=opts.ground,
                rom_margin=opts.rom_margin)
     eff = resolve(cli, authored)
+    from usdlattice.methods import Settings
+
     s = Settings(solver=opts.solver, max_vertices=opts.max_vertices, jobs=opts.jobs)
     for k in ("cell_size", "body_radius", "margin", "method", "max_iterations", "rom_margin"):
         if eff.get(k) is not None:
