@@ -192,26 +192,23 @@ def main(argv=None) -> int:
 
 
 def _startup_table(shot: Path, tmp: Path, runs: int):
-    """What a fresh process costs before any work: the interpreter, the imports a run
-    needs, and the rest of the wall (``apply``'s in-process total and the exit)."""
-    imports = ("import numpy, scipy.linalg, scipy.sparse, igl; "
-               "from pxr import Usd, UsdGeom, UsdSkel, Sdf, Gf, Vt")
-    ours = ("import usdlattice.cli, usdlattice.apply, usdlattice.usd.read, usdlattice.usd.write, "
-            "usdlattice.usd.scene, usdlattice.usd.skin, usdlattice.qa.evaluate; "
-            "from pxr import Usd, UsdGeom, UsdSkel, Sdf, Gf, Vt")
-    rows = {"python -c pass": [sys.executable, "-c", "pass"],
-            "import numpy": [sys.executable, "-c", "import numpy"],
-            "import numpy + pxr (Usd, UsdGeom, UsdSkel, Sdf, Gf, Vt)":
-                [sys.executable, "-c", "import numpy; from pxr import Usd, UsdGeom, UsdSkel, "
-                                       "Sdf, Gf, Vt"],
-            "… + scipy.linalg, scipy.sparse, igl (the reference's and ours' libraries)":
-                [sys.executable, "-c", imports],
-            "every usdlattice module an `apply` imports": [sys.executable, "-c", ours]}
+    """What a fresh process costs before any work: the interpreter, the libraries, and
+    everything ``apply`` imports before its clock starts (``usdlattice.apply.preload``)."""
+    pxr = "from pxr import Usd, UsdGeom, UsdSkel, Sdf, Gf, Vt"
+    rows = {"python -c pass": "pass",
+            "import numpy": "import numpy",
+            "numpy + pxr (Usd, UsdGeom, UsdSkel, Sdf, Gf, Vt)": f"import numpy; {pxr}",
+            "the reference's libraries: numpy + pxr + igl": f"import numpy, igl; {pxr}",
+            "`apply`'s libraries: numpy + pxr + scipy.linalg + scipy.sparse":
+                f"import numpy, scipy.linalg, scipy.sparse; {pxr}",
+            "everything `apply` imports before its clock (usdlattice.cli, apply.preload())":
+                "import usdlattice.cli, usdlattice.apply; usdlattice.apply.preload()"}
+    n = max(runs, 3)
     got = {k: [] for k in rows}
-    for _ in range(max(runs, 3)):
-        for k, cmd in rows.items():
-            got[k].append(run_rss(cmd)[0])
-    print(f"\nFresh-process floor on this machine (wall, median of {max(runs, 3)}):\n")
+    for _ in range(n):
+        for k, code in rows.items():
+            got[k].append(run_rss([sys.executable, "-c", code])[0])
+    print(f"\nFresh-process floor on this machine (wall, median of {n}):\n")
     print("| process | wall (s) |")
     print("|---|---|")
     for k, v in got.items():

@@ -197,6 +197,18 @@ class _Say:
             self.warn(msg)
 
 
+def preload() -> None:
+    """Import the libraries a job needs (the methods and metrics with SciPy under them,
+    ``pxr.Usd`` and the schemas it reads) before :func:`run` starts its clock: the
+    report's timings count the job, and the imports count as process start, as NumPy's
+    always did. Importing this module stays light (``--help``, ``evaluate``)."""
+    import usdlattice.methods  # noqa: F401
+    import usdlattice.qa.metrics  # noqa: F401
+    from usdlattice.usd import read
+
+    read.preload()
+
+
 def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     """Run the whole ``apply`` job: open and check, then for each skeleton read, settings,
     obstacles, deform and measure; write; report; render.
@@ -215,6 +227,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     dict
         The report (also written to ``opts.report``).
     """
+    preload()
     say = _Say(warn, info_cb)
     t_start = time.perf_counter()
     timings = {}

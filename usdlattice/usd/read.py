@@ -130,6 +130,12 @@ def _first_diag(diags, fallback):
     return fallback
 
 
+def preload() -> None:
+    """Import the pxr modules the readers use (``import usdlattice`` has registered the
+    schema plugin already, so the schema registry sees it); see :func:`usdlattice.apply.preload`."""
+    from pxr import Gf, Sdf, Tf, Usd, UsdGeom, UsdSkel, Vt  # noqa: F401
+
+
 def open_stage(path: str, diagnostics: list | None = None):
     """Open a stage read-only, turning USD failures into :class:`StageError`.
 
