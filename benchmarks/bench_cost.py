@@ -72,6 +72,8 @@ def _median_run(rs):
     r["walls"], r["totals"] = walls, [x["total"] for x in rs]
     r["wall"], r["total"] = float(np.median(walls)), float(np.median(r["totals"]))
     r["work"] = float(np.median([x["total"] - x["open"] for x in rs]))
+    r["opens"] = [x["open"] for x in rs]
+    r["obstacles"] = [x["sk"]["timings_s"].get("obstacles", 0.0) for x in rs]
     r["rss"] = max(x["rss"] for x in rs)
     return r
 
@@ -140,7 +142,10 @@ def main(argv=None) -> int:
             print(_row("walk 46–148 ×1", r1["sk"]["frames"], r1), flush=True)
             print(_row("walk 46–148 ×32", r32["sk"]["frames"], r32, r1), flush=True)
         far = write_far_spheres(kick, tmp / "kick_far.usda", n=5000, min_dist=3.0)
-        r2, rf = runs_of([(kick, tmp / "o_k2", ()), (far, tmp / "o_kf", ())], runs)
+        # the pair whose ratio is a goal: at least 5 rounds (7 s each), the shared machine's
+        # noise is as large as the difference
+        n_kick = runs if a.quick else max(runs, 5)
+        r2, rf = runs_of([(kick, tmp / "o_k2", ()), (far, tmp / "o_kf", ())], n_kick)
         print(_row("kick, 2 spheres", r2["sk"]["frames"], r2), flush=True)
         print(_row("kick, 2 + 5000 far spheres", rf["sk"]["frames"], rf, r2), flush=True)
         dev = float(np.abs(joints(r2["deformed"]) - joints(rf["deformed"])).max())
@@ -150,13 +155,17 @@ def main(argv=None) -> int:
         print(f"\nCost per frame, walk ×1 → ×{reps[-1]} ({rows[0]['sk']['frames']} → "
               f"{rows[-1]['sk']['frames']} frames, medians of {runs}): in-process total "
               f"{lo_f:.2f}–{hi_f:.2f} ms, largest over smallest {hi_f / lo_f:.2f}; without the "
-              f"report's `open` stage (the one-off `pxr.Usd` import and stage open, "
+              f"report's `open` stage (opening the stage, "
               f"{min(r['open'] for r in rows):.2f}–{max(r['open'] for r in rows):.2f} s) "
               f"{lo_w:.2f}–{hi_w:.2f} ms, largest over smallest {hi_w / lo_w:.2f} "
               "(goal: flat within 25 %).")
-        print(f"\nKick with 5000 far spheres vs its 2-sphere twin: {rf['wall'] / r2['wall']:.2f}× "
-              f"(median walls; per round {', '.join(f'{x:.2f}' for x in rounds)}; goal ≤ 1.3×); "
-              f"joints differ by {dev:.1e} m at most (goal ≤ 1e-6 m).\n")
+        ob2, obf = (float(np.median(r["obstacles"])) for r in (r2, rf))
+        op2, opf = (float(np.median(r["opens"])) for r in (r2, rf))
+        print(f"\nKick with 5000 far spheres vs its 2-sphere twin ({n_kick} rounds): "
+              f"{rf['wall'] / r2['wall']:.2f}× (median walls; per round "
+              f"{', '.join(f'{x:.2f}' for x in rounds)}; goal ≤ 1.3×); joints differ by "
+              f"{dev:.1e} m at most (goal ≤ 1e-6 m). In-process, median: the obstacles stage "
+              f"{ob2:.3f} → {obf:.3f} s, the stage open {op2:.3f} → {opf:.3f} s.\n")
 
         print("## Whole `apply` against a straightforward libigl single pass\n")
         print("`benchmarks/igl_reference.py`: the paper's pass as a user would write it (pxr "
