@@ -123,3 +123,16 @@ BROADPHASE_CHUNK = 8
 #: Broad phase: room for the deformation to bring the body nearer a sphere, as a
 #: fraction of the body's height (added to body radius + margin + IDLE_DISTANCE).
 BROADPHASE_MOTION_FRAC = 0.5
+#: Pops left after the solve: one-frame joint accelerations above this many times the
+#: source's largest are low-passed away (solve/depop.py), with these widths in turn (s).
+DEPOP_RATIO = 1.4
+DEPOP_SIGMAS_S = (0.03, 0.06, 0.12, 0.25)
+#: Path detour (solve/path.py): a character travels when its pelvis ends this far (m,
+#: scaled) from where it started; its heading is the pelvis' velocity averaged over
+#: +-DETOUR_HEADING_S; a detour fades in and out over at least DETOUR_MIN_S.
+DETOUR_TRAVEL = 0.5
+DETOUR_HEADING_S = 0.25
+DETOUR_MIN_S = 0.5
+#: A detour is kept only if the moved upper body goes at most this share as deep into
+#: the obstacles (summed over frames) as the source did.
+DETOUR_KEEP = 0.5

@@ -49,10 +49,12 @@ import numpy as np
 from usdlattice import constants as K
 from usdlattice.solve import broadphase
 from usdlattice.solve.arap import precompute_lattice
+from usdlattice.solve.depop import smooth_pops
 from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
                    sphere_gaps)
 from usdlattice.solve.constraints import Targets
-from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree
+from usdlattice.solve.path import trunk_detour
+from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree, swing_offsets
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.limits import Limits, spread_in_time
 from usdlattice.solve.feet import length_scale, planted
@@ -120,6 +122,14 @@ GAIN = 2.0
 LOW_RANK = True
 #: Enforce the clip's own joint limits after every refit (solve/limits.py).
 LIMITS = True
+#: Low-pass the result's offsets around its pops (solve/depop.py).
+DEPOP = True
+DEPOP_IN_LOOP = True
+DEPOP_IK = True
+#: The swing foot carries a moved plant's offset to the next plant (ik.swing_offsets).
+SWING_CARRY = True
+#: Obstacles at a travelling character's trunk shift its path sideways (solve/path.py).
+PATH_DETOUR = False
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -438,9 +448,18 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     residuals = []
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
+    if PATH_DETOUR:
+        # an obstacle at the trunk of a travelling character: step around it (solve/path.py)
+        follow, _ = trunk_detour(P, motion.parents, in_body, up, centers, radii, rj, mg, secs,
+                                 scale, float(v_src.max()), float(a_src.max()))
+        if np.any(follow):
+            world = motion.world.copy()
+            world[:, :, 3, :3] += follow[:, None, :]
+            cur = world[:, :, 3, :3]
     held = np.zeros(F)          # how far the joint limits hold each frame back (m)
     push_cap = float(radii.max()) + rmax + mg if radii.size else rmax + mg
     # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
+    last_ik = None
     pool = WindowPool(windows, settings.jobs)
     with pool:
         for it in range(max_it + 1):
@@ -499,7 +518,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                     win.iterations += 1
                     any_change = True
             tm["constraints"] += time.perf_counter() - t0
-            if not any_change:
+            if not any_change and not (it == 0 and np.any(follow)):
                 break
             t0 = time.perf_counter()
             pool.solve([k for k, win in enumerate(windows) if win.dirty])
@@ -535,12 +554,35 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 # frames the deformation leaves alone keep their feet, unless their
                 # plant moves as a whole
                 moved = np.any(Q != P, axis=(1, 2))[:, None] | np.any(offs != 0, axis=2)
-                world = foot_ik(world, motion.world, motion.parents, chains, beta * moved, offs)
+                carry = swing_offsets(offs, plants, secs) if SWING_CARRY else None
+                world = foot_ik(world, motion.world, motion.parents, chains, beta * moved, offs,
+                                carry=carry)
+                last_ik = (beta * moved, offs)  # the swing feet carry theirs already
             tm["feet"] += time.perf_counter() - t0
+            if DEPOP and DEPOP_IN_LOOP:
+                # the next iteration measures (and pushes) the pose without its pops
+                t0 = time.perf_counter()
+                world, _ = smooth_pops(motion.world, world, secs, motion.parents,
+                                       motion.skel_world, in_body)
+                if chains and DEPOP_IK:
+                    world = foot_ik(world, motion.world, motion.parents, chains, beta * moved,
+                                    offs)
+                tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
             cur = world[:, :, 3, :3]
             if progress is not None:
                 progress("iterations", it + 1, max_it)
 
+    if DEPOP and iterations:
+        t0 = time.perf_counter()
+        world, depopped = smooth_pops(motion.world, world, secs, motion.parents,
+                                      motion.skel_world, in_body)
+        if depopped and chains and last_ik is not None:
+            # the plants go back where the IK put them (the low-pass must not slide them),
+            # blended in and out over as long as what the low-pass moved them needs
+            world = _replant(world, motion, chains, last_ik, secs, float(v_src.max()),
+                             float(a_src.max()))
+        cur = world[:, :, 3, :3]
+        tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
     pen_after = penetration(world, cur)
     if skin is not None:
         tm["skin"] = skin.seconds
@@ -656,6 +698,32 @@ def _limit(limits, world, moved, secs):
     for fr in _runs(sel):
         out[fr] = limits.take(fr).smooth_apply(world[fr], secs[fr])
     return out
+
+
+def _replant(world, motion, chains, last_ik, secs, speed, accel):
+    """The leg IK once more on the plants of the last iteration, each plant's blend as
+    long as carrying the foot's distance from its plant needs at the performer's pace
+    (:func:`usdlattice.solve.timing.ramp_seconds`; at least ``PLANT_BLEND_S``)."""
+    beta, offs = last_ik
+    beta2, offs2 = beta.copy(), offs.copy()
+    for c, (h, k, a) in enumerate(chains):
+        full = beta[:, c] >= 1.0 - 1e-9
+        if not full.any():
+            continue
+        goal = motion.world[:, a, 3, :3] + offs[:, c]
+        dev = np.linalg.norm(world[:, a, 3, :3] - goal, axis=-1)
+        for run in _runs(full):
+            T = min(max(ramp_seconds(float(dev[run].max()), speed, accel), PLANT_BLEND_S),
+                    K.RAMP_MAX_S)
+            for edge, step in ((run[0], -1), (run[-1], 1)):
+                f = edge + step
+                while 0 <= f < len(secs) and abs(secs[f] - secs[edge]) < T:
+                    b = _smoothstep(1.0 - abs(secs[f] - secs[edge]) / T)
+                    if b > beta2[f, c]:
+                        beta2[f, c] = b
+                        offs2[f, c] = offs[edge, c]
+                    f += step
+    return foot_ik(world, motion.world, motion.parents, chains, beta2, offs2)
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:

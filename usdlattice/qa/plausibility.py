@@ -20,22 +20,8 @@ import numpy as np
 
 from usdlattice import constants as K
 from usdlattice.solve.limits import Limits, bends, local_rotations, twist_angle
+from usdlattice.solve.path import hips_joint
 from usdlattice.solve.pose import matrix_to_quat
-
-
-def hips_joint(parents: np.ndarray, in_body: np.ndarray) -> int:
-    """The pelvis: the body joint with three or more children and the largest subtree
-    (else the body joint with the largest subtree)."""
-    J = len(parents)
-    n_child = np.bincount(np.asarray(parents)[np.asarray(parents) >= 0], minlength=J)
-    size = np.ones(J, np.int64)
-    for j in range(J - 1, -1, -1):
-        if parents[j] >= 0:
-            size[parents[j]] += size[j]
-    cand = np.flatnonzero(in_body & (n_child >= 3))
-    if cand.size == 0:
-        cand = np.flatnonzero(in_body) if np.any(in_body) else np.arange(J)
-    return int(cand[np.argmax(size[cand])])
 
 
 def _kinematics(P, secs):

@@ -273,8 +273,101 @@ def _keep_foot_twist(Ws: np.ndarray, Wsrc: np.ndarray, parents: np.ndarray, k: i
     rotate_subtree(Ws, subtree(parents, a), R, Ws[:, a, 3, :3].copy())
 
 
+def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray) -> np.ndarray:
+    """Where the swing foot carries each moved plant's offset: from one plant's offset to
+    the next one's over the swing between them (a smoothstep in time), and in and out over
+    one swing's length before the first and after the last plant. Without it a moved
+    plant's foot jumps to its new place over the short blend around the plant: a pop.
+
+    Parameters
+    ----------
+    offsets : (F,C,3) float
+        Plant offsets (:func:`plant_offsets`; constant within each plant).
+    plants : (F,C) bool
+    secs : (F,) float
+
+    Returns
+    -------
+    (F,C,3) float
+        Zero on planted frames (the plant's own offset holds there) and wherever no moved
+        plant is near.
+    """
+    F, C = plants.shape
+    out = np.zeros((F, C, 3))
+    for c in range(C):
+        idx = np.flatnonzero(plants[:, c])
+        if idx.size == 0 or not np.any(offsets[idx, c]):
+            continue
+        starts = idx[np.r_[True, np.diff(idx) > 1]]
+        ends = idx[np.r_[np.diff(idx) > 1, True]]
+        gaps = secs[starts[1:]] - secs[ends[:-1]]
+        swing_s = float(np.median(gaps)) if gaps.size else 0.4
+        # (time, offset) knots: each plant's ends, and zero one swing before/after
+        kt = [secs[starts[0]] - swing_s]
+        ko = [np.zeros(3)]
+        for s, e in zip(starts, ends):
+            kt += [secs[s], secs[e]]
+            ko += [offsets[s, c], offsets[e, c]]
+        kt.append(secs[ends[-1]] + swing_s)
+        ko.append(np.zeros(3))
+        kt, ko = np.array(kt), np.array(ko)
+        k = np.clip(np.searchsorted(kt, secs, side="right") - 1, 0, len(kt) - 2)
+        u = np.clip((secs - kt[k]) / np.maximum(kt[k + 1] - kt[k], 1e-12), 0.0, 1.0)
+        u = u * u * (3 - 2 * u)
+        o = (1 - u)[:, None] * ko[k] + u[:, None] * ko[k + 1]
+        o[(secs < kt[0]) | (secs > kt[-1])] = 0.0
+        o[idx] = 0.0
+        out[:, c] = o
+    return out
+
+
+#: Below this bend (degrees) a knee's own bend plane is not trusted: the source's is used.
+POLE_BEND_DEG = 10.0
+
+
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def _knee_pole(Wsrc, W, h, k, a, e):
+    """Unit directions ``(F,3)``, perpendicular to the hip-to-goal axis ``e``, toward which
+    the two-bone IK bends each knee: so that the leg bends about the same normal as before
+    the IK (``W``: the limits have put its knee on the source's side), or, where that leg
+    is nearly straight, about the source's normal carried by the thigh's turn. Taking the
+    knee's current position as the pole flips the knee whenever the goal crosses the line
+    through hip and knee (a knee bent backwards and a thigh turned half round): it is
+    kept only where it lies on the normal's side.
+    """
+    def normal(Wx):
+        t = Wx[:, k, 3, :3] - Wx[:, h, 3, :3]
+        s = Wx[:, a, 3, :3] - Wx[:, k, 3, :3]
+        n = np.cross(t, s)
+        sin = np.linalg.norm(n, axis=-1) / np.maximum(
+            np.linalg.norm(t, axis=-1) * np.linalg.norm(s, axis=-1), 1e-300)
+        return _unit(n), sin
+
+    n_cur, sin_cur = normal(W)
+    n_src, _ = normal(Wsrc)
+    # the source's normal, in the thigh's frame, carried to the current thigh
+    loc = np.einsum("fj,fji->fi", n_src, np.linalg.inv(Wsrc[:, h, :3, :3]))
+    n_map = _unit(np.einsum("fj,fji->fi", loc, W[:, h, :3, :3]))
+    n = np.where((sin_cur > np.sin(np.radians(POLE_BEND_DEG)))[:, None], n_cur, n_map)
+    pole = np.cross(e, n)
+    pn = np.linalg.norm(pole, axis=-1, keepdims=True)
+    side = pole / np.maximum(pn, 1e-12)
+    # the knee's own side of the hip-to-goal axis, where that bends the leg about the
+    # same normal (the usual case: the knee stays where it points); the normal's side
+    # where the goal has crossed the line through hip and knee
+    cur = W[:, k, 3, :3] - W[:, h, 3, :3]
+    cur = cur - np.einsum("fi,fi->f", cur, e)[:, None] * e
+    cn = np.linalg.norm(cur, axis=-1, keepdims=True)
+    cur = cur / np.maximum(cn, 1e-12)
+    keep = (cn[:, 0] > 1e-6) & ((pn[:, 0] <= 1e-6) | (np.sum(cur * side, axis=-1) >= 0.0))
+    return np.where(keep[:, None], cur, np.where(pn > 1e-6, side, cur))
+
+
 def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta: np.ndarray,
-            offsets: np.ndarray | None = None, limits=None):
+            offsets: np.ndarray | None = None, limits=None, carry: np.ndarray | None = None):
     """Pull ankles (and the feet below them) back to the source on planted frames.
 
     Parameters
@@ -291,6 +384,9 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         Where each plant goes relative to the source (:func:`plant_offsets`).
     limits : usdlattice.solve.limits.Limits, optional
         Joint limits the legs must obey; a plant out of reach within them is left short.
+    carry : (F,C,3) float, optional
+        Offsets the swing foot carries off its plants (:func:`swing_offsets`): where the
+        blend is below one, the ankle goes to where the pose put it plus this.
 
     Returns
     -------
@@ -299,7 +395,8 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
     W = W.copy()
     for c, (h, k, a) in enumerate(chains):
         b = beta[:, c]
-        sel = np.flatnonzero(b > 0)
+        cr = None if carry is None else carry[:, c]
+        sel = np.flatnonzero((b > 0) if cr is None else (b > 0) | np.any(cr != 0, axis=1))
         if sel.size == 0:
             continue
         Ws = W[sel]
@@ -308,6 +405,8 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         Kc = Ws[:, k, 3, :3]
         Ac = Ws[:, a, 3, :3]
         goal = W_src[sel, a, 3, :3] if offsets is None else W_src[sel, a, 3, :3] + offsets[sel, c]
+        if cr is not None:
+            Ac = Ac + cr[sel]
         T = (1 - bs)[:, None] * Ac + bs[:, None] * goal
         l1 = np.linalg.norm(W_src[sel, k, 3, :3] - W_src[sel, h, 3, :3], axis=-1)
         l2 = np.linalg.norm(W_src[sel, a, 3, :3] - W_src[sel, k, 3, :3], axis=-1)
@@ -316,14 +415,7 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         eps = 1e-6 * (l1 + l2)  # keep off the straight and folded limits, at any size
         d = np.clip(d, np.abs(l1 - l2) + eps, l1 + l2 - eps)
         e = d_vec / np.maximum(np.linalg.norm(d_vec, axis=-1, keepdims=True), 1e-12)
-        pole = Kc - H
-        pole = pole - np.einsum("fi,fi->f", pole, e)[:, None] * e
-        pn = np.linalg.norm(pole, axis=-1, keepdims=True)
-        # a straight leg has no bend plane: use the source knee's
-        src_pole = W_src[sel, k, 3, :3] - W_src[sel, h, 3, :3]
-        src_pole = src_pole - np.einsum("fi,fi->f", src_pole, e)[:, None] * e
-        src_pole = src_pole / np.maximum(np.linalg.norm(src_pole, axis=-1, keepdims=True), 1e-12)
-        pole = np.where(pn > 1e-6, pole / np.maximum(pn, 1e-12), src_pole)
+        pole = _knee_pole(W_src[sel], Ws, h, k, a, e)
         cos_a = np.clip((l1 ** 2 + d ** 2 - l2 ** 2) / (2 * l1 * d), -1, 1)
         sin_a = np.sqrt(1 - cos_a ** 2)
         Knew = H + l1[:, None] * (cos_a[:, None] * e + sin_a[:, None] * pole)

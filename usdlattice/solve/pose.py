@@ -13,6 +13,9 @@ import numpy as np
 
 from usdlattice.constants import ZERO_BONE
 
+#: Several children are aimed about the joint's own moved position (not where it landed).
+AIM_FROM_TARGET = True
+
 
 # --------------------------------------------------------------------------- quaternions
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -409,7 +412,9 @@ class RefitPlan:
             if multi.size:
                 Tp = T[par[multi]]                                   # (n,F,3,3)
                 U = np.einsum("cnfj,nfji->nfci", D[multi_c.T], Tp)  # (n,F,k,3)
-                Wv = Qj[multi_c.T] - newP[multi][None]              # (k,n,F,3)
+                # the moved bones about the joint's own target: the joint's drift from it
+                # is not the field's turn
+                Wv = Qj[multi_c.T] - (Qj[multi] if AIM_FROM_TARGET else newP[multi])[None]
                 Wv = Wv.transpose(1, 2, 0, 3) * multi_w[:, None, :, None]
                 H = np.swapaxes(Wv, -1, -2) @ U                     # (n,F,3,3)
                 a, v, degenerate = _best_quat(H.reshape(-1, 3, 3))

@@ -1,0 +1,77 @@
+"""The sideways detour around obstacles at the trunk (usdlattice.solve.path) and the swing
+foot carrying a moved plant (usdlattice.solve.ik.swing_offsets), on synthetic motions."""
+from __future__ import annotations
+
+import numpy as np
+
+from usdlattice.solve.ik import swing_offsets
+from usdlattice.solve.path import trunk_detour, trunk_joints
+
+#: pelvis, spine, chest, head; two legs (hip, knee, ankle); one arm (shoulder, hand)
+PARENTS = np.array([-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 2, 10])
+OFFS = np.array([[0, 1.0, 0], [0, 0.2, 0], [0, 0.25, 0], [0, 0.3, 0],
+                 [0.1, 0, 0], [0, -0.45, 0], [0, -0.45, 0],
+                 [-0.1, 0, 0], [0, -0.45, 0], [0, -0.45, 0],
+                 [0.2, 0.1, 0], [0.05, -0.5, 0]])
+F = 90
+SECS = np.arange(F) / 30.0
+
+
+def _walk(speed=1.2):
+    """Joint positions (F,J,3): the rigid pose translated along +z (Y up)."""
+    P = np.zeros((F, len(PARENTS), 3))
+    for j, p in enumerate(PARENTS):
+        P[:, j] = OFFS[j] + (P[:, p] if p >= 0 else 0.0)
+    P[:, :, 2] += speed * SECS[:, None]
+    return P
+
+
+def _detour(P, center, r=0.2):
+    C = np.repeat(np.asarray(center, float)[None, None], F, 0)
+    R = np.full((F, 1), r)
+    body = np.ones(len(PARENTS), bool)
+    return trunk_detour(P, PARENTS, body, 1, C, R, 0.08, 0.01, SECS, 1.0, 3.0, 60.0), C, R
+
+
+def test_trunk_is_pelvis_to_head():
+    tr = trunk_joints(_walk(), PARENTS, np.ones(len(PARENTS), bool), 1)
+    assert np.flatnonzero(tr).tolist() == [0, 1, 2, 3]
+
+
+def test_ball_on_the_path_is_walked_around_at_the_hips_height():
+    P = _walk()
+    f = 45
+    (shift, _), C, R = _detour(P, P[f, 2] + [0.03, 0, 0])   # on the chest, a bit to +x
+    assert np.all(shift[:, 1] == 0)                         # in the ground plane only
+    Ps = P + shift[:, None]
+    upper = [0, 1, 2, 3, 10, 11]
+    gap = np.linalg.norm(Ps[:, upper] - C, axis=-1) - R - 0.08
+    assert gap.min() > -1e-6                                # the upper body clears
+    # across the heading (z), toward the side the trunk is on (-x: the ball is at +x)
+    assert np.abs(shift[:, 2]).max() < 1e-9 and shift[f, 0] < -0.1
+    # faded in and out: zero far from the ball, no jump between frames
+    assert np.all(shift[:5] == 0) and np.all(shift[-5:] == 0)
+    assert np.abs(np.diff(shift[:, 0])).max() < 0.05
+
+
+def test_standing_character_and_far_obstacle_get_no_detour():
+    P = _walk(speed=0.0)
+    (shift, _), _, _ = _detour(P, P[45, 2])
+    assert not np.any(shift)
+    P = _walk()
+    (shift, _), _, _ = _detour(P, P[45, 2] + [2.0, 0, 0])
+    assert not np.any(shift)
+
+
+def test_swing_foot_carries_the_offset_between_plants():
+    plants = np.zeros((F, 1), bool)
+    plants[10:30] = plants[50:70] = True
+    off = np.zeros((F, 1, 3))
+    off[50:70, 0] = [0.2, 0, 0]          # the second plant moved 20 cm
+    carry = swing_offsets(off, plants, SECS)
+    assert np.all(carry[plants[:, 0]] == 0)                # the plant holds its own
+    sw = carry[30:50, 0, 0]
+    assert np.all(np.diff(sw) >= -1e-12)                   # rises toward the next plant
+    assert sw[0] < 0.01 and sw[-1] > 0.19
+    assert 0.0 < carry[75, 0, 0] < 0.2 and carry[89, 0, 0] < 0.01   # and fades out after it
+    assert not np.any(swing_offsets(np.zeros_like(off), plants, SECS))

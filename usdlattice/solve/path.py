@@ -1,0 +1,175 @@
+"""Step around what blocks the trunk: bend the travelling character's path sideways.
+
+When an obstacle meets the trunk (pelvis, spine, chest, neck, head) of a character that
+travels, deforming the body folds it under or around the obstacle; a person walks
+around it instead. :func:`trunk_detour` gives the whole body a sideways shift in the
+ground plane, across the direction of travel, just large enough for the trunk to clear,
+faded in and out at the performer's own pace (:func:`usdlattice.solve.timing.ramp_seconds`:
+a larger detour starts earlier and ends later). The default method moves the body by it
+before its first iteration; the foot plants it pushes move as whole plants
+(:func:`usdlattice.solve.ik.plant_offsets`) and the swing feet carry them
+(:func:`usdlattice.solve.ik.swing_offsets`), so no foot slides. This is the path
+editing of Gleicher ("Motion Path Editing", I3D 2001) reduced to a lateral offset: the
+facing is not turned with the path.
+
+NumPy only.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from usdlattice import constants as K
+from .timing import ramp_seconds
+
+
+def hips_joint(parents: np.ndarray, in_body: np.ndarray) -> int:
+    """The pelvis: the body joint with three or more children and the largest subtree
+    (else the body joint with the largest subtree)."""
+    parents = np.asarray(parents)
+    J = len(parents)
+    n_child = np.bincount(parents[parents >= 0], minlength=J)
+    size = np.ones(J, np.int64)
+    for j in range(J - 1, -1, -1):
+        if parents[j] >= 0:
+            size[parents[j]] += size[j]
+    cand = np.flatnonzero(in_body & (n_child >= 3))
+    if cand.size == 0:
+        cand = np.flatnonzero(in_body) if np.any(in_body) else np.arange(J)
+    return int(cand[np.argmax(size[cand])])
+
+
+def trunk_joints(P: np.ndarray, parents: np.ndarray, in_body: np.ndarray, up: int) -> np.ndarray:
+    """The pelvis and the joints from it up to the head (the body joint highest on
+    average over the clip), ``(J,)`` bool."""
+    J = len(parents)
+    out = np.zeros(J, bool)
+    body = np.asarray(in_body, bool)
+    if not body.any():
+        return out
+    hips = hips_joint(parents, body)
+    out[hips] = True
+    cand = np.flatnonzero(body)
+    top = int(cand[np.argmax(P[:, cand, up].mean(axis=0))])
+    path, j = [], top
+    while j >= 0 and j != hips:
+        path.append(j)
+        j = int(parents[j])
+    if j == hips:
+        out[path] = True
+    return out
+
+
+def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, scale,
+                 speed, accel):
+    """Sideways shift of the whole body, per frame, that takes the upper body (the
+    pelvis and all above it) clear of the obstacles that meet the trunk of a travelling
+    character (zeros when it does not travel or nothing meets its trunk).
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+        Source joint positions (m).
+    parents : (J,) int
+    in_body : (J,) bool
+    up : int
+    centers : (F,S,3) float
+    radii : (F,S) float
+        Obstacle spheres (radius 0: absent at that frame).
+    reach : (J,) float or float
+        Body radius at each joint (m).
+    margin : float
+        Clearance beyond the body (m).
+    secs : (F,) float
+    scale : float
+        The character's size over ``REFERENCE_HEIGHT``.
+    speed, accel : float
+        The source's fastest joint (m/s) and largest joint acceleration (m/s^2): the
+        ramps add at most their share of these (``RAMP_SPEED_FRAC``, ``RAMP_ACCEL_FRAC``),
+        and last at least ``DETOUR_MIN_S``.
+
+    Returns
+    -------
+    shift : (F,3) float
+        Zero along ``up``.
+    trunk : (J,) bool
+    """
+    F, J = P.shape[:2]
+    shift = np.zeros((F, 3))
+    trunk = trunk_joints(P, parents, in_body, up)
+    if F < 3 or centers.shape[1] == 0 or not trunk.any():
+        return shift, trunk
+    hips = hips_joint(parents, np.asarray(in_body, bool))
+    flat = P[:, hips].copy()
+    flat[:, up] = 0.0
+    if np.linalg.norm(flat[-1] - flat[0]) < K.DETOUR_TRAVEL * scale:
+        return shift, trunk
+    # heading: the pelvis' smoothed horizontal velocity; across it, in the ground plane
+    head = np.gradient(flat, secs, axis=0)
+    k = max(int(round(K.DETOUR_HEADING_S / max(float(np.median(np.diff(secs))), 1e-9))), 1)
+    head = np.array([head[max(f - k, 0):f + k + 1].mean(axis=0) for f in range(F)])
+    upv = np.eye(3)[up]
+    side = np.cross(upv, head)
+    ns = np.linalg.norm(side, axis=-1, keepdims=True)
+    side = np.where(ns > 1e-9, side / np.maximum(ns, 1e-12), 0.0)
+    # the upper body keeps clear: the pelvis and everything above it (arms, head)
+    upper = trunk.copy()
+    first = [j for j in np.flatnonzero(trunk) if parents[j] == hips]
+    if first:
+        for j in range(first[0], J):
+            p = int(parents[j])
+            if j == first[0] or (p >= 0 and upper[p] and p != hips):
+                upper[j] = True
+    upper &= np.asarray(in_body, bool) | trunk
+    tj = np.flatnonzero(upper)
+    r_j = np.broadcast_to(np.asarray(reach, float).reshape(-1) if np.ndim(reach) else
+                          np.full(J, float(reach)), (J,))[tj]
+    d = P[:, tj, None, :] - centers[:, None, :, :]                    # (F,T,S,3)
+    dz = d[..., up]
+    h = d.copy()
+    h[..., up] = 0.0
+    R = radii[:, None, :] + r_j[None, :, None] + margin
+    inside = (np.linalg.norm(d, axis=-1) < R) & (radii[:, None, :] > 0)
+    on_trunk = inside[:, np.isin(tj, np.flatnonzero(trunk))].any(axis=1)      # (F,S)
+    inside &= on_trunk[:, None, :]
+    if not inside.any():
+        return shift, trunk
+    need_h = np.sqrt(np.maximum(R * R - dz * dz, 0.0))               # horizontal distance
+    a = np.einsum("ftsi,fi->fts", h, side)                           # across the heading
+    b2 = np.maximum(np.sum(h * h, axis=-1) - a * a, 0.0)
+    # the side: the one the trunk is on, across the heading, from the obstacles it meets
+    # most deeply (left on a tie); every upper-body joint then goes that way
+    tr_sel = np.isin(tj, np.flatnonzero(trunk))
+    depth = np.where(inside[:, tr_sel], R[:, tr_sel] - np.linalg.norm(d[:, tr_sel], axis=-1), 0.0)
+    lean = np.sum(depth * a[:, tr_sel], axis=(1, 2))
+    # one side per contact (a run of frames where the trunk meets an obstacle): a detour
+    # that changes sides between frames would swing the body across the obstacle
+    touch = inside[:, tr_sel].any(axis=(1, 2))
+    sgn = np.ones(F)
+    idx = np.flatnonzero(touch)
+    if idx.size:
+        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
+            sgn[run] = 1.0 if lean[run].sum() >= 0 else -1.0
+    s_abs = np.maximum(np.sqrt(np.maximum(need_h ** 2 - b2, 0.0)) - sgn[:, None, None] * a, 0.0)
+    need = np.where(inside, s_abs, 0.0).reshape(F, -1).max(axis=1)
+    amount = np.zeros(F)
+    signed = np.zeros(F)
+    for f in np.flatnonzero(need > 0):
+        T = min(max(ramp_seconds(float(need[f]), speed, accel), K.DETOUR_MIN_S), K.RAMP_MAX_S)
+        u = np.clip(1.0 - np.abs(secs - secs[f]) / max(T, 1e-9), 0.0, 1.0)
+        w = need[f] * u * u * (3 - 2 * u)
+        better = w > amount
+        amount[better] = w[better]
+        signed[better] = sgn[f]
+    shift = (amount * signed)[:, None] * side
+    # keep the detour only where it does what it is for: the upper body, moved, must go
+    # at most half as deep into the obstacles as it did (a sphere sweeping across the
+    # path can meet the body on the side it steps to)
+    def deep(off):
+        dd = np.linalg.norm(P[:, tj, None, :] + off[:, None, None, :] - centers[:, None], axis=-1)
+        return float(np.sum(np.where(radii[:, None, :] > 0, np.maximum(R - dd, 0.0), 0.0)))
+    if deep(shift) > K.DETOUR_KEEP * deep(np.zeros((F, 3))):
+        return np.zeros((F, 3)), trunk
+    return shift, trunk
+
+
+__all__ = ["trunk_detour", "trunk_joints", "hips_joint"]
