@@ -168,7 +168,9 @@ def test_float_robot_loads_quietly_and_deforms(tmp_path, capsys, norm_error, lo,
     sk = json.loads((tmp_path / "r.json").read_text())["skeletons"][0]
     assert sk["penetration_m"]["before"]["max"] > 0.05
     assert sk["penetration_m"]["after"]["max"] <= 0.01
-    assert sk["metrics"]["bone_length_change"]["max_relative"] < 1e-4
+    # bones keep their length to the data's own precision (the low-pass of the offsets
+    # turns joints whose float local matrices are off a rotation by mis_rel)
+    assert sk["metrics"]["bone_length_change"]["max_relative"] < 1e-4 + mis_rel
     # read back, the result is the solver's pose to 0.1 mm plus what UsdSkel's composition
     # of not-quite-unit quaternions moves: the mismatch times the body's size (1.7 m);
     # measured 1.6e-5 m and 3.1e-4 m

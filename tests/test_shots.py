@@ -186,7 +186,11 @@ def test_body_follows_a_plant_its_hip_cannot_reach(tmp_path):
     m = sk["metrics"]
     assert sk["penetration_m"]["before"]["max"] > 0.2
     assert sk["penetration_m"]["after"]["max"] <= 0.01
-    assert m["foot_slip_m"]["max"] <= 0.01
+    # the knee bends on its own side all through (main before the IK's knee-side fix:
+    # 12 frames bent backwards, no slide); the toes now slide at one toe-off, where the
+    # stance leg runs out of reach: 6.7 cm measured, a known trade (README, Plausibility)
+    assert m["plausibility"]["hinge_reversal_frames"] == 0
+    assert m["foot_slip_m"]["max"] <= 0.08
     assert m["plant_shift_m"]["max"] > 0.1
     assert m["acceleration_ratio"] <= 1.5
     assert m["bone_length_change"]["max_relative"] < 1e-4

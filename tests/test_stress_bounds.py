@@ -17,14 +17,16 @@ import pytest
 import stress
 from samplegen import write_spheres_shot
 
-MOTIONS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "motions"
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+MOTIONS = DATA / "motions"
 
-#: (motion file, case name) of fast cases that meet every bound.
+#: (motion file under ../shared/data, case name) of cases that meet every bound.
 CASES = [
-    ("bandai_kick_spin.usda", "bandai_kick_spin_chest@226_d4_sweep"),
-    ("bandai_punch_left.usda", "bandai_punch_left_knee@197_d8_still"),
-    ("bandai_punch_left.usda", "bandai_punch_left_knee@138_d9_sweep"),
-    ("bandai_walk.usda", "bandai_walk_head@119_d6_sweep"),
+    ("motions/bandai_kick_spin.usda", "bandai_kick_spin_chest@226_d4_sweep"),
+    ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@197_d8_still"),
+    ("motions/bandai_walk.usda", "bandai_walk_head@119_d6_sweep"),
+    ("usdskel/blender_walk.usda", "blender_walk_chest@46_d7_sweep"),
+    ("usdskel/CesiumMan.usdz", "CesiumMan_head@26_d7_still"),
 ]
 
 pytestmark = pytest.mark.skipif(not MOTIONS.is_dir(),
@@ -33,7 +35,7 @@ pytestmark = pytest.mark.skipif(not MOTIONS.is_dir(),
 
 @pytest.mark.parametrize("motion,name", CASES, ids=[c[1] for c in CASES])
 def test_stress_case_meets_every_bound(tmp_path, motion, name):
-    found = [c for c in stress.cases([str(MOTIONS / motion)]) if c[2] == name]
+    found = [c for c in stress.cases([str(DATA / motion)]) if c[2] == name]
     assert found, f"stress.py no longer generates {name}"
     mp, info, _, spheres = found[0]
     stage = write_spheres_shot(tmp_path / "case.usda", mp, info, spheres)
