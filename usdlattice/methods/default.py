@@ -37,6 +37,13 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
    deformed cells at another frame of the window stays put.
 6. **Smoothing.** Joint displacements are low-passed in time (Gaussian, sigma
    ``SMOOTH_S`` = 0.04 s) before the refit, so the result adds no jitter.
+7. **Joint limits** (:mod:`usdlattice.solve.limits`): the clip's own hinges, twist and
+   range of motion, enforced smoothly in time after every refit.
+8. **No pops** (:mod:`usdlattice.solve.depop`): around frames whose one-frame joint
+   acceleration exceeds ``DEPOP_RATIO`` times the source's largest, the result's local
+   offsets from the source are low-passed, after every iteration and at the end; the
+   swing feet carry moved plants (:func:`usdlattice.solve.ik.swing_offsets`) and the
+   plants are put back with blends as long as the pace needs (:func:`_replant`).
 
 Everything is deterministic: no random numbers, fixed iteration order.
 """
@@ -122,13 +129,18 @@ GAIN = 2.0
 LOW_RANK = True
 #: Enforce the clip's own joint limits after every refit (solve/limits.py).
 LIMITS = True
-#: Low-pass the result's offsets around its pops (solve/depop.py).
+#: Low-pass the result's offsets around its pops (solve/depop.py): at the end, and with
+#: DEPOP_IN_LOOP after every iteration too (the next one measures the smoothed pose), the
+#: leg IK then putting the plants back (DEPOP_IK).
 DEPOP = True
 DEPOP_IN_LOOP = True
 DEPOP_IK = True
 #: The swing foot carries a moved plant's offset to the next plant (ik.swing_offsets).
 SWING_CARRY = True
 #: Obstacles at a travelling character's trunk shift its path sideways (solve/path.py).
+#: Off: on the stress cases it clears the balls on the path and keeps the hips up, but
+#: plants are not yet re-placed as whole steps along the new path, so feet slide (README,
+#: Plausibility).
 PATH_DETOUR = False
 
 
