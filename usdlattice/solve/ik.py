@@ -323,6 +323,9 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray) -> 
 
 #: Below this bend (degrees) a knee's own bend plane is not trusted: the source's is used.
 POLE_BEND_DEG = 10.0
+#: The knee's own side is taken in full where it lies within acos(POLE_BLEND_COS) of the
+#: bend normal's side, and blended toward that side below (down to 90 degrees apart).
+POLE_BLEND_COS = 0.5
 
 
 def _unit(v):
@@ -362,8 +365,12 @@ def _knee_pole(Wsrc, W, h, k, a, e):
     cur = cur - np.einsum("fi,fi->f", cur, e)[:, None] * e
     cn = np.linalg.norm(cur, axis=-1, keepdims=True)
     cur = cur / np.maximum(cn, 1e-12)
-    keep = (cn[:, 0] > 1e-6) & ((pn[:, 0] <= 1e-6) | (np.sum(cur * side, axis=-1) >= 0.0))
-    return np.where(keep[:, None], cur, np.where(pn > 1e-6, side, cur))
+    # from one to the other smoothly (a switch between frames would snap the knee across)
+    u = np.clip(np.sum(cur * side, axis=-1) / POLE_BLEND_COS, 0.0, 1.0)
+    w = np.where(pn[:, 0] > 1e-6, u * u * (3 - 2 * u), 1.0)
+    w = np.where(cn[:, 0] > 1e-6, w, 0.0)
+    pole = w[:, None] * cur + (1 - w)[:, None] * side
+    return _unit(np.where(np.linalg.norm(pole, axis=-1, keepdims=True) > 1e-9, pole, side))
 
 
 def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta: np.ndarray,
