@@ -10,6 +10,7 @@ import numpy as np
 
 from usdlattice.constants import (FOOT_TWIST_DEG, LEG_RESERVE, PLANT_PROJECTIONS, PLANT_SHIFT_MIN,
                                   ZERO_BONE)
+from .limits import _unit, quat_exp, quat_mul, twist_angle
 from .pose import matrix_to_quat, polar, quat_to_matrix, swing
 
 
@@ -247,8 +248,6 @@ def _keep_foot_twist(Ws: np.ndarray, Wsrc: np.ndarray, parents: np.ndarray, k: i
     k, a : int
         Knee and ankle.
     """
-    from .limits import quat_exp, quat_mul, twist_angle
-
     kids = [c for c in range(len(parents)) if parents[c] == a and
             np.linalg.norm(Wsrc[:, c, 3, :3] - Wsrc[:, a, 3, :3], axis=-1).mean() > ZERO_BONE]
     if not kids or parents[a] != k:
@@ -326,10 +325,6 @@ POLE_BEND_DEG = 10.0
 #: The knee's own side is taken in full where it lies within acos(POLE_BLEND_COS) of the
 #: bend normal's side, and blended toward that side below (down to 90 degrees apart).
 POLE_BLEND_COS = 0.5
-
-
-def _unit(v):
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
 
 
 def _knee_pole(Wsrc, W, h, k, a, e):

@@ -12,22 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .limits import quat_exp, quat_log
 from .pose import local_from_world, matrix_to_quat, quat_to_matrix, polar
-
-
-def _log(q):
-    q = np.where(q[..., :1] < 0, -q, q)
-    s = np.linalg.norm(q[..., 1:], axis=-1)
-    ang = 2.0 * np.arctan2(s, q[..., 0])
-    k = np.where(s > 1e-12, ang / np.maximum(s, 1e-12), 2.0)
-    return q[..., 1:] * k[..., None]
-
-
-def _exp(r):
-    ang = np.linalg.norm(r, axis=-1)
-    h = 0.5 * ang
-    k = np.where(ang > 1e-12, np.sin(h) / np.maximum(ang, 1e-12), 0.5)
-    return np.concatenate([np.cos(h)[..., None], r * k[..., None]], axis=-1)
 
 
 def local_offsets(W_src: np.ndarray, W: np.ndarray, parents: np.ndarray,
@@ -56,7 +42,7 @@ def local_offsets(W_src: np.ndarray, W: np.ndarray, parents: np.ndarray,
     ch = np.any(np.abs(A1 - A0) > 0, axis=(-1, -2))
     if ch.any():
         D = polar(np.linalg.solve(A0[ch], A1[ch]))   # A1 = A0 @ D (row vectors)
-        rot[ch] = _log(matrix_to_quat(np.swapaxes(D, -1, -2)))
+        rot[ch] = quat_log(matrix_to_quat(np.swapaxes(D, -1, -2)))
     return rot, L1[..., 3, :3] - L0[..., 3, :3]
 
 
@@ -94,7 +80,7 @@ def apply_offsets(W_src: np.ndarray, rot: np.ndarray, trans: np.ndarray, parents
         m = moves[f, j]
         if m.any():
             idx = np.flatnonzero(f)[m]
-            Dn = np.swapaxes(quat_to_matrix(_exp(rot[idx, j])), -1, -2)
+            Dn = np.swapaxes(quat_to_matrix(quat_exp(rot[idx, j])), -1, -2)
             Lm = Lj[m]
             Lm[:, :3, :3] = Lm[:, :3, :3] @ Dn
             Lm[:, 3, :3] += trans[idx, j]
