@@ -19,19 +19,16 @@ import numpy as np
 
 from usdlattice import constants as K
 from .offsets import apply_offsets, local_offsets
+from .timing import frame_kinematics
 
 
 def _accel(P, secs):
-    """Largest one-frame joint acceleration per frame, ``(F,)`` (0 at the ends)."""
-    F = len(P)
-    out = np.zeros(F)
-    if F < 3:
-        return out
-    h = np.maximum(np.diff(secs), 1e-9)
-    v = np.diff(P, axis=0) / h[:, None, None]
-    a = 2 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None, None]
-    out[1:-1] = np.linalg.norm(a, axis=-1).max(axis=1)
-    return out
+    """Largest one-frame joint acceleration per frame, ``(F,)``, 0 at the end frames
+    (:func:`usdlattice.solve.timing.frame_kinematics` there takes its neighbour's)."""
+    a = frame_kinematics(P, secs)[1]
+    if a.size:
+        a[[0, -1]] = 0.0
+    return a
 
 
 def _gauss(x, sig):
