@@ -240,14 +240,21 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
                 j += step
             t_far = abs(secs[j] - secs[edge])
             ramp = max(float(np.clip(t_far, *RAMP_S)), need)
-            k = edge + step
-            while 0 <= k < F:
-                dtk = abs(secs[k] - secs[edge])
-                if dtk >= ramp:
-                    break
-                w[k] = max(w[k], _smoothstep(1.0 - dtk / ramp))
-                k += step
+            fr, b = _ramp(secs, edge, step, ramp)
+            w[fr] = np.maximum(w[fr], b)
     return w
+
+
+def _ramp(secs, edge, step, T):
+    """The frames beyond ``edge`` (going by ``step``, -1 or 1) closer than ``T`` seconds to
+    it, and a smoothstep fade over them, from 1 at the edge to 0 at ``T``."""
+    fr = []
+    k = edge + step
+    while 0 <= k < len(secs) and abs(secs[k] - secs[edge]) < T:
+        fr.append(k)
+        k += step
+    fr = np.asarray(fr, np.int64)
+    return fr, _smoothstep(1.0 - np.abs(secs[fr] - secs[edge]) / T)
 
 
 def _runs(mask: np.ndarray):
@@ -577,8 +584,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                 world, _ = smooth_pops(motion.world, world, secs, motion.parents,
                                        motion.skel_world, in_body)
                 if chains and DEPOP_IK:
-                    world = foot_ik(world, motion.world, motion.parents, chains, beta * moved,
-                                    offs)
+                    world = foot_ik(world, motion.world, motion.parents, chains, *last_ik)
                 tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
             cur = world[:, :, 3, :3]
             if progress is not None:
@@ -728,13 +734,10 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel):
             T = min(max(ramp_seconds(float(dev[run].max()), speed, accel), PLANT_BLEND_S),
                     K.RAMP_MAX_S)
             for edge, step in ((run[0], -1), (run[-1], 1)):
-                f = edge + step
-                while 0 <= f < len(secs) and abs(secs[f] - secs[edge]) < T:
-                    b = _smoothstep(1.0 - abs(secs[f] - secs[edge]) / T)
-                    if b > beta2[f, c]:
-                        beta2[f, c] = b
-                        offs2[f, c] = offs[edge, c]
-                    f += step
+                fr, b = _ramp(secs, edge, step, T)
+                up = b > beta2[fr, c]
+                beta2[fr[up], c] = b[up]
+                offs2[fr[up], c] = offs[edge, c]
     return foot_ik(world, motion.world, motion.parents, chains, beta2, offs2)
 
 
