@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import stagebuilder as sb
 from helpers import assert_shared_shot_bounds
 from usdlattice.usd import read, scene
 from usdlattice.cli import main
+import assets_table  # scripts/, on sys.path by tests/conftest.py
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ["usdskel/CesiumMan.usdz", "usdskel/RiggedFigure.usdz", "usdskel/blender_walk.usda",
@@ -41,14 +41,6 @@ FACTS = {
     "motions/bandai_kick_spin.usda": (0.01, True, "Y", 30.0, (0, 357), 22, 0),
     "motions/cmu_02_01_walk.usda": (0.056444, True, "Y", 120.005, (0, 342), 31, 0),
 }
-
-
-def _assets_table():
-    spec = importlib.util.spec_from_file_location("assets_table", ROOT / "scripts" /
-                                                  "assets_table.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _shared_every(name):
@@ -74,7 +66,7 @@ def test_every_shared_asset_reads_as_usdskel_composes_it(name):
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=_shared_every(n)) for n in ASSETS])
 def test_assets_table_facts(name):
-    row = _assets_table().describe(sb.shared(*name.split("/")))
+    row = assets_table.describe(sb.shared(*name.split("/")))
     mpu, authored, up, tcps, (t0, t1), joints, meshes = FACTS[name]
     assert row["metersPerUnit"] == pytest.approx(mpu, rel=1e-12)
     assert row["metersPerUnit_authored"] is authored
@@ -87,7 +79,7 @@ def test_assets_table_facts(name):
 
 @sb.need_shared("usdskel", "blender_walk.usda")
 def test_blender_export_layout_is_what_the_readme_says():
-    row = _assets_table().describe(sb.shared("usdskel", "blender_walk.usda"))
+    row = assets_table.describe(sb.shared("usdskel", "blender_walk.usda"))
     assert row["skel_root"] is False and row["xform_above"] == "time-sampled"
     assert row["obstacles"] == 0
 
@@ -125,7 +117,7 @@ def blender_shot(tmp_path_factory):
         pytest.skip("real test data ../shared/data/usdskel/blender_walk.usda not found")
     before = _hashes()
     d = tmp_path_factory.mktemp("blender_walk")
-    shot = _assets_table().write_blender_walk_shot(d, sb.SHARED)
+    shot = assets_table.write_blender_walk_shot(d, sb.SHARED)
     out = {"shot": shot, "dir": d, "hashes": before}
     for method in ("default", "paper"):
         report = d / f"{method}.json"

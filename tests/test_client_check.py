@@ -8,7 +8,6 @@ is large, so ``make test`` does not) and skips without it.
 """
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -16,24 +15,16 @@ import numpy as np
 import pytest
 
 import stagebuilder as sb
+import client_check as cc  # scripts/, on sys.path by tests/conftest.py
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT_PYTHON = ROOT / ".venv-client" / "bin" / "python"
-
-
-def _client_check():
-    spec = importlib.util.spec_from_file_location("client_check", ROOT / "scripts" /
-                                                  "client_check.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.mark.parametrize("up, units", [("Y", 0.01), ("Z", 1.0), ("Y", 0.056444)])
 def test_pxr_side_is_in_blenders_world(tmp_path, up, units):
     """Meters, and a Y-up stage turned Z-up as Blender's importer turns it
     (+90 degrees about X: (x, y, z) -> (x, -z, y))."""
-    cc = _client_check()
     clip = sb.figure(units=units, up=up)
     path, clip, sp, _ = sb.figure_stage(tmp_path / "s.usda", clip)
     times, joints, P, skel, info = cc.pxr_positions(path)
@@ -48,7 +39,6 @@ def test_pxr_side_is_in_blenders_world(tmp_path, up, units):
 
 
 def test_bones_are_matched_by_name_and_deviations_measured():
-    cc = _client_check()
     joints = ["hips", "hips/chest", "hips/chest/head"]
     rng = np.random.default_rng(0)
     P = rng.normal(size=(4, 3, 3))
@@ -71,7 +61,6 @@ def test_bones_are_matched_by_name_and_deviations_measured():
 def test_blender_reads_source_and_result_as_pxr_composes_them(tmp_path, capsys):
     """The Bandai walk (cm, Y-up) and CesiumMan (Z-up skeleton under a rotating Xform):
     every bone head at every frame where pxr puts the joint."""
-    cc = _client_check()
     shots = [sb.shared("shots", "walk_still_sphere.usda"),
              sb.shared("shots", "cesiumman_arm_sphere.usda")]
     rc = cc.main([str(s) for s in shots] + ["--client-python", str(CLIENT_PYTHON),
