@@ -97,7 +97,7 @@ def smooth_pops(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
         m = np.clip(_gauss(m, max(sig / 2, 0.5)) * 2.0, 0.0, 1.0)[:, None, None]
         rot = (1 - m) * rot + m * _gauss(rot, sig)
         trans = (1 - m) * trans + m * _gauss(trans, sig)
-        touched |= m[:, :, 0].max(axis=1) > 0
+        touched |= m[:, 0, 0] > 0
         out = apply_offsets(W_src, rot, trans, parents, skel_world)
         pops = _accel(out[:, body, 3, :3], secs) > limit
         if not pops.any():

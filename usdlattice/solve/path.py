@@ -121,8 +121,7 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
                 upper[j] = True
     upper &= np.asarray(in_body, bool) | trunk
     tj = np.flatnonzero(upper)
-    r_j = np.broadcast_to(np.asarray(reach, float).reshape(-1) if np.ndim(reach) else
-                          np.full(J, float(reach)), (J,))[tj]
+    r_j = np.broadcast_to(np.asarray(reach, float).reshape(-1), (J,))[tj]
     d = P[:, tj, None, :] - centers[:, None, :, :]                    # (F,T,S,3)
     dz = d[..., up]
     h = d.copy()
