@@ -24,27 +24,61 @@ MOTIONS = DATA / "motions"
 CASES = [
     ("motions/bandai_kick_spin.usda", "bandai_kick_spin_chest@226_d4_sweep"),
     ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@197_d8_still"),
+    ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@138_d9_sweep"),
     ("motions/bandai_walk.usda", "bandai_walk_head@119_d6_sweep"),
+    ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@174_d9_still"),
+    ("usdskel/blender_walk.usda", "blender_walk_hips@38_d8_sweep"),
     ("usdskel/blender_walk.usda", "blender_walk_chest@46_d7_sweep"),
+    ("usdskel/CesiumMan.usdz", "CesiumMan_foot@33_d10_sweep"),
     ("usdskel/CesiumMan.usdz", "CesiumMan_head@26_d7_still"),
+]
+#: Cases where clearing every obstacle would break the motion (before the guard: a knee
+#: bent backwards on up to 179 frames, limbs wrung by up to 179 degrees, pops up to 7.6x):
+#: the result must still have none of the defects never allowed, and say what remains.
+HARD = [
+    ("motions/bandai_kick_spin.usda", "bandai_kick_spin_three_spheres"),
+    ("motions/bandai_kick_spin.usda", "bandai_kick_spin_knee_r@76_d9_still"),
+    ("motions/bandai_punch_left.usda", "bandai_punch_left_three_spheres"),
+    ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@86_d9_still"),
+    ("motions/bandai_walk.usda", "bandai_walk_three_spheres"),
 ]
 
 pytestmark = pytest.mark.skipif(not MOTIONS.is_dir(),
                                 reason="../shared/data is absent: no shared motions")
 
 
-@pytest.mark.parametrize("motion,name", CASES, ids=[c[1] for c in CASES])
-def test_stress_case_meets_every_bound(tmp_path, motion, name):
+def _case(tmp_path, motion, name):
     found = [c for c in stress.cases([str(DATA / motion)]) if c[2] == name]
     assert found, f"stress.py no longer generates {name}"
     mp, info, _, spheres = found[0]
     stage = write_spheres_shot(tmp_path / "case.usda", mp, info, spheres)
     sk = stress.run(stage, tmp_path)
     assert sk is not None
-    row = stress.row_of(name, sk)
+    return sk, stress.row_of(name, sk)
+
+
+@pytest.mark.parametrize("motion,name", CASES, ids=[c[1] for c in CASES])
+def test_stress_case_meets_every_bound(tmp_path, motion, name):
+    sk, row = _case(tmp_path, motion, name)
     assert row["pen_before_cm"] > 1.0          # the case does penetrate in the source
     failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
     assert not failed, failed
     never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
     assert not never, never
     assert not sk["notes"]
+
+
+@pytest.mark.parametrize("motion,name", HARD, ids=[c[1] for c in HARD])
+def test_hard_case_is_never_broken_and_says_what_remains(tmp_path, motion, name):
+    sk, row = _case(tmp_path, motion, name)
+    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    assert not never, never
+    # the bounds on the pose itself hold too: no reversed hinge, twist within 30 degrees,
+    # no one-frame acceleration above 1.5x the source's largest
+    for label in ("hinge reversals 0", "twist ≤ 30°", "peak accel. ≤ 1.5×"):
+        key, lim = stress.BOUNDS[label]
+        assert row[key] <= lim, (label, row[key])
+    # the guard took something back, and where penetration remains the report says why
+    assert sk["guard"]["frames"] > 0
+    if row["pen_after_cm"] > 1.0:
+        assert any(n.startswith("plausibility before clearance") for n in sk["notes"])

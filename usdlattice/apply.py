@@ -466,6 +466,7 @@ def _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts) -> dict:
         "arap": {"factorisations": res.factorisations, "solves": res.arap_solves,
                  "low_rank_updates": res.low_rank_updates, "jobs": res.jobs},
         "settings": eff_out,
+        "guard": dict(res.guard),
         "notes": list(res.notes),
         "timings_s": {k: round(v, 4) for k, v in ts.items()},
     }

@@ -136,3 +136,10 @@ DETOUR_MIN_S = 0.5
 #: A detour is kept only if the moved upper body goes at most this share as deep into
 #: the obstacles (summed over frames) as the source did.
 DETOUR_KEEP = 0.5
+#: The guard (solve/guard.py), the default method's last stage: a result's one-frame
+#: joint accelerations above this many times the source's largest count as pops, and
+#: broken joints and pops are scaled back toward the source by the largest of these
+#: levels that removes them, in up to GUARD_ROUNDS rounds.
+GUARD_POP_RATIO = 1.5
+GUARD_LEVELS = (0.75, 0.5, 0.25, 0.0)
+GUARD_ROUNDS = 8

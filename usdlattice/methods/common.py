@@ -74,6 +74,9 @@ class Deformation:
     window_iterations: list = field(default_factory=list)
     #: Fixed-set changes served by a low-rank update of a cached factor (solve/lowrank.py).
     low_rank_updates: int = 0
+    #: What the last stage took back toward the source to keep the motion plausible
+    #: (usdlattice.solve.guard): frames, per-defect frame counts, joints, what is left.
+    guard: dict = field(default_factory=dict)
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

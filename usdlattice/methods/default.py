@@ -60,6 +60,7 @@ from usdlattice.solve.depop import smooth_pops
 from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
                    sphere_gaps)
 from usdlattice.solve.constraints import Targets
+from usdlattice.solve.guard import guard
 from usdlattice.solve.path import trunk_detour
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree, swing_offsets
 from usdlattice.solve.lattice import build, deform_points
@@ -137,6 +138,11 @@ DEPOP_IN_LOOP = True
 DEPOP_IK = True
 #: The swing foot carries a moved plant's offset to the next plant (ik.swing_offsets).
 SWING_CARRY = True
+#: The final re-plant carries each plant's error across the swings around it instead of
+#: pulling the foot in over the blends (which popped at toe-off).
+REPLANT_CARRY = True
+#: The last stage scales broken joints and pops back toward the source (solve/guard.py).
+GUARD = True
 #: Obstacles at a travelling character's trunk shift its path sideways (solve/path.py).
 #: Off: on the stress cases it clears the balls on the path and keeps the hips up, but
 #: plants are not yet re-placed as whole steps along the new path, so feet slide (README,
@@ -601,10 +607,39 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                              float(a_src.max()))
         cur = world[:, :, 3, :3]
         tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
+    held_by = None
+    if GUARD and iterations:
+        # plausibility before clearance: no broken pose is the output (solve/guard.py)
+        t0 = time.perf_counter()
+        world, held_by = guard(motion.world, world, secs, motion.parents, motion.skel_world,
+                               limits, in_body, speed=float(v_src.max()),
+                               accel=float(a_src.max()))
+        cur = world[:, :, 3, :3]
+        tm["guard"] = time.perf_counter() - t0
     pen_after = penetration(world, cur)
     if skin is not None:
         tm["skin"] = skin.seconds
-    if pen_after.size and pen_after.max() > mg and held_back(pen_after, held, mg):
+    guard_rep = {}
+    if held_by is not None:
+        guard_rep = {"frames": int(held_by.frames.sum()), "hinge_frames": held_by.hinge,
+                     "twist_frames": held_by.twist, "pop_frames": held_by.pop,
+                     "joints": {motion.joints[j].split("/")[-1]: n
+                                for j, n in sorted(held_by.joints.items())},
+                     "left": dict(held_by.left)}
+    deep = pen_after.max(axis=1) > mg if pen_after.size else np.zeros(F, bool)
+    if held_by is not None and np.any(deep & held_by.frames):
+        f = int(np.argmax(np.where(held_by.frames, pen_after.max(axis=1), -1.0)))
+        why = [w for w, n in (("bend a knee or elbow the wrong way", held_by.hinge),
+                              (f"twist a joint by more than {K.TWIST_LIMIT_DEG:g} degrees",
+                               held_by.twist),
+                              ("pop (move a joint faster than the performer)", held_by.pop)) if n]
+        notes.append(f"plausibility before clearance: {pen_after.max() * 100:.1f} cm of "
+                     f"penetration remains (deepest where the motion was kept plausible: "
+                     f"{pen_after[f].max() * 100:.1f} cm at time {motion.times[f]:g}; "
+                     f"{int(np.sum(deep))} frames deeper than the margin) because clearing it "
+                     f"would {' or '.join(why)}: {int(held_by.frames.sum())} frames were "
+                     "scaled back toward the source")
+    elif pen_after.size and pen_after.max() > mg and held_back(pen_after, held, mg):
         f = int(np.argmax(pen_after.max(axis=1)))
         notes.append(f"plausibility before clearance: {pen_after.max() * 100:.1f} cm of penetration "
                      f"remains (deepest at time {motion.times[f]:g}; "
@@ -634,7 +669,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
                        jobs=pool.jobs, body=skin, window_iterations=[int(w.iterations) for w in windows],
-                       low_rank_updates=updates)
+                       low_rank_updates=updates, guard=guard_rep)
 
 
 def window_notes(pen_after, windows, times, margin, iterations):
@@ -738,7 +773,33 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel):
                 up = b > beta2[fr, c]
                 beta2[fr[up], c] = b[up]
                 offs2[fr[up], c] = offs[edge, c]
-    return foot_ik(world, motion.world, motion.parents, chains, beta2, offs2)
+    if not REPLANT_CARRY:
+        return foot_ik(world, motion.world, motion.parents, chains, beta2, offs2)
+    # the ankle: exactly on its plant on planted frames; between plants, where the pose put
+    # it plus the plant errors at both ends, carried across the whole swing (a smoothstep),
+    # so the foot does not jump to its plant over a short blend. The foot's orientation
+    # blends back over the ramps above.
+    full = beta >= 1.0 - 1e-9
+    carry = np.zeros_like(offs)
+    for c, (h, k, a) in enumerate(chains):
+        idx = np.flatnonzero(full[:, c])
+        if idx.size == 0:
+            continue
+        err = motion.world[:, a, 3, :3] + offs[:, c] - world[:, a, 3, :3]
+        starts = idx[np.r_[True, np.diff(idx) > 1]]
+        ends = idx[np.r_[np.diff(idx) > 1, True]]
+        gaps = secs[starts[1:]] - secs[ends[:-1]]
+        fade = float(np.median(gaps)) if gaps.size else K.RAMP_MAX_S
+        for s_, e_ in zip(starts[1:], ends[:-1]):
+            fr = np.arange(e_ + 1, s_)
+            u = (secs[fr] - secs[e_]) / max(secs[s_] - secs[e_], 1e-12)
+            u = u * u * (3 - 2 * u)
+            carry[fr, c] = (1 - u)[:, None] * err[e_] + u[:, None] * err[s_]
+        for edge, step in ((starts[0], -1), (ends[-1], 1)):
+            fr, b = _ramp(secs, edge, step, fade)
+            carry[fr, c] = b[:, None] * err[edge]
+    return foot_ik(world, motion.world, motion.parents, chains, full.astype(float), offs,
+                   carry=carry, turn=beta2)
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice import constants as K
-from usdlattice.solve.limits import Limits, bends, local_rotations, twist_angle
+from usdlattice.solve.limits import Limits, local_rotations
 from usdlattice.solve.path import hips_joint
 from usdlattice.solve.pose import matrix_to_quat
 
@@ -71,22 +71,13 @@ def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, 
     rev_any = np.zeros(F, bool)
     per = {}
     if lim.hinges.size:
-        ang, nrm = bends(L, R, lim.axes, lim.hinges)
-        thr = np.radians(K.HINGE_BEND_DEG)
-        rev = (ang > thr) & (lim.src_bend > thr) & (np.sum(nrm * lim.src_normal, axis=-1) < 0)
+        rev = lim.reversed_hinges(L, R)
         rev_any = rev.any(axis=1)
         per = {names[j]: int(rev[:, i].sum()) for i, j in enumerate(lim.hinges) if rev[:, i].any()}
     out["hinge_reversal_frames"] = int(rev_any.sum())
     out["hinge_reversals"] = per
     # twist about the bone, range of motion (limited joints only)
-    sel = np.flatnonzero(lim.limited & np.any(lim.axes != 0, axis=1))
-    sign = np.array([1.0, -1.0, -1.0, -1.0])
-    from usdlattice.solve.limits import quat_mul
-
-    tw = np.zeros((F, J))
-    if sel.size:
-        d = quat_mul(lim.q_src[:, sel] * sign, q[:, sel])
-        tw[:, sel] = np.degrees(np.abs(twist_angle(d, lim.axes[sel][None])))
+    tw = np.degrees(lim.twist_change(q))
     ex = np.degrees(lim.rom_excess(q))
     ex[:, ~lim.limited] = 0.0
     out["twist_change_deg"] = {"max": float(tw.max()) if tw.size else 0.0,

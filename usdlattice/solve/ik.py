@@ -368,8 +368,51 @@ def _knee_pole(Wsrc, W, h, k, a, e):
     return _unit(np.where(np.linalg.norm(pole, axis=-1, keepdims=True) > 1e-9, pole, side))
 
 
+#: The hip turns the thigh so that the knee bends about its source's own bend normal (in
+#: the thigh's frame) instead of by the shortest swing (which can leave the knee wrung
+#: about the thigh: a knee read as bent backwards and a foot turned round on its shin).
+HINGE_IK = True
+
+
+def _knee_axis(W_src, h, k, a):
+    """The knee's source bend normal in the thigh's frame, ``(F,3)`` unit: per frame where
+    the source bends it by more than ``POLE_BEND_DEG``, the clip's (bend-weighted) mean
+    elsewhere. Perpendicular to the thigh bone by construction."""
+    t = W_src[:, k, 3, :3] - W_src[:, h, 3, :3]
+    s = W_src[:, a, 3, :3] - W_src[:, k, 3, :3]
+    n = np.cross(t, s)
+    loc = np.einsum("fj,fji->fi", n, np.linalg.inv(W_src[:, h, :3, :3]))
+    sin = np.linalg.norm(n, axis=-1) / np.maximum(
+        np.linalg.norm(t, axis=-1) * np.linalg.norm(s, axis=-1), 1e-300)
+    tl = np.einsum("fj,fji->fi", t, np.linalg.inv(W_src[:, h, :3, :3]))
+    mean = loc.sum(axis=0)          # |n| = |t||s| sin: weighted by the bend already
+    mean = mean[None] - np.sum(mean * _unit(tl), axis=-1, keepdims=True) * _unit(tl)
+    bent = (sin > np.sin(np.radians(POLE_BEND_DEG)))[:, None]
+    return _unit(np.where(bent, loc, mean))
+
+
+def _align(t0, n0, t1, n1):
+    """Rotations (column convention) taking each frame ``(t0, n0)`` to ``(t1, n1)``: the
+    directions ``t`` exactly, the ``n`` (made perpendicular to them) as closely as that
+    allows, ``(F,3,3)``. Falls back to the shortest swing where an ``n`` is along its ``t``."""
+    def basis(t, n):
+        t = _unit(t)
+        n = n - np.sum(n * t, axis=-1, keepdims=True) * t
+        ok = np.linalg.norm(n, axis=-1) > 1e-9
+        n = _unit(n)
+        return np.stack([t, n, np.cross(t, n)], axis=-1), ok
+    B0, ok0 = basis(t0, n0)
+    B1, ok1 = basis(t1, n1)
+    R = B1 @ np.swapaxes(B0, -1, -2)
+    ok = ok0 & ok1
+    if not ok.all():
+        R[~ok] = swing(t0[~ok], t1[~ok])
+    return R
+
+
 def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta: np.ndarray,
-            offsets: np.ndarray | None = None, limits=None, carry: np.ndarray | None = None):
+            offsets: np.ndarray | None = None, limits=None, carry: np.ndarray | None = None,
+            turn: np.ndarray | None = None):
     """Pull ankles (and the feet below them) back to the source on planted frames.
 
     Parameters
@@ -389,6 +432,9 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
     carry : (F,C,3) float, optional
         Offsets the swing foot carries off its plants (:func:`swing_offsets`): where the
         blend is below one, the ankle goes to where the pose put it plus this.
+    turn : (F,C) float, optional
+        Blend of the foot's world orientation back to the source's (default ``beta``);
+        frames where it is positive are solved even where ``beta`` is 0.
 
     Returns
     -------
@@ -398,7 +444,9 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
     for c, (h, k, a) in enumerate(chains):
         b = beta[:, c]
         cr = None if carry is None else carry[:, c]
-        sel = np.flatnonzero((b > 0) if cr is None else (b > 0) | np.any(cr != 0, axis=1))
+        tb = b if turn is None else turn[:, c]
+        act = (b > 0) | (tb > 0)
+        sel = np.flatnonzero(act if cr is None else act | np.any(cr != 0, axis=1))
         if sel.size == 0:
             continue
         Ws = W[sel]
@@ -417,12 +465,27 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         eps = 1e-6 * (l1 + l2)  # keep off the straight and folded limits, at any size
         d = np.clip(d, np.abs(l1 - l2) + eps, l1 + l2 - eps)
         e = d_vec / np.maximum(np.linalg.norm(d_vec, axis=-1, keepdims=True), 1e-12)
-        pole = _knee_pole(W_src[sel], Ws, h, k, a, e)
+        if HINGE_IK:
+            # the knee bends about its source normal carried by the thigh: toward
+            # e x normal (perpendicular to the hip-to-goal axis)
+            n_loc = _knee_axis(W_src, h, k, a)[sel]
+            n_cur = np.einsum("fj,fji->fi", n_loc, Ws[:, h, :3, :3])
+            pole = np.cross(e, n_cur)
+            bad = np.linalg.norm(pole, axis=-1) < 1e-9
+            pole = _unit(pole)
+            if bad.any():
+                pole[bad] = _knee_pole(W_src[sel], Ws, h, k, a, e)[bad]
+        else:
+            pole = _knee_pole(W_src[sel], Ws, h, k, a, e)
         cos_a = np.clip((l1 ** 2 + d ** 2 - l2 ** 2) / (2 * l1 * d), -1, 1)
         sin_a = np.sqrt(1 - cos_a ** 2)
         Knew = H + l1[:, None] * (cos_a[:, None] * e + sin_a[:, None] * pole)
-        # hip: aim the thigh at the new knee
-        R1 = swing(Kc - H, Knew - H)
+        # hip: aim the thigh at the new knee, turned so that the knee bends about its
+        # source normal (the bend normal of hip, new knee and target is pole x e)
+        if HINGE_IK:
+            R1 = _align(Kc - H, n_cur, Knew - H, np.cross(pole, e))
+        else:
+            R1 = swing(Kc - H, Knew - H)
         rotate_subtree(Ws, subtree(parents, h), R1, H)
         # knee: aim the shin at the target
         Ac = Ws[:, a, 3, :3]
@@ -432,7 +495,7 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         A_cur = np.swapaxes(Ws[:, a, :3, :3], -1, -2)
         A_src = np.swapaxes(W_src[sel, a, :3, :3], -1, -2)
         R3 = polar(A_src @ np.linalg.inv(A_cur))
-        R3 = scale_rotation(R3, bs)
+        R3 = scale_rotation(R3, tb[sel])
         rotate_subtree(Ws, subtree(parents, a), R3, Ws[:, a, 3, :3].copy())
         _keep_foot_twist(Ws, W_src[sel], parents, k, a)
         W[sel] = Ws

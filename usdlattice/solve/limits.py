@@ -268,6 +268,39 @@ class Limits:
         ex = np.maximum(r - self.hi, self.lo - r).max(axis=-1)
         return np.maximum(ex, 0.0)
 
+    def reversed_hinges(self, L: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Frames where each hinge bends the other way than the source at that frame,
+        judged in the upper bone's frame, both bends over ``HINGE_BEND_DEG``, ``(F,h)`` bool.
+
+        Parameters
+        ----------
+        L : (F,J,4,4) float
+        R : (F,J,3,3) float
+            Local matrices and rotations of the pose (:func:`local_rotations`).
+        """
+        if not self.hinges.size:
+            return np.zeros((L.shape[0], 0), bool)
+        ang, nrm = bends(L, R, self.axes, self.hinges)
+        thr = np.radians(K.HINGE_BEND_DEG)
+        return (ang > thr) & (self.src_bend > thr) & (np.sum(nrm * self.src_normal, axis=-1) < 0)
+
+    def twist_change(self, q: np.ndarray) -> np.ndarray:
+        """Each limited joint's twist about its own bone (swing-twist split of its local
+        rotation's change from the source), radians, ``(F,J)`` (0 on other joints).
+
+        Parameters
+        ----------
+        q : (F,J,4) float
+            Local rotations of the pose.
+        """
+        F, J = q.shape[:2]
+        tw = np.zeros((F, J))
+        sel = np.flatnonzero(self.limited & np.any(self.axes != 0, axis=1))
+        if sel.size:
+            d = quat_mul(self.q_src[:, sel] * np.array([1.0, -1.0, -1.0, -1.0]), q[:, sel])
+            tw[:, sel] = np.abs(twist_angle(d, self.axes[sel][None]))
+        return tw
+
     def _aim_child(self):
         """Each joint's one child bone with length that it aims (-1: none or several), ``(J,)``."""
         if getattr(self, "_aim", None) is None:

@@ -1,0 +1,137 @@
+"""The last stage of the default method (usdlattice.solve.guard): a broken pose is never
+the output. On the synthetic leg of tests/test_plausibility.py, whose answers are known:
+a reversed knee, a wrung knee and a pop are each taken back toward the source, by as
+little as removes them, faded in and out, and frames away from them are kept bit for bit.
+Also the leg IK's thigh turn (usdlattice.solve.ik.HINGE_IK)."""
+from __future__ import annotations
+
+import numpy as np
+
+from usdlattice import constants as K
+from usdlattice.solve import ik as IK
+from usdlattice.solve.guard import _fade, guard
+from usdlattice.solve.limits import Limits
+from usdlattice.solve.timing import frame_kinematics
+
+from test_plausibility import NAMES, PARENTS, _measure, _world
+
+F = 180
+SECS = np.arange(F) / 30.0
+EYE = np.repeat(np.eye(4)[None], F, 0)
+BODY = np.ones(len(PARENTS), bool)
+
+
+def _knee():
+    return 40 + 25 * np.sin(np.linspace(0, 8 * np.pi, F))   # 15-65 degrees, 0.75 Hz
+
+
+def _limits(W):
+    return Limits(W, EYE, PARENTS, PARENTS >= 0, NAMES)
+
+
+def _run(W0, W1, **kw):
+    v, a = frame_kinematics(W0[:, :, 3, :3], SECS)
+    return guard(W0, W1, SECS, PARENTS, EYE, _limits(W0), BODY, speed=float(v.max()),
+                 accel=float(a.max()), **kw)
+
+
+def test_a_defect_free_result_is_returned_as_is():
+    W0 = _world(_knee())
+    W1 = _world(_knee() + 5.0)
+    out, held = _run(W0, W1)
+    assert out is W1 and not held.frames.any()
+
+
+def test_a_reversed_knee_is_taken_back_and_far_frames_are_kept():
+    W0 = _world(_knee())
+    bend = _knee()
+    bend[85:95] = -30.0                       # the knee bent the other way on 10 frames
+    W1 = _world(bend)
+    assert _measure(W0, W1)["hinge_reversal_frames"] == 10
+    out, held = _run(W0, W1)
+    m = _measure(W0, out)
+    assert m["hinge_reversal_frames"] == 0
+    assert held.hinge == 10 and held.left["joint"] == 0
+    knee = NAMES.index("mid")
+    # the knee's own offset was scaled (its bend is its own local rotation), and the
+    # jump into the reversal (a pop too) was smoothed within the leg: the pelvis, spine
+    # and other leg are untouched
+    assert knee in held.joints
+    assert not {NAMES.index(n) for n in ("pelvis", "spine", "hip_r")} & set(held.joints)
+    # frames far from the defect keep the result exactly
+    far = np.flatnonzero(~held.frames)
+    assert far.size > 60 and np.array_equal(out[far], W1[far])
+    # by as little as removes it: not the source where the result was already fine
+    d_out = np.abs(out[:, knee + 1, 3, :3] - W0[:, knee + 1, 3, :3]).max()
+    assert d_out > 1e-3
+
+
+def test_a_wrung_knee_is_untwisted_to_the_limit():
+    W0 = _world(_knee())
+    tw = np.zeros(F)
+    tw[75:105] = 80.0 * np.sin(np.linspace(0, np.pi, 30))   # up to 80 degrees about the shin
+    W1 = _world(_knee(), twist_deg=tw)
+    assert _measure(W0, W1)["twist_change_deg"]["max"] > 70
+    out, held = _run(W0, W1)
+    m = _measure(W0, out)
+    assert m["twist_change_deg"]["max"] <= K.TWIST_LIMIT_DEG + 1e-6
+    assert held.twist > 0
+    # the fade adds no pop of its own
+    assert m["peak_acceleration_ratio"] <= K.GUARD_POP_RATIO
+
+
+def test_a_pop_is_smoothed_away():
+    W0 = _world(_knee())
+    bend = _knee()
+    bend[90:] += 20.0                          # a jump of the knee between two frames
+    W1 = _world(bend)
+    assert _measure(W0, W1)["peak_acceleration_ratio"] > 3.0
+    out, held = _run(W0, W1)
+    m = _measure(W0, out)
+    assert m["peak_acceleration_ratio"] <= K.GUARD_POP_RATIO + 1e-9
+    assert held.pop > 0 and held.left["pop"] == 0
+    # the deformation is spread, not dropped: most of the step is still there at the end
+    toe = NAMES.index("toe")
+    late = np.linalg.norm(out[-1, toe, 3, :3] - W0[-1, toe, 3, :3])
+    assert late > 0.5 * np.linalg.norm(W1[-1, toe, 3, :3] - W0[-1, toe, 3, :3])
+
+
+def test_the_fade_covers_its_input_and_grows_with_its_width():
+    r = np.zeros(F)
+    r[89:92] = 0.8
+    narrow, wide = _fade(r, SECS, 0.1), _fade(r, SECS, 0.4)
+    assert np.all(narrow >= r - 1e-12) and np.all(wide >= r - 1e-12)
+    assert (wide > 0).sum() > (narrow > 0).sum()
+    # smooth: the fade's largest one-frame step is well below the input's jump
+    assert np.abs(np.diff(wide)).max() < 0.25 * 0.8
+
+
+def test_leg_ik_bends_the_knee_about_its_source_normal():
+    """The goal moved sideways: the shortest swing of the thigh leaves the knee bending
+    about a normal turned away from its source's (read in the thigh's frame); the thigh's
+    turn about the hinge keeps it."""
+    W0 = _world(_knee())
+    hip, knee, ankle = (NAMES.index(n) for n in ("hip", "mid", "end"))
+    off = np.zeros((F, 1, 3))
+    off[:, 0, 0] = 0.25                        # 25 cm sideways
+    beta = np.ones((F, 1))
+
+    def normal_error(W):
+        n0 = IK._knee_axis(W0, hip, knee, ankle)
+        n1 = IK._knee_axis(W, hip, knee, ankle)
+        return np.degrees(np.arccos(np.clip(np.sum(n0 * n1, axis=-1), -1, 1))).max()
+
+    old = IK.HINGE_IK
+    try:
+        IK.HINGE_IK = False
+        swing_only = IK.foot_ik(W0, W0, PARENTS, [(hip, knee, ankle)], beta, off)
+        IK.HINGE_IK = True
+        turned = IK.foot_ik(W0, W0, PARENTS, [(hip, knee, ankle)], beta, off)
+    finally:
+        IK.HINGE_IK = old
+    goal = W0[:, ankle, 3, :3] + off[:, 0]
+    reach = np.linalg.norm(goal - turned[:, hip, 3, :3], axis=-1) < 0.9 - 1e-3
+    assert reach.sum() > F // 2
+    assert np.linalg.norm(turned[:, ankle, 3, :3] - goal, axis=-1)[reach].max() < 1e-6
+    assert normal_error(swing_only) > 10.0
+    assert normal_error(turned) < 1.0
