@@ -13,7 +13,8 @@ from ``../shared/data/usdskel``) gets, from one seeded random generator (determi
   (its hips move more than 1 m over the clip): where the chest is at a random frame;
 - three of the single spheres at once.
 
-Each case is a small stage in a temporary folder that sublayers the motion untouched;
+Each case is a small stage in a temporary folder that sublayers the motion untouched
+(penetration is the skinned mesh's where meshes are bound, as the report measures it);
 ``usdlattice apply --report`` runs on it and one row per case lists what the report
 measured. The summary counts the cases that meet each bound of issue 14; ``--quick`` runs
 two motions, two cases each.
@@ -159,7 +160,10 @@ def run(stage, out):
 
 
 def row_of(name, sk) -> dict:
-    pm, me = sk["penetration_m"], sk["metrics"]
+    """One case's row; penetration is the skinned mesh's where meshes are bound (what a
+    renderer draws), else the capsules' of the report."""
+    me = sk["metrics"]
+    pm = me.get("skin_penetration_m", sk["penetration_m"])
     pl = me["plausibility"]
     return {"case": name, "pen_before_cm": 100 * pm["before"]["max"],
             "pen_after_cm": 100 * pm["after"]["max"], "slip_cm": 100 * me["foot_slip_m"]["max"],

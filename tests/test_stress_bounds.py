@@ -32,9 +32,10 @@ CASES = [
     ("usdskel/CesiumMan.usdz", "CesiumMan_foot@33_d10_sweep"),
     ("usdskel/CesiumMan.usdz", "CesiumMan_head@26_d7_still"),
 ]
-#: Cases where clearing every obstacle would break the motion (before the guard: a knee
-#: bent backwards on up to 179 frames, limbs wrung by up to 179 degrees, pops up to 7.6x):
-#: the result must still have none of the defects never allowed, and say what remains.
+#: Cases where clearing every obstacle by deforming the body breaks the motion (before the
+#: guard and the stance: a knee bent backwards on up to 179 frames, limbs wrung by up to
+#: 179 degrees, pops up to 7.6x): the result must have none of the defects never allowed,
+#: and say what remains.
 HARD = [
     ("motions/bandai_kick_spin.usda", "bandai_kick_spin_three_spheres"),
     ("motions/bandai_kick_spin.usda", "bandai_kick_spin_knee_r@76_d9_still"),
@@ -65,7 +66,8 @@ def test_stress_case_meets_every_bound(tmp_path, motion, name):
     assert not failed, failed
     never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
     assert not never, never
-    assert not sk["notes"]
+    # nothing left to say but, for a character standing in an obstacle, that it stepped away
+    assert not [n for n in sk["notes"] if not n.startswith("the whole stance moved")]
 
 
 @pytest.mark.parametrize("motion,name", HARD, ids=[c[1] for c in HARD])
@@ -78,7 +80,9 @@ def test_hard_case_is_never_broken_and_says_what_remains(tmp_path, motion, name)
     for label in ("hinge reversals 0", "twist ≤ 30°", "peak accel. ≤ 1.5×"):
         key, lim = stress.BOUNDS[label]
         assert row[key] <= lim, (label, row[key])
-    # the guard took something back, and where penetration remains the report says why
-    assert sk["guard"]["frames"] > 0
+    # the guard took something back, or the whole stance moved; where penetration remains
+    # the report says why
+    assert sk["guard"]["frames"] > 0 or any(n.startswith("the whole stance moved")
+                                            for n in sk["notes"])
     if row["pen_after_cm"] > 1.0:
         assert any(n.startswith("plausibility before clearance") for n in sk["notes"])

@@ -77,6 +77,10 @@ class Deformation:
     #: What the last stage took back toward the source to keep the motion plausible
     #: (usdlattice.solve.guard): frames, per-defect frame counts, joints, what is left.
     guard: dict = field(default_factory=dict)
+    #: Whether the whole stance could move (usdlattice.solve.stance) and by what offset.
+    stance: dict = field(default_factory=dict)
+    #: Whether a path detour (usdlattice.solve.path) was there to take, and its size.
+    detour: dict = field(default_factory=dict)
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

@@ -50,6 +50,7 @@ Everything is deterministic: no random numbers, fixed iteration order.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -61,11 +62,13 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
                    sphere_gaps)
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.guard import guard
-from usdlattice.solve.path import trunk_detour
+from usdlattice.solve.path import hips_joint, trunk_detour
+from usdlattice.solve.stance import stance_shift
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree, swing_offsets
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.limits import Limits, spread_in_time
-from usdlattice.solve.feet import length_scale, planted
+from usdlattice.solve.measure import acceleration_ratio, distance_to_obstacles, plant_slide
+from usdlattice.solve.feet import body_height, length_scale, planted
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
@@ -141,13 +144,15 @@ SWING_CARRY = True
 #: The final re-plant carries each plant's error across the swings around it instead of
 #: pulling the foot in over the blends (which popped at toe-off).
 REPLANT_CARRY = True
+#: A standing character that stays in an obstacle moves as a whole, once (solve/stance.py).
+STANCE_SHIFT = True
 #: The last stage scales broken joints and pops back toward the source (solve/guard.py).
 GUARD = True
-#: Obstacles at a travelling character's trunk shift its path sideways (solve/path.py).
-#: Off: on the stress cases it clears the balls on the path and keeps the hips up, but
-#: plants are not yet re-placed as whole steps along the new path, so feet slide (README,
-#: Plausibility).
-PATH_DETOUR = False
+#: Where the guard moved feet off their plants, the leg IK once more, guarded in turn.
+REGUARD = True
+#: Obstacles at a travelling character's trunk may shift its path sideways
+#: (solve/path.py): tried after the deformation as it stands, kept when more plausible.
+PATH_DETOUR = True
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -378,6 +383,93 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                    progress=None) -> Deformation:
     """Deform with the default method (see the module docstring).
 
+    A character that stands in place with its body in an obstacle on most of its frames
+    (:func:`usdlattice.solve.stance.stance_shift`) is deformed as it stands first; where
+    that result is not one a TD would keep (:func:`plausibility_faults`), the whole stance
+    is moved once and the method runs again on the moved motion, and the result with the
+    fewer faults is kept (the unmoved one when even).
+
+    Parameters
+    ----------
+    motion : Motion
+    obstacles : Obstacles
+    settings : usdlattice.methods.Settings
+    anim_to_skel : (A,) int, optional
+    progress : callable(stage, done, total), optional
+
+    Returns
+    -------
+    Deformation
+    """
+    t0 = time.perf_counter()
+    res = _deform(motion, obstacles, settings, anim_to_skel, progress,
+                  stance="check" if STANCE_SHIFT else None,
+                  detour="check" if PATH_DETOUR else None)
+    tries = []
+    if res.stance.get("eligible"):
+        tries.append({"stance": "search"})
+    if res.detour.get("eligible"):
+        tries.append({"detour": "apply"})
+    if not tries:
+        return res
+    best, best_f = res, plausibility_faults(motion, res, obstacles, settings)
+    faults = {"as_it_stands": int(best_f[0])}
+    for kw in tries:
+        if best_f[0] == 0:
+            break
+        alt = _deform(motion, obstacles, settings, anim_to_skel, progress, **kw)
+        if "stance" in kw and not np.any(alt.stance.get("shift", 0)):
+            continue
+        f = plausibility_faults(motion, alt, obstacles, settings)
+        faults["stance_moved" if "stance" in kw else "path_detour"] = int(f[0])
+        if f < best_f:
+            best, best_f = alt, f
+    best.timings["tries"] = time.perf_counter() - t0 - sum(best.timings.values())
+    best.stance["faults"] = faults
+    return best
+
+
+def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, settings):
+    """How far a result is from one a TD would keep: ``(faults, depth)``, the number of
+    issue 14's bounds it misses (penetration and foot slide over 1 cm, idle displacement
+    over 5 mm, all scaled with the character; mean acceleration over ``ACCEL_RATIO_MAX``;
+    the hips more than ``HIPS_DROP_FRAC`` of the height below the source's; any frame the
+    guard had to take back), then its deepest remaining penetration (m). The measures are
+    the report's (:mod:`usdlattice.solve.measure`)."""
+    P, R = motion.positions, res.world[:, :, 3, :3]
+    up = motion.up
+    body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
+    scale = length_scale(P[:, body], up, res.ground)
+    secs = motion.times / float(motion.tcps)
+    F = len(secs)
+    dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
+    _, plant = planted(P, up, res.ground, dt, res.in_body)
+    slide = plant_slide(R - P, plant)
+    idle = distance_to_obstacles(P, res.bones, obstacles, settings.body_radius) > \
+        K.IDLE_DISTANCE * scale
+    disp = np.linalg.norm(R - P, axis=-1)[idle][:, body]
+    accel = acceleration_ratio(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
+    pen = float(res.pen_after.max()) if res.pen_after.size else 0.0
+    hips = hips_joint(motion.parents, body)
+    drop = float(np.max(P[:, hips, up] - R[:, hips, up]))
+    height = body_height(P[:, body], up, res.ground)
+    faults = (int(pen > K.GOOD_PENETRATION * scale)
+              + int(slide.size > 0 and float(slide.max()) > K.GOOD_SLIDE * scale)
+              + int(disp.size > 0 and float(disp.mean()) > K.GOOD_IDLE * scale)
+              + int(accel > K.ACCEL_RATIO_MAX)
+              + int(drop > K.HIPS_DROP_FRAC * height)
+              + int(res.guard.get("frames", 0) > 0))
+    return faults, pen
+
+
+def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, progress=None,
+            stance=None, detour=None) -> Deformation:
+    """One run of the default method; ``stance``: ``None`` (as it stands), ``"check"`` (as
+    it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
+    :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one); ``detour``:
+    ``None``, ``"check"`` (recording whether there is a path detour to take) or ``"apply"``
+    (the path bent by :func:`usdlattice.solve.path.trunk_detour`).
+
     Parameters
     ----------
     motion : Motion
@@ -419,6 +511,30 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     pen_before = penetration(motion.world, P)
     animated = animated_mask(motion, anim_to_skel)
     notes = []
+    stance_info = {}
+    if stance is not None and settings.ground_heights is None:
+        # a standing character that stays in an obstacle: may move as a whole, once
+        # (solve/stance.py); with stance="search" the method then works on the moved motion
+        W0 = motion.world
+        if skin is None:
+            def body_depth(s):
+                return capsule_penetration(P + s, bones, centers, radii, rb + mg)[0]
+        else:   # the skin moved by s is the skin against spheres moved by -s
+            def body_depth(s):
+                return skin.penetration(W0, centers - s, radii, mg)[0]
+        shift, stance_info = stance_shift(P, bones, motion.parents, in_body, up, body_depth,
+                                          scale, search=stance == "search")
+        stance_info["shift"] = shift
+        if np.any(shift):
+            moved = motion.world.copy()
+            moved[:, :, 3, :3] += shift
+            motion = replace(motion, world=moved)
+            P = motion.positions
+            notes.append(f"the whole stance moved by {np.linalg.norm(shift) * 100:.1f} cm, "
+                         f"once, for the whole clip: the body is in the obstacles on "
+                         f"{stance_info['contact_frac'] * 100:.0f} % of the frames and does not "
+                         "travel, and this gave a more plausible result than deforming the "
+                         "body (frames far from them move too)")
 
     # source gap to the obstacles; active frames need clearance
     g = sphere_gaps(P, bones, centers, radii, rb)
@@ -430,8 +546,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                              pinned=np.zeros(0, np.int64), frames=np.zeros(F))
         return Deformation(world=motion.world.copy(), Q=P.copy(), bones=bones, nonrigid=nonrigid,
                            chained=chained, in_body=in_body, solves=[solve], pen_before=pen_before,
-                           pen_after=pen_before.copy(), ground=ground, iterations=0, notes=notes,
-                           timings=tm, body=skin)
+                           pen_after=penetration(motion.world, P) if stance == "search" else
+                           pen_before.copy(), ground=ground, iterations=0, notes=notes,
+                           timings=tm, body=skin, stance=stance_info)
     secs = motion.times / float(motion.tcps)
     v_src, a_src = frame_kinematics(P[:, in_body] if np.any(in_body) else P, secs)
     w = temporal_weights(active, gap / scale, secs, np.maximum(mg - gap, 0.0) / scale,
@@ -473,11 +590,21 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     residuals = []
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
-    if PATH_DETOUR:
-        # an obstacle at the trunk of a travelling character: step around it (solve/path.py)
+    detour_info = {}
+    if detour is not None:
+        # an obstacle at the trunk of a travelling character: step around it (solve/path.py);
+        # "check" only records whether there is a detour to take
         follow, _ = trunk_detour(P, motion.parents, in_body, up, centers, radii, rj, mg, secs,
                                  scale, float(v_src.max()), float(a_src.max()))
-        if np.any(follow):
+        detour_info = {"eligible": bool(np.any(follow)),
+                       "shift_m": float(np.linalg.norm(follow, axis=-1).max())}
+        if detour != "apply":
+            follow = np.zeros((F, 3))
+        elif np.any(follow):
+            notes.append(f"the path bends around the obstacles at the trunk by up to "
+                         f"{detour_info['shift_m'] * 100:.1f} cm, and this gave a more "
+                         "plausible result than deforming the body (the detour starts and "
+                         "ends farther from them)")
             world = motion.world.copy()
             world[:, :, 3, :3] += follow[:, None, :]
             cur = world[:, :, 3, :3]
@@ -614,6 +741,18 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
         world, held_by = guard(motion.world, world, secs, motion.parents, motion.skel_world,
                                limits, in_body, speed=float(v_src.max()),
                                accel=float(a_src.max()))
+        if REGUARD and held_by.frames.any() and chains and last_ik is not None:
+            # the plants the guard moved the feet off: the leg IK once more, and the guard
+            # on what that IK changes (toward the guarded pose)
+            ik_world = _replant(world, motion, chains, last_ik, secs, float(v_src.max()),
+                                float(a_src.max()))
+            world, held2 = guard(motion.world, ik_world, secs, motion.parents,
+                                 motion.skel_world, limits, in_body, speed=float(v_src.max()),
+                                 accel=float(a_src.max()), base=world)
+            held_by.frames |= held2.frames
+            for j, n in held2.joints.items():
+                held_by.joints[j] = max(held_by.joints.get(j, 0), n)
+            held_by.left = held2.left if held2.left else held_by.left
         cur = world[:, :, 3, :3]
         tm["guard"] = time.perf_counter() - t0
     pen_after = penetration(world, cur)
@@ -669,7 +808,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                        ground=ground, iterations=iterations, notes=notes, timings=tm,
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
                        jobs=pool.jobs, body=skin, window_iterations=[int(w.iterations) for w in windows],
-                       low_rank_updates=updates, guard=guard_rep)
+                       low_rank_updates=updates, guard=guard_rep, stance=stance_info,
+                       detour=detour_info)
 
 
 def window_notes(pen_after, windows, times, margin, iterations):

@@ -129,7 +129,8 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
           skel_world: np.ndarray, limits, body: np.ndarray, *,
           twist_limit_deg: float = K.TWIST_LIMIT_DEG, pop_ratio: float = K.GUARD_POP_RATIO,
           a_floor: float = K.ACCEL_FLOOR, speed: float = 0.0, accel: float = 0.0,
-          levels=K.GUARD_LEVELS, sigmas=K.DEPOP_SIGMAS_S, rounds: int = K.GUARD_ROUNDS):
+          levels=K.GUARD_LEVELS, sigmas=K.DEPOP_SIGMAS_S, rounds: int = K.GUARD_ROUNDS,
+          base: np.ndarray | None = None):
     """The result scaled back toward its source wherever it keeps a broken pose.
 
     Parameters
@@ -158,6 +159,10 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
         Widths (s) of the low-pass of a pop's limb, one per round, before it is scaled.
     rounds : int
         The last one takes whatever still pops back to the source.
+    base : (F,J,4,4) float, optional
+        A pose free of these defects to scale back toward instead of the source (a
+        guarded result before a last touch such as the leg IK); defects are still judged
+        against the source.
 
     Returns
     -------
@@ -192,7 +197,8 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     held.pop = int(pop.any(axis=1).sum())
     if not jd.any() and not pop.any():
         return W, held
-    rot, trans = local_offsets(W_src, W, parents, skel_world)
+    B = W_src if base is None else base
+    rot, trans = local_offsets(B, W, parents, skel_world)
     # how far each joint's offset carries its subtree: its rotation times the longest
     # reach below it (m per radian), for the fades' length
     P = W_src[:, :, 3, :3]
@@ -220,7 +226,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
             if not todo.any():
                 break
             k = np.where(todo, lev, 1.0)[..., None]
-            Xl = apply_offsets(W_src, rot * k, trans * k, parents, skel_world)
+            Xl = apply_offsets(B, rot * k, trans * k, parents, skel_world)
             ok = todo & ~_joint_defects(Xl, limits, skel_world, parents, tl)
             cut[ok] = lev
             todo &= ~ok
@@ -255,7 +261,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
             rj = _fade(r[:, j], secs, 0.5 * min(T, K.RAMP_MAX_S))
             rot[:, j] *= (1.0 - rj)[:, None]
             trans[:, j] *= (1.0 - rj)[:, None]
-        out = apply_offsets(W_src, rot, trans, parents, skel_world)
+        out = apply_offsets(B, rot, trans, parents, skel_world)
         jd, pop = defects(out)
     moved = np.any(rot != rot0, axis=-1) | np.any(trans != trans0, axis=-1)
     held.frames = moved.any(axis=1)

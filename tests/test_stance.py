@@ -1,0 +1,79 @@
+"""The whole stance moved once (usdlattice.solve.stance) for a character standing in an
+obstacle, on a small synthetic figure whose answers are known."""
+from __future__ import annotations
+
+import numpy as np
+
+from usdlattice import constants as K
+from usdlattice.solve.body import capsule_penetration, sphere_gaps
+from usdlattice.solve.stance import stance_shift
+
+#: pelvis -> spine -> head; pelvis -> left knee -> left ankle; pelvis -> right knee -> ankle
+PARENTS = np.array([-1, 0, 1, 0, 3, 0, 5])
+REST = np.array([[0, 1.0, 0], [0, 1.4, 0], [0, 1.7, 0], [0.1, 0.5, 0], [0.1, 0.05, 0],
+                 [-0.1, 0.5, 0], [-0.1, 0.05, 0]])
+BONES = np.array([[0, 1], [1, 2], [0, 3], [3, 4], [0, 5], [5, 6]])
+IN_BODY = np.ones(len(PARENTS), bool)
+F = 60
+RB, MG = 0.08, 0.01
+
+
+def _figure(travel=0.0):
+    """Standing, swaying a little (2 cm), or walking ``travel`` m along z over the clip."""
+    t = np.linspace(0, 2 * np.pi, F)
+    P = np.repeat(REST[None], F, 0).copy()
+    P[:, :3, 0] += 0.02 * np.sin(t)[:, None]
+    P[..., 2] += np.linspace(0, travel, F)[:, None]
+    return P
+
+
+def _sphere(x=0.15, present=None):
+    """A still ball beside the chest (the spine's capsule 3 cm inside it)."""
+    c = np.repeat(np.array([[[x, 1.45, 0.0]]]), F, 0)
+    r = np.full((F, 1), 0.1)
+    if present is not None:
+        r[~present] = 0.0
+    return c, r
+
+
+def _fn(P, c, r):
+    return lambda s: capsule_penetration(P + s, BONES, c, r, RB + MG)[0]
+
+
+def _depth(P, c, r):
+    g = sphere_gaps(P, BONES, c, r, RB)
+    return np.maximum(MG - g.min(axis=(1, 2)), 0.0).sum()
+
+
+def test_standing_in_a_ball_moves_the_whole_stance_away_from_it():
+    P = _figure()
+    c, r = _sphere()
+    assert _depth(P, c, r) > 0
+    s, info = stance_shift(P, BONES, PARENTS, IN_BODY, 1, _fn(P, c, r))
+    assert info["contact_frac"] == 1.0
+    assert s[1] == 0.0                         # in the ground plane
+    assert s[0] < 0                            # away from the ball (it is at +x)
+    assert abs(s[2]) < 0.5 * abs(s[0])
+    assert _depth(P + s, c, r) <= K.STANCE_KEEP * _depth(P, c, r)
+    # no farther than the deepest missing clearance of any frame
+    deepest = np.maximum(MG - sphere_gaps(P, BONES, c, r, RB).min(axis=(1, 2)), 0.0).max()
+    assert np.linalg.norm(s) <= deepest + 1e-9
+    # deterministic
+    s2, _ = stance_shift(P, BONES, PARENTS, IN_BODY, 1, _fn(P, c, r))
+    assert np.array_equal(s, s2)
+
+
+def test_a_travelling_character_or_a_short_contact_is_left_to_the_method():
+    c, r = _sphere()
+    s, _ = stance_shift(_figure(travel=1.5), BONES, PARENTS, IN_BODY, 1,
+                        _fn(_figure(travel=1.5), c, r))
+    assert not s.any()
+    present = np.zeros(F, bool)
+    present[20:35] = True                      # a quarter of the clip
+    c, r = _sphere(present=present)
+    s, info = stance_shift(_figure(), BONES, PARENTS, IN_BODY, 1, _fn(_figure(), c, r))
+    assert 0 < info["contact_frac"] <= K.STANCE_CONTACT_FRAC and not s.any()
+    # a ball far away: nothing to do
+    c, r = _sphere(x=2.0)
+    s, info = stance_shift(_figure(), BONES, PARENTS, IN_BODY, 1, _fn(_figure(), c, r))
+    assert info["contact_frac"] == 0.0 and not s.any()

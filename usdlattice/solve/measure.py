@@ -1,0 +1,90 @@
+"""Measures of a result against its source that the default method and the report share:
+how far planted feet slide, how near the body comes to the obstacles, how hard the joints
+accelerate. Pure NumPy (:mod:`usdlattice.qa.metrics` reports them).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from usdlattice import constants as K
+
+
+def plant_slide(dvec: np.ndarray, plant: np.ndarray) -> np.ndarray:
+    """How far each planted foot slides within its plant.
+
+    For every run of consecutive planted frames of a joint, the largest distance
+    between the joint's displacements (result minus source) at two frames of the
+    run: zero when the plant is kept or moved as a whole, the length of the drift
+    when the foot slides.
+
+    Parameters
+    ----------
+    dvec : (F,J,3) float
+        Displacement of every joint from the source.
+    plant : (F,J) bool
+
+    Returns
+    -------
+    (n,) float
+        One value per planted sample (the slide of its run).
+    """
+    out = []
+    for j in np.flatnonzero(plant.any(axis=0)):
+        idx = np.flatnonzero(plant[:, j])
+        cuts = np.flatnonzero(np.diff(idx) > 1) + 1
+        for run in np.split(idx, cuts):
+            d = dvec[run, j]
+            spread = np.linalg.norm(d[:, None, :] - d[None, :, :], axis=-1).max() \
+                if len(run) > 1 else 0.0
+            out.append(np.full(len(run), spread))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def distance_to_obstacles(P, bones, obstacles, body_radius) -> np.ndarray:
+    """Gap between the body surface and the nearest obstacle surface per frame, ``(F,)`` m
+    (negative when penetrating; +inf without obstacles)."""
+    F = P.shape[0]
+    gap = np.full(F, np.inf)
+    if len(bones) and obstacles.n_spheres:
+        from usdlattice.solve.body import sphere_gaps
+
+        g = sphere_gaps(P, bones, obstacles.centers, obstacles.radii, body_radius)
+        gap = np.minimum(gap, g.min(axis=(1, 2)))
+    if len(bones) and obstacles.n_capsules:
+        from usdlattice.solve.body import segment_segment_distance
+
+        A0 = P[:, bones[:, 0]][:, :, None, :]
+        A1 = P[:, bones[:, 1]][:, :, None, :]
+        d = segment_segment_distance(A0, A1, obstacles.capsules[:, None, :, 0],
+                                     obstacles.capsules[:, None, :, 1])
+        g = d - obstacles.capsule_radii[None, None, :] - body_radius
+        gap = np.minimum(gap, g.min(axis=(1, 2)))
+    return gap
+
+
+def mean_acceleration(P: np.ndarray, secs: np.ndarray) -> float:
+    """Mean joint acceleration magnitude (m/s^2) by central differences on uneven samples."""
+    if P.shape[0] < 3:
+        return 0.0
+    h0 = np.maximum(np.diff(secs)[:-1], 1e-9)[:, None, None]
+    h1 = np.maximum(np.diff(secs)[1:], 1e-9)[:, None, None]
+    a = 2 * ((P[2:] - P[1:-1]) / h1 - (P[1:-1] - P[:-2]) / h0) / (h0 + h1)
+    return float(np.linalg.norm(a, axis=-1).mean())
+
+
+def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray,
+                       floor: float = K.ACCEL_FLOOR) -> float:
+    """Mean joint acceleration of the result over the source's (1 = unchanged).
+
+    The source's mean is floored at ``floor`` (m/s^2; ``ACCEL_FLOOR`` scaled with the
+    character) so that a character standing still (a defender, an idle) does not make
+    the ratio meaningless.
+    """
+    if src.shape[0] < 3:
+        return 1.0
+    a_s = mean_acceleration(src, secs)
+    a_r = mean_acceleration(res, secs)
+    return float(a_r / max(a_s, floor))
+
+
+__all__ = ["plant_slide", "distance_to_obstacles", "mean_acceleration", "acceleration_ratio"]
