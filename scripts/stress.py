@@ -2,6 +2,7 @@
 
     .venv/bin/python scripts/stress.py [--quick] [--seed 14] [--cases N] [--motions DIR ...]
                                        [--json FILE]
+    .venv/bin/python scripts/stress.py --compare BEFORE.json NOW.json
 
 Every shared motion (``../shared/data/motions``, plus the Blender 5 export and CesiumMan
 from ``../shared/data/usdskel``) gets, from one seeded random generator (deterministic):
@@ -191,6 +192,33 @@ def summary(rows) -> list:
     return lines
 
 
+#: Short labels of the bounds in the per-case comparison.
+SHORT = {"pen_after_cm": "pen.", "slip_cm": "slide", "idle_mm": "idle", "accel": "mean acc.",
+         "peak_accel": "peak acc.", "peak_speed": "fastest", "hinge_frames": "hinge",
+         "twist_deg": "twist", "hips_drop_cm": "hips"}
+
+
+def _missed(r) -> str:
+    bad = [f"{SHORT[k]} {r[k]:.3g}" for _, (k, lim) in BOUNDS.items() if r[k] > lim]
+    return ", ".join(bad) if bad else "— (all met)"
+
+
+def compare(before, now) -> list:
+    """Lines: the summary of two runs side by side, then every case with the bounds it
+    misses in each (rows as :func:`row_of` gives them, e.g. from ``--json`` files)."""
+    a, b = summary(before), summary(now)
+    lines = ["| bound | cases met, before | cases met, now |", "|---|---|---|"]
+    for la, lb in zip(a[2:], b[2:]):
+        ca, cb = la.strip("|").split("|"), lb.strip("|").split("|")
+        lines.append(f"|{ca[0]}|{ca[1]}|{cb[1]}|")
+    old = {r["case"]: r for r in before}
+    lines += ["", "| case | bounds missed now | before |", "|---|---|---|"]
+    for r in now:
+        o = old.get(r["case"])
+        lines.append(f"| {r['case']} | {_missed(r)} | {_missed(o) if o else 'not run'} |")
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--motions", nargs="+", default=[str(p) for p in MOTIONS])
@@ -198,7 +226,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=14)
     ap.add_argument("--quick", action="store_true", help="two motions, two cases each")
     ap.add_argument("--json", help="also write the rows as JSON")
+    ap.add_argument("--compare", nargs=2, metavar=("BEFORE", "NOW"),
+                    help="run nothing: print two --json files' summaries side by side and "
+                         "every case's missed bounds in each")
     a = ap.parse_args(argv)
+    if a.compare:
+        before, now = (json.loads(Path(f).read_text()) for f in a.compare)
+        print("\n".join(compare(before, now)))
+        return 0
     n, mm = (2, 2) if a.quick else (a.cases, None)
     rows = []
     print("| case | pen. max before → after (cm) | foot slide (cm) | idle (mm) | mean accel. × "

@@ -86,3 +86,17 @@ def test_hard_case_is_never_broken_and_says_what_remains(tmp_path, motion, name)
                                             for n in sk["notes"])
     if row["pen_after_cm"] > 1.0:
         assert any(n.startswith("plausibility before clearance") for n in sk["notes"])
+
+
+def test_compare_lists_each_case_with_the_bounds_it_misses():
+    """``stress.py --compare``: the two summaries side by side and, per case, what each run
+    misses (pure function of the rows; no shared data needed)."""
+    ok = {"case": "a", "pen_before_cm": 10.0, "pen_after_cm": 0.0, "slip_cm": 0.0, "idle_mm": 0.0,
+          "accel": 1.0, "peak_accel": 1.0, "peak_speed": 1.0, "hinge_frames": 0, "twist_deg": 0.0,
+          "rom_deg": 0.0, "hips_drop_cm": 0.0, "bone_rel": 0.0, "iterations": 1, "notes": 0}
+    bad = dict(ok, pen_after_cm=5.0, hinge_frames=3, peak_accel=2.5)
+    lines = stress.compare([bad], [ok])
+    assert "| penetration ≤ 1 cm | 0/1 (0 %) | 1/1 (100 %) |" in lines
+    assert "| never: reversed hinge | 1 case(s) | 0 case(s) |" in lines
+    row = [ln for ln in lines if ln.startswith("| a |")][0]
+    assert row == "| a | — (all met) | pen. 5, peak acc. 2.5, hinge 3 |"
