@@ -715,7 +715,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                 # the next iteration measures (and pushes) the pose without its pops
                 t0 = time.perf_counter()
                 world, _ = smooth_pops(motion.world, world, secs, motion.parents,
-                                       motion.skel_world, in_body)
+                                       motion.skel_world, in_body, a_floor=K.ACCEL_FLOOR * scale)
                 if chains and DEPOP_IK:
                     world = foot_ik(world, motion.world, motion.parents, chains, *last_ik)
                 tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
@@ -726,7 +726,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     if DEPOP and iterations:
         t0 = time.perf_counter()
         world, depopped = smooth_pops(motion.world, world, secs, motion.parents,
-                                      motion.skel_world, in_body)
+                                      motion.skel_world, in_body, a_floor=K.ACCEL_FLOOR * scale)
         if depopped and chains and last_ik is not None:
             # the plants go back where the IK put them (the low-pass must not slide them),
             # blended in and out over as long as what the low-pass moved them needs
@@ -740,7 +740,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         t0 = time.perf_counter()
         world, held_by = guard(motion.world, world, secs, motion.parents, motion.skel_world,
                                limits, in_body, speed=float(v_src.max()),
-                               accel=float(a_src.max()))
+                               accel=float(a_src.max()), a_floor=K.ACCEL_FLOOR * scale)
         if REGUARD and held_by.frames.any() and chains and last_ik is not None:
             # the plants the guard moved the feet off: the leg IK once more, and the guard
             # on what that IK changes (toward the guarded pose)
@@ -748,7 +748,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                 float(a_src.max()))
             world, held2 = guard(motion.world, ik_world, secs, motion.parents,
                                  motion.skel_world, limits, in_body, speed=float(v_src.max()),
-                                 accel=float(a_src.max()), base=world)
+                                 accel=float(a_src.max()), a_floor=K.ACCEL_FLOOR * scale,
+                                 base=world)
             held_by.frames |= held2.frames
             for j, n in held2.joints.items():
                 held_by.joints[j] = max(held_by.joints.get(j, 0), n)

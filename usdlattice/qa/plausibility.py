@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice import constants as K
+from usdlattice.solve.feet import length_scale
 from usdlattice.solve.limits import Limits, local_rotations
 from usdlattice.solve.path import hips_joint
 from usdlattice.solve.pose import matrix_to_quat
@@ -93,7 +94,10 @@ def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, 
     if F >= 3:
         vs, as_ = _kinematics(Ps, secs)
         vr, ar = _kinematics(Pr, secs)
-        a_ref = max(float(as_.max()), K.ACCEL_FLOOR)
+        # the floor scales with the character, as the method's (a 12 cm toy, a giant)
+        scale = length_scale(Ps, up, float(ground) if not hasattr(ground, "height") else
+                             float(ground.height(Ps.reshape(-1, 3)).min()))
+        a_ref = max(float(as_.max()), K.ACCEL_FLOOR * scale)
         out["peak_acceleration_ratio"] = float(ar.max() / a_ref)
         out["peak_speed_ratio"] = float(vr.max() / max(float(vs.max()), 1e-9))
         pop = np.zeros(F, bool)
