@@ -117,6 +117,9 @@ ANCHOR_GAP = 0.2
 #: Joints within this (m, scaled) of an obstacle take the window's deformation in full;
 #: beyond IDLE_DISTANCE (0.25 m, scaled) not at all (see _nearness).
 NEAR_GAP = 0.1
+#: A bone near an obstacle moves its far joint only when the contact is near its middle
+#: (see _nearness): an obstacle at the knee moves the knee, not the hip.
+NEAR_LEVER = True
 #: Share of a plant's shortfall (the push its hip cannot follow) that the whole
 #: body moves by at the next iteration.
 FOLLOW_GAIN = 0.5
@@ -165,7 +168,7 @@ def _joint_gap(P, centers, radii, body_radius):
     return g.min(axis=2)
 
 
-def _nearness(jgap, bones, g):
+def _nearness(jgap, bones, g, t=None):
     """Per-frame, per-joint weight of the deformation: 1 near an obstacle, 0 far.
 
     A window's lattice is static, so at the frames of its ramps it would also
@@ -181,6 +184,11 @@ def _nearness(jgap, bones, g):
     bones : (B,2) int
     g : (F,B,S) float
         Capsule gaps (:func:`usdlattice.solve.body.sphere_gaps`).
+    t : (F,B,S) float, optional
+        Where along each bone (0 at its first joint, 1 at its second) it comes nearest
+        each sphere; with it a bone's gap counts in full for the end nearer that point
+        and, past the bone's middle half, less and less for the other
+        (``NEAR_LEVER``).
 
     Returns
     -------
@@ -188,11 +196,27 @@ def _nearness(jgap, bones, g):
     """
     jg = jgap.copy()
     if g.size:
-        bg = g.min(axis=2)  # (F,B)
+        if t is None:
+            ga = gb = g.min(axis=2)  # (F,B)
+        else:
+            # the end nearer the contact moves the contact point most: the far end counts
+            # the bone's gap only while the contact is within the bone's middle half
+            lever = K.IDLE_DISTANCE - NEAR_GAP
+            ga = (g + lever * np.clip(2 * t - 1, 0, 1)).min(axis=2)
+            gb = (g + lever * np.clip(1 - 2 * t, 0, 1)).min(axis=2)
         for b, (i, j) in enumerate(bones):
-            np.minimum(jg[:, i], bg[:, b], out=jg[:, i])
-            np.minimum(jg[:, j], bg[:, b], out=jg[:, j])
+            np.minimum(jg[:, i], ga[:, b], out=jg[:, i])
+            np.minimum(jg[:, j], gb[:, b], out=jg[:, j])
     return _smoothstep((K.IDLE_DISTANCE - jg) / (K.IDLE_DISTANCE - NEAR_GAP))
+
+
+def _along(P, bones, centers):
+    """Parameter along each bone of its point nearest each sphere centre, ``(F,B,S)`` in [0,1]."""
+    A = P[:, bones[:, 0]][:, :, None, :]
+    AB = (P[:, bones[:, 1]] - P[:, bones[:, 0]])[:, :, None, :]
+    AC = centers[:, None, :, :] - A
+    den = np.maximum(np.sum(AB * AB, axis=-1), 1e-24)
+    return np.clip(np.sum(AC * AB, axis=-1) / den, 0.0, 1.0)
 
 
 def _smoothstep(x):
@@ -565,7 +589,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if ANCHOR_GAP >= 0:
             far = (jgap > ANCHOR_GAP * scale) & in_body[None, :]
             win.set_anchors(P[fr][far])
-        near[fr] = _nearness(jgap / scale, bones, g[fr][:, :, ids] / scale)
+        tb = _along(P[fr], bones, centers[fr][:, ids]) if NEAR_LEVER else None
+        near[fr] = _nearness(jgap / scale, bones, g[fr][:, :, ids] / scale, tb)
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
