@@ -23,12 +23,15 @@ MOTIONS = DATA / "motions"
 #: (motion file under ../shared/data, case name) of cases that meet every bound.
 CASES = [
     ("motions/bandai_kick_spin.usda", "bandai_kick_spin_chest@226_d4_sweep"),
+    ("motions/bandai_kick_spin.usda", "bandai_kick_spin_hand_r@280_d8_still"),
     ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@197_d8_still"),
     ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@138_d9_sweep"),
     ("motions/bandai_walk.usda", "bandai_walk_head@119_d6_sweep"),
     ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@174_d9_still"),
+    ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@300_d10_sweep"),
     ("usdskel/blender_walk.usda", "blender_walk_hips@38_d8_sweep"),
     ("usdskel/blender_walk.usda", "blender_walk_chest@46_d7_sweep"),
+    ("usdskel/CesiumMan.usdz", "CesiumMan_elbow@40_d6_still"),
     ("usdskel/CesiumMan.usdz", "CesiumMan_foot@33_d10_sweep"),
     ("usdskel/CesiumMan.usdz", "CesiumMan_head@26_d7_still"),
 ]
