@@ -44,6 +44,13 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
    offsets from the source are low-passed, after every iteration and at the end; the
    swing feet carry moved plants (:func:`usdlattice.solve.ik.swing_offsets`) and the
    plants are put back with blends as long as the pace needs (:func:`_replant`).
+9. **The guard** (:mod:`usdlattice.solve.guard`), the last stage: where the result
+   still bends a hinge the other way than its source, twists a joint over
+   ``TWIST_LIMIT_DEG`` or pops over ``GUARD_POP_RATIO``, its change from the source is
+   taken back by as little as removes it; a broken pose is never the output.
+10. **Step away or walk around** (:func:`deform_default`): where the result as it stands
+    has faults, a moved stance (:mod:`usdlattice.solve.stance`) or a path detour
+    (:mod:`usdlattice.solve.path`) is tried, and the one with the fewer faults kept.
 
 Everything is deterministic: no random numbers, fixed iteration order.
 """
@@ -407,11 +414,13 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                    progress=None) -> Deformation:
     """Deform with the default method (see the module docstring).
 
-    A character that stands in place with its body in an obstacle on most of its frames
-    (:func:`usdlattice.solve.stance.stance_shift`) is deformed as it stands first; where
-    that result is not one a TD would keep (:func:`plausibility_faults`), the whole stance
-    is moved once and the method runs again on the moved motion, and the result with the
-    fewer faults is kept (the unmoved one when even).
+    The motion is deformed as it stands first. Where that result is not one a TD would
+    keep (:func:`plausibility_faults`), and the character either stands in place with its
+    body in an obstacle on most of its frames
+    (:func:`usdlattice.solve.stance.stance_shift`: the whole stance is moved once) or
+    travels into an obstacle at its trunk (:func:`usdlattice.solve.path.trunk_detour`: its
+    path bends around it), the method runs again with that edit, and the result with the
+    fewer faults is kept (the one as it stands when even).
 
     Parameters
     ----------
@@ -492,19 +501,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
     :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one); ``detour``:
     ``None``, ``"check"`` (recording whether there is a path detour to take) or ``"apply"``
-    (the path bent by :func:`usdlattice.solve.path.trunk_detour`).
-
-    Parameters
-    ----------
-    motion : Motion
-    obstacles : Obstacles
-    settings : usdlattice.methods.Settings
-    anim_to_skel : (A,) int, optional
-    progress : callable(stage, done, total), optional
-
-    Returns
-    -------
-    Deformation
+    (the path bent by :func:`usdlattice.solve.path.trunk_detour`). Parameters and result
+    as :func:`deform_default`'s.
     """
     tm = {"lattice": 0.0, "constraints": 0.0, "arap": 0.0, "pose": 0.0, "feet": 0.0}
     t0 = time.perf_counter()
