@@ -51,6 +51,11 @@ pytestmark = pytest.mark.skipif(not MOTIONS.is_dir(),
                                 reason="../shared/data is absent: no shared motions")
 
 
+def _height(note):
+    """The character's height (m) the hips note states."""
+    return float(note.split("% of the ")[1].split(" cm")[0]) / 100
+
+
 def _case(tmp_path, motion, name):
     found = [c for c in stress.cases([str(DATA / motion)]) if c[2] == name]
     assert found, f"stress.py no longer generates {name}"
@@ -89,6 +94,13 @@ def test_hard_case_is_never_broken_and_says_what_remains(tmp_path, motion, name)
                                             for n in sk["notes"])
     if row["pen_after_cm"] > 1.0:
         assert any(n.startswith("plausibility before clearance") for n in sk["notes"])
+    # hips well over 10 cm low (6 % of these characters' 1.6-1.8 m): the report says the
+    # body ducks, and a note says so only when they are more than 6 % of the height low
+    notes = [n for n in sk["notes"] if n.startswith("the hips drop")]
+    if row["hips_drop_cm"] > 11.0:
+        assert notes, row["hips_drop_cm"]
+    for n in notes:
+        assert row["hips_drop_cm"] > 6.0 * _height(n), (n, row["hips_drop_cm"])
 
 
 def test_compare_lists_each_case_with_the_bounds_it_misses():

@@ -438,6 +438,28 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     res = _deform(motion, obstacles, settings, anim_to_skel, progress,
                   stance="check" if STANCE_SHIFT else None,
                   detour="check" if PATH_DETOUR else None)
+    res = _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0)
+    drop, height = _hips_drop(motion, res)
+    if drop > K.HIPS_DROP_FRAC * height:
+        res.notes.append(f"the hips drop {drop * 100:.1f} cm below the source's (more than "
+                         f"{K.HIPS_DROP_FRAC * 100:g} % of the {height * 100:.0f} cm height): "
+                         "the body ducks under the obstacle (a moved stance or a path detour, "
+                         "where one applies, gave no result with fewer faults)")
+    return res
+
+
+def _hips_drop(motion: Motion, res: Deformation):
+    """How far (m) the result's hips come below the source's at most, and the height."""
+    P, R = motion.positions, res.world[:, :, 3, :3]
+    body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
+    hips = hips_joint(motion.parents, body)
+    drop = float(np.max(P[:, hips, motion.up] - R[:, hips, motion.up])) if len(P) else 0.0
+    return max(drop, 0.0), body_height(P[:, body], motion.up, res.ground)
+
+
+def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
+    """The first result, or the one with the fewer faults among it and the edits its
+    ``stance`` and ``detour`` checks allow (see :func:`deform_default`)."""
     tries = []
     if res.stance.get("eligible"):
         tries.append({"stance": "search"})
@@ -483,9 +505,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     disp = np.linalg.norm(R - P, axis=-1)[idle][:, body]
     accel = acceleration_ratio(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
     pen = float(res.pen_after.max()) if res.pen_after.size else 0.0
-    hips = hips_joint(motion.parents, body)
-    drop = float(np.max(P[:, hips, up] - R[:, hips, up]))
-    height = body_height(P[:, body], up, res.ground)
+    drop, height = _hips_drop(motion, res)
     faults = (int(pen > K.GOOD_PENETRATION * scale)
               + int(slide.size > 0 and float(slide.max()) > K.GOOD_SLIDE * scale)
               + int(disp.size > 0 and float(disp.mean()) > K.GOOD_IDLE * scale)
