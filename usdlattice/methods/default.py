@@ -443,8 +443,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     if drop > K.HIPS_DROP_FRAC * height:
         res.notes.append(f"the hips drop {drop * 100:.1f} cm below the source's (more than "
                          f"{K.HIPS_DROP_FRAC * 100:g} % of the {height * 100:.0f} cm height): "
-                         "the body ducks under the obstacle (a moved stance or a path detour, "
-                         "where one applies, gave no result with fewer faults)")
+                         "the body ducks under the obstacles there (no edit tried, a moved "
+                         "stance or a path detour where one applies, kept the hips up with "
+                         "fewer faults)")
     return res
 
 
