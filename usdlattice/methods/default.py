@@ -69,13 +69,13 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
                    sphere_gaps)
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.guard import guard
-from usdlattice.solve.path import hips_joint, trunk_detour
+from usdlattice.solve.path import hips_drop, trunk_detour
 from usdlattice.solve.stance import stance_shift
 from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree, swing_offsets
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.limits import Limits, spread_in_time
-from usdlattice.solve.measure import acceleration_ratio, distance_to_obstacles, plant_slide
-from usdlattice.solve.feet import body_height, length_scale, planted
+from usdlattice.solve.measure import acceleration_ratio, foot_plants, idle_frames, plant_slide
+from usdlattice.solve.feet import body_height, length_scale
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
@@ -453,9 +453,8 @@ def _hips_drop(motion: Motion, res: Deformation):
     """How far (m) the result's hips come below the source's at most, and the height."""
     P, R = motion.positions, res.world[:, :, 3, :3]
     body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
-    hips = hips_joint(motion.parents, body)
-    drop = float(np.max(P[:, hips, motion.up] - R[:, hips, motion.up])) if len(P) else 0.0
-    return max(drop, 0.0), body_height(P[:, body], motion.up, res.ground)
+    _, drop = hips_drop(P, R, motion.parents, body, motion.up)
+    return drop, body_height(P[:, body], motion.up, res.ground)
 
 
 def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
@@ -497,12 +496,9 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
     scale = length_scale(P[:, body], up, res.ground)
     secs = motion.times / float(motion.tcps)
-    F = len(secs)
-    dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
-    _, plant = planted(P, up, res.ground, dt, res.in_body)
+    _, plant = foot_plants(P, up, res.ground, secs, res.in_body)
     slide = plant_slide(R - P, plant)
-    idle = distance_to_obstacles(P, res.bones, obstacles, settings.body_radius) > \
-        K.IDLE_DISTANCE * scale
+    idle = idle_frames(P, res.bones, obstacles, settings.body_radius, scale)
     disp = np.linalg.norm(R - P, axis=-1)[idle][:, body]
     accel = acceleration_ratio(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
     pen = float(res.pen_after.max()) if res.pen_after.size else 0.0
@@ -613,8 +609,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     tm["lattice"] += time.perf_counter() - t0
 
     # feet
-    dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
-    feet, plant = planted(P, up, settings.ground_heights or ground, dt, in_body)
+    feet, plant = foot_plants(P, up, settings.ground_heights or ground, secs, in_body)
     chains = leg_chains(motion.parents, P, feet, animated)
     beta = np.zeros((F, len(chains)))
     plants = np.zeros((F, len(chains)), bool)

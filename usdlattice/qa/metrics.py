@@ -10,7 +10,7 @@ from usdlattice import constants as K
 from usdlattice.solve.body import capsule_penetration, frame_penetration, summarize
 from usdlattice.solve.feet import body_height, length_scale, planted
 from usdlattice.solve.measure import (acceleration_ratio, distance_to_obstacles,  # noqa: F401
-                                      mean_acceleration, plant_slide)
+                                      foot_plants, idle_frames, mean_acceleration, plant_slide)
 
 
 def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcps,
@@ -50,8 +50,7 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     out = {"penetration_m": {"before": summarize(before, K.PEN_FRAME_EPS * scale),
                              "after": summarize(after, K.PEN_FRAME_EPS * scale)}}
     secs = np.asarray(times, float) / float(tcps)
-    dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
-    feet, plant = planted(src_P, up, ground, dt, in_body)
+    feet, plant = foot_plants(src_P, up, ground, secs, in_body)
     dvec = res_P - src_P
     disp = np.linalg.norm(dvec, axis=-1)
     slide = plant_slide(dvec, plant)
@@ -62,8 +61,7 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     out["plant_shift_m"] = {"max": float(shift.max()) if shift.size else 0.0,
                             "mean": float(shift.mean()) if shift.size else 0.0}
     # idle frames: the source body is far from every obstacle
-    clear = distance_to_obstacles(src_P, bones, obstacles, body_radius)
-    idle = clear > K.IDLE_DISTANCE * scale
+    idle = idle_frames(src_P, bones, obstacles, body_radius, scale)
     sel = disp[idle][:, in_body] if np.any(idle) else np.zeros((0, 0))
     out["idle_displacement_m"] = {"mean": float(sel.mean()) if sel.size else 0.0,
                                   "max": float(sel.max()) if sel.size else 0.0,

@@ -21,16 +21,9 @@ import numpy as np
 from usdlattice import constants as K
 from usdlattice.solve.feet import length_scale
 from usdlattice.solve.limits import Limits, local_rotations
-from usdlattice.solve.path import hips_joint
+from usdlattice.solve.path import hips_drop, hips_joint
 from usdlattice.solve.pose import matrix_to_quat
-
-
-def _kinematics(P, secs):
-    """One-frame speeds ``(F-1,J)`` and accelerations ``(F-2,J)`` (m/s, m/s^2)."""
-    h = np.maximum(np.diff(secs), 1e-9)
-    v = np.diff(P, axis=0) / h[:, None, None]
-    a = 2 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None, None]
-    return np.linalg.norm(v, axis=-1), np.linalg.norm(a, axis=-1)
+from usdlattice.solve.timing import joint_kinematics
 
 
 def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, ground,
@@ -92,8 +85,8 @@ def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, 
     body = np.asarray(in_body, bool) if np.any(in_body) else np.ones(J, bool)
     Ps, Pr = W_src[:, body, 3, :3], W_res[:, body, 3, :3]
     if F >= 3:
-        vs, as_ = _kinematics(Ps, secs)
-        vr, ar = _kinematics(Pr, secs)
+        vs, as_ = joint_kinematics(Ps, secs)
+        vr, ar = joint_kinematics(Pr, secs)
         # the floor scales with the character, as the method's (a 12 cm toy, a giant)
         scale = length_scale(Ps, up, float(ground) if not hasattr(ground, "height") else
                              float(ground.height(Ps.reshape(-1, 3)).min()))
@@ -106,10 +99,9 @@ def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, 
         out["peak_acceleration_ratio"] = out["peak_speed_ratio"] = 1.0
         pop = np.zeros(F, bool)
     # the hips
-    hj = hips_joint(np.asarray(parents), np.asarray(in_body, bool))
-    drop = W_src[:, hj, 3, up] - W_res[:, hj, 3, up]
+    hj, out["hips_drop_m"] = hips_drop(W_src[:, :, 3, :3], W_res[:, :, 3, :3], parents,
+                                       in_body, up)
     out["hips"] = names[hj]
-    out["hips_drop_m"] = float(max(drop.max(), 0.0)) if F else 0.0
     out["frames"] = {"hinge": np.flatnonzero(rev_any).tolist(),
                      "twist": np.flatnonzero(tw.max(axis=1) > K.TWIST_LIMIT_DEG).tolist(),
                      "pop": np.flatnonzero(pop).tolist()}

@@ -47,6 +47,18 @@ def _gauss(x, sig):
     return out
 
 
+def around(frames: np.ndarray, sig: float) -> np.ndarray:
+    """The blend ``(F,)`` in [0,1] that takes a low-pass of width ``sig`` (frames) around
+    the marked ``frames`` (F,) bool: 1 within the low-pass' own reach (2 sigma) of them,
+    faded out smoothly beyond, 0 far away."""
+    F = len(frames)
+    r = int(np.ceil(2 * sig)) + 1
+    m = np.zeros(F)
+    for f in np.flatnonzero(frames):
+        m[max(f - r, 0):f + r + 1] = 1.0
+    return np.clip(_gauss(m, max(sig / 2, 0.5)) * 2.0, 0.0, 1.0)
+
+
 def smooth_pops(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarray,
                 skel_world: np.ndarray, body: np.ndarray, ratio: float = K.DEPOP_RATIO,
                 sigmas=K.DEPOP_SIGMAS_S, a_floor: float = K.ACCEL_FLOOR):
@@ -89,12 +101,7 @@ def smooth_pops(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     out = W
     for s in sigmas:
         sig = s / max(dt, 1e-9)
-        # the frames around each pop, widened by the low-pass' own reach
-        r = int(np.ceil(2 * sig)) + 1
-        m = np.zeros(F)
-        for f in np.flatnonzero(pops):
-            m[max(f - r, 0):f + r + 1] = 1.0
-        m = np.clip(_gauss(m, max(sig / 2, 0.5)) * 2.0, 0.0, 1.0)[:, None, None]
+        m = around(pops, sig)[:, None, None]
         rot = (1 - m) * rot + m * _gauss(rot, sig)
         trans = (1 - m) * trans + m * _gauss(trans, sig)
         touched |= m[:, 0, 0] > 0
@@ -105,4 +112,4 @@ def smooth_pops(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     return out, int(touched.sum())
 
 
-__all__ = ["smooth_pops"]
+__all__ = ["smooth_pops", "around"]

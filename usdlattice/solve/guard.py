@@ -29,10 +29,10 @@ import numpy as np
 
 from usdlattice import constants as K
 from .limits import local_rotations
-from .depop import _gauss
+from .depop import _gauss, around
 from .offsets import apply_offsets, local_offsets
 from .pose import matrix_to_quat
-from .timing import ramp_seconds
+from .timing import joint_kinematics, ramp_seconds
 
 
 @dataclass
@@ -61,24 +61,23 @@ class Held:
 
 
 def _joint_defects(W, lim, skel_world, parents, twist_limit):
-    """Per frame and joint: a reversed hinge or a twist beyond the limit, ``(F,J)`` bool."""
+    """Per frame and joint: a reversed hinge or a twist beyond the limit, and the reversed
+    hinges alone, both ``(F,J)`` bool."""
     L, R = local_rotations(W, skel_world, parents)
     bad = lim.twist_change(matrix_to_quat(R)) > twist_limit
+    rev = np.zeros_like(bad)
     if lim.hinges.size:
-        bad[:, lim.hinges] |= lim.reversed_hinges(L, R)
-    return bad
+        rev[:, lim.hinges] = lim.reversed_hinges(L, R)
+        bad |= rev
+    return bad, rev
 
 
 def _accel(P, secs):
-    """One-frame acceleration of each joint at each frame, ``(F,J)`` (0 at the ends)."""
-    F = P.shape[0]
+    """One-frame acceleration of each joint at each frame, ``(F,J)`` (0 at the ends;
+    :func:`usdlattice.solve.timing.joint_kinematics`)."""
     out = np.zeros(P.shape[:2])
-    if F < 3:
-        return out
-    h = np.maximum(np.diff(secs), 1e-9)
-    v = np.diff(P, axis=0) / h[:, None, None]
-    a = 2 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None, None]
-    out[1:-1] = np.linalg.norm(a, axis=-1)
+    if P.shape[0] >= 3:
+        out[1:-1] = joint_kinematics(P, secs)[1]
     return out
 
 
@@ -183,15 +182,11 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     held = Held(frames=np.zeros(F, bool))
 
     def defects(X):
-        jd = _joint_defects(X, limits, skel_world, parents, tl)
+        jd, rev = _joint_defects(X, limits, skel_world, parents, tl)
         pop = _accel(X[:, body, 3, :3], secs) > pop_ratio * a_ref   # (F,Jb)
-        return jd, pop
+        return jd, pop, rev
 
-    jd, pop = defects(W)
-    hin = np.zeros((F, J), bool)
-    if limits.hinges.size:
-        L, R = local_rotations(W, skel_world, parents)
-        hin[:, limits.hinges] = limits.reversed_hinges(L, R)
+    jd, pop, hin = defects(W)
     held.hinge = int(hin.any(axis=1).sum())
     held.twist = int((jd & ~hin).any(axis=1).sum())
     held.pop = int(pop.any(axis=1).sum())
@@ -227,7 +222,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
                 break
             k = np.where(todo, lev, 1.0)[..., None]
             Xl = apply_offsets(B, rot * k, trans * k, parents, skel_world)
-            ok = todo & ~_joint_defects(Xl, limits, skel_world, parents, tl)
+            ok = todo & ~_joint_defects(Xl, limits, skel_world, parents, tl)[0]
             cut[ok] = lev
             todo &= ~ok
         cut[todo] = 0.0
@@ -247,12 +242,8 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
                     cut[lo:hi, chain] = np.minimum(cut[lo:hi, chain], 0.0 if last else 0.5)
         if smooth.any():
             sg = sig[rnd] / max(dt, 1e-12)
-            rr = int(np.ceil(2 * sg)) + 1
             for j in np.flatnonzero(smooth.any(axis=0)):
-                m = np.zeros(F)
-                for f in np.flatnonzero(smooth[:, j]):
-                    m[max(f - rr, 0):f + rr + 1] = 1.0
-                m = np.clip(_gauss(m, max(sg / 2, 0.5)) * 2.0, 0.0, 1.0)[:, None]
+                m = around(smooth[:, j], sg)[:, None]
                 rot[:, j] = (1 - m) * rot[:, j] + m * _gauss(rot[:, j], sg)
                 trans[:, j] = (1 - m) * trans[:, j] + m * _gauss(trans[:, j], sg)
         r = 1.0 - cut
@@ -262,7 +253,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
             rot[:, j] *= (1.0 - rj)[:, None]
             trans[:, j] *= (1.0 - rj)[:, None]
         out = apply_offsets(B, rot, trans, parents, skel_world)
-        jd, pop = defects(out)
+        jd, pop, _ = defects(out)
     moved = np.any(rot != rot0, axis=-1) | np.any(trans != trans0, axis=-1)
     held.frames = moved.any(axis=1)
     held.joints = {int(j): int(moved[:, j].sum()) for j in range(J) if moved[:, j].any()}

@@ -7,6 +7,23 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice import constants as K
+from .timing import joint_kinematics
+
+
+def foot_plants(P: np.ndarray, up: int, ground, secs: np.ndarray, joints=None):
+    """The source's foot plants (:func:`usdlattice.solve.feet.planted`) from its sample
+    times: ``(feet (J,) bool, plant (F,J) bool)``."""
+    from .feet import planted
+
+    F = len(secs)
+    dt = np.diff(secs, prepend=secs[0] - (secs[1] - secs[0] if F > 1 else 1.0))
+    return planted(P, up, ground, dt, joints)
+
+
+def idle_frames(P: np.ndarray, bones, obstacles, body_radius, scale: float) -> np.ndarray:
+    """Frames ``(F,)`` where the source body is farther than ``IDLE_DISTANCE`` (scaled)
+    from every obstacle: the frames a result should leave alone."""
+    return distance_to_obstacles(P, bones, obstacles, body_radius) > K.IDLE_DISTANCE * scale
 
 
 def plant_slide(dvec: np.ndarray, plant: np.ndarray) -> np.ndarray:
@@ -63,13 +80,11 @@ def distance_to_obstacles(P, bones, obstacles, body_radius) -> np.ndarray:
 
 
 def mean_acceleration(P: np.ndarray, secs: np.ndarray) -> float:
-    """Mean joint acceleration magnitude (m/s^2) by central differences on uneven samples."""
+    """Mean joint acceleration magnitude (m/s^2) by central differences on uneven samples
+    (:func:`usdlattice.solve.timing.joint_kinematics`)."""
     if P.shape[0] < 3:
         return 0.0
-    h0 = np.maximum(np.diff(secs)[:-1], 1e-9)[:, None, None]
-    h1 = np.maximum(np.diff(secs)[1:], 1e-9)[:, None, None]
-    a = 2 * ((P[2:] - P[1:-1]) / h1 - (P[1:-1] - P[:-2]) / h0) / (h0 + h1)
-    return float(np.linalg.norm(a, axis=-1).mean())
+    return float(joint_kinematics(P, secs)[1].mean())
 
 
 def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray,
@@ -87,4 +102,5 @@ def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray,
     return float(a_r / max(a_s, floor))
 
 
-__all__ = ["plant_slide", "distance_to_obstacles", "mean_acceleration", "acceleration_ratio"]
+__all__ = ["foot_plants", "idle_frames", "plant_slide", "distance_to_obstacles", "mean_acceleration",
+           "acceleration_ratio"]

@@ -38,6 +38,27 @@ def hips_joint(parents: np.ndarray, in_body: np.ndarray) -> int:
     return int(cand[np.argmax(size[cand])])
 
 
+def travels(P: np.ndarray, parents: np.ndarray, in_body: np.ndarray, up: int,
+            scale: float = 1.0) -> bool:
+    """Whether a character travels: its pelvis ends at least ``DETOUR_TRAVEL`` (scaled)
+    from where it started, in the ground plane. A path detour is for one that does; a
+    moved stance (:mod:`usdlattice.solve.stance`) for one that does not."""
+    h = hips_joint(np.asarray(parents), np.asarray(in_body, bool))
+    d = P[-1, h] - P[0, h]
+    d[up] = 0.0
+    return bool(np.linalg.norm(d) >= K.DETOUR_TRAVEL * scale)
+
+
+def hips_drop(P_src: np.ndarray, P_res: np.ndarray, parents: np.ndarray, in_body: np.ndarray,
+              up: int):
+    """The hips (:func:`hips_joint`) and their largest drop below the source's height (m,
+    0 when they never come lower)."""
+    hj = hips_joint(np.asarray(parents), np.asarray(in_body, bool))
+    if not len(P_src):
+        return hj, 0.0
+    return hj, float(max((P_src[:, hj, up] - P_res[:, hj, up]).max(), 0.0))
+
+
 def trunk_joints(P: np.ndarray, parents: np.ndarray, in_body: np.ndarray, up: int) -> np.ndarray:
     """The pelvis and the joints from it up to the head (the body joint highest on
     average over the clip), ``(J,)`` bool."""
@@ -98,11 +119,11 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     trunk = trunk_joints(P, parents, in_body, up)
     if F < 3 or centers.shape[1] == 0 or not trunk.any():
         return shift, trunk
+    if not travels(P, parents, in_body, up, scale):
+        return shift, trunk
     hips = hips_joint(parents, np.asarray(in_body, bool))
     flat = P[:, hips].copy()
     flat[:, up] = 0.0
-    if np.linalg.norm(flat[-1] - flat[0]) < K.DETOUR_TRAVEL * scale:
-        return shift, trunk
     # heading: the pelvis' smoothed horizontal velocity; across it, in the ground plane
     head = np.gradient(flat, secs, axis=0)
     k = max(int(round(K.DETOUR_HEADING_S / max(float(np.median(np.diff(secs))), 1e-9))), 1)

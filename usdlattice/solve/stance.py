@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice import constants as K
-from .path import hips_joint
+from .path import travels
 
 
 def stance_shift(P: np.ndarray, bones: np.ndarray, parents: np.ndarray, in_body: np.ndarray,
@@ -71,10 +71,7 @@ def stance_shift(P: np.ndarray, bones: np.ndarray, parents: np.ndarray, in_body:
     info["before_m"] = float(d0.sum())
     if contact.mean() <= K.STANCE_CONTACT_FRAC:
         return zero, info
-    h = hips_joint(np.asarray(parents), np.asarray(in_body, bool))
-    travel = P[-1, h] - P[0, h]
-    travel[up] = 0.0
-    if np.linalg.norm(travel) > K.DETOUR_TRAVEL * scale:
+    if travels(P, parents, in_body, up, scale):
         return zero, info
     info["eligible"] = True
     if not search:

@@ -13,6 +13,29 @@ import numpy as np
 from usdlattice import constants as K
 
 
+def joint_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
+    """One-frame speed and acceleration of every joint (finite differences on uneven
+    samples): the one computation behind the method's and the report's pace measures.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+        Joint positions (m).
+    secs : (F,) float
+
+    Returns
+    -------
+    speed : (F-1,J) float
+        m/s between consecutive frames.
+    accel : (F-2,J) float
+        m/s^2 at frames 1..F-2 (empty with fewer than 3 frames).
+    """
+    h = np.maximum(np.diff(secs), 1e-9)
+    v = np.diff(P, axis=0) / h[:, None, None]
+    a = 2 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None, None]
+    return np.linalg.norm(v, axis=-1), np.linalg.norm(a, axis=-1)
+
+
 def peak_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
     """Largest one-frame joint speed and acceleration of a motion.
 
@@ -32,13 +55,11 @@ def peak_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
     """
     if P.shape[0] < 2:
         return 0.0, 0.0
-    h = np.maximum(np.diff(secs), 1e-9)
-    v = np.diff(P, axis=0) / h[:, None, None]
-    speed = float(np.linalg.norm(v, axis=-1).max()) if v.size else 0.0
+    v, a = joint_kinematics(P, secs)
+    speed = float(v.max()) if v.size else 0.0
     if P.shape[0] < 3:
         return speed, 0.0
-    a = 2 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None, None]
-    return speed, float(np.linalg.norm(a, axis=-1).max()) if a.size else 0.0
+    return speed, float(a.max()) if a.size else 0.0
 
 
 def frame_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
@@ -61,14 +82,12 @@ def frame_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
     speed, accel = np.zeros(F), np.zeros(F)
     if F < 2:
         return speed, accel
-    h = np.maximum(np.diff(secs), 1e-9)
-    v = np.diff(P, axis=0) / h[:, None, None]
-    vm = np.linalg.norm(v, axis=-1).max(axis=1)                   # (F-1,)
+    v, a = joint_kinematics(P, secs)
+    vm = v.max(axis=1)                                            # (F-1,)
     speed[:-1] = vm
     speed[1:] = np.maximum(speed[1:], vm)
     if F >= 3:
-        a = 2 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None, None]
-        am = np.linalg.norm(a, axis=-1).max(axis=1)               # (F-2,) at frames 1..F-2
+        am = a.max(axis=1)                                        # (F-2,) at frames 1..F-2
         accel[1:-1] = am
         accel[0], accel[-1] = am[0], am[-1]
     return speed, accel
@@ -95,4 +114,4 @@ def ramp_seconds(displacement: float, speed: float, accel: float) -> float:
     return t
 
 
-__all__ = ["peak_kinematics", "frame_kinematics", "ramp_seconds"]
+__all__ = ["joint_kinematics", "peak_kinematics", "frame_kinematics", "ramp_seconds"]
