@@ -473,7 +473,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         if best_f[0] == 0:
             break
         alt = _deform(motion, obstacles, settings, anim_to_skel, progress, **kw)
-        if "stance" in kw and not np.any(alt.stance.get("shift", 0)):
+        if alt is None:     # the stance found no offset
             continue
         f = plausibility_faults(motion, alt, obstacles, settings)
         faults["stance_moved" if "stance" in kw else "path_detour"] = int(f[0])
@@ -519,7 +519,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one); ``detour``:
     ``None``, ``"check"`` (recording whether there is a path detour to take) or ``"apply"``
     (the path bent by :func:`usdlattice.solve.path.trunk_detour`). Parameters and result
-    as :func:`deform_default`'s.
+    as :func:`deform_default`'s; ``None`` when ``stance="search"`` finds no offset.
     """
     tm = {"lattice": 0.0, "constraints": 0.0, "arap": 0.0, "pose": 0.0, "feet": 0.0}
     t0 = time.perf_counter()
@@ -550,8 +550,18 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     pen_before = penetration(motion.world, P)
     animated = animated_mask(motion, anim_to_skel)
     notes = []
+    def source_gaps(P_):
+        g_ = sphere_gaps(P_, bones, centers, radii, rb)
+        return g_, g_.min(axis=(1, 2)) if g_.size else np.full(F, np.inf)
+
+    # source gap to the obstacles; active frames need clearance
+    g, gap = source_gaps(P)
     stance_info = {}
-    if stance is not None and settings.ground_heights is None:
+    # with capsules, the stance's contact is these gaps within the margin: where that is
+    # no more than STANCE_CONTACT_FRAC of the frames, the stance cannot move
+    may_stand = skin is not None or \
+        float(np.mean(gap < mg + 1e-9 * scale)) > K.STANCE_CONTACT_FRAC
+    if stance is not None and settings.ground_heights is None and may_stand:
         # a standing character that stays in an obstacle: may move as a whole, once
         # (solve/stance.py); with stance="search" the method then works on the moved motion
         W0 = motion.world
@@ -569,15 +579,14 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             moved[:, :, 3, :3] += shift
             motion = replace(motion, world=moved)
             P = motion.positions
+            g, gap = source_gaps(P)
             notes.append(f"the whole stance moved by {np.linalg.norm(shift) * 100:.1f} cm, "
                          f"once, for the whole clip: the body is in the obstacles on "
                          f"{stance_info['contact_frac'] * 100:.0f} % of the frames and does not "
                          "travel, and this gave a more plausible result than deforming the "
                          "body (frames far from them move too)")
-
-    # source gap to the obstacles; active frames need clearance
-    g = sphere_gaps(P, bones, centers, radii, rb)
-    gap = g.min(axis=(1, 2)) if g.size else np.full(F, np.inf)
+    if stance == "search" and not np.any(stance_info.get("shift", 0)):
+        return None     # no offset found: nothing to try beyond the result as it stands
     active = gap < mg
     if not np.any(active) or len(bones) == 0:
         lat = body_lattice(P, in_body, up, ground, settings)
