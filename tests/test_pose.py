@@ -195,3 +195,47 @@ def test_unmoved_plant_stays_exactly():
     W_src, W = _leg()
     off = plant_offsets(W, W_src, np.zeros((11, 3, 3)), [(0, 1, 2)], np.ones((11, 1), bool), 1)
     assert not off.any()
+
+
+def _leg_moving_hip(F=11, shift=None):
+    """The _leg source, and a pose whose hip is moved by ``shift`` (F,3) with the leg."""
+    W_src, _ = _leg(F)
+    W = W_src.copy()
+    W[:, :, 3, :3] += shift[:, None, :]
+    return W_src, W
+
+
+def test_hip_hold_brings_a_carried_hip_back_within_reach_at_its_height():
+    from usdlattice.solve.ik import hip_hold
+
+    F = 11
+    shift = np.zeros((F, 3))
+    shift[:, 2] = np.linspace(0.0, 0.5, F)      # an obstacle carries the hip sideways
+    W_src, W = _leg_moving_hip(F, shift)
+    beta = np.ones((F, 1))
+    d = hip_hold(W, W_src, [(0, 1, 2)], beta, up=1, slack=0.02)
+    L = 1.0
+    ext = np.linalg.norm(W_src[:, 0, 3, :3] - W_src[:, 2, 3, :3], axis=1)
+    reach = np.maximum(np.minimum(ext + 0.02 * L, 0.995 * L), ext)
+    H = W[:, 0, 3, :3] + d
+    dist = np.linalg.norm(H - W_src[:, 2, 3, :3], axis=1)
+    assert np.all(dist <= reach + 1e-6)                  # every frame reaches its plant
+    assert np.abs(d[:, 1]).max() < 1e-12                 # the hips keep their height
+    far = np.linalg.norm(W[:, 0, 3, :3] - W_src[:, 2, 3, :3], axis=1) > reach + 1e-9
+    assert far.sum() >= 3 and np.all(np.abs(d[~far]) < 1e-12)   # only where out of reach
+    # no farther than the move it takes back
+    assert np.all(np.linalg.norm(d, axis=1) <= np.linalg.norm(shift, axis=1) + 1e-12)
+    # the hold follows the plant weights: none where the foot is not planted
+    beta[:5] = 0.0
+    d2 = hip_hold(W, W_src, [(0, 1, 2)], beta, up=1, slack=0.02)
+    assert not d2[:5].any() and np.allclose(d2[5:], d[5:])
+
+
+def test_hip_hold_leaves_a_reachable_pose_alone():
+    from usdlattice.solve.ik import hip_hold
+
+    shift = np.zeros((11, 3))
+    shift[:, 2] = 0.05
+    W_src, W = _leg_moving_hip(11, shift)
+    # 5 cm aside the leg still reaches within 2 % more stretch than the source's
+    assert not hip_hold(W, W_src, [(0, 1, 2)], np.ones((11, 1)), up=1, slack=0.02).any()

@@ -27,6 +27,7 @@ CASES = [
     ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@197_d8_still"),
     ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@138_d9_sweep"),
     ("motions/bandai_walk.usda", "bandai_walk_head@119_d6_sweep"),
+    ("motions/bandai_walk.usda", "bandai_walk_elbow@121_d5_still"),
     ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@174_d9_still"),
     ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@300_d10_sweep"),
     ("usdskel/blender_walk.usda", "blender_walk_hips@38_d8_sweep"),

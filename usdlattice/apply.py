@@ -467,6 +467,7 @@ def _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts) -> dict:
                  "low_rank_updates": res.low_rank_updates, "jobs": res.jobs},
         "settings": eff_out,
         "guard": dict(res.guard),
+        "hips_held": dict(res.hold),
         "notes": list(res.notes),
         "timings_s": {k: round(v, 4) for k, v in ts.items()},
     }

@@ -47,6 +47,12 @@ ACCEL_FLOOR = 1.0
 #: Fraction of a leg's length kept in reserve when a plant must move so that its
 #: hip can reach it (a fully straight leg has no room for the IK).
 LEG_RESERVE = 0.005
+#: How much farther than the source a planted leg may be stretched at the same frame,
+#: as a fraction of its length, before the hips are held back (ik.hip_hold).
+HIP_SLACK = 0.02
+#: Distance (m, scaled) from the hips beyond which the body takes none of their hold;
+#: nearer joints take a share falling linearly to it.
+HOLD_REACH = 0.6
 #: Plant offsets shorter than this (m, scaled) are dropped: the plant stays exactly.
 PLANT_SHIFT_MIN = 1e-4
 #: Penetration below this (m, scaled) gets no new target in the default method.

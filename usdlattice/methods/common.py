@@ -81,6 +81,9 @@ class Deformation:
     stance: dict = field(default_factory=dict)
     #: Whether a path detour (usdlattice.solve.path) was there to take, and its size.
     detour: dict = field(default_factory=dict)
+    #: Where the hips were held within reach of planted feet (usdlattice.solve.ik.hip_hold):
+    #: frames and the largest hold (m).
+    hold: dict = field(default_factory=dict)
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

@@ -27,7 +27,11 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
    moves out of reach, moves as a whole (:func:`usdlattice.solve.ik.plant_offsets`):
    the step lands elsewhere, the foot does not slide while it is down. What a
    pushed plant lacks because its hip cannot reach farther moves the whole body
-   at the next iteration (``FOLLOW_GAIN`` of it, smoothed in time).
+   at the next iteration (``FOLLOW_GAIN`` of it, smoothed in time, never farther than
+   it takes to leave the largest obstacle). Where the deformation carries the hips
+   themselves out of a planted leg's reach (an obstacle at the arm or trunk), the hips
+   come back within it and the body above them bends instead
+   (:func:`usdlattice.solve.ik.hip_hold`, ``HIP_HOLD``): plausibility before clearance.
 5. **Anchors and nearness.** Within a window, the lattice cells holding body
    joints that are farther than ``ANCHOR_GAP`` (0.2 m) from every obstacle
    surface at that frame are pinned at rest (unless they carry a target), and
@@ -50,7 +54,8 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
    taken back by as little as removes it; a broken pose is never the output.
 10. **Step away or walk around** (:func:`deform_default`): where the result as it stands
     has faults, a moved stance (:mod:`usdlattice.solve.stance`) or a path detour
-    (:mod:`usdlattice.solve.path`) is tried, and the one with the fewer faults kept.
+    (:mod:`usdlattice.solve.path`) is tried, and the one with the fewer faults kept;
+    where the kept one held its hips back (item 4), the same with the hips free is tried.
 
 Everything is deterministic: no random numbers, fixed iteration order.
 """
@@ -71,7 +76,7 @@ from usdlattice.solve.constraints import Targets
 from usdlattice.solve.guard import guard
 from usdlattice.solve.path import hips_drop, trunk_detour
 from usdlattice.solve.stance import stance_shift
-from usdlattice.solve.ik import foot_ik, leg_chains, plant_offsets, subtree, swing_offsets
+from usdlattice.solve.ik import foot_ik, hip_hold, leg_chains, plant_offsets, subtree, swing_offsets
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.limits import Limits, spread_in_time
 from usdlattice.solve.measure import acceleration_ratio, foot_plants, idle_frames, plant_slide
@@ -163,6 +168,12 @@ REGUARD = True
 #: Obstacles at a travelling character's trunk may shift its path sideways
 #: (solve/path.py): tried after the deformation as it stands, kept when more plausible.
 PATH_DETOUR = True
+#: Hips carried out of their planted legs' reach are held back (ik.hip_hold).
+HIP_HOLD = True
+#: The body's shift toward plants its legs cannot reach stays within the largest
+#: obstacle's radius plus the body's and the margin (where the hips are held back it
+#: would otherwise grow every iteration).
+CAP_FOLLOW = True
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -285,6 +296,25 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
             fr, b = _ramp(secs, edge, step, ramp)
             w[fr] = np.maximum(w[fr], b)
     return w
+
+
+def _hold_weights(P, parents, chains, scale):
+    """Per joint, the share of the hips' hold (:func:`usdlattice.solve.ik.hip_hold`) it
+    takes, ``(J,)``: the legs and every ancestor of a hip all of it, the rest of the body
+    less the farther it is from the hips (none beyond ``HOLD_REACH``, scaled)."""
+    J = P.shape[1]
+    w = np.zeros(J)
+    hips = [h for h, _, _ in chains]
+    for h in hips:
+        w[subtree(parents, h)] = 1.0
+        j = int(parents[h])
+        while j >= 0:
+            w[j] = 1.0
+            j = int(parents[j])
+    centre = P[:, hips].mean(axis=1)
+    d = np.linalg.norm(P - centre[:, None], axis=-1).mean(axis=0)
+    fall = np.clip(1.0 - d / (K.HOLD_REACH * scale), 0.0, 1.0)
+    return np.where(w > 0, w, fall)
 
 
 def _ramp(secs, edge, step, T):
@@ -420,7 +450,10 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     (:func:`usdlattice.solve.stance.stance_shift`: the whole stance is moved once) or
     travels into an obstacle at its trunk (:func:`usdlattice.solve.path.trunk_detour`: its
     path bends around it), the method runs again with that edit, and the result with the
-    fewer faults is kept (the one as it stands when even).
+    fewer faults is kept (the one as it stands when even; among as many faults, the one
+    that misses its bounds by less). Where the kept result held its hips within reach of
+    planted feet (:func:`usdlattice.solve.ik.hip_hold`), the same edit runs once more with
+    the hips free, and is kept if it has fewer faults.
 
     Parameters
     ----------
@@ -459,26 +492,35 @@ def _hips_drop(motion: Motion, res: Deformation):
 
 def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     """The first result, or the one with the fewer faults among it and the edits its
-    ``stance`` and ``detour`` checks allow (see :func:`deform_default`)."""
+    ``stance`` and ``detour`` checks allow; then, where the best of those held its hips
+    within reach of the plants, the same edit with the hips free (see
+    :func:`deform_default`)."""
     tries = []
     if res.stance.get("eligible"):
         tries.append({"stance": "search"})
     if res.detour.get("eligible"):
         tries.append({"detour": "apply"})
-    if not tries:
+    if not (tries or res.hold.get("frames")):
         return res
-    best, best_f = res, plausibility_faults(motion, res, obstacles, settings)
+    best, best_kw = res, {}
+    best_f = plausibility_faults(motion, res, obstacles, settings)
     faults = {"as_it_stands": int(best_f[0])}
-    for kw in tries:
+    for kw in tries + [None]:
         if best_f[0] == 0:
             break
+        if kw is None:      # the best so far, with the hips free to leave the plants
+            if not best.hold.get("frames"):
+                break
+            kw = dict(best_kw, hold=False)
         alt = _deform(motion, obstacles, settings, anim_to_skel, progress, **kw)
         if alt is None:     # the stance found no offset
             continue
         f = plausibility_faults(motion, alt, obstacles, settings)
-        faults["stance_moved" if "stance" in kw else "path_detour"] = int(f[0])
+        name = ("stance_moved" if "stance" in kw else "path_detour" if "detour" in kw
+                else "as_it_stands")
+        faults[name + ("_hips_free" if "hold" in kw else "")] = int(f[0])
         if f < best_f:
-            best, best_f = alt, f
+            best, best_f, best_kw = alt, f, kw
     best.timings["tries"] = time.perf_counter() - t0 - sum(best.timings.values())
     best.stance["faults"] = faults
     return best
@@ -489,8 +531,9 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     issue 14's bounds it misses (penetration and foot slide over 1 cm, idle displacement
     over 5 mm, all scaled with the character; mean acceleration over ``ACCEL_RATIO_MAX``;
     the hips more than ``HIPS_DROP_FRAC`` of the height below the source's; any frame the
-    guard had to take back), then its deepest remaining penetration (m). The measures are
-    the report's (:mod:`usdlattice.solve.measure`)."""
+    guard had to take back), then how far it misses them: the sum, over the bounds
+    missed, of each measure over its bound (a 13 cm penetration weighs more than a 2 cm
+    slide). The measures are the report's (:mod:`usdlattice.solve.measure`)."""
     P, R = motion.positions, res.world[:, :, 3, :3]
     up = motion.up
     body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
@@ -503,26 +546,30 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     accel = acceleration_ratio(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
     pen = float(res.pen_after.max()) if res.pen_after.size else 0.0
     drop, height = _hips_drop(motion, res)
-    faults = (int(pen > K.GOOD_PENETRATION * scale)
-              + int(slide.size > 0 and float(slide.max()) > K.GOOD_SLIDE * scale)
-              + int(disp.size > 0 and float(disp.mean()) > K.GOOD_IDLE * scale)
-              + int(accel > K.ACCEL_RATIO_MAX)
-              + int(drop > K.HIPS_DROP_FRAC * height)
-              + int(res.guard.get("frames", 0) > 0))
-    return faults, pen
+    ratios = [pen / (K.GOOD_PENETRATION * scale),
+              (float(slide.max()) if slide.size else 0.0) / (K.GOOD_SLIDE * scale),
+              (float(disp.mean()) if disp.size else 0.0) / (K.GOOD_IDLE * scale),
+              accel / K.ACCEL_RATIO_MAX,
+              drop / max(K.HIPS_DROP_FRAC * height, 1e-12)]
+    missed = [r for r in ratios if r > 1.0]
+    faults = len(missed) + int(res.guard.get("frames", 0) > 0)
+    return faults, float(sum(missed))
 
 
 def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, progress=None,
-            stance=None, detour=None) -> Deformation:
+            stance=None, detour=None, hold=None) -> Deformation:
     """One run of the default method; ``stance``: ``None`` (as it stands), ``"check"`` (as
     it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
     :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one); ``detour``:
     ``None``, ``"check"`` (recording whether there is a path detour to take) or ``"apply"``
-    (the path bent by :func:`usdlattice.solve.path.trunk_detour`). Parameters and result
-    as :func:`deform_default`'s; ``None`` when ``stance="search"`` finds no offset.
+    (the path bent by :func:`usdlattice.solve.path.trunk_detour`); ``hold``: whether the
+    hips are held within reach of planted feet (:func:`usdlattice.solve.ik.hip_hold`;
+    default ``HIP_HOLD``). Parameters and result as :func:`deform_default`'s; ``None``
+    when ``stance="search"`` finds no offset.
     """
     tm = {"lattice": 0.0, "constraints": 0.0, "arap": 0.0, "pose": 0.0, "feet": 0.0}
     t0 = time.perf_counter()
+    hold = HIP_HOLD if hold is None else bool(hold)
     P = motion.positions
     F = motion.n_frames
     up = motion.up
@@ -627,6 +674,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         plants[:, c] = plant[:, sub].any(axis=1)
         beta[:, c] = _blend_plants(plants[:, c].astype(float), secs)
 
+    hold_w = _hold_weights(P, motion.parents, chains, scale) if chains else None
     # the clip's own joint limits, enforced smoothly in time after every refit
     limits = Limits(motion.world, motion.skel_world, motion.parents, chained, motion.joints,
                     settings.rom_margin, animated)
@@ -657,6 +705,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             world[:, :, 3, :3] += follow[:, None, :]
             cur = world[:, :, 3, :3]
     held = np.zeros(F)          # how far the joint limits hold each frame back (m)
+    held_hips = np.zeros(F)     # how far the hips were held within their plants' reach (m)
     push_cap = float(radii.max()) + rmax + mg if radii.size else rmax + mg
     # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
     last_ik = None
@@ -746,11 +795,31 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                 short = np.zeros((F, len(chains), 3))
                 offs = plant_offsets(world, motion.world, Q - P, chains, plants, up, beta,
                                      short, cap=push_cap, min_shift=K.PLANT_SHIFT_MIN * scale)
+                if hold:
+                    # hips carried out of their planted legs' reach come back (the body
+                    # above them bends instead): refit once more, and the plants again
+                    dh = hip_hold(world, motion.world, chains, beta, up, offs)
+                    if np.abs(dh).max() > K.PLANT_SHIFT_MIN * scale:
+                        dh = smooth_in_time(dh[:, None, :], secs)[:, 0, :]
+                        nh = np.linalg.norm(dh, axis=-1)
+                        held_hips = np.maximum(held_hips, nh)
+                        push = Q - P        # the plants take the obstacles' push alone
+                        Q = Q + hold_w[None, :, None] * dh[:, None, :]
+                        world = refit(motion.world, Q, motion.parents, chained, animated)
+                        if LIMITS:
+                            world = _limit(limits, world, Q != P, secs)
+                        short[:] = 0.0
+                        offs = plant_offsets(world, motion.world, push, chains, plants, up,
+                                             beta, short, cap=push_cap,
+                                             min_shift=K.PLANT_SHIFT_MIN * scale)
                 # the hips follow a plant that their legs cannot reach: next
                 # iteration, the body moves by part of what the plant lacks
                 s = short.sum(axis=1)
                 if np.any(s):
                     follow += FOLLOW_GAIN * smooth_in_time(s[:, None, :], secs)[:, 0, :]
+                    if CAP_FOLLOW:      # no farther than it takes to leave an obstacle
+                        n = np.linalg.norm(follow, axis=-1, keepdims=True)
+                        follow *= np.minimum(1.0, push_cap / np.maximum(n, 1e-12))
                 # frames the deformation leaves alone keep their feet, unless their
                 # plant moves as a whole
                 moved = np.any(Q != P, axis=(1, 2))[:, None] | np.any(offs != 0, axis=2)
@@ -839,6 +908,15 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                      "plausible")
     else:
         notes += window_notes(pen_after, windows, motion.times, mg, iterations)
+    hold_on = held_hips > K.GOOD_SLIDE * scale
+    hold_rep = {"frames": int(hold_on.sum()), "max_m": float(held_hips.max())}
+    if np.any(deep & hold_on):
+        f = int(np.argmax(np.where(hold_on, pen_after.max(axis=1), -1.0)))
+        notes.append(f"plausibility before clearance: the hips were held within reach of "
+                     f"the planted feet on {hold_rep['frames']} frames (by up to "
+                     f"{held_hips.max() * 100:.1f} cm) so that no planted foot slides; "
+                     f"{pen_after[f].max() * 100:.1f} cm of penetration is left where that "
+                     f"held the body back (time {motion.times[f]:g})")
     solves = []
     for win in windows:
         wt = np.zeros(F)
@@ -858,7 +936,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
                        jobs=pool.jobs, body=skin, window_iterations=[int(w.iterations) for w in windows],
                        low_rank_updates=updates, guard=guard_rep, stance=stance_info,
-                       detour=detour_info)
+                       detour=detour_info, hold=hold_rep if hold else {})
 
 
 def window_notes(pen_after, windows, times, margin, iterations):

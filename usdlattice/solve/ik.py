@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from usdlattice.constants import (FOOT_TWIST_DEG, LEG_RESERVE, PLANT_PROJECTIONS, PLANT_SHIFT_MIN,
+from usdlattice.constants import (FOOT_TWIST_DEG, HIP_SLACK, LEG_RESERVE, PLANT_PROJECTIONS, PLANT_SHIFT_MIN,
                                   ZERO_BONE)
 from .limits import _unit, quat_exp, quat_mul, twist_angle
 from .pose import matrix_to_quat, polar, quat_to_matrix, swing
@@ -230,6 +230,93 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                 pick = np.where(np.abs(prev - blend) < np.abs(nearest - blend), prev, nearest)
                 out[blend, c] = out[pick, c]
     return out
+
+
+def hip_hold(W: np.ndarray, W_src: np.ndarray, chains, beta: np.ndarray, up: int,
+             offsets: np.ndarray | None = None, slack: float = HIP_SLACK,
+             rounds: int = 4) -> np.ndarray:
+    """How far the hips must move so that every planted leg reaches its plant.
+
+    A planted foot slides where the deformation carries its hip farther from the plant
+    than the leg reaches (an obstacle at the arm or trunk pushing the whole body), or
+    moves the plant farther than the hip follows. Plausibility before clearance: the
+    hips come within reach, at each frame as far from the plant as the source's leg was
+    stretched there plus ``slack`` of the leg's length (never beyond
+    ``1 - LEG_RESERVE`` of it, unless the source was); the body above them bends
+    instead. The hips move in the ground plane (they keep their height) unless they are
+    higher above the plant than the leg reaches, and never farther than the hips' own
+    move plus the plant's.
+
+    Parameters
+    ----------
+    W : (F,J,4,4) float
+        The pose (refit, before the leg IK).
+    W_src : (F,J,4,4) float
+    chains : list of (hip, knee, ankle)
+    beta : (F,C) float
+        The IK's plant weights: the hold is weighted by them, so it blends in and out
+        with the plants.
+    up : int
+    offsets : (F,C,3) float, optional
+        Where each plant goes (:func:`plant_offsets`).
+    slack : float
+        Extension allowed beyond the source's at the same frame, as a fraction of the
+        leg's length.
+    rounds : int
+        Projections when both legs are planted.
+
+    Returns
+    -------
+    delta : (F,3) float
+        To add to the hips (zero where every plant is reached).
+    """
+    F = W.shape[0]
+    delta = np.zeros((F, 3))
+    if not chains:
+        return delta
+    hips = [h for h, _, _ in chains]
+    bound = np.linalg.norm(W[:, hips, 3, :3] - W_src[:, hips, 3, :3], axis=-1).max(axis=1)
+    if offsets is not None:
+        bound = bound + np.linalg.norm(offsets, axis=-1).max(axis=1)
+    legs = []
+    for c, (h, k, a) in enumerate(chains):
+        b = beta[:, c]
+        if not np.any(b > 0):
+            continue
+        L = (np.linalg.norm(W_src[:, k, 3, :3] - W_src[:, h, 3, :3], axis=-1) +
+             np.linalg.norm(W_src[:, a, 3, :3] - W_src[:, k, 3, :3], axis=-1))
+        ext = np.linalg.norm(W_src[:, a, 3, :3] - W_src[:, h, 3, :3], axis=-1)
+        reach = np.maximum(np.minimum(ext + slack * L, (1.0 - LEG_RESERVE) * L), ext)
+        goal = W_src[:, a, 3, :3] if offsets is None else W_src[:, a, 3, :3] + offsets[:, c]
+        legs.append((b, W[:, h, 3, :3] - goal, reach))
+    for _ in range(max(int(rounds), 1)):
+        worst = 0.0
+        for b, g0, reach in legs:
+            g = g0 + delta
+            d = np.linalg.norm(g, axis=-1)
+            over = np.where(b > 0, d - reach, 0.0)
+            m = over > 0
+            if not np.any(m):
+                continue
+            worst = max(worst, float((over[m] / reach[m]).max()))
+            # in the ground plane: into the disc the leg reaches at the hip's height
+            # above the plant; straight toward the plant where it is higher than that
+            gm = g[m]
+            dz = gm[:, up].copy()
+            gh = gm.copy()
+            gh[:, up] = 0.0
+            rh = np.sqrt(np.maximum(reach[m] ** 2 - dz ** 2, 0.0))
+            dh = np.linalg.norm(gh, axis=-1)
+            fix = -(np.maximum(dh - rh, 0.0) / np.maximum(dh, 1e-12))[:, None] * gh
+            high = np.abs(dz) > reach[m]
+            if np.any(high):
+                fix[high] = -(over[m][high] / np.maximum(d[m][high], 1e-12))[:, None] * gm[high]
+            delta[m] += b[m][:, None] * fix
+        n = np.linalg.norm(delta, axis=-1)
+        delta *= np.minimum(1.0, bound / np.maximum(n, 1e-12))[:, None]
+        if worst < 1e-6:
+            break
+    return delta
 
 
 def _keep_foot_twist(Ws: np.ndarray, Wsrc: np.ndarray, parents: np.ndarray, k: int, a: int) -> None:
