@@ -805,9 +805,14 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                         held_hips = np.maximum(held_hips, nh)
                         push = Q - P        # the plants take the obstacles' push alone
                         Q = Q + hold_w[None, :, None] * dh[:, None, :]
-                        world = refit(motion.world, Q, motion.parents, chained, animated)
+                        # only the held frames are refit (and limited, with the limits'
+                        # low-pass reach around them)
+                        fh = nh > K.UNTOUCHED_EPS
+                        world = world.copy()
+                        world[fh] = refit(motion.world[fh], Q[fh], motion.parents, chained,
+                                          animated)
                         if LIMITS:
-                            world = _limit(limits, world, Q != P, secs)
+                            world = _limit(limits, world, fh, secs)
                         short[:] = 0.0
                         offs = plant_offsets(world, motion.world, push, chains, plants, up,
                                              beta, short, cap=push_cap,
