@@ -17,7 +17,8 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
    capsule is deeper than the margin, or after ``max_iterations``. A solver is
    cached per fixed-vertex set, so its factorisation is reused whenever an
    iteration only changes target positions, and solves warm-start (with
-   ``WARM_ITERATIONS`` local/global steps). Residual corrections are
+   ``WARM_ITERATIONS`` local/global steps); where a later iteration left more than an
+   earlier one, the earlier is the result (``KEEP_BEST``). Residual corrections are
    over-relaxed by ``GAIN`` (2): ARAP spreads each push over its neighbours, so a
    correction of the bare residual converges slowly (about 35 % per iteration on
    the spinning kick; with the gain, 3 iterations instead of 7).
@@ -174,6 +175,11 @@ HIP_HOLD = True
 #: obstacle's radius plus the body's and the margin (where the hips are held back it
 #: would otherwise grow every iteration).
 CAP_FOLLOW = True
+#: The result is the iteration that left the least penetration (where pushing on made
+#: it worse: hips held, limits holding the body back), not merely the last.
+KEEP_BEST = True
+#: What a hips drop over HIPS_DROP_FRAC of the height counts among the faults.
+HIPS_FAULTS = 2
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -552,7 +558,10 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
               accel / K.ACCEL_RATIO_MAX,
               drop / max(K.HIPS_DROP_FRAC * height, 1e-12)]
     missed = [r for r in ratios if r > 1.0]
-    faults = len(missed) + int(res.guard.get("frames", 0) > 0)
+    # folding under an obstacle instead of stepping around it is the fault a TD sees
+    # first (issue 14): the hips' drop counts twice
+    faults = len(missed) + int(ratios[-1] > 1.0) * (HIPS_FAULTS - 1) + \
+        int(res.guard.get("frames", 0) > 0)
     return faults, float(sum(missed))
 
 
@@ -710,6 +719,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
     last_ik = None
     pool = WindowPool(windows, settings.jobs)
+    best = None     # (deficit, iteration, world, Q, last_ik, held, held_hips) (KEEP_BEST)
     with pool:
         for it in range(max_it + 1):
             t0 = time.perf_counter()
@@ -729,6 +739,10 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             if skin is not None:
                 tm["skin"] = skin.seconds
             residuals.append(deficit)
+            if KEEP_BEST and it > 0:
+                # the iteration that left the least is the result, if a later one is worse
+                if best is None or deficit < best[0] - K.TARGET_MIN_DEPTH * scale:
+                    best = (deficit, it, world, Q, last_ik, held, held_hips)
             if it > 0 and clear:
                 tm["constraints"] += time.perf_counter() - t0
                 break
@@ -804,10 +818,10 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                         nh = np.linalg.norm(dh, axis=-1)
                         held_hips = np.maximum(held_hips, nh)
                         push = Q - P        # the plants take the obstacles' push alone
-                        Q = Q + hold_w[None, :, None] * dh[:, None, :]
                         # only the held frames are refit (and limited, with the limits'
                         # low-pass reach around them)
-                        fh = nh > K.UNTOUCHED_EPS
+                        fh = nh > 0.0   # the low-pass is exactly zero beyond 3 sigma
+                        Q = Q + hold_w[None, :, None] * dh[:, None, :]
                         world = world.copy()
                         world[fh] = refit(motion.world[fh], Q[fh], motion.parents, chained,
                                           animated)
@@ -845,6 +859,9 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             if progress is not None:
                 progress("iterations", it + 1, max_it)
 
+    if best is not None and residuals[-1] > best[0] + K.TARGET_MIN_DEPTH * scale:
+        _, _, world, Q, last_ik, held, held_hips = best
+        cur = world[:, :, 3, :3]
     if DEPOP and iterations:
         t0 = time.perf_counter()
         world, depopped = smooth_pops(motion.world, world, secs, motion.parents,
