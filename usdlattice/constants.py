@@ -53,6 +53,9 @@ HIP_SLACK = 0.02
 #: Distance (m, scaled) from the hips beyond which the body takes none of their hold;
 #: nearer joints take a share falling linearly to it.
 HOLD_REACH = 0.6
+#: Holds shorter than this (m, scaled) are not made: the slide they prevent is unseen,
+#: and the refit they need would touch the pose for nothing.
+HOLD_MIN = 0.001
 #: Plant offsets shorter than this (m, scaled) are dropped: the plant stays exactly.
 PLANT_SHIFT_MIN = 1e-4
 #: Penetration below this (m, scaled) gets no new target in the default method.

@@ -813,7 +813,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                     # hips carried out of their planted legs' reach come back (the body
                     # above them bends instead): refit once more, and the plants again
                     dh = hip_hold(world, motion.world, chains, beta, up, offs)
-                    if np.abs(dh).max() > K.PLANT_SHIFT_MIN * scale:
+                    if np.abs(dh).max() > K.HOLD_MIN * scale:
                         dh = smooth_in_time(dh[:, None, :], secs)[:, 0, :]
                         nh = np.linalg.norm(dh, axis=-1)
                         held_hips = np.maximum(held_hips, nh)
