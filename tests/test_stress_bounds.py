@@ -116,3 +116,16 @@ def test_compare_lists_each_case_with_the_bounds_it_misses():
     assert "| never: reversed hinge | 1 case(s) | 0 case(s) |" in lines
     row = [ln for ln in lines if ln.startswith("| a |")][0]
     assert row == "| a | — (all met) | pen. 5, peak acc. 2.5, hinge 3 |"
+
+
+def test_a_walk_into_a_ball_steps_around_it_rather_than_ducking(tmp_path):
+    """The Blender walk with a ball at chest height on its path: ducking under it cleared
+    all but 7.7 cm with the hips 18 cm low (two faults), the detour clears it with the
+    hips up but its plants slide 3.2 cm and its fades move far frames (three, one of them
+    the guard's). A hips drop counts twice among the faults, so the walk steps around."""
+    sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
+    assert row["pen_after_cm"] <= 1.0
+    assert row["hips_drop_cm"] <= 10.0, row["hips_drop_cm"]
+    assert any(n.startswith("the path bends around") for n in sk["notes"])
+    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    assert not never, never
