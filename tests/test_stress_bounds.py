@@ -129,3 +129,20 @@ def test_a_walk_into_a_ball_steps_around_it_rather_than_ducking(tmp_path):
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
     assert not never, never
+
+
+def test_held_hips_keep_a_stance_foot_planted(tmp_path, monkeypatch):
+    """The Bandai walk with a sphere at its elbow: the deformation carried the hips 29 cm
+    sideways over a planted foot. With the hips held within reach (ik.hip_hold) the foot
+    stays planted and the report counts the frames held; with the hold off it slides."""
+    from usdlattice.methods import default as D
+
+    (tmp_path / "held").mkdir()
+    (tmp_path / "free").mkdir()
+    sk, row = _case(tmp_path / "held", "motions/bandai_walk.usda", "bandai_walk_elbow@121_d5_still")
+    assert sk["hips_held"]["frames"] > 0 and sk["hips_held"]["max_m"] > 0.05
+    assert row["slip_cm"] <= 1.0 and row["pen_after_cm"] <= 1.0
+    monkeypatch.setattr(D, "HIP_HOLD", False)
+    sk, row = _case(tmp_path / "free", "motions/bandai_walk.usda", "bandai_walk_elbow@121_d5_still")
+    assert not sk["hips_held"]
+    assert row["slip_cm"] > 3.0, row["slip_cm"]
