@@ -146,3 +146,31 @@ def test_held_hips_keep_a_stance_foot_planted(tmp_path, monkeypatch):
     sk, row = _case(tmp_path / "free", "motions/bandai_walk.usda", "bandai_walk_elbow@121_d5_still")
     assert not sk["hips_held"]
     assert row["slip_cm"] > 3.0, row["slip_cm"]
+
+
+def test_the_iteration_that_left_the_least_is_the_result(tmp_path, monkeypatch):
+    """The Blender walk with a deep sphere at its hand, the deformation as it stands with
+    the hips held: pushing on made the penetration worse after a few iterations (the
+    missing clearance went 37, 25, 16, 18, 13.5 ... 24 cm). KEEP_BEST returns the
+    iteration that left the least, not the last."""
+    from usdlattice.methods import default as D
+
+    runs = {}
+    orig = D._deform
+
+    def spy(motion, obstacles, settings, *a, **kw):
+        res = orig(motion, obstacles, settings, *a, **kw)
+        if kw.get("stance") == "check":             # the first run, as it stands
+            runs[D.KEEP_BEST] = res
+        return res
+
+    monkeypatch.setattr(D, "_deform", spy)
+    for keep in (True, False):
+        monkeypatch.setattr(D, "KEEP_BEST", keep)
+        (tmp_path / str(keep)).mkdir()
+        _case(tmp_path / str(keep), "usdskel/blender_walk.usda", "blender_walk_hand_r@56_d10_still")
+    kept, last = runs[True], runs[False]
+    least = min(kept.residuals[1:])
+    assert last.residuals[-1] > least + 0.05         # the last iteration is much worse
+    assert kept.pen_after.max() < least + 0.02       # the result is near the best one
+    assert last.pen_after.max() > kept.pen_after.max() + 0.05
