@@ -77,7 +77,8 @@ from usdlattice.solve.constraints import Targets
 from usdlattice.solve.guard import guard
 from usdlattice.solve.path import hips_drop, trunk_detour
 from usdlattice.solve.stance import stance_shift
-from usdlattice.solve.ik import foot_ik, hip_hold, leg_chains, plant_offsets, subtree, swing_offsets
+from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, plant_offsets, subtree,
+                                 swing_offsets)
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.limits import Limits, spread_in_time
 from usdlattice.solve.measure import acceleration_ratio, foot_plants, idle_frames, plant_slide
@@ -313,10 +314,7 @@ def _hold_weights(P, parents, chains, scale):
     hips = [h for h, _, _ in chains]
     for h in hips:
         w[subtree(parents, h)] = 1.0
-        j = int(parents[h])
-        while j >= 0:
-            w[j] = 1.0
-            j = int(parents[j])
+        w[ancestors(parents, h)] = 1.0
     centre = P[:, hips].mean(axis=1)
     d = np.linalg.norm(P - centre[:, None], axis=-1).mean(axis=0)
     fall = np.clip(1.0 - d / (K.HOLD_REACH * scale), 0.0, 1.0)

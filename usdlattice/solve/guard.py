@@ -30,6 +30,7 @@ import numpy as np
 from usdlattice import constants as K
 from .limits import local_rotations
 from .depop import _gauss, around
+from .ik import ancestors
 from .offsets import apply_offsets, local_offsets
 from .pose import matrix_to_quat
 from .timing import joint_kinematics, ramp_seconds
@@ -94,14 +95,6 @@ def _limb(parents, n_kids, p):
         if q < 0 or n_kids[q] > 1:
             break
         j = q
-    return out
-
-
-def _ancestors(parents, p):
-    out, j = [p], int(parents[p])
-    while j >= 0:
-        out.append(j)
-        j = int(parents[j])
     return out
 
 
@@ -234,7 +227,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
             # last round taken back to the source)
             for f, i in zip(*np.nonzero(pop)):
                 p = int(bj[i])
-                chain = _limb(parents, n_kids, p) if rnd < 2 else _ancestors(parents, p)
+                chain = _limb(parents, n_kids, p) if rnd < 2 else ancestors(parents, p)
                 lo, hi = max(f - 1, 0), min(f + 2, F)
                 if rnd < len(sig):
                     smooth[lo:hi, chain] = True

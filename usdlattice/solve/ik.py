@@ -25,6 +25,15 @@ def subtree(parents: np.ndarray, j: int) -> np.ndarray:
     return np.flatnonzero(inside)
 
 
+def ancestors(parents: np.ndarray, j: int) -> list:
+    """``j`` and its ancestors up to the root, nearest first."""
+    out, p = [int(j)], int(parents[j])
+    while p >= 0:
+        out.append(p)
+        p = int(parents[p])
+    return out
+
+
 def rotate_subtree(W: np.ndarray, joints: np.ndarray, R: np.ndarray, pivot: np.ndarray) -> None:
     """Rotate joints' world matrices in place about a pivot.
 
