@@ -176,3 +176,39 @@ def test_a_few_still_spheres_do_not_import_scipy_spatial():
             "print('scipy.spatial' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def _strewn(seed, F=300, J=10, S=12):
+    """A body walking 20 m along x with spheres strewn along its path (some absent)."""
+    rng = np.random.default_rng(seed)
+    P = rng.normal(size=(F, J, 3)) * 0.3 + np.linspace(0, 20, F)[:, None, None] * [1, 0, 0]
+    bones = np.array([[i, i + 1] for i in range(J - 1)])
+    C = rng.uniform(0, 20, size=(F, S, 3)) * [1, 0.05, 0.05]
+    R = rng.uniform(0.1, 0.6, size=(F, S))
+    R[:, 0] = 0.0
+    R[5] = 0.0
+    return P, bones, C, R
+
+
+def test_within_frame_cull_gives_every_pair_the_same_depth_and_gap():
+    """The frame-by-frame broad phase (``near_pairs``) computes only pairs whose sphere
+    reaches the frame's body box; depths, closest points where they matter, and each
+    frame's smallest gap equal the all-pairs values exactly."""
+    from usdlattice.solve.body import (_bone_sphere_distance, capsule_penetration,
+                                       min_sphere_gap, near_pairs, sphere_gaps)
+
+    for seed in range(6):
+        P, bones, C, R = _strewn(seed)
+        rb = 0.08 if seed % 2 else np.random.default_rng(seed).uniform(0.02, 0.1, (len(bones), 1))
+        near = near_pairs(P, bones, C, R, rb)
+        assert 0.0 < near.mean() < 0.2        # the cull is really taken on this take
+        d, s = _bone_sphere_distance(P, bones, C)
+        dense = np.where(R[:, None] > 0, np.maximum(0.0, R[:, None] + rb - d), 0.0)
+        depth, sp = capsule_penetration(P, bones, C, R, rb)
+        assert (dense > 0).sum() > 50
+        np.testing.assert_array_equal(depth, dense)
+        np.testing.assert_array_equal(np.where(dense > 0, sp, 0.0), np.where(dense > 0, s, 0.0))
+        g = sphere_gaps(P, bones, C, R, rb).min(axis=(1, 2))
+        m = min_sphere_gap(P, bones, C, R, rb)
+        assert np.isinf(m[5]) and np.isinf(g[5])
+        np.testing.assert_array_equal(m, g)

@@ -30,6 +30,9 @@ RIGID_REL_TOL = 1e-3
 RIGID_ABS_TOL = 1e-4
 #: Bones shorter than this (m) are zero-length: no capsule, no aim constraint.
 ZERO_BONE = 1e-4
+#: Capsule depths are computed pair by pair (frame, sphere) where no more than this share of
+#: the pairs reaches the frame's body box (``body.near_pairs``), for all pairs above it.
+CULL_DENSE = 0.5
 #: Penetration below this depth (m, scaled) counts as none when counting penetrating frames.
 PEN_FRAME_EPS = 0.005
 #: Bodies farther than this (m, scaled) from every obstacle are "idle" for the idle-displacement

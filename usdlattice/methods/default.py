@@ -71,8 +71,8 @@ from usdlattice import constants as K
 from usdlattice.solve import broadphase
 from usdlattice.solve.arap import precompute_lattice
 from usdlattice.solve.depop import smooth_pops
-from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes, rigid_bones,
-                   sphere_gaps)
+from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes,
+                                   min_sphere_gap, rigid_bones, sphere_gaps)
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.guard import guard
 from usdlattice.solve.path import hips_drop, trunk_detour
@@ -604,12 +604,11 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     pen_before = penetration(motion.world, P)
     animated = animated_mask(motion, anim_to_skel)
     notes = []
-    def source_gaps(P_):
-        g_ = sphere_gaps(P_, bones, centers, radii, rb)
-        return g_, g_.min(axis=(1, 2)) if g_.size else np.full(F, np.inf)
+    def source_gaps(P_):    # each frame's smallest capsule gap (the windows' own below)
+        return min_sphere_gap(P_, bones, centers, radii, rb)
 
     # source gap to the obstacles; active frames need clearance
-    g, gap = source_gaps(P)
+    gap = source_gaps(P)
     stance_info = {}
     # with capsules, the stance's contact is these gaps within the margin: where that is
     # no more than STANCE_CONTACT_FRAC of the frames, the stance cannot move
@@ -633,7 +632,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             moved[:, :, 3, :3] += shift
             motion = replace(motion, world=moved)
             P = motion.positions
-            g, gap = source_gaps(P)
+            gap = source_gaps(P)
             notes.append(f"the whole stance moved by {np.linalg.norm(shift) * 100:.1f} cm, "
                          f"once, for the whole clip: the body is in the obstacles on "
                          f"{stance_info['contact_frac'] * 100:.0f} % of the frames and does not "
@@ -668,7 +667,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             far = (jgap > ANCHOR_GAP * scale) & in_body[None, :]
             win.set_anchors(P[fr][far])
         tb = _along(P[fr], bones, centers[fr][:, ids]) if NEAR_LEVER else None
-        near[fr] = _nearness(jgap / scale, bones, g[fr][:, :, ids] / scale, tb)
+        gw = sphere_gaps(P[fr], bones, centers[fr][:, ids], radii[fr][:, ids], rb)
+        near[fr] = _nearness(jgap / scale, bones, gw / scale, tb)
     tm["lattice"] += time.perf_counter() - t0
 
     # feet

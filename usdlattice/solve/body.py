@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from usdlattice.constants import RIGID_ABS_TOL, RIGID_REL_TOL, ZERO_BONE
+from usdlattice.constants import CULL_DENSE, RIGID_ABS_TOL, RIGID_REL_TOL, ZERO_BONE
 
 
 def rigid_bones(P: np.ndarray, parents: np.ndarray):
@@ -167,9 +167,89 @@ def capsule_penetration(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, r
     B, S = len(bones), centers.shape[1]
     if B == 0 or S == 0:
         return np.zeros((F, B, S)), np.zeros((F, B, S))
-    d, s = _bone_sphere_distance(P, bones, centers)
-    depth = np.where(radii[:, None, :] > 0, np.maximum(0.0, radii[:, None, :] + body_radius - d), 0.0)
+    near = near_pairs(P, bones, centers, radii, body_radius)
+    if near.mean() > CULL_DENSE:
+        d, s = _bone_sphere_distance(P, bones, centers)
+        depth = np.where(radii[:, None, :] > 0,
+                         np.maximum(0.0, radii[:, None, :] + body_radius - d), 0.0)
+        return depth, s
+    # only the (frame, sphere) pairs whose sphere reaches the frame's body box: every
+    # other pair is at least its box distance away, so its depth is exactly 0
+    depth, s = np.zeros((F, B, S)), np.zeros((F, B, S))
+    ff, ss = np.nonzero(near)
+    if ff.size:
+        A = P[ff][:, bones[:, 0]]
+        Bn = P[ff][:, bones[:, 1]]
+        d, t = segment_distance(centers[ff, ss][:, None, :], A, Bn)
+        rb = np.broadcast_to(np.asarray(body_radius, float), (B, S))[:, ss].T
+        depth[ff, :, ss] = np.maximum(0.0, radii[ff, ss][:, None] + rb - d)
+        s[ff, :, ss] = t
     return depth, s
+
+
+def min_sphere_gap(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii: np.ndarray,
+                   body_radius) -> np.ndarray:
+    """The smallest :func:`sphere_gaps` of every frame, ``(F,)`` float, without all pairs.
+
+    Each frame's gap is first bounded from above by the sphere nearest its body box, then
+    computed exactly for the spheres whose box distance could beat that bound: the same
+    values as ``sphere_gaps(...).min(axis=(1, 2))`` (``+inf`` where no sphere is present).
+    """
+    F = P.shape[0]
+    bones = np.asarray(bones, np.int64).reshape(-1, 2)
+    S = radii.shape[1] if np.ndim(radii) == 2 else 0
+    if len(bones) == 0 or S == 0:
+        return np.full(F, np.inf)
+    rb = np.broadcast_to(np.asarray(body_radius, float), (len(bones), S))
+    ends = P[:, np.unique(bones.ravel())]
+    lo, hi = ends.min(axis=1), ends.max(axis=1)
+    box = np.linalg.norm(np.maximum(np.maximum(lo[:, None] - centers, centers - hi[:, None]), 0),
+                         axis=-1)
+    present = radii > 0
+    lb = np.where(present, box - radii - rb.max(axis=0)[None], np.inf)     # (F,S) lower bounds
+
+    def exact(ff, ss):
+        d, _ = segment_distance(centers[ff, ss][:, None, :], P[ff][:, bones[:, 0]],
+                                P[ff][:, bones[:, 1]])
+        return (d - radii[ff, ss][:, None] - rb[:, ss].T).min(axis=1)
+
+    out = np.full(F, np.inf)
+    has = np.flatnonzero(present.any(axis=1))
+    if has.size == 0:
+        return out
+    first = np.argmin(lb[has], axis=1)
+    out[has] = exact(has, first)
+    ff, ss = np.nonzero(present & (lb <= out[:, None] * (1.0 + 1e-9) + 1e-12))
+    if ff.size:
+        np.minimum.at(out, ff, exact(ff, ss))
+    return out
+
+
+def near_pairs(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii: np.ndarray,
+               body_radius) -> np.ndarray:
+    """The broad phase within a frame: which spheres can touch the body at all.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+    bones : (B,2) int
+    centers : (F,S,3) float
+    radii : (F,S) float
+        0 where a sphere is absent.
+    body_radius : float or (B,1) float
+
+    Returns
+    -------
+    (F,S) bool
+        False where the sphere, grown by the largest body radius, misses the box around
+        the frame's bones (then no bone can be within ``r_s + body_radius`` of it).
+    """
+    ends = P[:, np.unique(np.asarray(bones, np.int64).ravel())]
+    lo, hi = ends.min(axis=1), ends.max(axis=1)                     # (F,3)
+    out = np.maximum(np.maximum(lo[:, None] - centers, centers - hi[:, None]), 0.0)
+    box = np.linalg.norm(out, axis=-1)                              # (F,S)
+    reach = radii + float(np.max(body_radius))
+    return (radii > 0) & (box <= reach * (1.0 + 1e-9) + 1e-12)
 
 
 def segment_segment_distance(A0, A1, B0, B1):

@@ -63,10 +63,10 @@ def distance_to_obstacles(P, bones, obstacles, body_radius) -> np.ndarray:
     F = P.shape[0]
     gap = np.full(F, np.inf)
     if len(bones) and obstacles.n_spheres:
-        from usdlattice.solve.body import sphere_gaps
+        from usdlattice.solve.body import min_sphere_gap
 
-        g = sphere_gaps(P, bones, obstacles.centers, obstacles.radii, body_radius)
-        gap = np.minimum(gap, g.min(axis=(1, 2)))
+        gap = np.minimum(gap, min_sphere_gap(P, bones, obstacles.centers, obstacles.radii,
+                                             body_radius))
     if len(bones) and obstacles.n_capsules:
         from usdlattice.solve.body import segment_segment_distance
 
