@@ -5,10 +5,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench fuzz samples client-check clean
 
+# the install compiles usdlattice's bytecode, as a non-editable pip install does (where
+# PYTHONDONTWRITEBYTECODE is set, every process would otherwise compile every module)
 $(STAMP): pyproject.toml
 	test -d $(VENV) || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test,distributed]'
+	$(BIN)/python -m compileall -q usdlattice
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -258,6 +258,20 @@ def print_skin(tmp: Path, runs: int):
     print()
 
 
+def bytecode() -> str:
+    """Compile usdlattice's bytecode before timing, as ``pip install`` does: where the
+    environment sets ``PYTHONDONTWRITEBYTECODE`` (this project's machines do), an editable
+    install otherwise compiles every module from source in every fresh process (about
+    0.1 s of each ``apply``'s wall here)."""
+    import compileall
+    import os
+
+    ok = compileall.compile_dir(str(ROOT / "usdlattice"), quiet=1)
+    env = "set" if os.environ.get("PYTHONDONTWRITEBYTECODE") else "not set"
+    return (f"bytecode: usdlattice compiled before the runs ({'ok' if ok else 'FAILED'}; "
+            f"PYTHONDONTWRITEBYTECODE {env})")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--quick", action="store_true", help="skip libigl on 30x60x40")
@@ -273,6 +287,7 @@ def main(argv=None) -> int:
                    help="only the table of the skin against capsules")
     a = p.parse_args(argv)
     print(f"machine: {machine()}\n")
+    print(bytecode() + "\n")
     if a.skin_only:
         with tempfile.TemporaryDirectory() as tmp:
             print_skin(Path(tmp), a.runs)

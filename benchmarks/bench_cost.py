@@ -56,8 +56,12 @@ def apply(shot: Path, out: Path, extra=()):
 
 def runs_of(shots_outs, runs: int):
     """``runs`` fresh-process applies of every ``(shot, out, extra)``, interleaved round by
-    round (so a slow spell of the shared machine hits every row alike). Returns, per
-    shot, the median-wall run's dict plus ``walls``/``totals`` (every run)."""
+    round (so a slow spell of the shared machine hits every row alike), after one
+    unmeasured apply of each (the first process on a newly written shot ran 30-45 % slower
+    in process than the next ones). Returns, per shot, the median-wall run's dict plus
+    ``walls``/``totals`` (every run)."""
+    for shot, out, extra in shots_outs:
+        apply(shot, out, extra)
     got = [[] for _ in shots_outs]
     for _ in range(runs):
         for k, (shot, out, extra) in enumerate(shots_outs):
@@ -119,7 +123,8 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         print("## Cost with the work (fresh processes, `--jobs 1`)\n")
         print("Generated from the shared shots by `scripts/longtake.py` in a temporary folder; "
-              f"{runs} run(s) per row, interleaved round by round; wall and in-process total "
+              f"one unmeasured run, then {runs} run(s) per row, interleaved round by round; "
+              "wall and in-process total "
               "are medians; ratio = median wall over the first row's of its group; per frame "
               "= median in-process total over frames; peak RSS the largest of the runs.\n")
         print("| shot | frames | windows | iterations | wall (s) | wall range (s) | ratio "
@@ -171,7 +176,8 @@ def main(argv=None) -> int:
         print("`benchmarks/igl_reference.py`: the paper's pass as a user would write it (pxr "
               "reads per frame, per-frame constraint loops, `igl.arap`, a per-frame refit, "
               "the rotations written back); both in fresh processes (process start and "
-              f"imports counted for both), {runs} run(s) each, reference and `apply` "
+              f"imports counted for both), one unmeasured run then {runs} run(s) each, "
+              "reference and `apply` "
               "alternating; medians.\n")
         print("| shot | reference (s) | reference pen. after (cm) | `apply` (s) "
               "| `apply` pen. after (cm) | ratio | worst round |")
@@ -182,6 +188,9 @@ def main(argv=None) -> int:
         for shot in shots:
             ref_out = tmp / f"ref_{shot.stem}.usda"
             t_ref, ours = [], []
+            run_rss([sys.executable, str(ROOT / "benchmarks" / "igl_reference.py"), str(shot),
+                     str(ref_out)])          # unmeasured, as for the rows above
+            apply(shot, tmp / f"o_{shot.stem}")
             for _ in range(runs):
                 t, _ = run_rss([sys.executable, str(ROOT / "benchmarks" / "igl_reference.py"),
                                 str(shot), str(ref_out)])
