@@ -201,10 +201,7 @@ def min_sphere_gap(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii:
     if len(bones) == 0 or S == 0:
         return np.full(F, np.inf)
     rb = np.broadcast_to(np.asarray(body_radius, float), (len(bones), S))
-    ends = P[:, np.unique(bones.ravel())]
-    lo, hi = ends.min(axis=1), ends.max(axis=1)
-    box = np.linalg.norm(np.maximum(np.maximum(lo[:, None] - centers, centers - hi[:, None]), 0),
-                         axis=-1)
+    box = _box_distance(P, bones, centers)
     present = radii > 0
     lb = np.where(present, box - radii - rb.max(axis=0)[None], np.inf)     # (F,S) lower bounds
 
@@ -223,6 +220,15 @@ def min_sphere_gap(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii:
     if ff.size:
         np.minimum.at(out, ff, exact(ff, ss))
     return out
+
+
+def _box_distance(P, bones, centers):
+    """Distance from every sphere centre to the box around each frame's bone ends, ``(F,S)``:
+    no bone of the frame is nearer."""
+    ends = P[:, np.unique(np.asarray(bones, np.int64).ravel())]
+    lo, hi = ends.min(axis=1), ends.max(axis=1)                     # (F,3)
+    out = np.maximum(np.maximum(lo[:, None] - centers, centers - hi[:, None]), 0.0)
+    return np.linalg.norm(out, axis=-1)
 
 
 def near_pairs(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii: np.ndarray,
@@ -244,10 +250,7 @@ def near_pairs(P: np.ndarray, bones: np.ndarray, centers: np.ndarray, radii: np.
         False where the sphere, grown by the largest body radius, misses the box around
         the frame's bones (then no bone can be within ``r_s + body_radius`` of it).
     """
-    ends = P[:, np.unique(np.asarray(bones, np.int64).ravel())]
-    lo, hi = ends.min(axis=1), ends.max(axis=1)                     # (F,3)
-    out = np.maximum(np.maximum(lo[:, None] - centers, centers - hi[:, None]), 0.0)
-    box = np.linalg.norm(out, axis=-1)                              # (F,S)
+    box = _box_distance(P, bones, centers)
     reach = radii + float(np.max(body_radius))
     return (radii > 0) & (box <= reach * (1.0 + 1e-9) + 1e-12)
 
