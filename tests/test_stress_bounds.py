@@ -35,15 +35,17 @@ CASES = [
     ("usdskel/CesiumMan.usdz", "CesiumMan_elbow@40_d6_still"),
     ("usdskel/CesiumMan.usdz", "CesiumMan_foot@33_d10_sweep"),
     ("usdskel/CesiumMan.usdz", "CesiumMan_head@26_d7_still"),
+    # three spheres around a character standing in place: the whole stance moves out
+    ("motions/bandai_kick_spin.usda", "bandai_kick_spin_three_spheres"),
+    ("motions/bandai_punch_left.usda", "bandai_punch_left_three_spheres"),
+    ("usdskel/CesiumMan.usdz", "CesiumMan_three_spheres"),
 ]
 #: Cases where clearing every obstacle by deforming the body breaks the motion (before the
 #: guard and the stance: a knee bent backwards on up to 179 frames, limbs wrung by up to
 #: 179 degrees, pops up to 7.6x): the result must have none of the defects never allowed,
 #: and say what remains.
 HARD = [
-    ("motions/bandai_kick_spin.usda", "bandai_kick_spin_three_spheres"),
     ("motions/bandai_kick_spin.usda", "bandai_kick_spin_knee_r@76_d9_still"),
-    ("motions/bandai_punch_left.usda", "bandai_punch_left_three_spheres"),
     ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@86_d9_still"),
     ("motions/bandai_walk.usda", "bandai_walk_three_spheres"),
 ]
@@ -91,7 +93,7 @@ def test_hard_case_is_never_broken_and_says_what_remains(tmp_path, motion, name)
         assert row[key] <= lim, (label, row[key])
     # the guard took something back, or the whole stance moved; where penetration remains
     # the report says why
-    assert sk["guard"]["frames"] > 0 or any(n.startswith("the whole stance moved")
+    assert sk["guard"].get("frames", 0) > 0 or any(n.startswith("the whole stance moved")
                                             for n in sk["notes"])
     if row["pen_after_cm"] > 1.0:
         assert any(n.startswith("plausibility before clearance") for n in sk["notes"])
@@ -174,3 +176,28 @@ def test_the_iteration_that_left_the_least_is_the_result(tmp_path, monkeypatch):
     assert last.residuals[-1] > least + 0.05         # the last iteration is much worse
     assert kept.pen_after.max() < least + 0.02       # the result is near the best one
     assert last.pen_after.max() > kept.pen_after.max() + 0.05
+
+
+def test_a_stance_moves_as_far_as_clearing_needs(tmp_path, monkeypatch):
+    """The punch with three spheres around it: with the stance's offsets only up to the
+    deepest clearance missing (STANCE_REACH 1), moving out of one sphere met another and the
+    deformation did the rest (a stance foot slid over 30 cm); up to three times it
+    (the default), the shortest offset that clears is found and no foot slides."""
+    from usdlattice import constants as K
+
+    (tmp_path / "short").mkdir()
+    monkeypatch.setattr(K, "STANCE_REACH", 1.0)
+    _, short = _case(tmp_path / "short", "motions/bandai_punch_left.usda",
+                     "bandai_punch_left_three_spheres")
+    monkeypatch.undo()
+    (tmp_path / "far").mkdir()
+    sk, far = _case(tmp_path / "far", "motions/bandai_punch_left.usda",
+                    "bandai_punch_left_three_spheres")
+    assert short["slip_cm"] > 10.0, short["slip_cm"]
+    assert far["slip_cm"] <= 1.0 and far["pen_after_cm"] <= 1.0, (far["slip_cm"],
+                                                                  far["pen_after_cm"])
+    moved = [n for n in sk["notes"] if n.startswith("the whole stance moved")]
+    assert moved
+    # the offset is more than the deepest clearance missing (21.9 cm) and at most 3 times it
+    cm = float(moved[0].split("moved by ")[1].split(" cm")[0])
+    assert 21.9 < cm <= 3 * (21.9 + 5.0), cm

@@ -157,13 +157,16 @@ GUARD_LEVELS = (0.75, 0.5, 0.25, 0.0)
 GUARD_ROUNDS = 8
 #: Stance (solve/stance.py): a character that does not travel and is within the clearance
 #: of an obstacle on more than this share of its frames moves as a whole, once, by the
-#: offset (STANCE_DIRECTIONS directions x STANCE_STEPS lengths up to the deepest missing
-#: clearance) that leaves the least penetration, kept if that is at most STANCE_KEEP of
-#: the source's.
+#: offset (STANCE_DIRECTIONS directions x lengths in steps of 1/STANCE_STEPS of the
+#: deepest missing clearance, up to STANCE_REACH times it) that leaves the least
+#: penetration, the shortest among equals, kept if that is at most STANCE_KEEP of the
+#: source's. (Up to the clearance alone, STANCE_REACH 1, the three-sphere kick and punch
+#: kept 13.7 cm hips drops and 37 cm slides: moving out of one sphere met another.)
 STANCE_CONTACT_FRAC = 0.5
 STANCE_DIRECTIONS = 16
 STANCE_STEPS = 8
 STANCE_KEEP = 0.5
+STANCE_REACH = 3.0
 #: What the default method counts as a fault when it compares two results (a standing
 #: character deformed as it stands, or with its whole stance moved): penetration and foot
 #: slide beyond these (m, scaled with the character), idle displacement beyond this mean.

@@ -7,9 +7,10 @@ way stands a little farther from it. Here, when the body of a character that doe
 travel (its pelvis ends less than ``DETOUR_TRAVEL`` from where it started) is within the
 clearance of an obstacle on more than ``STANCE_CONTACT_FRAC`` of the clip's frames, the
 whole motion is moved by one constant offset in the ground plane: the one, among
-``STANCE_DIRECTIONS`` directions and ``STANCE_STEPS`` lengths up to the deepest
-clearance missing, that leaves the least penetration summed over the frames (shorter
-offsets first among equals). It is kept only when it removes at least
+``STANCE_DIRECTIONS`` directions and lengths in steps of ``1 / STANCE_STEPS`` of the
+deepest clearance missing, up to ``STANCE_REACH`` times that clearance, that leaves the
+least penetration summed over the frames (shorter offsets first among equals: the
+shortest move that clears). It is kept only when it removes at least
 ``1 - STANCE_KEEP`` of that sum. Moving the whole clip rigidly adds no pop, no slide and
 no turn; what it costs is frames far from the obstacle moving too, and a bigger edit than
 bending an arm: the default method tries the deformation first and keeps the moved
@@ -83,7 +84,7 @@ def stance_shift(P: np.ndarray, bones: np.ndarray, parents: np.ndarray, in_body:
         ang = 2 * np.pi * k / K.STANCE_DIRECTIONS
         u = np.zeros(3)
         u[axes[0]], u[axes[1]] = np.cos(ang), np.sin(ang)
-        for i in range(1, K.STANCE_STEPS + 1):
+        for i in range(1, int(round(K.STANCE_STEPS * K.STANCE_REACH)) + 1):
             sh = u * t_max * i / K.STANCE_STEPS
             tried.append((float(depth(sh).max(axis=(1, 2)).sum()), i, k, sh))
     low = min(t[0] for t in tried)
