@@ -1,6 +1,9 @@
 """The whole stance moved once (usdlattice.solve.stance) for a character standing in an
-obstacle, on a small synthetic figure whose answers are known."""
+obstacle, on a small synthetic figure whose answers are known; and the fault count that
+decides between a moved stance (or a detour) and the deformation as it stands."""
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 
@@ -77,3 +80,41 @@ def test_a_travelling_character_or_a_short_contact_is_left_to_the_method():
     c, r = _sphere(x=2.0)
     s, info = stance_shift(_figure(), BONES, PARENTS, IN_BODY, 1, _fn(_figure(), c, r))
     assert info["contact_frac"] == 0.0 and not s.any()
+
+
+def test_the_fastest_joint_and_the_largest_pop_count_among_the_faults(tmp_path, monkeypatch):
+    """``plausibility_faults`` counts every bound of issue 14 that decides between edits:
+    a result whose hand jumps 25 cm for one frame (4x the source's fastest joint and
+    more than 1.5x its largest acceleration) has two faults more with ``SPEED_FAULTS``
+    than without it, and the result as the method made it has none of those two."""
+    from dataclasses import replace
+
+    from usdlattice.cli import main
+    from usdlattice.methods import default as D
+
+    got = []
+    orig = D._deform
+
+    def spy(motion, obstacles, settings, *a, **k):
+        res = orig(motion, obstacles, settings, *a, **k)
+        got.append((motion, obstacles, settings, res))
+        return res
+
+    monkeypatch.setattr(D, "_deform", spy)
+    sample = Path(__file__).resolve().parents[1] / "samples" / "walk_still_sphere.usda"
+    assert main(["apply", str(sample), "--out", str(tmp_path), "--quiet"]) == 0
+    motion, obstacles, settings, res = got[0]
+    names = [j.split("/")[-1].lower() for j in motion.joints]
+    hand = next(i for i, n in enumerate(names) if "hand" in n or "wrist" in n)
+    W = res.world.copy()
+    f = W.shape[0] // 2
+    W[f, hand, 3, :3] += np.array([0.25, 0.0, 0.0])
+    spiked = replace(res, world=W)
+    monkeypatch.setattr(D, "SPEED_FAULTS", True)
+    on, on_kept = D.plausibility_faults(motion, spiked, obstacles, settings)[0], \
+        D.plausibility_faults(motion, res, obstacles, settings)[0]
+    monkeypatch.setattr(D, "SPEED_FAULTS", False)
+    off, off_kept = D.plausibility_faults(motion, spiked, obstacles, settings)[0], \
+        D.plausibility_faults(motion, res, obstacles, settings)[0]
+    assert on == off + 2, (on, off)
+    assert on_kept == off_kept

@@ -86,7 +86,7 @@ from usdlattice.solve.feet import body_height, length_scale
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
-from usdlattice.solve.timing import frame_kinematics, ramp_seconds
+from usdlattice.solve.timing import frame_kinematics, peak_kinematics, ramp_seconds
 from usdlattice.types import Motion, Obstacles
 
 from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
@@ -181,6 +181,9 @@ CAP_FOLLOW = True
 KEEP_BEST = True
 #: What a hips drop over HIPS_DROP_FRAC of the height counts among the faults.
 HIPS_FAULTS = 2
+#: The fastest joint and the largest one-frame acceleration (over 1.5x the source's)
+#: count among the faults too, as the other bounds of issue 14 do.
+SPEED_FAULTS = True
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -534,6 +537,8 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     """How far a result is from one a TD would keep: ``(faults, depth)``, the number of
     issue 14's bounds it misses (penetration and foot slide over 1 cm, idle displacement
     over 5 mm, all scaled with the character; mean acceleration over ``ACCEL_RATIO_MAX``;
+    with ``SPEED_FAULTS`` the fastest joint and the largest one-frame acceleration over
+    ``PEAK_SPEED_RATIO_MAX`` and ``PEAK_ACCEL_RATIO_MAX`` of the source's;
     the hips more than ``HIPS_DROP_FRAC`` of the height below the source's; any frame the
     guard had to take back), then how far it misses them: the sum, over the bounds
     missed, of each measure over its bound (a 13 cm penetration weighs more than a 2 cm
@@ -553,8 +558,14 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     ratios = [pen / (K.GOOD_PENETRATION * scale),
               (float(slide.max()) if slide.size else 0.0) / (K.GOOD_SLIDE * scale),
               (float(disp.mean()) if disp.size else 0.0) / (K.GOOD_IDLE * scale),
-              accel / K.ACCEL_RATIO_MAX,
-              drop / max(K.HIPS_DROP_FRAC * height, 1e-12)]
+              accel / K.ACCEL_RATIO_MAX]
+    if SPEED_FAULTS:
+        # the fastest joint and the largest one-frame acceleration, over the source's
+        vs, as_ = peak_kinematics(P[:, body], secs)
+        vr, ar = peak_kinematics(R[:, body], secs)
+        ratios += [vr / max(vs, 1e-9) / K.PEAK_SPEED_RATIO_MAX,
+                   ar / max(as_, K.ACCEL_FLOOR * scale) / K.PEAK_ACCEL_RATIO_MAX]
+    ratios.append(drop / max(K.HIPS_DROP_FRAC * height, 1e-12))
     missed = [r for r in ratios if r > 1.0]
     # folding under an obstacle instead of stepping around it is the fault a TD sees
     # first (issue 14): the hips' drop counts twice
