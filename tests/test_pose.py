@@ -197,6 +197,28 @@ def test_unmoved_plant_stays_exactly():
     assert not off.any()
 
 
+def test_plants_a_few_frames_apart_take_one_offset_where_the_foot_cannot_jump():
+    """Two plants of one foot 2 frames (a twentieth of a second) apart, the second pushed
+    4 cm sideways: the foot would have to cover 4 cm in 0.05 s, 0.8 m/s. With the
+    performer's fastest joint at 0.5 m/s both plants take one offset (the gap cannot carry
+    the difference); at 2 m/s, or without ``jump_speed``, each keeps its own."""
+    from usdlattice.solve.ik import plant_offsets
+
+    W_src, W = _leg()
+    plants = np.ones((11, 1), bool)
+    plants[4:6] = False                          # the foot lifted for two frames
+    push = np.zeros((11, 3, 3))
+    push[6:, 2] = [0.0, 0.0, 0.04]               # the second plant pushed aside
+    secs = np.arange(11) / 60.0
+    own = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, 1)
+    assert not own[:4, 0].any() and np.allclose(own[6:, 0], [0.0, 0.0, 0.04])
+    fast = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, 1, secs=secs, jump_speed=2.0)
+    np.testing.assert_array_equal(fast, own)
+    one = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, 1, secs=secs, jump_speed=0.5)
+    o = one[plants[:, 0], 0]
+    assert np.allclose(o, o[0]) and np.allclose(o[0], [0.0, 0.0, 0.04])
+
+
 def _leg_moving_hip(F=11, shift=None):
     """The _leg source, and a pose whose hip is moved by ``shift`` (F,3) with the leg."""
     W_src, _ = _leg(F)

@@ -184,6 +184,9 @@ HIPS_FAULTS = 2
 #: The fastest joint and the largest one-frame acceleration (over 1.5x the source's)
 #: count among the faults too, as the other bounds of issue 14 do.
 SPEED_FAULTS = True
+#: Two plants of a foot whose offsets differ by more than the performer's fastest joint
+#: covers in the gap between them take one offset (ik.plant_offsets).
+PLANT_JUMP = True
 
 
 def _joint_gap(P, centers, radii, body_radius):
@@ -729,6 +732,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     last_ik = None
     pool = WindowPool(windows, settings.jobs)
     best = None     # (deficit, iteration, world, Q, last_ik, held, held_hips) (KEEP_BEST)
+    # plants whose offsets a foot could not carry across the gap between them (PLANT_JUMP)
+    jump = {"secs": secs, "jump_speed": float(v_src.max())} if PLANT_JUMP else {}
     with pool:
         for it in range(max_it + 1):
             t0 = time.perf_counter()
@@ -817,7 +822,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             if chains:
                 short = np.zeros((F, len(chains), 3))
                 offs = plant_offsets(world, motion.world, Q - P, chains, plants, up, beta,
-                                     short, cap=push_cap, min_shift=K.PLANT_SHIFT_MIN * scale)
+                                     short, cap=push_cap, min_shift=K.PLANT_SHIFT_MIN * scale,
+                                     **jump)
                 if hold:
                     # hips carried out of their planted legs' reach come back (the body
                     # above them bends instead): refit once more, and the plants again
@@ -839,7 +845,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                         short[:] = 0.0
                         offs = plant_offsets(world, motion.world, push, chains, plants, up,
                                              beta, short, cap=push_cap,
-                                             min_shift=K.PLANT_SHIFT_MIN * scale)
+                                             min_shift=K.PLANT_SHIFT_MIN * scale, **jump)
                 # the hips follow a plant that their legs cannot reach: next
                 # iteration, the body moves by part of what the plant lacks
                 s = short.sum(axis=1)

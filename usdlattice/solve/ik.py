@@ -127,7 +127,8 @@ def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray,
 def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                   plants: np.ndarray, up: int, beta: np.ndarray | None = None,
                   shortfall: np.ndarray | None = None, cap: float | None = None,
-                  min_shift: float = PLANT_SHIFT_MIN) -> np.ndarray:
+                  min_shift: float = PLANT_SHIFT_MIN, secs: np.ndarray | None = None,
+                  jump_speed: float | None = None) -> np.ndarray:
     """Where each foot plant goes: one horizontal offset per plant, never a slide.
 
     A planted foot is put back where the source planted it (:func:`foot_ik`),
@@ -169,6 +170,11 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
     min_shift : float, optional
         Offsets shorter than this (m) are dropped: the plant stays exactly
         (``PLANT_SHIFT_MIN``, scaled with the character by the caller).
+    secs : (F,) float, optional
+    jump_speed : float, optional
+        With ``secs``: two plants of a foot whose offsets differ by more than this speed
+        (m/s) covers in the gap between them (a foot lifted for a few frames) take one
+        offset, computed over both.
 
     Returns
     -------
@@ -189,7 +195,8 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
         reach_all = np.maximum(src_ext, (l1 + l2) * (1.0 - LEG_RESERVE))
         reach_all = np.minimum(reach_all, (l1 + l2) * (1.0 - 1e-6))
         runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
-        for run in runs:
+
+        def solve_run(run):
             A_src = W_src[run, a, 3, :3]
             pa = push[run, a].copy()
             pa[:, up] = 0.0
@@ -223,13 +230,30 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                 # deformation's push alone, and the IK stretches the leg as far as it
                 # goes; the foot slides by what is out of reach (the report shows it)
                 o = o0
-            elif shortfall is not None and np.linalg.norm(o0) > min_shift:
+            sf = None
+            if over <= 10.0 * tol and np.linalg.norm(o0) > min_shift:
                 # only what the foot's own push lacks, along that push: a plant
                 # held back by a hip pushed away from it never pulls the hip back
                 u0 = o0 / np.linalg.norm(o0)
-                shortfall[run, c] = max(float((o0 - o) @ u0), 0.0) * u0
-            if np.linalg.norm(o) > min_shift:
-                out[run, c] = o
+                sf = max(float((o0 - o) @ u0), 0.0) * u0
+            return (o if np.linalg.norm(o) > min_shift else np.zeros(3)), sf
+
+        got = [solve_run(run) for run in runs]
+        if jump_speed is not None and secs is not None:
+            # two plants of the foot whose offsets differ by more than the performer's
+            # fastest joint covers in the gap between them take one offset together
+            i = 0
+            while i < len(runs) - 1:
+                gap = float(secs[runs[i + 1][0]] - secs[runs[i][-1]])
+                if np.linalg.norm(got[i + 1][0] - got[i][0]) > jump_speed * gap:
+                    runs[i:i + 2] = [np.concatenate(runs[i:i + 2])]
+                    got[i:i + 2] = [solve_run(runs[i])]
+                else:
+                    i += 1
+        for run, (o, sf) in zip(runs, got):
+            if sf is not None and shortfall is not None:
+                shortfall[run, c] = sf
+            out[run, c] = o
         if beta is not None:
             # the blends around plants carry the nearest plant's offset
             blend = np.flatnonzero((beta[:, c] > 0) & ~plants[:, c])
