@@ -181,8 +181,9 @@ def test_the_iteration_that_left_the_least_is_the_result(tmp_path, monkeypatch):
 def test_a_stance_moves_as_far_as_clearing_needs(tmp_path, monkeypatch):
     """The punch with three spheres around it: with the stance's offsets only up to the
     deepest clearance missing (STANCE_REACH 1), moving out of one sphere met another and the
-    deformation did the rest (a stance foot slid over 30 cm); up to three times it
-    (the default), the shortest offset that clears is found and no foot slides."""
+    deformation did the rest (13 cm of penetration left; before PLANT_JUMP a stance foot
+    slid 30 cm instead); up to three times it (the default), the shortest offset that
+    clears is found and no foot slides."""
     from usdlattice import constants as K
 
     (tmp_path / "short").mkdir()
@@ -193,7 +194,8 @@ def test_a_stance_moves_as_far_as_clearing_needs(tmp_path, monkeypatch):
     (tmp_path / "far").mkdir()
     sk, far = _case(tmp_path / "far", "motions/bandai_punch_left.usda",
                     "bandai_punch_left_three_spheres")
-    assert short["slip_cm"] > 10.0, short["slip_cm"]
+    assert short["pen_after_cm"] > 5.0 or short["slip_cm"] > 10.0, (short["pen_after_cm"],
+                                                                    short["slip_cm"])
     assert far["slip_cm"] <= 1.0 and far["pen_after_cm"] <= 1.0, (far["slip_cm"],
                                                                   far["pen_after_cm"])
     moved = [n for n in sk["notes"] if n.startswith("the whole stance moved")]
