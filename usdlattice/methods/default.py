@@ -568,11 +568,12 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
         vr, ar = peak_kinematics(R[:, body], secs)
         ratios += [vr / max(vs, 1e-9) / K.PEAK_SPEED_RATIO_MAX,
                    ar / max(as_, K.ACCEL_FLOOR * scale) / K.PEAK_ACCEL_RATIO_MAX]
-    ratios.append(drop / max(K.HIPS_DROP_FRAC * height, 1e-12))
+    hips = drop / max(K.HIPS_DROP_FRAC * height, 1e-12)
+    ratios.append(hips)
     missed = [r for r in ratios if r > 1.0]
     # folding under an obstacle instead of stepping around it is the fault a TD sees
     # first (issue 14): the hips' drop counts twice
-    faults = len(missed) + int(ratios[-1] > 1.0) * (HIPS_FAULTS - 1) + \
+    faults = len(missed) + int(hips > 1.0) * (HIPS_FAULTS - 1) + \
         int(res.guard.get("frames", 0) > 0)
     return faults, float(sum(missed))
 
@@ -821,9 +822,15 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             t0 = time.perf_counter()
             if chains:
                 short = np.zeros((F, len(chains), 3))
-                offs = plant_offsets(world, motion.world, Q - P, chains, plants, up, beta,
-                                     short, cap=push_cap, min_shift=K.PLANT_SHIFT_MIN * scale,
-                                     **jump)
+
+                def offsets_for(world_, push_):
+                    # the plants' offsets, and what each pushed plant lacks (into short)
+                    short[:] = 0.0
+                    return plant_offsets(world_, motion.world, push_, chains, plants, up, beta,
+                                         short, cap=push_cap,
+                                         min_shift=K.PLANT_SHIFT_MIN * scale, **jump)
+
+                offs = offsets_for(world, Q - P)
                 if hold:
                     # hips carried out of their planted legs' reach come back (the body
                     # above them bends instead): refit once more, and the plants again
@@ -842,10 +849,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                           animated)
                         if LIMITS:
                             world = _limit(limits, world, fh, secs)
-                        short[:] = 0.0
-                        offs = plant_offsets(world, motion.world, push, chains, plants, up,
-                                             beta, short, cap=push_cap,
-                                             min_shift=K.PLANT_SHIFT_MIN * scale, **jump)
+                        offs = offsets_for(world, push)
                 # the hips follow a plant that their legs cannot reach: next
                 # iteration, the body moves by part of what the plant lacks
                 s = short.sum(axis=1)
