@@ -187,13 +187,13 @@ def main(argv=None) -> int:
             shots = [walk, kick]
         for shot in shots:
             ref_out = tmp / f"ref_{shot.stem}.usda"
+            ref_cmd = [sys.executable, str(ROOT / "benchmarks" / "igl_reference.py"), str(shot),
+                       str(ref_out)]
             t_ref, ours = [], []
-            run_rss([sys.executable, str(ROOT / "benchmarks" / "igl_reference.py"), str(shot),
-                     str(ref_out)])          # unmeasured, as for the rows above
+            run_rss(ref_cmd)                 # unmeasured, as for the rows above
             apply(shot, tmp / f"o_{shot.stem}")
             for _ in range(runs):
-                t, _ = run_rss([sys.executable, str(ROOT / "benchmarks" / "igl_reference.py"),
-                                str(shot), str(ref_out)])
+                t, _ = run_rss(ref_cmd)
                 t_ref.append(t)
                 ours.append(apply(shot, tmp / f"o_{shot.stem}"))
             ev = subprocess.run([sys.executable, "-m", "usdlattice", "evaluate", str(shot),
