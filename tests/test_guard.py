@@ -135,3 +135,65 @@ def test_leg_ik_bends_the_knee_about_its_source_normal():
     assert np.linalg.norm(turned[:, ankle, 3, :3] - goal, axis=-1)[reach].max() < 1e-6
     assert normal_error(swing_only) > 10.0
     assert normal_error(turned) < 1.0
+
+
+def _sliding(W0, cm, lo=60, hi=100):
+    """``W0`` with the whole body carried sideways (x) by ``cm`` over frames lo..hi (and
+    held there after): a planted foot on those frames slides by that much."""
+    W1 = W0.copy()
+    u = np.clip((np.arange(F) - lo) / (hi - lo), 0.0, 1.0)
+    W1[:, :, 3, 0] += 0.01 * cm * (u * u * (3 - 2 * u))[:, None]
+    return W1
+
+
+def _keep(W0, W1, plant):
+    from usdlattice.solve.guard import keep_plants
+    v, a = frame_kinematics(W0[:, :, 3, :3], SECS)
+    return keep_plants(W0, W1, SECS, PARENTS, EYE, plant, slide=0.01, broken=0.03,
+                       speed=float(v.max()), accel=float(a.max()))
+
+
+def test_a_foot_sliding_within_its_plant_is_taken_back_to_the_slide_allowed():
+    from usdlattice.solve.measure import plant_slide
+    W0 = _world(_knee())
+    plant = np.zeros((F, len(PARENTS)), bool)
+    plant[60:101, NAMES.index("end")] = True
+    W1 = _sliding(W0, 12.0)
+    before = plant_slide(W1[:, :, 3, :3] - W0[:, :, 3, :3], plant).max()
+    assert before > 0.11
+    out, frames = _keep(W0, W1, plant)
+    after = plant_slide(out[:, :, 3, :3] - W0[:, :, 3, :3], plant).max()
+    assert after <= 0.01 + 1e-3, after
+    # by as little as that needs: the plant keeps part of the move, and frames far
+    # before the plant keep the result bit for bit
+    assert after > 0.005
+    far = np.flatnonzero(~frames)
+    assert far.size > 20 and np.array_equal(out[far], W1[far])
+    # the fade adds no pop
+    assert _measure(W0, out)["peak_acceleration_ratio"] <= K.GUARD_POP_RATIO
+
+
+def test_a_slide_below_the_broken_one_is_kept_and_a_plant_moved_whole_is_no_slide():
+    W0 = _world(_knee())
+    plant = np.zeros((F, len(PARENTS)), bool)
+    plant[60:101, NAMES.index("end")] = True
+    W1 = _sliding(W0, 2.0)
+    out, frames = _keep(W0, W1, plant)
+    assert out is W1 and not frames.any()
+    W2 = _sliding(W0, 20.0, lo=20, hi=50)      # moved before the plant, whole across it
+    out, frames = _keep(W0, W2, plant)
+    assert out is W2 and not frames.any()
+
+
+def test_the_guard_takes_back_the_hips_above_a_planted_leg_it_takes_back():
+    from usdlattice.solve.guard import _carry_cut_up
+    cut = np.ones((F, len(PARENTS)))
+    cut[70:80, NAMES.index("mid")] = 0.25     # the knee scaled back on 10 frames
+    plants = np.zeros((F, 1), bool)
+    plants[75:120, 0] = True
+    chains = [(NAMES.index("hip"), NAMES.index("mid"), NAMES.index("end"))]
+    _carry_cut_up(cut, PARENTS, chains, plants)
+    pelvis = NAMES.index("pelvis")
+    # planted frames: the pelvis goes back as far as the leg; swing frames are left
+    assert np.all(cut[75:80, pelvis] == 0.25) and np.all(cut[70:75, pelvis] == 1.0)
+    assert np.all(cut[:, NAMES.index("spine")] == 1.0)

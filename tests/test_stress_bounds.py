@@ -59,8 +59,8 @@ def _height(note):
     return float(note.split("% of the ")[1].split(" cm")[0]) / 100
 
 
-def _case(tmp_path, motion, name):
-    found = [c for c in stress.cases([str(DATA / motion)]) if c[2] == name]
+def _case(tmp_path, motion, name, seed=14):
+    found = [c for c in stress.cases([str(DATA / motion)], seed=seed) if c[2] == name]
     assert found, f"stress.py no longer generates {name}"
     mp, info, _, spheres = found[0]
     stage = write_spheres_shot(tmp_path / "case.usda", mp, info, spheres)
@@ -203,3 +203,25 @@ def test_a_stance_moves_as_far_as_clearing_needs(tmp_path, monkeypatch):
     # the offset is more than the deepest clearance missing (21.9 cm) and at most 3 times it
     cm = float(moved[0].split("moved by ")[1].split(" cm")[0])
     assert 21.9 < cm <= 3 * (21.9 + 5.0), cm
+
+
+def test_a_foot_that_would_slide_takes_the_pose_back_instead(tmp_path, monkeypatch):
+    """``stress.py --seed 7``: a sphere sweeping past the spinning kick's elbow. Deformed
+    and guarded, both stance feet slid 56 cm and the hips dropped 28 cm (the guard took
+    the legs back under hips the push had carried away); now the pose goes back toward
+    the source where a foot would slide (``guard.keep_plants``): no slide over 3 cm, and
+    the penetration left is reported, with why."""
+    from usdlattice.methods import default as D
+
+    case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_elbow@131_d9_sweep")
+    sk, row = _case(tmp_path, *case, seed=7)
+    assert row["slip_cm"] <= 3.0, row["slip_cm"]
+    assert row["hips_drop_cm"] <= 10.0, row["hips_drop_cm"]
+    assert sk["guard"]["slide_frames"] > 0
+    assert row["pen_after_cm"] > 1.0
+    assert any(n.startswith("plausibility before clearance") and "slide a planted foot" in n
+               for n in sk["notes"])
+    monkeypatch.setattr(D, "KEEP_PLANTS", False)
+    (tmp_path / "off").mkdir()
+    sk, row = _case(tmp_path / "off", *case, seed=7)
+    assert row["slip_cm"] > 10.0, row["slip_cm"]

@@ -155,6 +155,11 @@ DETOUR_KEEP = 0.5
 GUARD_POP_RATIO = 1.5
 GUARD_LEVELS = (0.75, 0.5, 0.25, 0.0)
 GUARD_ROUNDS = 8
+#: A planted foot sliding more than GUARD_SLIDE (m, scaled) within a plant is a broken
+#: motion: the pose is scaled back toward the source there until it slides no more than
+#: GOOD_SLIDE, in up to KEEP_PLANT_ROUNDS rounds (solve/guard.py keep_plants).
+GUARD_SLIDE = 0.03
+KEEP_PLANT_ROUNDS = 4
 #: Stance (solve/stance.py): a character that does not travel and is within the clearance
 #: of an obstacle on more than this share of its frames moves as a whole, once, by the
 #: offset (STANCE_DIRECTIONS directions x lengths in steps of 1/STANCE_STEPS of the

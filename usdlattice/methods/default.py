@@ -74,7 +74,7 @@ from usdlattice.solve.depop import smooth_pops
 from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes,
                                    min_sphere_gap, rigid_bones, sphere_gaps)
 from usdlattice.solve.constraints import Targets
-from usdlattice.solve.guard import guard
+from usdlattice.solve.guard import Held, guard, keep_plants
 from usdlattice.solve.path import hips_drop, trunk_detour
 from usdlattice.solve.stance import stance_shift
 from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, plant_offsets, subtree,
@@ -167,6 +167,13 @@ STANCE_SHIFT = True
 GUARD = True
 #: Where the guard moved feet off their plants, the leg IK once more, guarded in turn.
 REGUARD = True
+#: Last: a planted foot that still slides beyond GUARD_SLIDE takes the pose back toward
+#: the source there (solve/guard.py keep_plants).
+KEEP_PLANTS = True
+#: ... after the hips come back within the planted legs' reach (ik.hip_hold).
+FINAL_HOLD = False
+#: ... and where that IK breaks a pose, the guard takes it back toward the source.
+REGUARD_TO_SOURCE = False
 #: Obstacles at a travelling character's trunk may shift its path sideways
 #: (solve/path.py): tried after the deformation as it stands, kept when more plausible.
 PATH_DETOUR = True
@@ -709,6 +716,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
     detour_info = {}
+    detoured = False
     if detour is not None:
         # an obstacle at the trunk of a travelling character: step around it (solve/path.py);
         # "check" only records whether there is a detour to take
@@ -719,6 +727,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if detour != "apply":
             follow = np.zeros((F, 3))
         elif np.any(follow):
+            detoured = True
             notes.append(f"the path bends around the obstacles at the trunk by up to "
                          f"{detour_info['shift_m'] * 100:.1f} cm, and this gave a more "
                          "plausible result than deforming the body (the detour starts and "
@@ -898,22 +907,49 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         t0 = time.perf_counter()
         world, held_by = guard(motion.world, world, secs, motion.parents, motion.skel_world,
                                limits, in_body, speed=float(v_src.max()),
-                               accel=float(a_src.max()), a_floor=K.ACCEL_FLOOR * scale)
+                               accel=float(a_src.max()), a_floor=K.ACCEL_FLOOR * scale,
+                               plants=(chains, plants) if chains else None)
         if REGUARD and held_by.frames.any() and chains and last_ik is not None:
             # the plants the guard moved the feet off: the leg IK once more, and the guard
             # on what that IK changes (toward the guarded pose)
+            if FINAL_HOLD:
+                # hips the guard left out of their planted legs' reach come within it
+                # (the whole body moves with them), so that the IK reaches the plants
+                dh = hip_hold(world, motion.world, chains, last_ik[0], up, last_ik[1])
+                if np.abs(dh).max() > K.HOLD_MIN * scale:
+                    dh = smooth_in_time(dh[:, None, :], secs)[:, 0, :]
+                    world = world.copy()
+                    world[:, :, 3, :3] += dh[:, None, :]
             ik_world = _replant(world, motion, chains, last_ik, secs, float(v_src.max()),
                                 float(a_src.max()))
             world, held2 = guard(motion.world, ik_world, secs, motion.parents,
                                  motion.skel_world, limits, in_body, speed=float(v_src.max()),
                                  accel=float(a_src.max()), a_floor=K.ACCEL_FLOOR * scale,
-                                 base=world)
+                                 base=None if REGUARD_TO_SOURCE else world, plants=(chains, plants))
             held_by.frames |= held2.frames
             for j, n in held2.joints.items():
                 held_by.joints[j] = max(held_by.joints.get(j, 0), n)
             held_by.left = held2.left if held2.left else held_by.left
         cur = world[:, :, 3, :3]
         tm["guard"] = time.perf_counter() - t0
+    if KEEP_PLANTS and iterations and chains and not detoured:
+        # a planted foot that still slides beyond GUARD_SLIDE: the pose goes back toward
+        # the source there (solve/guard.py keep_plants). Not on a path detour: going back
+        # toward the source would take back the path's own edit and walk into what it
+        # steps around (a ball on the Blender walk's path: 22.9 cm left instead of a
+        # 3.2 cm slide); the choice between edits weighs its slides instead.
+        t0 = time.perf_counter()
+        world, slid = keep_plants(motion.world, world, secs, motion.parents, motion.skel_world,
+                                  plant, slide=K.GOOD_SLIDE * scale,
+                                  broken=K.GUARD_SLIDE * scale, speed=float(v_src.max()),
+                                  accel=float(a_src.max()))
+        if slid.any():
+            if held_by is None:
+                held_by = Held(frames=np.zeros(F, bool))
+            held_by.frames = held_by.frames | slid
+            held_by.slide = int(slid.sum())
+            cur = world[:, :, 3, :3]
+        tm["guard"] = tm.get("guard", 0.0) + time.perf_counter() - t0
     pen_after = penetration(world, cur)
     if skin is not None:
         tm["skin"] = skin.seconds
@@ -921,6 +957,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     if held_by is not None:
         guard_rep = {"frames": int(held_by.frames.sum()), "hinge_frames": held_by.hinge,
                      "twist_frames": held_by.twist, "pop_frames": held_by.pop,
+                     "slide_frames": held_by.slide,
                      "joints": {motion.joints[j].split("/")[-1]: n
                                 for j, n in sorted(held_by.joints.items())},
                      "left": dict(held_by.left)}
@@ -930,7 +967,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         why = [w for w, n in (("bend a knee or elbow the wrong way", held_by.hinge),
                               (f"twist a joint by more than {K.TWIST_LIMIT_DEG:g} degrees",
                                held_by.twist),
-                              ("pop (move a joint faster than the performer)", held_by.pop)) if n]
+                              ("pop (move a joint faster than the performer)", held_by.pop),
+                              ("slide a planted foot", held_by.slide)) if n]
         notes.append(f"plausibility before clearance: {pen_after.max() * 100:.1f} cm of "
                      f"penetration remains (deepest where the motion was kept plausible: "
                      f"{pen_after[f].max() * 100:.1f} cm at time {motion.times[f]:g}; "

@@ -46,6 +46,8 @@ class Held:
         Frames whose pose was scaled back toward the source.
     hinge, twist, pop : int
         Frames that had each defect before the guard.
+    slide : int
+        Frames scaled back so that a planted foot does not slide (:func:`keep_plants`).
     joints : dict
         Joint index -> frames it was scaled back on.
     left : dict
@@ -57,6 +59,7 @@ class Held:
     hinge: int = 0
     twist: int = 0
     pop: int = 0
+    slide: int = 0
     joints: dict = field(default_factory=dict)
     left: dict = field(default_factory=dict)
 
@@ -112,9 +115,46 @@ def _fade(r, secs, T):
     m = win.max(axis=1)
     k = 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(2 * n + 1) + 1) / (2 * n + 2))
     k /= k.sum()
-    pad = np.concatenate([np.zeros(n), m, np.zeros(n)])
+    # beyond the clip's ends the widened input goes on as at its first and last frames:
+    # a defect at an end is held to the end (zero padding would lower it there)
+    pad = np.pad(m, n, mode="edge")
     out = np.convolve(pad, k, mode="valid")
     return np.clip(np.maximum(out, 0.0), 0.0, 1.0)
+
+
+#: Where the guard takes back a planted leg, it takes back the hips and root above it too.
+PLANTED_ROOT = True
+
+
+def _carry_cut_up(cut, parents, chains, plants):
+    """In place: on each frame a leg's foot is planted, the joints above the leg's hip
+    (up to the root) take the smallest scale of the leg's own joints."""
+    for c, (h, k, a) in enumerate(chains):
+        leg = [h, k, a]
+        up_ = ancestors(parents, h)
+        if not up_:
+            continue
+        m = cut[:, leg].min(axis=1)
+        f = np.flatnonzero(plants[:, c] & (m < 1.0))
+        if f.size:
+            cut[np.ix_(f, up_)] = np.minimum(cut[np.ix_(f, up_)], m[f, None])
+
+
+#: Passes that even out the fades within each plant of a leg the guard takes back.
+PLANT_FADE_PASSES = 2
+
+
+def _plant_runs(parents, chains, plants):
+    """``(joints, frames)`` per plant run of each leg: the leg's hip, knee and ankle and
+    the joints above its hip, and the run's frames."""
+    out = []
+    for c, (h, k, a) in enumerate(chains):
+        legup = sorted(set([h, k, a] + ancestors(parents, h)))
+        idx = np.flatnonzero(plants[:, c])
+        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
+            if run.size:
+                out.append((legup, run))
+    return out
 
 
 def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarray,
@@ -122,7 +162,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
           twist_limit_deg: float = K.TWIST_LIMIT_DEG, pop_ratio: float = K.GUARD_POP_RATIO,
           a_floor: float = K.ACCEL_FLOOR, speed: float = 0.0, accel: float = 0.0,
           levels=K.GUARD_LEVELS, sigmas=K.DEPOP_SIGMAS_S, rounds: int = K.GUARD_ROUNDS,
-          base: np.ndarray | None = None):
+          base: np.ndarray | None = None, plants=None):
     """The result scaled back toward its source wherever it keeps a broken pose.
 
     Parameters
@@ -155,6 +195,11 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
         A pose free of these defects to scale back toward instead of the source (a
         guarded result before a last touch such as the leg IK); defects are still judged
         against the source.
+    plants : (chains, (F,C) bool), optional
+        The legs ``(hip, knee, ankle)`` and the frames their feet are planted on. Where the
+        guard scales back a planted leg, it scales back the joints above the leg's hip
+        (the hips and the root) as far: a leg taken back under hips left where the
+        deformation carried them would drag its foot off the plant.
 
     Returns
     -------
@@ -239,12 +284,27 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
                 m = around(smooth[:, j], sg)[:, None]
                 rot[:, j] = (1 - m) * rot[:, j] + m * _gauss(rot[:, j], sg)
                 trans[:, j] = (1 - m) * trans[:, j] + m * _gauss(trans[:, j], sg)
+        if PLANTED_ROOT and plants is not None:
+            _carry_cut_up(cut, parents, *plants)
         r = 1.0 - cut
-        for j in np.flatnonzero(r.max(axis=0) > 0):
-            T = max(ramp_seconds(float((r[:, j] * mag[:, j]).max()), speed, accel), dt)
-            rj = _fade(r[:, j], secs, 0.5 * min(T, K.RAMP_MAX_S))
-            rot[:, j] *= (1.0 - rj)[:, None]
-            trans[:, j] *= (1.0 - rj)[:, None]
+        runs = _plant_runs(parents, *plants) if (PLANTED_ROOT and plants is not None) else []
+        for legup, run in runs:     # a planted leg is taken back by one scale per plant
+            r[np.ix_(run, legup)] = r[np.ix_(run, legup)].max(axis=0)
+        Tj = {j: 0.5 * min(max(ramp_seconds(float((r[:, j] * mag[:, j]).max()), speed, accel),
+                               dt), K.RAMP_MAX_S)
+              for j in np.flatnonzero(r.max(axis=0) > 0)}
+        R = np.zeros_like(r)
+        for j, T in Tj.items():
+            R[:, j] = _fade(r[:, j], secs, T)
+        for _ in range(PLANT_FADE_PASSES if runs else 0):
+            # the fades may reach into a plant unevenly: the plant takes their largest
+            for legup, run in runs:
+                R[np.ix_(run, legup)] = R[np.ix_(run, legup)].max(axis=0)
+            for j, T in Tj.items():
+                R[:, j] = _fade(R[:, j], secs, T)
+        for j in Tj:
+            rot[:, j] *= (1.0 - R[:, j])[:, None]
+            trans[:, j] *= (1.0 - R[:, j])[:, None]
         out = apply_offsets(B, rot, trans, parents, skel_world)
         jd, pop, _ = defects(out)
     moved = np.any(rot != rot0, axis=-1) | np.any(trans != trans0, axis=-1)
@@ -254,4 +314,91 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     return out, held
 
 
-__all__ = ["guard", "Held"]
+def _plant_spreads(D, plant):
+    """``(frames, spread)`` of every run of consecutive planted frames of every joint:
+    the largest distance between the joint's displacements ``D (F,J,3)`` at two frames of
+    the run (:func:`usdlattice.solve.measure.plant_slide`)."""
+    out = []
+    for j in np.flatnonzero(plant.any(axis=0)):
+        idx = np.flatnonzero(plant[:, j])
+        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
+            if run.size > 1:
+                d = D[run, j]
+                out.append((run, float(np.linalg.norm(d[:, None] - d[None], axis=-1).max())))
+    return out
+
+
+def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarray,
+                skel_world: np.ndarray, plant: np.ndarray, *, slide: float, broken: float,
+                speed: float = 0.0, accel: float = 0.0, rounds: int = K.KEEP_PLANT_ROUNDS):
+    """The result scaled back toward its source wherever a planted foot slides.
+
+    A foot that slides more than ``broken`` within one of the source's plants is a motion
+    no TD keeps, however clear of the obstacles. Over such a plant the whole pose's
+    change from the source (every joint's local offset, :mod:`usdlattice.solve.offsets`)
+    is scaled by one factor, chosen so that the slide comes down to ``slide``, and faded
+    in and out at the performer's pace (:func:`usdlattice.solve.timing.ramp_seconds`) as
+    the guard's scales are. A fade that makes another plant slide beyond ``broken`` is
+    taken up in the next round; from the last round on, what still slides goes back to
+    the source, where no foot slides, until no fade slides another plant. What the
+    obstacles lose is clearance; the caller measures the penetration that remains and
+    says so.
+
+    Parameters
+    ----------
+    W_src, W : (F,J,4,4) float
+        Source and result world matrices.
+    secs : (F,) float
+    parents : (J,) int
+    skel_world : (F,4,4) float
+    plant : (F,J) bool
+        The source's planted joints (:func:`usdlattice.solve.measure.foot_plants`).
+    slide, broken : float
+        The slide (m) a plant is brought down to, and the slide beyond which it is.
+    speed, accel : float
+        The source's fastest joint (m/s) and largest acceleration (m/s^2).
+    rounds : int
+
+    Returns
+    -------
+    W : (F,J,4,4) float
+        ``W`` itself where no plant slides beyond ``broken``.
+    frames : (F,) bool
+        Frames scaled back.
+    """
+    F = W.shape[0]
+    none = np.zeros(F, bool)
+    P0 = W_src[:, :, 3, :3]
+    if F < 2 or not plant.any() or \
+            not any(s > broken for _, s in _plant_spreads(W[:, :, 3, :3] - P0, plant)):
+        return W, none
+    rot, trans = local_offsets(W_src, W, parents, skel_world)
+    mag = np.linalg.norm(W[:, :, 3, :3] - P0, axis=-1).max(axis=1)
+    dt = float(np.median(np.diff(secs)))
+    r = np.zeros(F)
+    R = np.zeros(F)
+    out = W
+    rounds = max(int(rounds), 1)
+    n_runs = len(_plant_spreads(P0 * 0.0, plant))
+    # after `rounds`, whatever still slides goes back to the source, round after round
+    # until the fades slide no other plant (each round takes at least one more plant
+    # all the way back, so this ends; with every plant back, nothing slides)
+    for rnd in range(rounds + n_runs):
+        bad = [(run, s) for run, s in _plant_spreads(out[:, :, 3, :3] - P0, plant)
+               if s > broken]
+        if not bad:
+            break
+        last = rnd >= rounds - 1
+        for run, s in bad:
+            # the slide shrinks with the pose's scale (1 - R): bring it down to `slide`
+            keep = 0.0 if last else (1.0 - float(R[run].max())) * slide / s
+            r[run] = np.maximum(r[run], 1.0 - keep)
+        T = max(ramp_seconds(float((r * mag).max()), speed, accel), dt)
+        R = _fade(r, secs, 0.5 * min(T, K.RAMP_MAX_S))
+        k = (1.0 - R)[:, None, None]
+        out = apply_offsets(W_src, rot * k, trans * k, parents, skel_world)
+        out[R == 0] = W[R == 0]      # frames the fades do not reach: bit for bit
+    return out, R > 0
+
+
+__all__ = ["guard", "Held", "keep_plants"]
