@@ -145,6 +145,9 @@ def test_held_hips_keep_a_stance_foot_planted(tmp_path, monkeypatch):
     assert sk["hips_held"]["frames"] > 0 and sk["hips_held"]["max_m"] > 0.05
     assert row["slip_cm"] <= 1.0 and row["pen_after_cm"] <= 1.0
     monkeypatch.setattr(D, "HIP_HOLD", False)
+    # the hold alone: without it (and without keep_plants, which would take the pose
+    # back toward the source there instead, leaving the elbow in the sphere) the foot slides
+    monkeypatch.setattr(D, "KEEP_PLANTS", False)
     sk, row = _case(tmp_path / "free", "motions/bandai_walk.usda", "bandai_walk_elbow@121_d5_still")
     assert not sk["hips_held"]
     assert row["slip_cm"] > 3.0, row["slip_cm"]

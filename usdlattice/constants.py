@@ -160,6 +160,8 @@ GUARD_ROUNDS = 8
 #: GOOD_SLIDE, in up to KEEP_PLANT_ROUNDS rounds (solve/guard.py keep_plants).
 GUARD_SLIDE = 0.03
 KEEP_PLANT_ROUNDS = 4
+#: ... whose fades are doubled up to this many times where they would pop.
+KEEP_PLANT_FADE_GROWTH = 3
 #: Stance (solve/stance.py): a character that does not travel and is within the clearance
 #: of an obstacle on more than this share of its frames moves as a whole, once, by the
 #: offset (STANCE_DIRECTIONS directions x lengths in steps of 1/STANCE_STEPS of the

@@ -52,7 +52,12 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
 9. **The guard** (:mod:`usdlattice.solve.guard`), the last stage: where the result
    still bends a hinge the other way than its source, twists a joint over
    ``TWIST_LIMIT_DEG`` or pops over ``GUARD_POP_RATIO``, its change from the source is
-   taken back by as little as removes it; a broken pose is never the output.
+   taken back by as little as removes it; a broken pose is never the output. Where it
+   takes back a planted leg, the hips above it go back as far, one scale per plant.
+   Then, where a planted foot still slides more than ``GUARD_SLIDE`` within a plant,
+   the whole pose goes back toward the source there until it slides no more than
+   ``GOOD_SLIDE`` (:func:`usdlattice.solve.guard.keep_plants`; on a path detour, only
+   beyond ``DETOUR_SLIDE_FACTOR`` times that): a skating foot is a broken motion too.
 10. **Step away or walk around** (:func:`deform_default`): where the result as it stands
     has faults, a moved stance (:mod:`usdlattice.solve.stance`) or a path detour
     (:mod:`usdlattice.solve.path`) is tried, and the one with the fewer faults kept;
@@ -168,12 +173,10 @@ GUARD = True
 #: Where the guard moved feet off their plants, the leg IK once more, guarded in turn.
 REGUARD = True
 #: Last: a planted foot that still slides beyond GUARD_SLIDE takes the pose back toward
-#: the source there (solve/guard.py keep_plants).
+#: the source there (solve/guard.py keep_plants); on a path detour only beyond
+#: DETOUR_SLIDE_FACTOR times that (going back toward the source takes back the path).
 KEEP_PLANTS = True
-#: ... after the hips come back within the planted legs' reach (ik.hip_hold).
-FINAL_HOLD = False
-#: ... and where that IK breaks a pose, the guard takes it back toward the source.
-REGUARD_TO_SOURCE = False
+DETOUR_SLIDE_FACTOR = 2.0
 #: Obstacles at a travelling character's trunk may shift its path sideways
 #: (solve/path.py): tried after the deformation as it stands, kept when more plausible.
 PATH_DETOUR = True
@@ -470,7 +473,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     fewer faults is kept (the one as it stands when even; among as many faults, the one
     that misses its bounds by less). Where the kept result held its hips within reach of
     planted feet (:func:`usdlattice.solve.ik.hip_hold`), the same edit runs once more with
-    the hips free, and is kept if it has fewer faults.
+    the hips free, and is kept if it has fewer faults and leaves no deeper penetration.
 
     Parameters
     ----------
@@ -536,11 +539,21 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         name = ("stance_moved" if "stance" in kw else "path_detour" if "detour" in kw
                 else "as_it_stands")
         faults[name + ("_hips_free" if "hold" in kw else "")] = int(f[0])
+        if "hold" in kw and _deepest(alt) > _deepest(best):
+            # the hips are freed to clear what their hold kept in the obstacles: a run
+            # that clears less has no reason to win (the Blender walk's ball: freed, a
+            # slide took the detour back and it walked 22.9 cm into the ball)
+            continue
         if f < best_f:
             best, best_f, best_kw = alt, f, kw
     best.timings["tries"] = time.perf_counter() - t0 - sum(best.timings.values())
     best.stance["faults"] = faults
     return best
+
+
+def _deepest(res: Deformation) -> float:
+    """The deepest penetration (m) a result leaves."""
+    return float(res.pen_after.max()) if res.pen_after.size else 0.0
 
 
 def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, settings):
@@ -912,37 +925,32 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if REGUARD and held_by.frames.any() and chains and last_ik is not None:
             # the plants the guard moved the feet off: the leg IK once more, and the guard
             # on what that IK changes (toward the guarded pose)
-            if FINAL_HOLD:
-                # hips the guard left out of their planted legs' reach come within it
-                # (the whole body moves with them), so that the IK reaches the plants
-                dh = hip_hold(world, motion.world, chains, last_ik[0], up, last_ik[1])
-                if np.abs(dh).max() > K.HOLD_MIN * scale:
-                    dh = smooth_in_time(dh[:, None, :], secs)[:, 0, :]
-                    world = world.copy()
-                    world[:, :, 3, :3] += dh[:, None, :]
             ik_world = _replant(world, motion, chains, last_ik, secs, float(v_src.max()),
                                 float(a_src.max()))
             world, held2 = guard(motion.world, ik_world, secs, motion.parents,
                                  motion.skel_world, limits, in_body, speed=float(v_src.max()),
                                  accel=float(a_src.max()), a_floor=K.ACCEL_FLOOR * scale,
-                                 base=None if REGUARD_TO_SOURCE else world, plants=(chains, plants))
+                                 base=world, plants=(chains, plants))
             held_by.frames |= held2.frames
             for j, n in held2.joints.items():
                 held_by.joints[j] = max(held_by.joints.get(j, 0), n)
             held_by.left = held2.left if held2.left else held_by.left
         cur = world[:, :, 3, :3]
         tm["guard"] = time.perf_counter() - t0
-    if KEEP_PLANTS and iterations and chains and not detoured:
+    if KEEP_PLANTS and iterations and chains:
         # a planted foot that still slides beyond GUARD_SLIDE: the pose goes back toward
-        # the source there (solve/guard.py keep_plants). Not on a path detour: going back
-        # toward the source would take back the path's own edit and walk into what it
-        # steps around (a ball on the Blender walk's path: 22.9 cm left instead of a
-        # 3.2 cm slide); the choice between edits weighs its slides instead.
+        # the source there (solve/guard.py keep_plants). On a path detour, going back
+        # toward the source takes back the path's own edit and walks into what it steps
+        # around (a ball on the Blender walk's path: 22.9 cm left instead of a 3.2 cm
+        # slide): there only slides beyond DETOUR_SLIDE_FACTOR times that go back.
         t0 = time.perf_counter()
         world, slid = keep_plants(motion.world, world, secs, motion.parents, motion.skel_world,
                                   plant, slide=K.GOOD_SLIDE * scale,
-                                  broken=K.GUARD_SLIDE * scale, speed=float(v_src.max()),
-                                  accel=float(a_src.max()))
+                                  broken=K.GUARD_SLIDE * scale *
+                                  (DETOUR_SLIDE_FACTOR if detoured else 1.0),
+                                  speed=float(v_src.max()),
+                                  accel=float(a_src.max()), body=in_body,
+                                  a_floor=K.ACCEL_FLOOR * scale)
         if slid.any():
             if held_by is None:
                 held_by = Held(frames=np.zeros(F, bool))

@@ -330,7 +330,9 @@ def _plant_spreads(D, plant):
 
 def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarray,
                 skel_world: np.ndarray, plant: np.ndarray, *, slide: float, broken: float,
-                speed: float = 0.0, accel: float = 0.0, rounds: int = K.KEEP_PLANT_ROUNDS):
+                speed: float = 0.0, accel: float = 0.0, rounds: int = K.KEEP_PLANT_ROUNDS,
+                body: np.ndarray | None = None, a_floor: float = K.ACCEL_FLOOR,
+                pop_ratio: float = K.GUARD_POP_RATIO):
     """The result scaled back toward its source wherever a planted foot slides.
 
     A foot that slides more than ``broken`` within one of the source's plants is a motion
@@ -358,6 +360,12 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     speed, accel : float
         The source's fastest joint (m/s) and largest acceleration (m/s^2).
     rounds : int
+    body : (J,) bool, optional
+        Joints whose accelerations count (default all).
+    a_floor, pop_ratio : float
+        As the guard's: a fade whose one-frame acceleration exceeds ``pop_ratio`` times
+        the source's largest (at least ``a_floor``, m/s^2), and the result's own, is
+        lengthened (doubled, up to ``KEEP_PLANT_FADE_GROWTH`` times).
 
     Returns
     -------
@@ -372,6 +380,10 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     if F < 2 or not plant.any() or \
             not any(s > broken for _, s in _plant_spreads(W[:, :, 3, :3] - P0, plant)):
         return W, none
+    body = np.ones(W.shape[1], bool) if body is None or not np.any(body) else \
+        np.asarray(body, bool)
+    a_ref = max(float(_accel(P0[:, body], secs).max()), a_floor)
+    a_lim = max(pop_ratio * a_ref, float(_accel(W[:, body, 3, :3], secs).max()))
     rot, trans = local_offsets(W_src, W, parents, skel_world)
     mag = np.linalg.norm(W[:, :, 3, :3] - P0, axis=-1).max(axis=1)
     dt = float(np.median(np.diff(secs)))
@@ -394,10 +406,15 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
             keep = 0.0 if last else (1.0 - float(R[run].max())) * slide / s
             r[run] = np.maximum(r[run], 1.0 - keep)
         T = max(ramp_seconds(float((r * mag).max()), speed, accel), dt)
-        R = _fade(r, secs, 0.5 * min(T, K.RAMP_MAX_S))
-        k = (1.0 - R)[:, None, None]
-        out = apply_offsets(W_src, rot * k, trans * k, parents, skel_world)
-        out[R == 0] = W[R == 0]      # frames the fades do not reach: bit for bit
+        for grow in range(K.KEEP_PLANT_FADE_GROWTH + 1):
+            # the fade scales a changing displacement: where that pops more than the
+            # result did (or than pop_ratio of the source), the fade is made longer
+            R = _fade(r, secs, 0.5 * min(T * 2.0 ** grow, 2.0 * K.RAMP_MAX_S))
+            k = (1.0 - R)[:, None, None]
+            out = apply_offsets(W_src, rot * k, trans * k, parents, skel_world)
+            out[R == 0] = W[R == 0]      # frames the fades do not reach: bit for bit
+            if float(_accel(out[:, body, 3, :3], secs).max()) <= a_lim:
+                break
     return out, R > 0
 
 
