@@ -170,6 +170,9 @@ def test_the_iteration_that_left_the_least_is_the_result(tmp_path, monkeypatch):
         return res
 
     monkeypatch.setattr(D, "_deform", spy)
+    # the hips free to fold under the push, as before HIPS_CAP: where the pushes
+    # lower the hips no more than 5 % of the height, this case no longer gets worse
+    monkeypatch.setattr(D, "HIPS_CAP", False)
     for keep in (True, False):
         monkeypatch.setattr(D, "KEEP_BEST", keep)
         (tmp_path / str(keep)).mkdir()
@@ -227,4 +230,21 @@ def test_a_foot_that_would_slide_takes_the_pose_back_instead(tmp_path, monkeypat
     monkeypatch.setattr(D, "KEEP_PLANTS", False)
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
-    assert row["slip_cm"] > 10.0, row["slip_cm"]
+    assert row["slip_cm"] > 4.0, row["slip_cm"]     # 5.8 cm today (56 cm before PLANTED_ROOT)
+
+
+def test_the_hips_stay_up_and_the_body_bends_above_them(tmp_path, monkeypatch):
+    """``stress.py --seed 7``: a sphere sweeping past the Blender walk's hand pushed the
+    hips 14 cm down (the legs folding), the one bound it missed. The pushes now lower the
+    hips by at most 5 % of the height (``HIPS_CAP``): the body above them bends, and the
+    case meets every bound."""
+    from usdlattice.methods import default as D
+
+    case = ("usdskel/blender_walk.usda", "blender_walk_hand@84_d6_sweep")
+    sk, row = _case(tmp_path, *case, seed=7)
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    monkeypatch.setattr(D, "HIPS_CAP", False)
+    (tmp_path / "off").mkdir()
+    sk, row = _case(tmp_path / "off", *case, seed=7)
+    assert row["hips_drop_cm"] > 12.0, row["hips_drop_cm"]

@@ -106,6 +106,9 @@ ACCEL_RATIO_MAX = 1.25
 #: Largest drop of the hips below their source height (fraction of body height: 10 cm on a
 #: 1.7 m body).
 HIPS_DROP_FRAC = 0.06
+#: The default method's pushes lower the hips by at most this fraction of the height
+#: (the body above them bends instead; below HIPS_DROP_FRAC, which the result is judged by).
+HIPS_CAP_FRAC = 0.05
 #: Skinning works on chunks of frames whose blended matrices stay within this many bytes.
 SKIN_CHUNK_BYTES = 64 * 2**20
 #: Fitted capsule radius of a bone: this percentile of its skin points' distances to it.

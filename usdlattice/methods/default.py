@@ -33,6 +33,8 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
    themselves out of a planted leg's reach (an obstacle at the arm or trunk), the hips
    come back within it and the body above them bends instead
    (:func:`usdlattice.solve.ik.hip_hold`, ``HIP_HOLD``): plausibility before clearance.
+   The pushes lower the hips by at most ``HIPS_CAP_FRAC`` of the height (``HIPS_CAP``):
+   the body above them bends instead of the legs folding.
 5. **Anchors and nearness.** Within a window, the lattice cells holding body
    joints that are farther than ``ANCHOR_GAP`` (0.2 m) from every obstacle
    surface at that frame are pinned at rest (unless they carry a target), and
@@ -62,6 +64,8 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
     has faults, a moved stance (:mod:`usdlattice.solve.stance`) or a path detour
     (:mod:`usdlattice.solve.path`) is tried, and the one with the fewer faults kept;
     where the kept one held its hips back (item 4), the same with the hips free is tried.
+    Penetration left at the trunk of a travelling character by a run that did not step
+    around counts twice (``TRUNK_PEN_FAULTS``).
 
 Everything is deterministic: no random numbers, fixed iteration order.
 """
@@ -177,6 +181,11 @@ REGUARD = True
 #: DETOUR_SLIDE_FACTOR times that (going back toward the source takes back the path).
 KEEP_PLANTS = True
 DETOUR_SLIDE_FACTOR = 2.0
+#: The deformation lowers the hips no more than HIPS_CAP_FRAC of the height.
+HIPS_CAP = True
+#: An obstacle at the trunk of a travelling character, left in it by a run that did not
+#: step around: its penetration counts this many times among the faults.
+TRUNK_PEN_FAULTS = 2
 #: Obstacles at a travelling character's trunk may shift its path sideways
 #: (solve/path.py): tried after the deformation as it stands, kept when more plausible.
 PATH_DETOUR = True
@@ -523,8 +532,14 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     if not (tries or res.hold.get("frames")):
         return res
     best, best_kw = res, {}
-    best_f = plausibility_faults(motion, res, obstacles, settings)
+    # an obstacle at the trunk of a travelling character: left in it, a run that did not
+    # step around counts its penetration twice (issue 14: step around, do not fold)
+    trunk = bool(res.detour.get("eligible")) and TRUNK_PEN_FAULTS > 1
+    best_f = plausibility_faults(motion, res, obstacles, settings, trunk=trunk)
     faults = {"as_it_stands": int(best_f[0])}
+    P = motion.positions
+    body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
+    scale = length_scale(P[:, body], motion.up, res.ground)
     for kw in tries + [None]:
         if best_f[0] == 0:
             break
@@ -535,14 +550,16 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         alt = _deform(motion, obstacles, settings, anim_to_skel, progress, **kw)
         if alt is None:     # the stance found no offset
             continue
-        f = plausibility_faults(motion, alt, obstacles, settings)
+        f = plausibility_faults(motion, alt, obstacles, settings,
+                                trunk=trunk and "detour" not in kw)
         name = ("stance_moved" if "stance" in kw else "path_detour" if "detour" in kw
                 else "as_it_stands")
         faults[name + ("_hips_free" if "hold" in kw else "")] = int(f[0])
-        if "hold" in kw and _deepest(alt) > _deepest(best):
-            # the hips are freed to clear what their hold kept in the obstacles: a run
-            # that clears less has no reason to win (the Blender walk's ball: freed, a
-            # slide took the detour back and it walked 22.9 cm into the ball)
+        if "hold" in kw and _deepest(best) <= K.GOOD_PENETRATION * scale < _deepest(alt):
+            # the hips are freed to clear what their hold kept in the obstacles: where the
+            # held run clears, a freed one that does not has no reason to win (the
+            # Blender walk's ball: freed, a slide took the detour back and it walked
+            # 22.9 cm into the ball)
             continue
         if f < best_f:
             best, best_f, best_kw = alt, f, kw
@@ -556,7 +573,8 @@ def _deepest(res: Deformation) -> float:
     return float(res.pen_after.max()) if res.pen_after.size else 0.0
 
 
-def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, settings):
+def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, settings,
+                        trunk: bool = False):
     """How far a result is from one a TD would keep: ``(faults, depth)``, the number of
     issue 14's bounds it misses (penetration and foot slide over 1 cm, idle displacement
     over 5 mm, all scaled with the character; mean acceleration over ``ACCEL_RATIO_MAX``;
@@ -565,7 +583,9 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     the hips more than ``HIPS_DROP_FRAC`` of the height below the source's; any frame the
     guard had to take back), then how far it misses them: the sum, over the bounds
     missed, of each measure over its bound (a 13 cm penetration weighs more than a 2 cm
-    slide). The measures are the report's (:mod:`usdlattice.solve.measure`)."""
+    slide). The measures are the report's (:mod:`usdlattice.solve.measure`). With
+    ``trunk`` (an obstacle at the trunk of a travelling character, and a run that did not
+    step around it), penetration over its bound counts ``TRUNK_PEN_FAULTS`` times."""
     P, R = motion.positions, res.world[:, :, 3, :3]
     up = motion.up
     body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
@@ -594,6 +614,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     # folding under an obstacle instead of stepping around it is the fault a TD sees
     # first (issue 14): the hips' drop counts twice
     faults = len(missed) + int(hips > 1.0) * (HIPS_FAULTS - 1) + \
+        int(trunk and ratios[0] > 1.0) * (TRUNK_PEN_FAULTS - 1) + \
         int(res.guard.get("frames", 0) > 0)
     return faults, float(sum(missed))
 
@@ -717,6 +738,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         beta[:, c] = _blend_plants(plants[:, c].astype(float), secs)
 
     hold_w = _hold_weights(P, motion.parents, chains, scale) if chains else None
+    hips_j = hips_drop(P, P, motion.parents, in_body, up)[0]
+    hips_cap = K.HIPS_CAP_FRAC * body_height(P[:, in_body] if np.any(in_body) else P, up, ground)
     # the clip's own joint limits, enforced smoothly in time after every refit
     limits = Limits(motion.world, motion.skel_world, motion.parents, chained, motion.joints,
                     settings.rom_margin, animated)
@@ -833,6 +856,13 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             Q = P + smooth_in_time(disp, secs)
             if np.any(follow):
                 Q[:, body_pts] += follow[:, None, :]
+            if HIPS_CAP and in_body[hips_j]:
+                # the hips stay within HIPS_CAP_FRAC of the height of their source
+                # height: the body above them bends down instead of the legs folding
+                over = np.maximum(P[:, hips_j, up] - Q[:, hips_j, up] - hips_cap, 0.0)
+                if np.any(over):
+                    over = smooth_in_time(over[:, None, None] * np.eye(3)[up], secs)
+                    Q[:, hips_j] += np.maximum(over[:, 0], 0.0)
             world = refit(motion.world, Q, motion.parents, chained, animated)
             refit_world = world
             if LIMITS:
