@@ -64,8 +64,8 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
     has faults, a moved stance (:mod:`usdlattice.solve.stance`) or a path detour
     (:mod:`usdlattice.solve.path`) is tried, and the one with the fewer faults kept;
     where the kept one held its hips back (item 4), the same with the hips free is tried.
-    Penetration left at the trunk of a travelling character by a run that did not step
-    around counts twice (``TRUNK_PEN_FAULTS``).
+    Penetration left at the trunk of a travelling character counts twice
+    (``TRUNK_PEN_FAULTS``).
 
 Everything is deterministic: no random numbers, fixed iteration order.
 """
@@ -183,8 +183,8 @@ KEEP_PLANTS = True
 DETOUR_SLIDE_FACTOR = 2.0
 #: The deformation lowers the hips no more than HIPS_CAP_FRAC of the height.
 HIPS_CAP = True
-#: An obstacle at the trunk of a travelling character, left in it by a run that did not
-#: step around: its penetration counts this many times among the faults.
+#: An obstacle at the trunk of a travelling character: penetration left in it counts this
+#: many times among the faults.
 TRUNK_PEN_FAULTS = 2
 #: Obstacles at a travelling character's trunk may shift its path sideways
 #: (solve/path.py): tried after the deformation as it stands, kept when more plausible.
@@ -532,8 +532,9 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     if not (tries or res.hold.get("frames")):
         return res
     best, best_kw = res, {}
-    # an obstacle at the trunk of a travelling character: left in it, a run that did not
-    # step around counts its penetration twice (issue 14: step around, do not fold)
+    # an obstacle at the trunk of a travelling character: a run left in it counts its
+    # penetration twice (issue 14: step around, do not fold), a detour too (one whose
+    # plants took it back toward the source did not step around either)
     trunk = bool(res.detour.get("eligible")) and TRUNK_PEN_FAULTS > 1
     best_f = plausibility_faults(motion, res, obstacles, settings, trunk=trunk)
     faults = {"as_it_stands": int(best_f[0])}
@@ -550,8 +551,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         alt = _deform(motion, obstacles, settings, anim_to_skel, progress, **kw)
         if alt is None:     # the stance found no offset
             continue
-        f = plausibility_faults(motion, alt, obstacles, settings,
-                                trunk=trunk and "detour" not in kw)
+        f = plausibility_faults(motion, alt, obstacles, settings, trunk=trunk)
         name = ("stance_moved" if "stance" in kw else "path_detour" if "detour" in kw
                 else "as_it_stands")
         faults[name + ("_hips_free" if "hold" in kw else "")] = int(f[0])
@@ -584,8 +584,8 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     guard had to take back), then how far it misses them: the sum, over the bounds
     missed, of each measure over its bound (a 13 cm penetration weighs more than a 2 cm
     slide). The measures are the report's (:mod:`usdlattice.solve.measure`). With
-    ``trunk`` (an obstacle at the trunk of a travelling character, and a run that did not
-    step around it), penetration over its bound counts ``TRUNK_PEN_FAULTS`` times."""
+    ``trunk`` (an obstacle at the trunk of a travelling character), penetration over its
+    bound counts ``TRUNK_PEN_FAULTS`` times."""
     P, R = motion.positions, res.world[:, :, 3, :3]
     up = motion.up
     body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)

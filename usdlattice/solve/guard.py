@@ -31,6 +31,7 @@ from usdlattice import constants as K
 from .limits import local_rotations
 from .depop import _gauss, around
 from .ik import ancestors
+from .measure import plant_spreads
 from .offsets import apply_offsets, local_offsets
 from .pose import matrix_to_quat
 from .timing import joint_kinematics, ramp_seconds
@@ -314,20 +315,6 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     return out, held
 
 
-def _plant_spreads(D, plant):
-    """``(frames, spread)`` of every run of consecutive planted frames of every joint:
-    the largest distance between the joint's displacements ``D (F,J,3)`` at two frames of
-    the run (:func:`usdlattice.solve.measure.plant_slide`)."""
-    out = []
-    for j in np.flatnonzero(plant.any(axis=0)):
-        idx = np.flatnonzero(plant[:, j])
-        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
-            if run.size > 1:
-                d = D[run, j]
-                out.append((run, float(np.linalg.norm(d[:, None] - d[None], axis=-1).max())))
-    return out
-
-
 def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarray,
                 skel_world: np.ndarray, plant: np.ndarray, *, slide: float, broken: float,
                 speed: float = 0.0, accel: float = 0.0, rounds: int = K.KEEP_PLANT_ROUNDS,
@@ -378,7 +365,7 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     none = np.zeros(F, bool)
     P0 = W_src[:, :, 3, :3]
     if F < 2 or not plant.any() or \
-            not any(s > broken for _, s in _plant_spreads(W[:, :, 3, :3] - P0, plant)):
+            not any(s > broken for _, s in plant_spreads(W[:, :, 3, :3] - P0, plant)):
         return W, none
     body = np.ones(W.shape[1], bool) if body is None or not np.any(body) else \
         np.asarray(body, bool)
@@ -391,12 +378,12 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     R = np.zeros(F)
     out = W
     rounds = max(int(rounds), 1)
-    n_runs = len(_plant_spreads(P0 * 0.0, plant))
+    n_runs = len(plant_spreads(P0 * 0.0, plant))
     # after `rounds`, whatever still slides goes back to the source, round after round
     # until the fades slide no other plant (each round takes at least one more plant
     # all the way back, so this ends; with every plant back, nothing slides)
     for rnd in range(rounds + n_runs):
-        bad = [(run, s) for run, s in _plant_spreads(out[:, :, 3, :3] - P0, plant)
+        bad = [(run, s) for run, s in plant_spreads(out[:, :, 3, :3] - P0, plant)
                if s > broken]
         if not bad:
             break

@@ -45,16 +45,24 @@ def plant_slide(dvec: np.ndarray, plant: np.ndarray) -> np.ndarray:
     (n,) float
         One value per planted sample (the slide of its run).
     """
+    out = [np.full(len(run), spread) for run, spread in plant_spreads(dvec, plant)]
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def plant_spreads(dvec: np.ndarray, plant: np.ndarray) -> list:
+    """``(frames, spread)`` of every run of consecutive planted frames of every joint,
+    joint by joint: the largest distance between the joint's displacements ``dvec``
+    (F,J,3) at two frames of the run (0 for a one-frame run); :func:`plant_slide`'s
+    runs."""
     out = []
     for j in np.flatnonzero(plant.any(axis=0)):
         idx = np.flatnonzero(plant[:, j])
-        cuts = np.flatnonzero(np.diff(idx) > 1) + 1
-        for run in np.split(idx, cuts):
+        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
             d = dvec[run, j]
-            spread = np.linalg.norm(d[:, None, :] - d[None, :, :], axis=-1).max() \
+            spread = float(np.linalg.norm(d[:, None, :] - d[None, :, :], axis=-1).max()) \
                 if len(run) > 1 else 0.0
-            out.append(np.full(len(run), spread))
-    return np.concatenate(out) if out else np.zeros(0)
+            out.append((run, spread))
+    return out
 
 
 def distance_to_obstacles(P, bones, obstacles, body_radius) -> np.ndarray:
@@ -102,5 +110,5 @@ def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray,
     return float(a_r / max(a_s, floor))
 
 
-__all__ = ["foot_plants", "idle_frames", "plant_slide", "distance_to_obstacles", "mean_acceleration",
+__all__ = ["foot_plants", "idle_frames", "plant_slide", "plant_spreads", "distance_to_obstacles", "mean_acceleration",
            "acceleration_ratio"]
