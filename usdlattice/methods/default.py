@@ -84,7 +84,7 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
                                    min_sphere_gap, rigid_bones, sphere_gaps)
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.guard import Held, guard, keep_plants
-from usdlattice.solve.path import hips_drop, trunk_detour
+from usdlattice.solve.path import hips_drop, hips_joint, trunk_detour
 from usdlattice.solve.stance import stance_shift
 from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, plant_offsets, subtree,
                                  swing_offsets)
@@ -535,7 +535,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     # an obstacle at the trunk of a travelling character: a run left in it counts its
     # penetration twice (issue 14: step around, do not fold), a detour too (one whose
     # plants took it back toward the source did not step around either)
-    trunk = bool(res.detour.get("eligible")) and TRUNK_PEN_FAULTS > 1
+    trunk = bool(res.detour.get("eligible"))
     best_f = plausibility_faults(motion, res, obstacles, settings, trunk=trunk)
     faults = {"as_it_stands": int(best_f[0])}
     P = motion.positions
@@ -596,7 +596,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     idle = idle_frames(P, res.bones, obstacles, settings.body_radius, scale)
     disp = np.linalg.norm(R - P, axis=-1)[idle][:, body]
     accel = acceleration_ratio(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
-    pen = float(res.pen_after.max()) if res.pen_after.size else 0.0
+    pen = _deepest(res)
     drop, height = _hips_drop(motion, res)
     ratios = [pen / (K.GOOD_PENETRATION * scale),
               (float(slide.max()) if slide.size else 0.0) / (K.GOOD_SLIDE * scale),
@@ -738,7 +738,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         beta[:, c] = _blend_plants(plants[:, c].astype(float), secs)
 
     hold_w = _hold_weights(P, motion.parents, chains, scale) if chains else None
-    hips_j = hips_drop(P, P, motion.parents, in_body, up)[0]
+    hips_j = hips_joint(motion.parents, in_body)
     hips_cap = K.HIPS_CAP_FRAC * body_height(P[:, in_body] if np.any(in_body) else P, up, ground)
     # the clip's own joint limits, enforced smoothly in time after every refit
     limits = Limits(motion.world, motion.skel_world, motion.parents, chained, motion.joints,
@@ -752,7 +752,6 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
     detour_info = {}
-    detoured = False
     if detour is not None:
         # an obstacle at the trunk of a travelling character: step around it (solve/path.py);
         # "check" only records whether there is a detour to take
@@ -763,7 +762,6 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if detour != "apply":
             follow = np.zeros((F, 3))
         elif np.any(follow):
-            detoured = True
             notes.append(f"the path bends around the obstacles at the trunk by up to "
                          f"{detour_info['shift_m'] * 100:.1f} cm, and this gave a more "
                          "plausible result than deforming the body (the detour starts and "
@@ -967,6 +965,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             held_by.left = held2.left if held2.left else held_by.left
         cur = world[:, :, 3, :3]
         tm["guard"] = time.perf_counter() - t0
+    detoured = detour == "apply" and bool(detour_info.get("eligible"))
     if KEEP_PLANTS and iterations and chains:
         # a planted foot that still slides beyond GUARD_SLIDE: the pose goes back toward
         # the source there (solve/guard.py keep_plants). On a path detour, going back

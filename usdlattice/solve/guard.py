@@ -249,6 +249,8 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     lv = [float(x) for x in levels if x < 1.0]
     sig = tuple(sigmas)
     n_rounds = max(int(rounds), 1)
+    # a planted leg is taken back by one scale per plant (PLANTED_ROOT)
+    runs = _plant_runs(parents, *plants) if (PLANTED_ROOT and plants is not None) else []
     for rnd in range(n_rounds):
         if not jd.any() and not pop.any():
             break
@@ -285,10 +287,9 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
                 m = around(smooth[:, j], sg)[:, None]
                 rot[:, j] = (1 - m) * rot[:, j] + m * _gauss(rot[:, j], sg)
                 trans[:, j] = (1 - m) * trans[:, j] + m * _gauss(trans[:, j], sg)
-        if PLANTED_ROOT and plants is not None:
+        if runs:
             _carry_cut_up(cut, parents, *plants)
         r = 1.0 - cut
-        runs = _plant_runs(parents, *plants) if (PLANTED_ROOT and plants is not None) else []
         for legup, run in runs:     # a planted leg is taken back by one scale per plant
             r[np.ix_(run, legup)] = r[np.ix_(run, legup)].max(axis=0)
         Tj = {j: 0.5 * min(max(ramp_seconds(float((r[:, j] * mag[:, j]).max()), speed, accel),
@@ -378,7 +379,8 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     R = np.zeros(F)
     out = W
     rounds = max(int(rounds), 1)
-    n_runs = len(plant_spreads(P0 * 0.0, plant))
+    # runs of consecutive planted frames, all joints together (their starts)
+    n_runs = int(np.count_nonzero(plant[0])) + int(np.count_nonzero(plant[1:] & ~plant[:-1]))
     # after `rounds`, whatever still slides goes back to the source, round after round
     # until the fades slide no other plant (each round takes at least one more plant
     # all the way back, so this ends; with every plant back, nothing slides)

@@ -59,10 +59,18 @@ def plant_spreads(dvec: np.ndarray, plant: np.ndarray) -> list:
         idx = np.flatnonzero(plant[:, j])
         for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
             d = dvec[run, j]
-            spread = float(np.linalg.norm(d[:, None, :] - d[None, :, :], axis=-1).max()) \
+            # all pairs, SPREAD_ROWS rows at a time (a standing foot's plant can span the
+            # whole take: its n x n distances at once would grow with the take squared)
+            spread = max((float(np.linalg.norm(d[i:i + SPREAD_ROWS, None, :] - d[None, :, :],
+                                               axis=-1).max())
+                          for i in range(0, len(run), SPREAD_ROWS)), default=0.0) \
                 if len(run) > 1 else 0.0
             out.append((run, spread))
     return out
+
+
+#: Rows of a plant's pairwise distances computed at once (:func:`plant_spreads`).
+SPREAD_ROWS = 512
 
 
 def distance_to_obstacles(P, bones, obstacles, body_radius) -> np.ndarray:
