@@ -1,4 +1,4 @@
-"""The sideways detour around obstacles at the trunk (usdlattice.solve.path) and the swing
+"""The sideways detour around obstacles at the trunk or the legs (usdlattice.solve.path) and the swing
 foot carrying a moved plant (usdlattice.solve.ik.swing_offsets), on synthetic motions."""
 from __future__ import annotations
 
@@ -52,6 +52,25 @@ def test_ball_on_the_path_is_walked_around_at_the_hips_height():
     # faded in and out: zero far from the ball, no jump between frames
     assert np.all(shift[:5] == 0) and np.all(shift[-5:] == 0)
     assert np.abs(np.diff(shift[:, 0])).max() < 0.05
+
+
+def test_ball_at_the_knees_on_the_path_is_walked_around(monkeypatch):
+    """A ball at knee height on the path meets only the legs: the path bends round it and
+    the whole body, legs too, clears it; with LEG_DETOUR off nothing bends (the planted
+    leg would stay in the ball)."""
+    from usdlattice.solve import path
+    P = _walk()
+    f = 45
+    (shift, _), C, R = _detour(P, P[f, 5] + [0.02, 0, 0], r=0.15)   # at the +x knee
+    assert np.all(shift[:, 1] == 0) and np.abs(shift[:, 2]).max() < 1e-9
+    Ps = P + shift[:, None]
+    gap = np.linalg.norm(Ps - C, axis=-1) - R - 0.08
+    assert gap.min() > -1e-6                                # every joint clears
+    assert shift[f, 0] < -0.2                               # away from the ball's side
+    assert np.all(shift[:5] == 0) and np.all(shift[-5:] == 0)
+    monkeypatch.setattr(path, "LEG_DETOUR", False)
+    (shift, _), _, _ = _detour(P, P[f, 5] + [0.02, 0, 0], r=0.15)
+    assert not np.any(shift)
 
 
 def test_standing_character_and_far_obstacle_get_no_detour():

@@ -248,3 +248,39 @@ def test_the_hips_stay_up_and_the_body_bends_above_them(tmp_path, monkeypatch):
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert row["hips_drop_cm"] > 12.0, row["hips_drop_cm"]
+
+
+def test_a_ball_at_the_knees_on_the_path_is_stepped_around(tmp_path, monkeypatch):
+    """``stress.py --seed 7``: a still sphere at the Bandai walk's knee, on its path. The
+    planted leg walked into it and stayed there (16.3 cm left: pushed out, its foot would
+    slide). An obstacle the legs meet now bends the path too (``path.LEG_DETOUR``): the
+    walk steps around it and meets every bound."""
+    from usdlattice.solve import path
+
+    case = ("motions/bandai_walk.usda", "bandai_walk_knee@102_d8_still")
+    sk, row = _case(tmp_path, *case, seed=7)
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    assert any(n.startswith("the path bends around") for n in sk["notes"])
+    monkeypatch.setattr(path, "LEG_DETOUR", False)
+    (tmp_path / "off").mkdir()
+    sk, row = _case(tmp_path / "off", *case, seed=7)
+    assert row["pen_after_cm"] > 10.0, row["pen_after_cm"]
+
+
+def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
+    """``stress.py --seed 7``: a sphere at hip height sweeping after the Bandai walk. The
+    detour cannot clear it; its slides were taken back toward the source, leaving 28 cm
+    and a 3.9 cm slide, and it won on its faults against 14.7 cm. A detour that leaves
+    deeper penetration than the best run so far is no longer kept (``DETOUR_CLEARS``)."""
+    from usdlattice.methods import default as D
+
+    case = ("motions/bandai_walk.usda", "bandai_walk_hand_r@65_d7_sweep")
+    sk, row = _case(tmp_path, *case, seed=7)
+    assert not any(n.startswith("the path bends around") for n in sk["notes"])
+    assert row["slip_cm"] <= 1.0, row["slip_cm"]
+    monkeypatch.setattr(D, "DETOUR_CLEARS", False)
+    (tmp_path / "off").mkdir()
+    sk, row = _case(tmp_path / "off", *case, seed=7)
+    assert any(n.startswith("the path bends around") for n in sk["notes"])
+    assert row["slip_cm"] > 3.0, row["slip_cm"]

@@ -186,6 +186,9 @@ HIPS_CAP = True
 #: An obstacle at the trunk of a travelling character: penetration left in it counts this
 #: many times among the faults.
 TRUNK_PEN_FAULTS = 2
+#: A path detour that leaves deeper penetration (beyond its bound) than the best run so
+#: far is not kept.
+DETOUR_CLEARS = True
 #: Obstacles at a travelling character's trunk may shift its path sideways
 #: (solve/path.py): tried after the deformation as it stands, kept when more plausible.
 PATH_DETOUR = True
@@ -561,6 +564,13 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # Blender walk's ball: freed, a slide took the detour back and it walked
             # 22.9 cm into the ball)
             continue
+        if DETOUR_CLEARS and "detour" in kw and \
+                _deepest(alt) > max(_deepest(best), K.GOOD_PENETRATION * scale):
+            # a detour is there to clear what is on the path: one that leaves deeper
+            # penetration than the best so far (its slides taken back toward the source)
+            # does not win on its other faults (seed 7's Bandai walk with a sphere
+            # sweeping after it: 28.3 cm left and a 3.9 cm slide, against 14.7 cm)
+            continue
         if f < best_f:
             best, best_f, best_kw = alt, f, kw
     best.timings["tries"] = time.perf_counter() - t0 - sum(best.timings.values())
@@ -762,7 +772,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if detour != "apply":
             follow = np.zeros((F, 3))
         elif np.any(follow):
-            notes.append(f"the path bends around the obstacles at the trunk by up to "
+            notes.append(f"the path bends around the obstacles on it by up to "
                          f"{detour_info['shift_m'] * 100:.1f} cm, and this gave a more "
                          "plausible result than deforming the body (the detour starts and "
                          "ends farther from them)")

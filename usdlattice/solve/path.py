@@ -1,9 +1,12 @@
-"""Step around what blocks the trunk: bend the travelling character's path sideways.
+"""Step around what blocks the body: bend the travelling character's path sideways.
 
 When an obstacle meets the trunk (pelvis, spine, chest, neck, head) of a character that
 travels, deforming the body folds it under or around the obstacle; a person walks
-around it instead. :func:`trunk_detour` gives the whole body a sideways shift in the
-ground plane, across the direction of travel, just large enough for the trunk to clear,
+around it instead. The same holds for an obstacle the legs walk into (``LEG_DETOUR``: a
+ball at the knees on the path, where a planted leg cannot be pushed out without its foot
+sliding). :func:`trunk_detour` gives the whole body a sideways shift in the
+ground plane, across the direction of travel, just large enough for the upper body (and,
+where the legs meet the obstacle, the legs) to clear,
 faded in and out at the performer's own pace (:func:`usdlattice.solve.timing.ramp_seconds`:
 a larger detour starts earlier and ends later). The default method moves the body by it
 before its first iteration; the foot plants it pushes move as whole plants
@@ -20,6 +23,11 @@ import numpy as np
 
 from usdlattice import constants as K
 from .timing import ramp_seconds
+
+
+#: An obstacle the legs of a travelling character meet bends its path too (issue 14: a
+#: ball at the knee on the path is stepped around; deformed, the planted leg stays in it).
+LEG_DETOUR = True
 
 
 def hips_joint(parents: np.ndarray, in_body: np.ndarray) -> int:
@@ -84,7 +92,8 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
                  speed, accel):
     """Sideways shift of the whole body, per frame, that takes the upper body (the
     pelvis and all above it) clear of the obstacles that meet the trunk of a travelling
-    character (zeros when it does not travel or nothing meets its trunk).
+    character, and with ``LEG_DETOUR`` the legs too, clear of those that meet the trunk
+    or the legs (zeros when it does not travel or nothing meets them).
 
     Parameters
     ----------
@@ -141,7 +150,16 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
             if j == first[0] or (p >= 0 and upper[p] and p != hips):
                 upper[j] = True
     upper &= np.asarray(in_body, bool) | trunk
-    tj = np.flatnonzero(upper)
+    # what an obstacle must meet for the path to bend: the trunk; with LEG_DETOUR the legs
+    # too (the body joints below the pelvis: a ball at the knee on the path is stepped
+    # around, not walked into), and then the legs must clear it as well
+    touch_set = trunk.copy()
+    clear = upper.copy()
+    if LEG_DETOUR:
+        legs = np.asarray(in_body, bool) & ~upper
+        touch_set |= legs
+        clear |= legs
+    tj = np.flatnonzero(clear)
     r_j = np.broadcast_to(np.asarray(reach, float).reshape(-1), (J,))[tj]
     d = P[:, tj, None, :] - centers[:, None, :, :]                    # (F,T,S,3)
     dz = d[..., up]
@@ -149,7 +167,8 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     h[..., up] = 0.0
     R = radii[:, None, :] + r_j[None, :, None] + margin
     inside = (np.linalg.norm(d, axis=-1) < R) & (radii[:, None, :] > 0)
-    on_trunk = inside[:, np.isin(tj, np.flatnonzero(trunk))].any(axis=1)      # (F,S)
+    tr_sel = np.isin(tj, np.flatnonzero(touch_set))
+    on_trunk = inside[:, tr_sel].any(axis=1)      # (F,S)
     inside &= on_trunk[:, None, :]
     if not inside.any():
         return shift, trunk
@@ -158,7 +177,6 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     b2 = np.maximum(np.sum(h * h, axis=-1) - a * a, 0.0)
     # the side: the one the trunk is on, across the heading, from the obstacles it meets
     # most deeply (left on a tie); every upper-body joint then goes that way
-    tr_sel = np.isin(tj, np.flatnonzero(trunk))
     depth = np.where(inside[:, tr_sel], R[:, tr_sel] - np.linalg.norm(d[:, tr_sel], axis=-1), 0.0)
     lean = np.sum(depth * a[:, tr_sel], axis=(1, 2))
     # one side per contact (a run of frames where the trunk meets an obstacle): a detour
@@ -181,7 +199,7 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
         amount[better] = w[better]
         signed[better] = sgn[f]
     shift = (amount * signed)[:, None] * side
-    # keep the detour only where it does what it is for: the upper body, moved, must go
+    # keep the detour only where it does what it is for: the joints it clears, moved, must go
     # at most half as deep into the obstacles as it did (a sphere sweeping across the
     # path can meet the body on the side it steps to)
     def deep(off):
