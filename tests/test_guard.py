@@ -137,6 +137,57 @@ def test_leg_ik_bends_the_knee_about_its_source_normal():
     assert normal_error(turned) < 1.0
 
 
+def test_a_joint_faster_than_the_performer_is_taken_back(monkeypatch):
+    """The whole leg carried sideways by a smooth ramp: no one-frame acceleration over
+    1.5x the source's largest, but every joint 2.5x faster than the source's fastest. The
+    guard (``SPEED_GUARD``) slows it to within 1.5x, leaving the first frames as they
+    were; without it the result is returned as it is."""
+    from usdlattice.solve import guard as G
+    from usdlattice.solve.timing import peak_kinematics
+    W0 = _world(_knee())
+    v, a = peak_kinematics(W0[:, :, 3, :3], SECS)
+    T = 8 * v / a                      # long enough that 6A/T^2 stays under 1.5 a
+    u = np.clip((SECS - 3.0 + T / 2) / T, 0, 1)
+    W1 = W0.copy()
+    W1[:, :, 3, 0] += (1.5 * v * T * u * u * (3 - 2 * u))[:, None]
+    v1, a1 = peak_kinematics(W1[:, :, 3, :3], SECS)
+    assert v1 / v > 2.0 and a1 / a < 1.5
+    out, held = _run(W0, W1)
+    vo, ao = peak_kinematics(out[:, :, 3, :3], SECS)
+    assert vo / v <= 1.5 + 1e-6 and ao / a <= 1.5 and held.pop > 0
+    assert np.array_equal(out[:10], W1[:10])
+    monkeypatch.setattr(G, "SPEED_GUARD", False)
+    out, held = _run(W0, W1)
+    assert out is W1 and not held.frames.any()
+
+
+def test_knee_axis_turns_smoothly_where_the_source_leg_straightens(monkeypatch):
+    """A source leg straightening (bend 30 -> 0 -> 30 degrees) about one axis, then bending
+    again about another 60 degrees from it: the axis the leg IK bends the knee about turns
+    by at most a few degrees a frame. Switched at ``POLE_BEND_DEG`` from the frame's own
+    normal to the clip's mean it turned by tens of degrees in one frame: the planted knee
+    of the CMU walk jumped there (38x the source's largest acceleration)."""
+    n = 180
+    bend = np.radians(np.abs(np.linspace(-30.0, 30.0, n)))
+    turn = np.where(np.arange(n) < n // 2, 0.0, np.radians(60.0))
+    axis = np.stack([np.cos(turn), np.zeros(n), np.sin(turn)], axis=-1)   # (n,3)
+    W = np.repeat(np.eye(4)[None, None], n, 0).repeat(3, 1)
+    W[:, 1, 3, :3] = [0, -0.45, 0]
+    shin = np.array([0, -0.45, 0])
+    # Rodrigues: the shin turned about each frame's axis by its bend
+    c, s_ = np.cos(bend)[:, None], np.sin(bend)[:, None]
+    rot = shin * c + np.cross(axis, shin) * s_ + axis * (axis @ shin)[:, None] * (1 - c)
+    W[:, 2, 3, :3] = W[:, 1, 3, :3] + rot
+
+    def worst_step(W):
+        ax = IK._knee_axis(W, 0, 1, 2)
+        return np.degrees(np.arccos(np.clip(np.sum(ax[1:] * ax[:-1], axis=-1), -1, 1))).max()
+
+    assert worst_step(W) < 5.0
+    monkeypatch.setattr(IK, "KNEE_AXIS_BLEND", (1.0, 1.0))
+    assert worst_step(W) > 20.0
+
+
 def _sliding(W0, cm, lo=60, hi=100):
     """``W0`` with the whole body carried sideways (x) by ``cm`` over frames lo..hi (and
     held there after): a planted foot on those frames slides by that much."""

@@ -86,6 +86,17 @@ def _accel(P, secs):
     return out
 
 
+def _speed(P, secs):
+    """One-frame speed of each joint at each frame, ``(F,J)``: the larger of the speeds
+    into and out of the frame (:func:`usdlattice.solve.timing.joint_kinematics`)."""
+    out = np.zeros(P.shape[:2])
+    if P.shape[0] >= 2:
+        v = joint_kinematics(P, secs)[0]
+        out[:-1] = v
+        out[1:] = np.maximum(out[1:], v)
+    return out
+
+
 def _limb(parents, n_kids, p):
     """The joints whose own offsets move joint ``p``'s position within its limb: its
     ancestors up to the first whose parent branches (``p`` itself for the root)."""
@@ -125,6 +136,8 @@ def _fade(r, secs, T):
 
 #: Where the guard takes back a planted leg, it takes back the hips and root above it too.
 PLANTED_ROOT = True
+#: A joint faster than ``speed_ratio`` of the source's fastest is a defect, as a pop is.
+SPEED_GUARD = True
 
 
 def _carry_cut_up(cut, parents, chains, plants):
@@ -161,6 +174,7 @@ def _plant_runs(parents, chains, plants):
 def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarray,
           skel_world: np.ndarray, limits, body: np.ndarray, *,
           twist_limit_deg: float = K.TWIST_LIMIT_DEG, pop_ratio: float = K.GUARD_POP_RATIO,
+          speed_ratio: float = K.PEAK_SPEED_RATIO_MAX,
           a_floor: float = K.ACCEL_FLOOR, speed: float = 0.0, accel: float = 0.0,
           levels=K.GUARD_LEVELS, sigmas=K.DEPOP_SIGMAS_S, rounds: int = K.GUARD_ROUNDS,
           base: np.ndarray | None = None, plants=None):
@@ -181,6 +195,9 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     twist_limit_deg : float
     pop_ratio : float
         Largest one-frame acceleration kept, over the source's largest.
+    speed_ratio : float
+        With ``SPEED_GUARD``, the largest one-frame joint speed kept, over the source's
+        fastest joint: a joint faster is taken back as a pop is.
     a_floor : float
         Floor of the source's largest acceleration (m/s^2), as in the metrics.
     speed, accel : float
@@ -220,9 +237,14 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     n_kids = np.bincount(parents[parents >= 0], minlength=J)
     held = Held(frames=np.zeros(F, bool))
 
+    v_ref = float(_speed(Pb, secs).max()) if SPEED_GUARD else 0.0
+
     def defects(X):
         jd, rev = _joint_defects(X, limits, skel_world, parents, tl)
         pop = _accel(X[:, body, 3, :3], secs) > pop_ratio * a_ref   # (F,Jb)
+        if v_ref > 0:
+            # a joint faster than speed_ratio of the performer's fastest: as a pop
+            pop |= _speed(X[:, body, 3, :3], secs) > speed_ratio * v_ref
         return jd, pop, rev
 
     jd, pop, hin = defects(W)

@@ -494,10 +494,19 @@ def _knee_pole(Wsrc, W, h, k, a, e):
 HINGE_IK = True
 
 
+#: The knee's own source normal is blended in from the clip's mean over this range of
+#: bends, as a fraction of POLE_BEND_DEG: a switch between them where the source leg
+#: straightens turned the knee about the hip-to-ankle axis in one frame (the CMU walk's
+#: planted knee jumped there twice, at 38x the source's largest acceleration).
+KNEE_AXIS_BLEND = (0.5, 1.5)
+
+
 def _knee_axis(W_src, h, k, a):
     """The knee's source bend normal in the thigh's frame, ``(F,3)`` unit: per frame where
-    the source bends it by more than ``POLE_BEND_DEG``, the clip's (bend-weighted) mean
-    elsewhere. Perpendicular to the thigh bone by construction."""
+    the source bends it by more than ``KNEE_AXIS_BLEND[1] * POLE_BEND_DEG``, the clip's
+    (bend-weighted) mean below ``KNEE_AXIS_BLEND[0]`` times it, blended smoothly between
+    (the mean where the two nearly oppose). Perpendicular to the thigh bone by
+    construction."""
     t = W_src[:, k, 3, :3] - W_src[:, h, 3, :3]
     s = W_src[:, a, 3, :3] - W_src[:, k, 3, :3]
     n = np.cross(t, s)
@@ -507,8 +516,12 @@ def _knee_axis(W_src, h, k, a):
     tl = np.einsum("fj,fji->fi", t, np.linalg.inv(W_src[:, h, :3, :3]))
     mean = loc.sum(axis=0)          # |n| = |t||s| sin: weighted by the bend already
     mean = mean[None] - np.sum(mean * _unit(tl), axis=-1, keepdims=True) * _unit(tl)
-    bent = (sin > np.sin(np.radians(POLE_BEND_DEG)))[:, None]
-    return _unit(np.where(bent, loc, mean))
+    lo, hi = (np.sin(np.radians(POLE_BEND_DEG * x)) for x in KNEE_AXIS_BLEND)
+    u = np.clip((sin - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+    w = (u * u * (3 - 2 * u))[:, None]
+    mix = w * _unit(loc) + (1 - w) * _unit(mean)
+    ok = (np.linalg.norm(mix, axis=-1) > 0.5)[:, None]
+    return _unit(np.where(ok | (w >= 1.0), mix, mean))
 
 
 def _align(t0, n0, t1, n1):
