@@ -66,16 +66,23 @@ def test_standing_in_a_ball_moves_the_whole_stance_away_from_it():
     assert np.array_equal(s, s2)
 
 
-def test_a_travelling_character_or_a_short_contact_is_left_to_the_method():
+def test_a_travelling_character_or_a_far_ball_is_left_to_the_method(monkeypatch):
     c, r = _sphere()
     s, _ = stance_shift(_figure(travel=1.5), BONES, PARENTS, IN_BODY, 1,
                         _fn(_figure(travel=1.5), c, r))
     assert not s.any()
+    # a contact on a quarter of the clip moves the stance too (STANCE_CONTACT_FRAC 0: a
+    # still obstacle beside a standing character), and clears it
     present = np.zeros(F, bool)
-    present[20:35] = True                      # a quarter of the clip
+    present[20:35] = True
     c, r = _sphere(present=present)
     s, info = stance_shift(_figure(), BONES, PARENTS, IN_BODY, 1, _fn(_figure(), c, r))
-    assert 0 < info["contact_frac"] <= K.STANCE_CONTACT_FRAC and not s.any()
+    assert 0.2 < info["contact_frac"] < 0.3 and info["eligible"] and s.any()
+    assert _depth(_figure() + s, c, r) <= K.STANCE_KEEP * _depth(_figure(), c, r)
+    # required on more than half the frames, as before, it does not
+    monkeypatch.setattr(K, "STANCE_CONTACT_FRAC", 0.5)
+    s, info = stance_shift(_figure(), BONES, PARENTS, IN_BODY, 1, _fn(_figure(), c, r))
+    assert not info["eligible"] and not s.any()
     # a ball far away: nothing to do
     c, r = _sphere(x=2.0)
     s, info = stance_shift(_figure(), BONES, PARENTS, IN_BODY, 1, _fn(_figure(), c, r))

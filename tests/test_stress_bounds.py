@@ -216,9 +216,13 @@ def test_a_foot_that_would_slide_takes_the_pose_back_instead(tmp_path, monkeypat
     and guarded, both stance feet slid 56 cm and the hips dropped 28 cm (the guard took
     the legs back under hips the push had carried away); now the pose goes back toward
     the source where a foot would slide (``guard.keep_plants``): no slide over 3 cm, and
-    the penetration left is reported, with why."""
+    the penetration left is reported, with why. (With a stance that moves on any contact,
+    ``STANCE_CONTACT_FRAC`` 0, this kick stands aside instead: the test keeps the stance
+    to its former rule, more than half the frames, to see the deformation.)"""
+    from usdlattice import constants as K
     from usdlattice.methods import default as D
 
+    monkeypatch.setattr(K, "STANCE_CONTACT_FRAC", 0.5)
     case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_elbow@131_d9_sweep")
     sk, row = _case(tmp_path, *case, seed=7)
     assert row["slip_cm"] <= 3.0, row["slip_cm"]
@@ -284,3 +288,22 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["slip_cm"] > 3.0, row["slip_cm"]
+
+
+def test_a_still_sphere_beside_a_standing_kick_moves_its_stance(tmp_path, monkeypatch):
+    """``stress.py --seed 7``: a still sphere at the spinning kick's knee near the end of
+    the take. The body meets it on few frames, so the stance did not move: deformed, the
+    stance leg was taken back (19.4 cm left, a 2.6 cm slide). A still obstacle beside a
+    standing character now moves the whole stance, once (``STANCE_CONTACT_FRAC`` 0), and
+    the kick meets every bound."""
+    from usdlattice import constants as K
+
+    case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_knee_r@318_d10_still")
+    sk, row = _case(tmp_path, *case, seed=7)
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    assert any(n.startswith("the whole stance moved") for n in sk["notes"])
+    monkeypatch.setattr(K, "STANCE_CONTACT_FRAC", 0.5)
+    (tmp_path / "off").mkdir()
+    sk, row = _case(tmp_path / "off", *case, seed=7)
+    assert row["pen_after_cm"] > 10.0, row["pen_after_cm"]

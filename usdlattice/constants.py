@@ -172,7 +172,11 @@ KEEP_PLANT_FADE_GROWTH = 3
 #: penetration, the shortest among equals, kept if that is at most STANCE_KEEP of the
 #: source's. (Up to the clearance alone, STANCE_REACH 1, the three-sphere kick and punch
 #: kept 13.7 cm hips drops and 37 cm slides: moving out of one sphere met another.)
-STANCE_CONTACT_FRAC = 0.5
+#: 0: any contact (issue 14: a still obstacle beside a standing character moves the whole
+#: stance, once). The move is tried only where the deformation leaves faults; at 0.5 the
+#: spinning kick with a still sphere at its knee near its end (stress.py --seed 7) kept
+#: 19.4 cm and a 2.6 cm slide, where the moved stance meets every bound.
+STANCE_CONTACT_FRAC = 0.0
 STANCE_DIRECTIONS = 16
 STANCE_STEPS = 8
 STANCE_KEEP = 0.5

@@ -478,10 +478,10 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
 
     The motion is deformed as it stands first. Where that result is not one a TD would
     keep (:func:`plausibility_faults`), and the character either stands in place with its
-    body in an obstacle on most of its frames
+    body in an obstacle (on more than ``STANCE_CONTACT_FRAC`` of its frames, 0 by default)
     (:func:`usdlattice.solve.stance.stance_shift`: the whole stance is moved once) or
-    travels into an obstacle at its trunk (:func:`usdlattice.solve.path.trunk_detour`: its
-    path bends around it), the method runs again with that edit, and the result with the
+    travels into an obstacle at its trunk or in its legs' way
+    (:func:`usdlattice.solve.path.trunk_detour`: its path bends around it), the method runs again with that edit, and the result with the
     fewer faults is kept (the one as it stands when even; among as many faults, the one
     that misses its bounds by less). Where the kept result held its hips within reach of
     planted feet (:func:`usdlattice.solve.ik.hip_hold`), the same edit runs once more with

@@ -5,7 +5,8 @@ lattice pushes the body out frame by frame, the plants move, the legs cannot fol
 the feet slide or the joints break. A person standing next to something that is in the
 way stands a little farther from it. Here, when the body of a character that does not
 travel (its pelvis ends less than ``DETOUR_TRAVEL`` from where it started) is within the
-clearance of an obstacle on more than ``STANCE_CONTACT_FRAC`` of the clip's frames, the
+clearance of an obstacle on more than ``STANCE_CONTACT_FRAC`` of the clip's frames (0: on
+any frame), the
 whole motion is moved by one constant offset in the ground plane: the one, among
 ``STANCE_DIRECTIONS`` directions and lengths in steps of ``1 / STANCE_STEPS`` of the
 deepest clearance missing, up to ``STANCE_REACH`` times that clearance, that leaves the
