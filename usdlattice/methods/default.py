@@ -183,14 +183,16 @@ KEEP_PLANTS = True
 DETOUR_SLIDE_FACTOR = 2.0
 #: The deformation lowers the hips no more than HIPS_CAP_FRAC of the height.
 HIPS_CAP = True
-#: An obstacle at the trunk of a travelling character: penetration left in it counts this
-#: many times among the faults.
+#: An obstacle a detour applies to (at the trunk, or with path.LEG_DETOUR in the legs'
+#: way, of a travelling character): penetration left in it counts this many times among
+#: the faults.
 TRUNK_PEN_FAULTS = 2
 #: A path detour that leaves deeper penetration (beyond its bound) than the best run so
 #: far is not kept.
 DETOUR_CLEARS = True
-#: Obstacles at a travelling character's trunk may shift its path sideways
-#: (solve/path.py): tried after the deformation as it stands, kept when more plausible.
+#: Obstacles at a travelling character's trunk or in its legs' way may shift its path
+#: sideways (solve/path.py): tried after the deformation as it stands, kept when more
+#: plausible.
 PATH_DETOUR = True
 #: Hips carried out of their planted legs' reach are held back (ik.hip_hold).
 HIP_HOLD = True
@@ -535,9 +537,10 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     if not (tries or res.hold.get("frames")):
         return res
     best, best_kw = res, {}
-    # an obstacle at the trunk of a travelling character: a run left in it counts its
-    # penetration twice (issue 14: step around, do not fold), a detour too (one whose
-    # plants took it back toward the source did not step around either)
+    # an obstacle a detour applies to (at the trunk or in the legs' way of a travelling
+    # character): a run left in it counts its penetration twice (issue 14: step around,
+    # do not fold), a detour too (one whose plants took it back toward the source did not
+    # step around either)
     trunk = bool(res.detour.get("eligible"))
     best_f = plausibility_faults(motion, res, obstacles, settings, trunk=trunk)
     faults = {"as_it_stands": int(best_f[0])}
@@ -594,7 +597,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     guard had to take back), then how far it misses them: the sum, over the bounds
     missed, of each measure over its bound (a 13 cm penetration weighs more than a 2 cm
     slide). The measures are the report's (:mod:`usdlattice.solve.measure`). With
-    ``trunk`` (an obstacle at the trunk of a travelling character), penetration over its
+    ``trunk`` (an obstacle a path detour applies to), penetration over its
     bound counts ``TRUNK_PEN_FAULTS`` times."""
     P, R = motion.positions, res.world[:, :, 3, :3]
     up = motion.up
@@ -763,8 +766,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
     detour_info = {}
     if detour is not None:
-        # an obstacle at the trunk of a travelling character: step around it (solve/path.py);
-        # "check" only records whether there is a detour to take
+        # an obstacle at the trunk or in the legs' way of a travelling character: step
+        # around it (solve/path.py); "check" only records whether there is a detour to take
         follow, _ = trunk_detour(P, motion.parents, in_body, up, centers, radii, rj, mg, secs,
                                  scale, float(v_src.max()), float(a_src.max()))
         detour_info = {"eligible": bool(np.any(follow)),
