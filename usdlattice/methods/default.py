@@ -721,6 +721,9 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                            timings=tm, body=skin, stance=stance_info)
     secs = motion.times / float(motion.tcps)
     v_src, a_src = frame_kinematics(P[:, in_body] if np.any(in_body) else P, secs)
+    # the source's fastest joint (m/s) and largest acceleration (m/s^2): the pace the
+    # detour, the re-plants, the guard and keep_plants keep
+    v_max, a_max = float(v_src.max()), float(a_src.max())
     w = temporal_weights(active, gap / scale, secs, np.maximum(mg - gap, 0.0) / scale,
                          v_src / scale, a_src / scale)
     windows = [_Window(fr, P, in_body, settings, up, ground, rj)
@@ -769,7 +772,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         # an obstacle at the trunk or in the legs' way of a travelling character: step
         # around it (solve/path.py); "check" only records whether there is a detour to take
         follow, _ = trunk_detour(P, motion.parents, in_body, up, centers, radii, rj, mg, secs,
-                                 scale, float(v_src.max()), float(a_src.max()))
+                                 scale, v_max, a_max)
         detour_info = {"eligible": bool(np.any(follow)),
                        "shift_m": float(np.linalg.norm(follow, axis=-1).max())}
         if detour != "apply":
@@ -790,7 +793,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     pool = WindowPool(windows, settings.jobs)
     best = None     # (deficit, iteration, world, Q, last_ik, held, held_hips) (KEEP_BEST)
     # plants whose offsets a foot could not carry across the gap between them (PLANT_JUMP)
-    jump = {"secs": secs, "jump_speed": float(v_src.max())} if PLANT_JUMP else {}
+    jump = {"secs": secs, "jump_speed": v_max} if PLANT_JUMP else {}
     with pool:
         for it in range(max_it + 1):
             t0 = time.perf_counter()
@@ -951,8 +954,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if depopped and chains and last_ik is not None:
             # the plants go back where the IK put them (the low-pass must not slide them),
             # blended in and out over as long as what the low-pass moved them needs
-            world = _replant(world, motion, chains, last_ik, secs, float(v_src.max()),
-                             float(a_src.max()))
+            world = _replant(world, motion, chains, last_ik, secs, v_max, a_max)
         cur = world[:, :, 3, :3]
         tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
     held_by = None
@@ -960,17 +962,16 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         # plausibility before clearance: no broken pose is the output (solve/guard.py)
         t0 = time.perf_counter()
         world, held_by = guard(motion.world, world, secs, motion.parents, motion.skel_world,
-                               limits, in_body, speed=float(v_src.max()),
-                               accel=float(a_src.max()), a_floor=K.ACCEL_FLOOR * scale,
+                               limits, in_body, speed=v_max,
+                               accel=a_max, a_floor=K.ACCEL_FLOOR * scale,
                                plants=(chains, plants) if chains else None)
         if REGUARD and held_by.frames.any() and chains and last_ik is not None:
             # the plants the guard moved the feet off: the leg IK once more, and the guard
             # on what that IK changes (toward the guarded pose)
-            ik_world = _replant(world, motion, chains, last_ik, secs, float(v_src.max()),
-                                float(a_src.max()))
+            ik_world = _replant(world, motion, chains, last_ik, secs, v_max, a_max)
             world, held2 = guard(motion.world, ik_world, secs, motion.parents,
-                                 motion.skel_world, limits, in_body, speed=float(v_src.max()),
-                                 accel=float(a_src.max()), a_floor=K.ACCEL_FLOOR * scale,
+                                 motion.skel_world, limits, in_body, speed=v_max,
+                                 accel=a_max, a_floor=K.ACCEL_FLOOR * scale,
                                  base=world, plants=(chains, plants))
             held_by.frames |= held2.frames
             for j, n in held2.joints.items():
@@ -990,8 +991,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                   plant, slide=K.GOOD_SLIDE * scale,
                                   broken=K.GUARD_SLIDE * scale *
                                   (DETOUR_SLIDE_FACTOR if detoured else 1.0),
-                                  speed=float(v_src.max()),
-                                  accel=float(a_src.max()), body=in_body,
+                                  speed=v_max, accel=a_max, body=in_body,
                                   a_floor=K.ACCEL_FLOOR * scale)
         if slid.any():
             if held_by is None:

@@ -86,6 +86,12 @@ def _accel(P, secs):
     return out
 
 
+def _accel_ref(P, secs, floor):
+    """The largest one-frame acceleration of a motion's joints ``P (F,J,3)``, at least
+    ``floor`` (m/s^2): what pops are judged against."""
+    return max(float(_accel(P, secs).max()), floor)
+
+
 def _speed(P, secs):
     """One-frame speed of each joint at each frame, ``(F,J)``: the larger of the speeds
     into and out of the frame (:func:`usdlattice.solve.timing.joint_kinematics`)."""
@@ -232,7 +238,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
         body = np.ones(J, bool)
     tl = np.radians(twist_limit_deg)
     Pb = W_src[:, body, 3, :3]
-    a_ref = max(float(_accel(Pb, secs).max()), a_floor)
+    a_ref = _accel_ref(Pb, secs, a_floor)
     bj = np.flatnonzero(body)
     n_kids = np.bincount(parents[parents >= 0], minlength=J)
     held = Held(frames=np.zeros(F, bool))
@@ -392,7 +398,7 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
         return W, none
     body = np.ones(W.shape[1], bool) if body is None or not np.any(body) else \
         np.asarray(body, bool)
-    a_ref = max(float(_accel(P0[:, body], secs).max()), a_floor)
+    a_ref = _accel_ref(P0[:, body], secs, a_floor)
     a_lim = max(pop_ratio * a_ref, float(_accel(W[:, body, 3, :3], secs).max()))
     rot, trans = local_offsets(W_src, W, parents, skel_world)
     mag = np.linalg.norm(W[:, :, 3, :3] - P0, axis=-1).max(axis=1)

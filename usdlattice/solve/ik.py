@@ -521,7 +521,7 @@ def _knee_axis(W_src, h, k, a):
     w = (u * u * (3 - 2 * u))[:, None]
     mix = w * _unit(loc) + (1 - w) * _unit(mean)
     ok = (np.linalg.norm(mix, axis=-1) > 0.5)[:, None]
-    return _unit(np.where(ok | (w >= 1.0), mix, mean))
+    return _unit(np.where(ok, mix, mean))
 
 
 def _align(t0, n0, t1, n1):

@@ -168,15 +168,15 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     R = radii[:, None, :] + r_j[None, :, None] + margin
     inside = (np.linalg.norm(d, axis=-1) < R) & (radii[:, None, :] > 0)
     tr_sel = np.isin(tj, np.flatnonzero(touch_set))
-    on_trunk = inside[:, tr_sel].any(axis=1)      # (F,S)
-    inside &= on_trunk[:, None, :]
+    met = inside[:, tr_sel].any(axis=1)      # (F,S): the obstacles the trunk (or legs) meet
+    inside &= met[:, None, :]
     if not inside.any():
         return shift, trunk
     need_h = np.sqrt(np.maximum(R * R - dz * dz, 0.0))               # horizontal distance
     a = np.einsum("ftsi,fi->fts", h, side)                           # across the heading
     b2 = np.maximum(np.sum(h * h, axis=-1) - a * a, 0.0)
-    # the side: the one the trunk is on, across the heading, from the obstacles it meets
-    # most deeply (left on a tie); every upper-body joint then goes that way
+    # the side: the one the trunk (or the legs) is on, across the heading, from the
+    # obstacles it meets most deeply (left on a tie); every joint it clears then goes that way
     depth = np.where(inside[:, tr_sel], R[:, tr_sel] - np.linalg.norm(d[:, tr_sel], axis=-1), 0.0)
     lean = np.sum(depth * a[:, tr_sel], axis=(1, 2))
     # one side per contact (a run of frames where the trunk meets an obstacle): a detour
