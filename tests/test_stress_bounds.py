@@ -292,7 +292,8 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
 
 def test_a_still_sphere_beside_a_standing_kick_moves_its_stance(tmp_path, monkeypatch):
     """``stress.py --seed 7``: a still sphere at the spinning kick's knee near the end of
-    the take. The body meets it on few frames, so the stance did not move: deformed, the
+    the take. The body meets it in five short spans, 28 % of the frames (under half), so
+    the stance did not move: deformed, the
     stance leg was taken back (19.4 cm left, a 2.6 cm slide). A still obstacle beside a
     standing character now moves the whole stance, once (``STANCE_CONTACT_FRAC`` 0), and
     the kick meets every bound."""
