@@ -178,6 +178,39 @@ def test_plant_slide_measures_drift_not_shift():
     assert plant_slide_max(d, plant) == 0.0
 
 
+def test_a_plant_turned_as_a_whole_is_no_slide():
+    """A path detour turns its plants with the path: the source's ankle rolling 4 cm
+    within its plant, turned by 20 degrees about the vertical as a whole, is no slide;
+    without the source to fit a turn to, it measures 2 sin(10 deg) x 4 cm = 1.4 cm. A
+    drift on top of the turn still counts, and so does a turn beyond the largest a detour
+    makes (DETOUR_TURN_MAX_DEG)."""
+    from usdlattice import constants as K
+    from usdlattice.qa.metrics import plant_slide
+
+    n = 12
+    S = np.zeros((n, 1, 3))
+    S[:, 0, 0] = np.linspace(0.0, 0.04, n)          # the ankle rolls 4 cm forward (x)
+    S[:, 0, 2] = 0.3
+    plant = np.ones((n, 1), bool)
+
+    def turned(deg):        # about y (up), around a pivot 1 m away, then moved 0.4 m
+        a = np.radians(deg)
+        R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        piv = np.array([1.0, 0.0, 0.0])
+        return (S - piv) @ R.T + piv + [0.0, 0.0, 0.4]
+
+    d = turned(20.0) - S
+    assert abs(plant_slide(d, plant).max() - 2 * np.sin(np.radians(10)) * 0.04) < 1e-9
+    assert plant_slide(d, plant, S, 1).max() < 1e-9
+    d2 = d.copy()
+    d2[n // 2:, 0, 2] += 0.03                        # then it drifts 3 cm
+    assert plant_slide(d2, plant, S, 1).max() > 0.02
+    big = K.DETOUR_TURN_MAX_DEG + 30.0
+    d3 = turned(big) - S
+    expect = 2 * np.sin(np.radians(30.0) / 2) * 0.04     # what the largest turn leaves
+    assert abs(plant_slide(d3, plant, S, 1).max() - expect) < 1e-6
+
+
 def plant_slide_max(d, plant):
     from usdlattice.qa.metrics import plant_slide
 

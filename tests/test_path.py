@@ -3,6 +3,7 @@ foot carrying a moved plant (usdlattice.solve.ik.swing_offsets), on synthetic mo
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from usdlattice.solve.ik import swing_offsets
 from usdlattice.solve.path import trunk_detour, trunk_joints
@@ -71,6 +72,58 @@ def test_ball_at_the_knees_on_the_path_is_walked_around(monkeypatch):
     monkeypatch.setattr(path, "LEG_DETOUR", False)
     (shift, _), _, _ = _detour(P, P[f, 5] + [0.02, 0, 0], r=0.15)
     assert not np.any(shift)
+
+
+def _heading_change(P, shift):
+    """The detoured path's largest turn from the source's heading (degrees)."""
+    v = np.gradient(P[:, 0], SECS, axis=0)
+    w = v + np.gradient(shift, SECS, axis=0)
+    return float(np.degrees(np.arctan2(np.abs(np.cross(v, w)[:, 1]),
+                                       np.einsum("fi,fi->f", v, w))).max())
+
+
+def test_a_detour_turns_no_faster_than_a_walk_does(monkeypatch):
+    """A ball on the chest in a walk at 1.2 m/s: with DETOUR_HEADING_RAMP (off by default:
+    README, Methods item 12) the detour's fades last long enough that the path turns by
+    at most DETOUR_TURN_MAX_DEG off the heading. With the fades set by the performer's
+    speed and acceleration alone (the default) the same detour goes sideways at over 30
+    degrees."""
+    from usdlattice import constants as K
+    from usdlattice.solve import path
+    P = _walk()
+    c = P[45, 2] + [0.03, 0, 0]
+    monkeypatch.setattr(path, "DETOUR_HEADING_RAMP", True)
+    (shift, _), _, _ = _detour(P, c)
+    assert np.abs(shift[:, 0]).max() > 0.25
+    assert _heading_change(P, shift) <= K.DETOUR_TURN_MAX_DEG + 0.5
+    monkeypatch.setattr(path, "DETOUR_HEADING_RAMP", False)
+    (short, _), _, _ = _detour(P, c)
+    assert np.abs(short[:, 0]).max() == pytest.approx(np.abs(shift[:, 0]).max())
+    assert _heading_change(P, short) > 30.0
+
+
+def test_the_body_turns_with_the_path(monkeypatch):
+    """detour_turn: the angle from the source's heading to the detoured path's, about
+    the up axis (counter-clockwise positive), zero without a shift."""
+    from usdlattice.solve import path
+    from usdlattice.solve.path import detour_turn, turn_matrices
+    monkeypatch.setattr(path, "DETOUR_HEADING_RAMP", True)     # a turn within the cap
+    P = _walk()
+    (shift, _), _, _ = _detour(P, P[45, 2] + [0.03, 0, 0])
+    body = np.ones(len(PARENTS), bool)
+    ang = detour_turn(P, PARENTS, body, 1, shift, SECS)
+    assert np.degrees(np.abs(ang).max()) > 10.0
+    # the turn is the path's own: tan(angle) = sideways speed / walking speed (1.2 m/s)
+    side = np.gradient(shift[:, 0], SECS)
+    f = int(np.argmax(np.abs(ang)))
+    assert np.tan(np.abs(ang[f])) == pytest.approx(np.abs(side).max() / 1.2, rel=0.15)
+    # walking +z, moving toward -x first: the heading turns toward -x, then back
+    R = turn_matrices(ang, 1)
+    fwd = R @ np.array([0.0, 0.0, 1.0])
+    first = int(np.argmax(np.abs(ang[:45])))
+    assert fwd[first, 0] < -0.15 and ang[first] < 0
+    assert np.allclose(np.linalg.norm(fwd, axis=-1), 1.0)
+    assert not np.any(detour_turn(P, PARENTS, body, 1, np.zeros_like(shift), SECS))
 
 
 def test_standing_character_and_far_obstacle_get_no_detour():

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import stress
@@ -128,9 +129,68 @@ def test_a_walk_into_a_ball_steps_around_it_rather_than_ducking(tmp_path):
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert row["pen_after_cm"] <= 1.0
     assert row["hips_drop_cm"] <= 10.0, row["hips_drop_cm"]
-    assert any(n.startswith("the path bends around") for n in sk["notes"])
+    note = [n for n in sk["notes"] if n.startswith("the path bends around")]
+    assert note
     never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
     assert not never, never
+    # the swing feet go with the body, not beyond it: before CARRY_EXCESS a swing foot was
+    # carried a plant's whole offset on top of the body's shift, 22 cm beyond the hips
+    _assert_feet_go_with_the_hips(tmp_path)
+
+
+def test_swing_feet_are_not_flung_beyond_a_detour(tmp_path, monkeypatch):
+    """With CARRY_EXCESS off, the Blender walk's detour round its ball carries a swing foot
+    a plant's whole offset on top of the body's own shift: over 15 cm beyond the hips."""
+    from usdlattice.methods import default as D
+    monkeypatch.setattr(D, "CARRY_EXCESS", False)
+    sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
+    assert any(n.startswith("the path bends around") for n in sk["notes"])
+    with pytest.raises(AssertionError, match="beyond the hips"):
+        _assert_feet_go_with_the_hips(tmp_path, limit=0.15)
+
+
+def test_a_turned_detour_turns_the_body_no_more_than_a_walk(tmp_path, monkeypatch):
+    """With path.DETOUR_TURN and DETOUR_HEADING_RAMP (both off by default: README, Methods
+    item 12), the Blender walk's detour round its ball turns the body with the path by
+    10-25 degrees and its plants as whole plants: cleared, no foot sliding over 1 cm
+    (a plant turned as a whole is no slide), the feet with the hips."""
+    from usdlattice import constants as K
+    from usdlattice.solve import path
+    monkeypatch.setattr(path, "DETOUR_TURN", True)
+    monkeypatch.setattr(path, "DETOUR_HEADING_RAMP", True)
+    sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
+    note = [n for n in sk["notes"] if n.startswith("the path bends around")]
+    assert note and row["pen_after_cm"] <= 1.0 and row["slip_cm"] <= 1.0, row
+    turn = float(note[0].split("turning by up to ")[1].split(" degrees")[0])
+    assert 10.0 <= turn <= K.DETOUR_TURN_MAX_DEG
+    _assert_feet_go_with_the_hips(tmp_path)
+
+
+def _assert_feet_go_with_the_hips(tmp_path, limit=0.05):
+    P, R, m = _source_and_result(tmp_path)
+    from usdlattice.solve.body import joint_classes
+    from usdlattice.solve.path import hips_joint
+    _, in_body = joint_classes(P, m.parents)
+    h = hips_joint(m.parents, in_body)
+    D = R - P
+    D[..., m.up] = 0.0
+    feet = [j for j, n in enumerate(m.joints) if n.split("/")[-1].startswith(("Foot", "Toes"))]
+    assert len(feet) == 4
+    over = np.linalg.norm(D[:, feet], axis=-1).max() - np.linalg.norm(D[:, h], axis=-1).max()
+    assert over < limit, f"a foot goes {over * 100:.1f} cm beyond the hips"
+
+
+def _source_and_result(tmp_path):
+    """Source and result joint positions (F,J,3) of the case _case ran, and the source
+    motion."""
+    from usdlattice.qa.evaluate import _load
+    from usdlattice.usd import read
+    s_stage, s_info, s_sel = _load(str(tmp_path / "case.usda"))
+    sd = read.read_skeleton(s_stage, s_info, *s_sel[0])
+    r_stage, r_info, _ = _load(str(tmp_path / "case" / "case.deformed.usda"))
+    rd = read.read_skeleton(r_stage, r_info, r_stage.GetPrimAtPath(sd.motion.skeleton),
+                            r_stage.GetPrimAtPath(sd.anim.path)).motion
+    return sd.motion.positions, rd.positions, sd.motion
 
 
 def test_held_hips_keep_a_stance_foot_planted(tmp_path, monkeypatch):

@@ -148,6 +148,10 @@ DEPOP_SIGMAS_S = (0.03, 0.06, 0.12, 0.25)
 DETOUR_TRAVEL = 0.5
 DETOUR_HEADING_S = 0.25
 DETOUR_MIN_S = 0.5
+#: A detour's fades are long enough that its path turns by at most this many degrees from
+#: the source's heading (a person steps around at a walk, not sideways at a run), up to
+#: RAMP_MAX_S; the body's facing turns with the path (solve/path.py detour_turn).
+DETOUR_TURN_MAX_DEG = 25.0
 #: A detour is kept only if the moved upper body goes at most this share as deep into
 #: the obstacles (summed over frames) as the source did.
 DETOUR_KEEP = 0.5

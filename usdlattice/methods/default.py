@@ -84,7 +84,8 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
                                    min_sphere_gap, rigid_bones, sphere_gaps)
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.guard import Held, guard, keep_plants
-from usdlattice.solve.path import hips_drop, hips_joint, trunk_detour
+from usdlattice.solve import path as solve_path
+from usdlattice.solve.path import detour_turn, hips_drop, hips_joint, trunk_detour, turn_matrices
 from usdlattice.solve.stance import stance_shift
 from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, plant_offsets, subtree,
                                  swing_offsets)
@@ -167,6 +168,10 @@ DEPOP_IN_LOOP = True
 DEPOP_IK = True
 #: The swing foot carries a moved plant's offset to the next plant (ik.swing_offsets).
 SWING_CARRY = True
+#: What the swing foot carries is only what the plants' offsets add to the whole body's
+#: move (on a path detour the whole body, swing feet too, moves with the path: carrying
+#: the whole offset on top flung the swing foot 30 cm beyond both plants).
+CARRY_EXCESS = True
 #: The final re-plant carries each plant's error across the swings around it instead of
 #: pulling the foot in over the blends (which popped at toe-off).
 REPLANT_CARRY = True
@@ -187,6 +192,8 @@ HIPS_CAP = True
 #: way, of a travelling character): penetration left in it counts this many times among
 #: the faults.
 TRUNK_PEN_FAULTS = 2
+#: ... and weighs that many times in how far the bounds are missed (_pick's tie-break).
+TRUNK_PEN_WEIGHT = False
 #: A path detour that leaves deeper penetration (beyond its bound) than the best run so
 #: far is not kept.
 DETOUR_CLEARS = True
@@ -605,7 +612,9 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     scale = length_scale(P[:, body], up, res.ground)
     secs = motion.times / float(motion.tcps)
     _, plant = foot_plants(P, up, res.ground, secs, res.in_body)
-    slide = plant_slide(R - P, plant)
+    # a plant turned as a whole is no slide where the path turned it (path.DETOUR_TURN)
+    turned = bool(res.detour.get("turn_deg"))
+    slide = plant_slide(R - P, plant, P if turned else None, up if turned else None)
     idle = idle_frames(P, res.bones, obstacles, settings.body_radius, scale)
     disp = np.linalg.norm(R - P, axis=-1)[idle][:, body]
     accel = acceleration_ratio(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
@@ -629,7 +638,12 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     faults = len(missed) + int(hips > 1.0) * (HIPS_FAULTS - 1) + \
         int(trunk and ratios[0] > 1.0) * (TRUNK_PEN_FAULTS - 1) + \
         int(res.guard.get("frames", 0) > 0)
-    return faults, float(sum(missed))
+    depth = float(sum(missed))
+    if TRUNK_PEN_WEIGHT and trunk and ratios[0] > 1.0:
+        # and by as much again in how far the bounds are missed: a detour's fades that
+        # move far frames (idle) never lose to walking into what it steps around
+        depth += (TRUNK_PEN_FAULTS - 1) * ratios[0]
+    return faults, depth
 
 
 def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, progress=None,
@@ -768,6 +782,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
     detour_info = {}
+    turn = pivot = None         # the detour's turn of the body (F,3,3) about the pelvis
     if detour is not None:
         # an obstacle at the trunk or in the legs' way of a travelling character: step
         # around it (solve/path.py); "check" only records whether there is a detour to take
@@ -778,11 +793,22 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if detour != "apply":
             follow = np.zeros((F, 3))
         elif np.any(follow):
+            if solve_path.DETOUR_TURN:
+                # the body turns with the path, about the pelvis (solve/path.py)
+                ang = detour_turn(P, motion.parents, in_body, up, follow, secs)
+                if np.any(ang):
+                    turn = turn_matrices(ang, up)
+                    pivot = P[:, hips_j].copy()
+                    detour_info["turn_deg"] = float(np.degrees(np.abs(ang).max()))
+            turned = "" if turn is None else \
+                f", turning by up to {detour_info['turn_deg']:.0f} degrees,"
             notes.append(f"the path bends around the obstacles on it by up to "
-                         f"{detour_info['shift_m'] * 100:.1f} cm, and this gave a more "
+                         f"{detour_info['shift_m'] * 100:.1f} cm{turned} and this gave a more "
                          "plausible result than deforming the body (the detour starts and "
                          "ends farther from them)")
             world = motion.world.copy()
+            if turn is not None:
+                world = _turn_world(world, turn, pivot)
             world[:, :, 3, :3] += follow[:, None, :]
             cur = world[:, :, 3, :3]
     held = np.zeros(F)          # how far the joint limits hold each frame back (m)
@@ -845,6 +871,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                     else:
                         n = n / nn
                     delta = (GAIN if it > 0 else 1.0) * sub_depth[f_local, b, s] * n
+                    if turn is not None:    # the lattice is the source's: turn it back
+                        delta = turn[f].T @ delta
                     # rest-space points whose cells are moved: the closest point and the bone's joints
                     As, Bs = P[f, a_j], P[f, b_j]
                     xs = As + par * (Bs - As)
@@ -868,6 +896,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                 wj = w[fr][:, None] * near[fr][:, body_pts]
                 disp[fr[:, None], body_pts[None, :]] = wj[:, :, None] * (D - P[fr][:, body_pts])
             Q = P + smooth_in_time(disp, secs)
+            if turn is not None:
+                Q[:, body_pts] = _turn_points(Q[:, body_pts], turn, pivot)
             if np.any(follow):
                 Q[:, body_pts] += follow[:, None, :]
             if HIPS_CAP and in_body[hips_j]:
@@ -896,7 +926,16 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                          short, cap=push_cap,
                                          min_shift=K.PLANT_SHIFT_MIN * scale, **jump)
 
-                offs = offsets_for(world, Q - P)
+                push0, spin, sweep = Q - P, None, None
+                if turn is not None:    # each plant turns and moves with the path as a whole
+                    push0, spin, sweep = _plant_turn(push0, P, chains, plants, beta, turn,
+                                                     pivot, follow)
+
+                def turned(o):          # a moved plant also turns about its middle frame
+                    return o if sweep is None else o + np.where(
+                        np.any(o != 0, axis=2, keepdims=True), sweep, 0.0)
+
+                offs = turned(offsets_for(world, push0))
                 if hold:
                     # hips carried out of their planted legs' reach come back (the body
                     # above them bends instead): refit once more, and the plants again
@@ -905,7 +944,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                         dh = smooth_in_time(dh[:, None, :], secs)[:, 0, :]
                         nh = np.linalg.norm(dh, axis=-1)
                         held_hips = np.maximum(held_hips, nh)
-                        push = Q - P        # the plants take the obstacles' push alone
+                        push = push0        # the plants take the obstacles' push alone
                         # only the held frames are refit (and limited, with the limits'
                         # low-pass reach around them)
                         fh = nh > 0.0   # the low-pass is exactly zero beyond 3 sigma
@@ -915,7 +954,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                           animated)
                         if LIMITS:
                             world = _limit(limits, world, fh, secs)
-                        offs = offsets_for(world, push)
+                        offs = turned(offsets_for(world, push))
                 # the hips follow a plant that their legs cannot reach: next
                 # iteration, the body moves by part of what the plant lacks
                 s = short.sum(axis=1)
@@ -927,9 +966,22 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                 # frames the deformation leaves alone keep their feet, unless their
                 # plant moves as a whole
                 moved = np.any(Q != P, axis=(1, 2))[:, None] | np.any(offs != 0, axis=2)
-                carry = swing_offsets(offs, plants, secs) if SWING_CARRY else None
+                carry = None
+                if SWING_CARRY:
+                    exc = offs
+                    if CARRY_EXCESS and np.any(follow):
+                        # the whole body's move (the path's detour and turn, the hips
+                        # following their plants) is the swing foot's already: only the
+                        # rest of each moved plant's offset is carried
+                        ank = [a for (_, _, a) in chains]
+                        Pa = P[:, ank]
+                        mv = (Pa if turn is None else _turn_points(Pa, turn, pivot)) - Pa
+                        mv = mv + follow[:, None, :]
+                        mv[..., up] = 0.0
+                        exc = np.where(np.any(offs != 0, axis=2, keepdims=True), offs - mv, 0.0)
+                    carry = swing_offsets(exc, plants, secs)
                 world = foot_ik(world, motion.world, motion.parents, chains, beta * moved, offs,
-                                carry=carry)
+                                carry=carry, spin=spin)
                 last_ik = (beta * moved, offs)  # the swing feet carry theirs already
             tm["feet"] += time.perf_counter() - t0
             if DEPOP and DEPOP_IN_LOOP:
@@ -938,7 +990,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                 world, _ = smooth_pops(motion.world, world, secs, motion.parents,
                                        motion.skel_world, in_body, a_floor=K.ACCEL_FLOOR * scale)
                 if chains and DEPOP_IK:
-                    world = foot_ik(world, motion.world, motion.parents, chains, *last_ik)
+                    world = foot_ik(world, motion.world, motion.parents, chains, *last_ik,
+                                    spin=spin)
                 tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
             cur = world[:, :, 3, :3]
             if progress is not None:
@@ -954,7 +1007,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if depopped and chains and last_ik is not None:
             # the plants go back where the IK put them (the low-pass must not slide them),
             # blended in and out over as long as what the low-pass moved them needs
-            world = _replant(world, motion, chains, last_ik, secs, v_max, a_max)
+            world = _replant(world, motion, chains, last_ik, secs, v_max, a_max, spin)
         cur = world[:, :, 3, :3]
         tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
     held_by = None
@@ -968,7 +1021,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if REGUARD and held_by.frames.any() and chains and last_ik is not None:
             # the plants the guard moved the feet off: the leg IK once more, and the guard
             # on what that IK changes (toward the guarded pose)
-            ik_world = _replant(world, motion, chains, last_ik, secs, v_max, a_max)
+            ik_world = _replant(world, motion, chains, last_ik, secs, v_max, a_max, spin)
             world, held2 = guard(motion.world, ik_world, secs, motion.parents,
                                  motion.skel_world, limits, in_body, speed=v_max,
                                  accel=a_max, a_floor=K.ACCEL_FLOOR * scale,
@@ -992,7 +1045,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                   broken=K.GUARD_SLIDE * scale *
                                   (DETOUR_SLIDE_FACTOR if detoured else 1.0),
                                   speed=v_max, accel=a_max, body=in_body,
-                                  a_floor=K.ACCEL_FLOOR * scale)
+                                  a_floor=K.ACCEL_FLOOR * scale,
+                                  up=None if turn is None else up)
         if slid.any():
             if held_by is None:
                 held_by = Held(frames=np.zeros(F, bool))
@@ -1149,7 +1203,7 @@ def _limit(limits, world, moved, secs):
     return out
 
 
-def _replant(world, motion, chains, last_ik, secs, speed, accel):
+def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None):
     """The leg IK once more on the plants of the last iteration, each plant's blend as
     long as carrying the foot's distance from its plant needs at the performer's pace
     (:func:`usdlattice.solve.timing.ramp_seconds`; at least ``PLANT_BLEND_S``)."""
@@ -1170,7 +1224,7 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel):
                 beta2[fr[up], c] = b[up]
                 offs2[fr[up], c] = offs[edge, c]
     if not REPLANT_CARRY:
-        return foot_ik(world, motion.world, motion.parents, chains, beta2, offs2)
+        return foot_ik(world, motion.world, motion.parents, chains, beta2, offs2, spin=spin)
     # the ankle: exactly on its plant on planted frames; between plants, where the pose put
     # it plus the plant errors at both ends, carried across the whole swing (a smoothstep),
     # so the foot does not jump to its plant over a short blend. The foot's orientation
@@ -1195,7 +1249,77 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel):
             fr, b = _ramp(secs, edge, step, fade)
             carry[fr, c] = b[:, None] * err[edge]
     return foot_ik(world, motion.world, motion.parents, chains, full.astype(float), offs,
-                   carry=carry, turn=beta2)
+                   carry=carry, turn=beta2, spin=spin)
+
+
+def _turn_points(X, turn, pivot):
+    """Points ``X`` (F,N,3) turned by ``turn`` (F,3,3) about ``pivot`` (F,3), per frame."""
+    return pivot[:, None, :] + np.einsum("fij,fnj->fni", turn, X - pivot[:, None, :])
+
+
+def _turn_world(world, turn, pivot):
+    """World matrices (F,J,4,4), row-vector, turned by ``turn`` about ``pivot`` per frame."""
+    out = world.copy()
+    out[..., :3, :3] = np.einsum("fjik,flk->fjil", world[..., :3, :3], turn)
+    out[..., 3, :3] = _turn_points(world[..., 3, :3], turn, pivot)
+    return out
+
+
+def _plant_turn(push, P, chains, plants, beta, turn, pivot, follow):
+    """Each plant moved and turned with a detour as a whole: the path's turn and shift at
+    the plant's middle frame, applied to its ankle on all its frames (on top of what the
+    deformation pushes the ankle by, turned with it), and that turn for the foot. The push
+    is the transform's at the middle frame on all the plant's frames
+    (:func:`usdlattice.solve.ik.plant_offsets` takes one offset per plant); ``sweep`` is
+    what the turn adds to it on the others, as the ankle lifts about the planted toes.
+
+    Parameters
+    ----------
+    push : (F,J,3) float
+        Targets minus the source (the turn and the shift included), modified copy returned.
+    P : (F,J,3) float
+    chains : list of (hip, knee, ankle)
+    plants : (F,C) bool
+    beta : (F,C) float
+        The IK blends: their frames outside plants take the nearest plant's turn.
+    turn : (F,3,3) float
+    pivot, follow : (F,3) float
+
+    Returns
+    -------
+    push : (F,J,3) float
+    spin : (F,C,3,3) float
+        Each plant's turn of its foot (identity off the plants and their blends).
+    sweep : (F,C,3) float
+        Zero off the plants.
+    """
+    F = len(P)
+    push = push.copy()
+    spin = np.broadcast_to(np.eye(3), (F, len(chains), 3, 3)).copy()
+    sweep = np.zeros((F, len(chains), 3))
+    for c, (_, _, a) in enumerate(chains):
+        idx = np.flatnonzero(plants[:, c])
+        if idx.size == 0:
+            continue
+        Qa = P[:, a] + push[:, a]
+        # the deformation's own push of the ankle, in the source's frame
+        d = np.einsum("fji,fj->fi", turn, Qa - follow - pivot) + pivot - P[:, a]
+        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
+            m = run[len(run) // 2]
+            X = P[run, a] + d[run] - pivot[m]
+            rigid = pivot[m] + X @ turn[m].T + follow[m] - P[run, a]
+            i = int(np.argmin(np.abs(run - m)))
+            push[run, a] = rigid[i]
+            sweep[run, c] = rigid - rigid[i]
+            spin[run, c] = turn[m]
+        blend = np.flatnonzero((beta[:, c] > 0) & ~plants[:, c])
+        if blend.size:
+            pos = np.clip(np.searchsorted(idx, blend), 0, len(idx) - 1)
+            prev = idx[np.clip(pos - 1, 0, len(idx) - 1)]
+            nxt = idx[pos]
+            pick = np.where(np.abs(prev - blend) < np.abs(nxt - blend), prev, nxt)
+            spin[blend, c] = spin[pick, c]
+    return push, spin, sweep
 
 
 def _blend_plants(pl: np.ndarray, secs: np.ndarray) -> np.ndarray:

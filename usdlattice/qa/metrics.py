@@ -53,7 +53,7 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     feet, plant = foot_plants(src_P, up, ground, secs, in_body)
     dvec = res_P - src_P
     disp = np.linalg.norm(dvec, axis=-1)
-    slide = plant_slide(dvec, plant)
+    slide = plant_slide(dvec, plant, src_P, up)
     out["foot_slip_m"] = {"max": float(slide.max()) if slide.size else 0.0,
                           "mean": float(slide.mean()) if slide.size else 0.0,
                           "planted_samples": int(plant.sum())}

@@ -348,7 +348,7 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
                 skel_world: np.ndarray, plant: np.ndarray, *, slide: float, broken: float,
                 speed: float = 0.0, accel: float = 0.0, rounds: int = K.KEEP_PLANT_ROUNDS,
                 body: np.ndarray | None = None, a_floor: float = K.ACCEL_FLOOR,
-                pop_ratio: float = K.GUARD_POP_RATIO):
+                pop_ratio: float = K.GUARD_POP_RATIO, up: int | None = None):
     """The result scaled back toward its source wherever a planted foot slides.
 
     A foot that slides more than ``broken`` within one of the source's plants is a motion
@@ -382,6 +382,9 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
         As the guard's: a fade whose one-frame acceleration exceeds ``pop_ratio`` times
         the source's largest (at least ``a_floor``, m/s^2), and the result's own, is
         lengthened (doubled, up to ``KEEP_PLANT_FADE_GROWTH`` times).
+    up : int, optional
+        With it, a plant turned as a whole about the vertical does not slide
+        (:func:`usdlattice.solve.measure.plant_slide`).
 
     Returns
     -------
@@ -394,7 +397,7 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     none = np.zeros(F, bool)
     P0 = W_src[:, :, 3, :3]
     if F < 2 or not plant.any() or \
-            not any(s > broken for _, s in plant_spreads(W[:, :, 3, :3] - P0, plant)):
+            not any(s > broken for _, s in plant_spreads(W[:, :, 3, :3] - P0, plant, P0, up)):
         return W, none
     body = np.ones(W.shape[1], bool) if body is None or not np.any(body) else \
         np.asarray(body, bool)
@@ -413,7 +416,7 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     # until the fades slide no other plant (each round takes at least one more plant
     # all the way back, so this ends; with every plant back, nothing slides)
     for rnd in range(rounds + n_runs):
-        bad = [(run, s) for run, s in plant_spreads(out[:, :, 3, :3] - P0, plant)
+        bad = [(run, s) for run, s in plant_spreads(out[:, :, 3, :3] - P0, plant, P0, up)
                if s > broken]
         if not bad:
             break

@@ -545,7 +545,7 @@ def _align(t0, n0, t1, n1):
 
 def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta: np.ndarray,
             offsets: np.ndarray | None = None, limits=None, carry: np.ndarray | None = None,
-            turn: np.ndarray | None = None):
+            turn: np.ndarray | None = None, spin: np.ndarray | None = None):
     """Pull ankles (and the feet below them) back to the source on planted frames.
 
     Parameters
@@ -568,6 +568,9 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
     turn : (F,C) float, optional
         Blend of the foot's world orientation back to the source's (default ``beta``);
         frames where it is positive are solved even where ``beta`` is 0.
+    spin : (F,C,3,3) float, optional
+        A turn (column-vector rotation, ``x' = R x``) of the source's foot orientation the
+        ankle blends to instead: a plant turned with a path detour, as a whole.
 
     Returns
     -------
@@ -627,6 +630,8 @@ def foot_ik(W: np.ndarray, W_src: np.ndarray, parents: np.ndarray, chains, beta:
         # ankle: blend the world orientation back to the source
         A_cur = np.swapaxes(Ws[:, a, :3, :3], -1, -2)
         A_src = np.swapaxes(W_src[sel, a, :3, :3], -1, -2)
+        if spin is not None:
+            A_src = spin[sel, c] @ A_src
         R3 = polar(A_src @ np.linalg.inv(A_cur))
         R3 = scale_rotation(R3, tb[sel])
         rotate_subtree(Ws, subtree(parents, a), R3, Ws[:, a, 3, :3].copy())

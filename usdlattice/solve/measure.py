@@ -26,45 +26,78 @@ def idle_frames(P: np.ndarray, bones, obstacles, body_radius, scale: float) -> n
     return distance_to_obstacles(P, bones, obstacles, body_radius) > K.IDLE_DISTANCE * scale
 
 
-def plant_slide(dvec: np.ndarray, plant: np.ndarray) -> np.ndarray:
+def plant_slide(dvec: np.ndarray, plant: np.ndarray, src: np.ndarray | None = None,
+                up: int | None = None) -> np.ndarray:
     """How far each planted foot slides within its plant.
 
     For every run of consecutive planted frames of a joint, the largest distance
     between the joint's displacements (result minus source) at two frames of the
     run: zero when the plant is kept or moved as a whole, the length of the drift
-    when the foot slides.
+    when the foot slides. With ``src`` and ``up``, a plant may also turn as a whole about
+    the vertical (a path detour turns its plants with the path): the displacements are
+    taken from the source turned by the one rotation about ``up`` (at most
+    ``DETOUR_TURN_MAX_DEG``) that best fits the run, where that leaves less.
 
     Parameters
     ----------
     dvec : (F,J,3) float
         Displacement of every joint from the source.
     plant : (F,J) bool
+    src : (F,J,3) float, optional
+        Source joint positions.
+    up : int, optional
 
     Returns
     -------
     (n,) float
         One value per planted sample (the slide of its run).
     """
-    out = [np.full(len(run), spread) for run, spread in plant_spreads(dvec, plant)]
+    out = [np.full(len(run), spread) for run, spread in plant_spreads(dvec, plant, src, up)]
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def plant_spreads(dvec: np.ndarray, plant: np.ndarray) -> list:
+def _spread(d: np.ndarray) -> float:
+    """Largest distance between two rows of ``d`` (n,3), ``SPREAD_ROWS`` rows at a time."""
+    if len(d) < 2:
+        return 0.0
+    return max(float(np.linalg.norm(d[i:i + SPREAD_ROWS, None, :] - d[None, :, :], axis=-1).max())
+               for i in range(0, len(d), SPREAD_ROWS))
+
+
+def _turned_spread(S: np.ndarray, d: np.ndarray, up: int) -> float:
+    """:func:`_spread` of a run's displacements ``d`` (n,3) from its source ``S`` (n,3)
+    turned about ``up`` by the rotation (within ``DETOUR_TURN_MAX_DEG``) that best fits
+    the result ``S + d`` in the ground plane (least squares)."""
+    i, k = (up + 1) % 3, (up + 2) % 3
+    R = S + d
+    a = S[:, [i, k]] - S[:, [i, k]].mean(axis=0)
+    b = R[:, [i, k]] - R[:, [i, k]].mean(axis=0)
+    th = float(np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b)))
+    lim = np.radians(K.DETOUR_TURN_MAX_DEG)
+    th = float(np.clip(th, -lim, lim))
+    c, s_ = np.cos(th), np.sin(th)
+    T = S.copy()
+    T[:, i] = c * S[:, i] - s_ * S[:, k]
+    T[:, k] = s_ * S[:, i] + c * S[:, k]
+    return _spread(R - T)
+
+
+def plant_spreads(dvec: np.ndarray, plant: np.ndarray, src: np.ndarray | None = None,
+                  up: int | None = None) -> list:
     """``(frames, spread)`` of every run of consecutive planted frames of every joint,
     joint by joint: the largest distance between the joint's displacements ``dvec``
-    (F,J,3) at two frames of the run (0 for a one-frame run); :func:`plant_slide`'s
-    runs."""
+    (F,J,3) at two frames of the run (0 for a one-frame run), or with ``src`` and ``up``
+    the smaller of that and the same from the source turned as a whole
+    (:func:`plant_slide`); :func:`plant_slide`'s runs."""
     out = []
     for j in np.flatnonzero(plant.any(axis=0)):
         idx = np.flatnonzero(plant[:, j])
         for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
-            d = dvec[run, j]
             # all pairs, SPREAD_ROWS rows at a time (a standing foot's plant can span the
             # whole take: its n x n distances at once would grow with the take squared)
-            spread = max((float(np.linalg.norm(d[i:i + SPREAD_ROWS, None, :] - d[None, :, :],
-                                               axis=-1).max())
-                          for i in range(0, len(run), SPREAD_ROWS)), default=0.0) \
-                if len(run) > 1 else 0.0
+            spread = _spread(dvec[run, j])
+            if src is not None and up is not None and spread > 0.0 and len(run) > 2:
+                spread = min(spread, _turned_spread(src[run, j], dvec[run, j], up))
             out.append((run, spread))
     return out
 

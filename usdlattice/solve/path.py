@@ -28,6 +28,12 @@ from .timing import ramp_seconds
 #: An obstacle the legs of a travelling character meet bends its path too (issue 14: a
 #: ball at the knee on the path is stepped around; deformed, the planted leg stays in it).
 LEG_DETOUR = True
+#: A detour's fades last long enough that the path turns by at most
+#: ``DETOUR_TURN_MAX_DEG`` from the source's heading (before, a 47 cm detour on a walk
+#: at 1.3 m/s went sideways at up to 46 degrees off the heading: a sidestep at a run).
+DETOUR_HEADING_RAMP = False
+#: The body turns with the path (:func:`detour_turn`), its plants as whole plants.
+DETOUR_TURN = False
 
 
 def hips_joint(parents: np.ndarray, in_body: np.ndarray) -> int:
@@ -191,8 +197,15 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     need = np.where(inside, s_abs, 0.0).reshape(F, -1).max(axis=1)
     amount = np.zeros(F)
     signed = np.zeros(F)
+    # the pace across the heading: a smoothstep of length T carrying n has a largest slope
+    # of 1.5 n / T, which must stay within tan(DETOUR_TURN_MAX_DEG) of the travel speed
+    v_travel = float(np.median(np.linalg.norm(head, axis=-1)))
+    turn_rate = np.tan(np.radians(K.DETOUR_TURN_MAX_DEG)) * v_travel
     for f in np.flatnonzero(need > 0):
-        T = min(max(ramp_seconds(float(need[f]), speed, accel), K.DETOUR_MIN_S), K.RAMP_MAX_S)
+        T = max(ramp_seconds(float(need[f]), speed, accel), K.DETOUR_MIN_S)
+        if DETOUR_HEADING_RAMP and turn_rate > 0:
+            T = max(T, 1.5 * float(need[f]) / turn_rate)
+        T = min(T, K.RAMP_MAX_S)
         u = np.clip(1.0 - np.abs(secs - secs[f]) / max(T, 1e-9), 0.0, 1.0)
         w = need[f] * u * u * (3 - 2 * u)
         better = w > amount
@@ -210,4 +223,63 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     return shift, trunk
 
 
-__all__ = ["trunk_detour", "trunk_joints", "hips_joint"]
+def detour_turn(P, parents, in_body, up, shift, secs) -> np.ndarray:
+    """How far the body turns with a bent path: the angle, about ``up``, from the
+    source's heading to the detoured path's (the pelvis' smoothed horizontal velocity,
+    without and with the shift's), per frame; faded out where the pelvis nearly stops,
+    and within ``DETOUR_TURN_MAX_DEG``.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+        Source joint positions (m).
+    parents : (J,) int
+    in_body : (J,) bool
+    up : int
+    shift : (F,3) float
+        The detour (:func:`trunk_detour`), zero along ``up``.
+    secs : (F,) float
+
+    Returns
+    -------
+    (F,) float
+        Radians, counter-clockwise about ``up`` (right-handed); zeros without a shift.
+    """
+    F = len(P)
+    if F < 3 or not np.any(shift):
+        return np.zeros(F)
+    hips = hips_joint(parents, np.asarray(in_body, bool))
+    flat = P[:, hips].copy()
+    flat[:, up] = 0.0
+    k = max(int(round(K.DETOUR_HEADING_S / max(float(np.median(np.diff(secs))), 1e-9))), 1)
+
+    def smoothed(x):
+        return np.array([x[max(f - k, 0):f + k + 1].mean(axis=0) for f in range(F)])
+
+    v = smoothed(np.gradient(flat, secs, axis=0))
+    w = v + smoothed(np.gradient(shift, secs, axis=0))
+    upv = np.eye(3)[up]
+    ang = np.arctan2(np.cross(v, w) @ upv, np.einsum("fi,fi->f", v, w))
+    # where the pelvis nearly stops the heading means nothing: fade the turn out
+    sp = np.linalg.norm(v, axis=-1)
+    ref = float(np.median(sp))
+    fade = np.clip(sp / max(0.5 * ref, 1e-12), 0.0, 1.0) if ref > 0 else np.zeros(F)
+    lim = np.radians(K.DETOUR_TURN_MAX_DEG)
+    return np.clip(ang * fade, -lim, lim)
+
+
+def turn_matrices(angle: np.ndarray, up: int) -> np.ndarray:
+    """Rotations about the ``up`` axis (column-vector, ``x' = R x``), ``(F,3,3)``."""
+    a = np.asarray(angle, float)
+    c, s = np.cos(a), np.sin(a)
+    i, j = (up + 1) % 3, (up + 2) % 3
+    R = np.zeros(a.shape + (3, 3))
+    R[..., up, up] = 1.0
+    R[..., i, i] = c
+    R[..., i, j] = -s
+    R[..., j, i] = s
+    R[..., j, j] = c
+    return R
+
+
+__all__ = ["trunk_detour", "detour_turn", "turn_matrices", "trunk_joints", "hips_joint"]
