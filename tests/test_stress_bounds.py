@@ -94,8 +94,8 @@ def test_hard_case_is_never_broken_and_says_what_remains(tmp_path, motion, name)
         assert row[key] <= lim, (label, row[key])
     # the guard took something back, or the whole stance moved; where penetration remains
     # the report says why
-    assert sk["guard"].get("frames", 0) > 0 or any(n.startswith("the whole stance moved")
-                                            for n in sk["notes"])
+    assert sk["guard"].get("frames", 0) > 0 or any(
+        n.startswith(("the whole stance moved", "the path bends around")) for n in sk["notes"])
     if row["pen_after_cm"] > 1.0:
         assert any(n.startswith("plausibility before clearance") for n in sk["notes"])
     # hips well over 10 cm low (6 % of these characters' 1.6-1.8 m): the report says the
@@ -367,4 +367,5 @@ def test_a_still_sphere_beside_a_standing_kick_moves_its_stance(tmp_path, monkey
     monkeypatch.setattr(K, "STANCE_CONTACT_FRAC", 0.5)
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
-    assert row["pen_after_cm"] > 10.0, row["pen_after_cm"]
+    # 19.4 cm at f75b508; 8.5 cm since CARRY_EXCESS
+    assert row["pen_after_cm"] > 5.0, row["pen_after_cm"]

@@ -800,7 +800,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                     turn = turn_matrices(ang, up)
                     pivot = P[:, hips_j].copy()
                     detour_info["turn_deg"] = float(np.degrees(np.abs(ang).max()))
-            turned = "" if turn is None else \
+            turned = "," if turn is None else \
                 f", turning by up to {detour_info['turn_deg']:.0f} degrees,"
             notes.append(f"the path bends around the obstacles on it by up to "
                          f"{detour_info['shift_m'] * 100:.1f} cm{turned} and this gave a more "
