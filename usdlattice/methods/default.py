@@ -87,8 +87,8 @@ from usdlattice.solve.guard import Held, guard, keep_plants
 from usdlattice.solve import path as solve_path
 from usdlattice.solve.path import detour_turn, hips_drop, hips_joint, trunk_detour, turn_matrices
 from usdlattice.solve.stance import stance_shift
-from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, plant_offsets, subtree,
-                                 swing_offsets)
+from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, nearest_planted,
+                                 plant_offsets, subtree, swing_offsets)
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.limits import Limits, spread_in_time
 from usdlattice.solve.measure import acceleration_ratio, foot_plants, idle_frames, plant_slide
@@ -800,10 +800,10 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                     turn = turn_matrices(ang, up)
                     pivot = P[:, hips_j].copy()
                     detour_info["turn_deg"] = float(np.degrees(np.abs(ang).max()))
-            turned = "," if turn is None else \
+            turn_note = "," if turn is None else \
                 f", turning by up to {detour_info['turn_deg']:.0f} degrees,"
             notes.append(f"the path bends around the obstacles on it by up to "
-                         f"{detour_info['shift_m'] * 100:.1f} cm{turned} and this gave a more "
+                         f"{detour_info['shift_m'] * 100:.1f} cm{turn_note} and this gave a more "
                          "plausible result than deforming the body (the detour starts and "
                          "ends farther from them)")
             world = motion.world.copy()
@@ -1304,7 +1304,7 @@ def _plant_turn(push, P, chains, plants, beta, turn, pivot, follow):
         Qa = P[:, a] + push[:, a]
         # the deformation's own push of the ankle, in the source's frame
         d = np.einsum("fji,fj->fi", turn, Qa - follow - pivot) + pivot - P[:, a]
-        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
+        for run in _runs(plants[:, c]):
             m = run[len(run) // 2]
             X = P[run, a] + d[run] - pivot[m]
             rigid = pivot[m] + X @ turn[m].T + follow[m] - P[run, a]
@@ -1314,11 +1314,7 @@ def _plant_turn(push, P, chains, plants, beta, turn, pivot, follow):
             spin[run, c] = turn[m]
         blend = np.flatnonzero((beta[:, c] > 0) & ~plants[:, c])
         if blend.size:
-            pos = np.clip(np.searchsorted(idx, blend), 0, len(idx) - 1)
-            prev = idx[np.clip(pos - 1, 0, len(idx) - 1)]
-            nxt = idx[pos]
-            pick = np.where(np.abs(prev - blend) < np.abs(nxt - blend), prev, nxt)
-            spin[blend, c] = spin[pick, c]
+            spin[blend, c] = spin[nearest_planted(idx, blend), c]
     return push, spin, sweep
 
 

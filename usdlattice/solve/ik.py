@@ -258,11 +258,17 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
             # the blends around plants carry the nearest plant's offset
             blend = np.flatnonzero((beta[:, c] > 0) & ~plants[:, c])
             if blend.size:
-                nearest = idx[np.clip(np.searchsorted(idx, blend), 0, len(idx) - 1)]
-                prev = idx[np.clip(np.searchsorted(idx, blend) - 1, 0, len(idx) - 1)]
-                pick = np.where(np.abs(prev - blend) < np.abs(nearest - blend), prev, nearest)
-                out[blend, c] = out[pick, c]
+                out[blend, c] = out[nearest_planted(idx, blend), c]
     return out
+
+
+def nearest_planted(idx: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """The planted frame nearest each of ``frames`` (the later one on a tie), from the
+    sorted planted frames ``idx`` (non-empty): where a plant's blends take its values."""
+    pos = np.searchsorted(idx, frames)
+    nxt = idx[np.clip(pos, 0, len(idx) - 1)]
+    prev = idx[np.clip(pos - 1, 0, len(idx) - 1)]
+    return np.where(np.abs(prev - frames) < np.abs(nxt - frames), prev, nxt)
 
 
 def hip_hold(W: np.ndarray, W_src: np.ndarray, chains, beta: np.ndarray, up: int,

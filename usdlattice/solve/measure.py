@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice import constants as K
+from .path import turn_matrices
 from .timing import joint_kinematics
 
 
@@ -75,11 +76,7 @@ def _turned_spread(S: np.ndarray, d: np.ndarray, up: int) -> float:
     th = float(np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b)))
     lim = np.radians(K.DETOUR_TURN_MAX_DEG)
     th = float(np.clip(th, -lim, lim))
-    c, s_ = np.cos(th), np.sin(th)
-    T = S.copy()
-    T[:, i] = c * S[:, i] - s_ * S[:, k]
-    T[:, k] = s_ * S[:, i] + c * S[:, k]
-    return _spread(R - T)
+    return _spread(R - S @ turn_matrices(th, up).T)
 
 
 def plant_spreads(dvec: np.ndarray, plant: np.ndarray, src: np.ndarray | None = None,

@@ -94,6 +94,21 @@ def trunk_joints(P: np.ndarray, parents: np.ndarray, in_body: np.ndarray, up: in
     return out
 
 
+def _heading_mean(x: np.ndarray, secs: np.ndarray) -> np.ndarray:
+    """``x`` (F,...) averaged over +-``DETOUR_HEADING_S`` around each frame: how a
+    heading, and what a detour adds to it, are smoothed."""
+    F = len(x)
+    k = max(int(round(K.DETOUR_HEADING_S / max(float(np.median(np.diff(secs))), 1e-9))), 1)
+    return np.array([x[max(f - k, 0):f + k + 1].mean(axis=0) for f in range(F)])
+
+
+def _heading(P, hips, up, secs) -> np.ndarray:
+    """The heading: the pelvis' smoothed horizontal velocity, ``(F,3)`` (m/s)."""
+    flat = P[:, hips].copy()
+    flat[:, up] = 0.0
+    return _heading_mean(np.gradient(flat, secs, axis=0), secs)
+
+
 def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, scale,
                  speed, accel):
     """Sideways shift of the whole body, per frame, that takes the upper body (the
@@ -137,12 +152,8 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     if not travels(P, parents, in_body, up, scale):
         return shift, trunk
     hips = hips_joint(parents, np.asarray(in_body, bool))
-    flat = P[:, hips].copy()
-    flat[:, up] = 0.0
     # heading: the pelvis' smoothed horizontal velocity; across it, in the ground plane
-    head = np.gradient(flat, secs, axis=0)
-    k = max(int(round(K.DETOUR_HEADING_S / max(float(np.median(np.diff(secs))), 1e-9))), 1)
-    head = np.array([head[max(f - k, 0):f + k + 1].mean(axis=0) for f in range(F)])
+    head = _heading(P, hips, up, secs)
     upv = np.eye(3)[up]
     side = np.cross(upv, head)
     ns = np.linalg.norm(side, axis=-1, keepdims=True)
@@ -249,15 +260,8 @@ def detour_turn(P, parents, in_body, up, shift, secs) -> np.ndarray:
     if F < 3 or not np.any(shift):
         return np.zeros(F)
     hips = hips_joint(parents, np.asarray(in_body, bool))
-    flat = P[:, hips].copy()
-    flat[:, up] = 0.0
-    k = max(int(round(K.DETOUR_HEADING_S / max(float(np.median(np.diff(secs))), 1e-9))), 1)
-
-    def smoothed(x):
-        return np.array([x[max(f - k, 0):f + k + 1].mean(axis=0) for f in range(F)])
-
-    v = smoothed(np.gradient(flat, secs, axis=0))
-    w = v + smoothed(np.gradient(shift, secs, axis=0))
+    v = _heading(P, hips, up, secs)
+    w = v + _heading_mean(np.gradient(shift, secs, axis=0), secs)
     upv = np.eye(3)[up]
     ang = np.arctan2(np.cross(v, w) @ upv, np.einsum("fi,fi->f", v, w))
     # where the pelvis nearly stops the heading means nothing: fade the turn out
