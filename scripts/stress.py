@@ -18,7 +18,10 @@ Each case is a small stage in a temporary folder that sublayers the motion untou
 (penetration is the skinned mesh's where meshes are bound, as the report measures it);
 ``usdlattice apply --report`` runs on it and one row per case lists what the report
 measured. The summary counts the cases that meet each bound of issue 14; ``--quick`` runs
-two motions, two cases each.
+two motions, two cases each. ``--size K`` makes every case a toy or a giant: the shot's
+``metersPerUnit`` is the motion's times ``K`` (the same numbers, a character ``K`` times
+the size, and spheres with it), ``apply`` runs with no options (its defaults follow the
+size), and the rows give lengths divided by ``K``, in the character's own terms.
 """
 from __future__ import annotations
 
@@ -160,20 +163,39 @@ def run(stage, out):
     return json.loads(report.read_text())["skeletons"][0]
 
 
-def row_of(name, sk) -> dict:
+def sized(info, spheres, k=1.0):
+    """``(info, spheres)`` of a case ``k`` times the size: the shot's metersPerUnit times
+    ``k`` over the same motion (its numbers read as ``k`` times the meters), and the
+    spheres' centres and radii (meters) times ``k``, so the shot's numbers are unchanged."""
+    if k == 1.0:
+        return info, spheres
+    from dataclasses import replace
+
+    out = [([np.asarray(c, float) * k for c in cs], ts, r * k) for cs, ts, r in spheres]
+    return replace(info, meters_per_unit=info.meters_per_unit * k), out
+
+
+LENGTH_KEYS = ("pen_before_cm", "pen_after_cm", "slip_cm", "idle_mm", "hips_drop_cm")
+
+
+def row_of(name, sk, k=1.0) -> dict:
     """One case's row; penetration is the skinned mesh's where meshes are bound (what a
-    renderer draws), else the capsules' of the report."""
+    renderer draws), else the capsules' of the report. Lengths are divided by ``k`` (a
+    case :func:`sized` by ``k``)."""
     me = sk["metrics"]
     pm = me.get("skin_penetration_m", sk["penetration_m"])
     pl = me["plausibility"]
-    return {"case": name, "pen_before_cm": 100 * pm["before"]["max"],
-            "pen_after_cm": 100 * pm["after"]["max"], "slip_cm": 100 * me["foot_slip_m"]["max"],
-            "idle_mm": 1000 * me["idle_displacement_m"]["mean"], "accel": me["acceleration_ratio"],
-            "peak_accel": pl["peak_acceleration_ratio"], "peak_speed": pl["peak_speed_ratio"],
-            "hinge_frames": pl["hinge_reversal_frames"], "twist_deg": pl["twist_change_deg"]["max"],
-            "rom_deg": pl["rom_excess_deg"]["max"], "hips_drop_cm": 100 * pl["hips_drop_m"],
-            "bone_rel": me["bone_length_change"]["max_relative"], "iterations": sk["iterations"],
-            "notes": len(sk["notes"])}
+    row = {"case": name, "pen_before_cm": 100 * pm["before"]["max"],
+           "pen_after_cm": 100 * pm["after"]["max"], "slip_cm": 100 * me["foot_slip_m"]["max"],
+           "idle_mm": 1000 * me["idle_displacement_m"]["mean"], "accel": me["acceleration_ratio"],
+           "peak_accel": pl["peak_acceleration_ratio"], "peak_speed": pl["peak_speed_ratio"],
+           "hinge_frames": pl["hinge_reversal_frames"], "twist_deg": pl["twist_change_deg"]["max"],
+           "rom_deg": pl["rom_excess_deg"]["max"], "hips_drop_cm": 100 * pl["hips_drop_m"],
+           "bone_rel": me["bone_length_change"]["max_relative"], "iterations": sk["iterations"],
+           "notes": len(sk["notes"])}
+    for key in LENGTH_KEYS:
+        row[key] /= k
+    return row
 
 
 def summary(rows) -> list:
@@ -226,6 +248,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=14)
     ap.add_argument("--quick", action="store_true", help="two motions, two cases each")
     ap.add_argument("--json", help="also write the rows as JSON")
+    ap.add_argument("--size", type=float, default=1.0, metavar="K",
+                    help="every case K times the size (metersPerUnit times K); rows in the "
+                         "character's own terms (lengths over K)")
     ap.add_argument("--compare", nargs=2, metavar=("BEFORE", "NOW"),
                     help="run nothing: print two --json files' summaries side by side and "
                          "every case's missed bounds in each")
@@ -244,12 +269,12 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         gen = cases(a.motions, n, a.seed, mm)
         for i, (mp, info, name, spheres) in enumerate(gen):
-            stage = write_spheres_shot(tmp / f"case{i}.usda", mp, info, spheres)
+            stage = write_spheres_shot(tmp / f"case{i}.usda", mp, *sized(info, spheres, a.size))
             sk = run(stage, tmp)
             if sk is None:
                 print(f"| {name} | error | | | | | | | | | | | |")
                 continue
-            r = row_of(name, sk)
+            r = row_of(name, sk, a.size)
             rows.append(r)
             print(f"| {name} | {r['pen_before_cm']:.1f} → {r['pen_after_cm']:.1f} "
                   f"| {r['slip_cm']:.2f} | {r['idle_mm']:.2f} | {r['accel']:.2f} "

@@ -19,6 +19,7 @@ second temporary file fail with ``ENOSPC``.
 from __future__ import annotations
 
 import errno
+import json
 import os
 import re
 import signal
@@ -693,12 +694,21 @@ def _warnings(res):
 
 
 def test_warning_tiny_character(capfd, src, tmp_path):
-    """A 1.65 cm character (meters written as centimeters): too few cells, a suggestion."""
+    """A 1.65 cm character (meters written as centimeters) given a person's cell size and
+    body radius: too few cells, a suggestion. Left to the defaults, they follow its size
+    (``solve/size.py``) and nothing is too coarse."""
     ch = stick_figure()
     sp = default_sphere(ch)
     stage = write_stage(src / "char.usda", ch, units=0.01, spheres=[sp])
     out = tmp_path / "out"
-    res = run_cli(capfd, ["apply", str(stage), "--out", str(out), *FAST[:-1]])
+    rep = tmp_path / "r.json"
+    res = run_cli(capfd, ["apply", str(stage), "--out", str(out), *FAST[:-1], "--report", str(rep)])
+    assert not [w for w in _warnings(res) if "lattice cells" in w], res.err
+    st = json.loads(rep.read_text())["skeletons"][0]["settings"]
+    assert st["default_scale"] == pytest.approx(0.0165 / 1.5, rel=0.05)
+    assert st["cell_size_m"] == pytest.approx(0.1 * st["default_scale"], rel=1e-9)
+    res = run_cli(capfd, ["apply", str(stage), "--out", str(out), *FAST[:-1], "--cell-size",
+                          "0.1", "--body-radius", "0.08"])
     warns = [w for w in _warnings(res) if "lattice cells" in w]
     assert len(warns) == 1, res.err
     m = re.search(r"spans only ([0-9.]+) lattice cells along y \(body height ([0-9.e-]+) m.*"

@@ -118,3 +118,88 @@ def test_scaled_shot_same_result_in_relative_terms(tmp_path, capsys, reference, 
     assert rep["lattice"]["windows"] == ref_rep["lattice"]["windows"]
     assert rep["lattice"]["shape"] == ref_rep["lattice"]["shape"]
     assert rep["settings"]["margin_m"] == pytest.approx(0.01 * factor)
+
+
+# --- the defaults follow a toy or a giant -------------------------------------------------
+
+@pytest.fixture(scope="module")
+def walk_proportional(tmp_path_factory):
+    """The unscaled walk run with the cell size and body radius in proportion to its size
+    (what the defaults give a toy or a giant of it), and that proportion."""
+    from usdlattice import constants as K
+    from usdlattice.cli import main
+    from usdlattice.solve.body import joint_classes
+
+    P0, parents, _ = read_world(SHOTS / "walk_still_sphere.usda")
+    body = joint_classes(P0, parents)[1]
+    Pb = P0[:, body]
+    s = float((Pb.max(axis=1) - Pb.min(axis=1)).max()) / K.REFERENCE_HEIGHT
+    d = tmp_path_factory.mktemp("prop")
+    rep = d / "report.json"
+    assert main(["apply", str(SHOTS / "walk_still_sphere.usda"), "--out", str(d), "--report",
+                 str(rep), "--quiet", "--body-radius", repr(K.BODY_RADIUS * s),
+                 "--cell-size", repr(K.CELL_SIZE * s)]) == 0
+    P, _, _ = read_world(d / "walk_still_sphere.deformed.usda")
+    return json.loads(rep.read_text())["skeletons"][0], P, s
+
+
+@pytest.mark.parametrize("how", ["mpu", "xform"])
+@pytest.mark.parametrize("factor", FACTORS)
+def test_defaults_follow_a_toy_or_a_giant(tmp_path, capsys, walk_proportional, factor, how):
+    """No options: a toy (x0.07, 9.5 cm) or a giant (x10, 13.6 m) of the shared walk gets the
+    cell size, body radius and margin in proportion to its size, so it deforms as the walk
+    does with those lengths scaled to it. With the defaults of a person (8 cm capsules
+    round a 9.5 cm toy, a 10 cm grid over a 13.6 m giant) the toy kept 7.8 cm of its 8.1
+    cm penetration and the giant's lattice was refused (1.2 million vertices)."""
+    ref_rep, ref_P, s = walk_proportional
+    stage, skel = (_mpu_stage if how == "mpu" else _xform_stage)(tmp_path, "walk_still_sphere.usda",
+                                                                 factor)
+    rep_path = tmp_path / "out" / "report.json"
+    r = run_cli(capsys, ["apply", stage, "--out", tmp_path / "out", "--report", rep_path, "--quiet"])
+    assert r.code == 0, r.err
+    rep = json.loads(rep_path.read_text())["skeletons"][0]
+    st = rep["settings"]
+    assert st["default_scale"] == pytest.approx(s * factor, rel=1e-6)
+    assert st["body_radius_m"] == pytest.approx(0.08 * s * factor, rel=1e-6)
+    assert st["cell_size_m"] == pytest.approx(0.1 * s * factor, rel=1e-6)
+    assert st["margin_m"] == pytest.approx(0.01 * s * factor, rel=1e-6)
+    P, _, _ = read_world(tmp_path / "out" / "walk_still_sphere.xform.deformed.usda"
+                         if how == "xform" else tmp_path / "out" / "walk_still_sphere.mpu.deformed.usda",
+                         skel)
+    height = float(np.ptp(ref_P[..., 1]))
+    dev = float(np.abs(P / factor - ref_P).max()) / height
+    assert dev < 1e-5, f"x{factor} via {how}: joints differ by {dev:.2e} of the height"
+    pa, ra = rep["penetration_m"]["after"], ref_rep["penetration_m"]["after"]
+    assert rep["penetration_m"]["before"]["max"] / factor == pytest.approx(
+        ref_rep["penetration_m"]["before"]["max"], rel=1e-6)
+    assert pa["max"] / factor == pytest.approx(ra["max"], abs=1e-4) and pa["max"] < 0.01 * factor
+    assert rep["lattice"]["shape"] == ref_rep["lattice"]["shape"]
+    # evaluate's default radius is apply's for the character's size: the same penetration
+    ev = run_cli(capsys, ["evaluate", stage, tmp_path / "out" / (stage.stem + ".deformed.usda"),
+                          "--json"])
+    assert ev.code == 0, ev.err
+    got = json.loads(ev.out)
+    assert got["body_radius_m"] == pytest.approx(st["body_radius_m"], rel=1e-9)
+    assert got["skeletons"][0]["penetration_m"]["before"]["max"] == pytest.approx(
+        rep["penetration_m"]["before"]["max"], rel=1e-6)
+
+
+def test_default_scale_band():
+    """1 for a person (0.75-3 m: the shared characters, whose layers the band leaves
+    as they were), the size itself for a toy under 0.375 m or a giant over 6 m, continuous
+    and increasing between."""
+    from usdlattice.solve.size import _band_factor, default_scale
+
+    s = np.geomspace(0.01, 100, 2001)
+    g = np.array([_band_factor(v) for v in s])
+    assert np.all(np.diff(g) > -1e-15), "the factor decreases somewhere"
+    assert np.all(g[(s >= 0.5) & (s <= 2.0)] == 1.0)
+    assert np.allclose(g[(s <= 0.25) | (s >= 4.0)], s[(s <= 0.25) | (s >= 4.0)])
+    for edge in (0.25, 0.5, 2.0, 4.0):    # no jump at the band's edges
+        lo, hi = _band_factor(edge * (1 - 1e-9)), _band_factor(edge * (1 + 1e-9))
+        assert abs(hi - lo) < 1e-6 * edge
+    for shot in ("walk_still_sphere.usda", "kick_two_spheres.usda", "cmu_walk_still_sphere.usda"):
+        P, parents, _ = read_world(SHOTS / shot)
+        assert default_scale(P, parents) == 1.0, shot
+    P, parents, _ = read_world(SHOTS / "walk_still_sphere.usda")
+    assert default_scale(0.07 * P, parents) == pytest.approx(0.07 * 1.357 / 1.5, rel=0.01)

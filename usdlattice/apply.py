@@ -144,7 +144,17 @@ def _settings_for(sd, opts: Options, warn) -> tuple:
     for k in ("cell_size", "body_radius", "margin", "method", "max_iterations", "rom_margin"):
         if eff.get(k) is not None:
             setattr(s, k, type(getattr(s, k))(eff[k]))
-    if eff.get("sources", {}).get("margin", "default") == "default":
+    sources = eff.get("sources", {})
+    from usdlattice.solve.size import default_scale
+
+    s.default_scale = default_scale(sd.motion.positions, sd.motion.parents)
+    if s.default_scale != 1.0:
+        # a toy or a giant: the defaults neither given nor authored follow its size
+        if sources.get("cell_size", "default") == "default":
+            s.cell_size = K.CELL_SIZE * s.default_scale
+        if sources.get("body_radius", "default") == "default":
+            s.body_radius = K.BODY_RADIUS * s.default_scale
+    if sources.get("margin", "default") == "default":
         # neither given nor authored: the default margin follows the body radius (an eighth)
         s.margin = s.body_radius * (K.MARGIN / K.BODY_RADIUS)
     for name, v in (("cell size", s.cell_size), ("body radius", s.body_radius)):
@@ -408,6 +418,8 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
                "margin_m": settings.margin, "method": settings.method,
                "max_iterations": settings.max_iterations, "rom_margin_deg": settings.rom_margin,
                "solver": settings.solver}
+    if settings.default_scale != 1.0:   # a toy or a giant: the defaults followed its size
+        eff_out["default_scale"] = settings.default_scale
     rep = _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts)
     rep["body"] = body_rep
     _summarize(sd, metrics if body_rep["kind"] != "skin" else

@@ -103,9 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
                    dest="obstacle_skeletons",
                    help="other skeletons whose bones are moving capsule obstacles")
     a.add_argument("--cell-size", metavar="METERS", type=_meters,
-                   help=f"lattice cell edge in meters (default {K.CELL_SIZE})")
+                   help=f"lattice cell edge in meters (default {K.CELL_SIZE}; in proportion "
+                        "for a toy or a giant)")
     a.add_argument("--body-radius", metavar="METERS", type=_meters,
-                   help=f"capsule radius around the bones in meters (default {K.BODY_RADIUS})")
+                   help=f"capsule radius around the bones in meters (default {K.BODY_RADIUS}; "
+                        "in proportion for a toy or a giant)")
     a.add_argument("--body", choices=["skin", "capsules"],
                    help="the body that must clear the obstacles: the bound, skinned meshes "
                         "(default when there are any) or capsules of --body-radius")
@@ -148,7 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("result", metavar="RESULT")
     e.add_argument("--skeleton", metavar="PRIM_PATH", nargs="+", action="extend", dest="skeletons")
     e.add_argument("--obstacles", metavar="PRIM_PATH", nargs="+", action="extend")
-    e.add_argument("--body-radius", metavar="METERS", type=_meters, default=K.BODY_RADIUS)
+    e.add_argument("--body-radius", metavar="METERS", type=_meters,
+                   help=f"capsule radius in meters (default: apply's, {K.BODY_RADIUS} "
+                        "for a person, in proportion for a toy or a giant)")
     e.add_argument("--rom-margin", metavar="DEG", type=_rom_margin, default=K.ROM_MARGIN_DEG,
                    help="widening of the source's range of motion, degrees")
     e.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -159,7 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", metavar="FILE.png", required=True)
     r.add_argument("--frame", metavar="T", type=float, nargs="+", action="extend", dest="frames")
     r.add_argument("--skeleton", metavar="PRIM_PATH")
-    r.add_argument("--body-radius", metavar="METERS", type=_meters, default=K.BODY_RADIUS)
+    r.add_argument("--body-radius", metavar="METERS", type=_meters,
+                   help=f"capsule radius in meters (default: apply's, {K.BODY_RADIUS} "
+                        "for a person, in proportion for a toy or a giant)")
     r.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 

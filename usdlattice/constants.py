@@ -13,6 +13,11 @@ REFERENCE_HEIGHT = 1.5
 CELL_SIZE = 0.1
 #: Default capsule radius around rigid bones (m).
 BODY_RADIUS = 0.08
+#: A character whose size (its body joints' largest extent at one frame) over
+#: REFERENCE_HEIGHT is within this band keeps the default CELL_SIZE, BODY_RADIUS and
+#: MARGIN; beyond the band's squares (under 0.375 m, over 6 m) they scale with its size,
+#: and between they blend (solve/size.py). Lengths given or authored are never scaled.
+DEFAULT_SIZE_BAND = (0.5, 2.0)
 #: Default clearance margin added beyond sphere radius + body radius (m), with the default
 #: body radius; with another ``--body-radius`` the default margin is ``MARGIN / BODY_RADIUS``
 #: of it (an eighth).

@@ -31,6 +31,7 @@ class Settings:
     ground: float | None = None
     ground_heights: object = None  # callable (x, z) -> height, for --ground meshes
     skin: object = None  # usdlattice.types.Skin: the bound meshes are the body (default method)
+    default_scale: float = 1.0  # factor on the default lengths for the character's size
 
 
 @dataclass

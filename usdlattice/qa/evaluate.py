@@ -13,7 +13,7 @@ import numpy as np
 
 from usdlattice.solve.body import body_points, joint_classes, rigid_bones
 from usdlattice.errors import SkeletonError
-from usdlattice.constants import ROM_MARGIN_DEG
+from usdlattice.constants import BODY_RADIUS, ROM_MARGIN_DEG
 from .metrics import evaluate
 from .plausibility import plausibility
 
@@ -28,8 +28,11 @@ def _load(path, skeletons=None):
 
 
 def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
-                    body_radius: float = 0.08, rom_margin: float = ROM_MARGIN_DEG) -> dict:
+                    body_radius: float | None = None, rom_margin: float = ROM_MARGIN_DEG) -> dict:
     """Metrics of ``result`` against ``source``.
+
+    ``body_radius`` None: ``apply``'s default for each character's size (``BODY_RADIUS``,
+    scaled for a toy or a giant: :func:`usdlattice.solve.size.default_scale`).
 
     Returns
     -------
@@ -52,6 +55,9 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         from usdlattice.solve import broadphase
 
         rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim).motion
+        radius = _radius_for(sd.motion, body_radius)
+        if out["body_radius_m"] is None:
+            out["body_radius_m"] = radius
         res_W = rd.world
         if rd.n_frames != sd.motion.n_frames or not np.allclose(rd.times, sd.motion.times):
             # compare at the source's times
@@ -60,12 +66,12 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         P = sd.motion.positions
         # the broad phase: only spheres near the source or the result can count
         sset = scene.read_sphere_set(s_stage, s_info, sd.motion.times, obstacles)
-        reach = broadphase.reach_for(P, sd.motion.up, body_radius, 0.0)
+        reach = broadphase.reach_for(P, sd.motion.up, radius, 0.0)
         obst = sset.take(np.union1d(sset.near(P, reach), sset.near(res_P, reach)))
         bones, _ = rigid_bones(P, sd.motion.parents)
         _, in_body = joint_classes(P, sd.motion.parents)
         ground = float(body_points(P, in_body)[..., sd.motion.up].min())
-        m = evaluate(P, res_P, bones, obst, body_radius, sd.motion.up, ground, sd.motion.times,
+        m = evaluate(P, res_P, bones, obst, radius, sd.motion.up, ground, sd.motion.times,
                      s_info.tcps, in_body)
         chained, _ = joint_classes(P, sd.motion.parents)
         m["plausibility"] = plausibility(sd.motion.world, res_W, sd.motion.skel_world,
@@ -75,6 +81,8 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit)
         m.update({"skeleton": path, "frames": sd.motion.n_frames})
         out["skeletons"].append(m)
+    if out["body_radius_m"] is None:
+        out["body_radius_m"] = BODY_RADIUS
     return out
 
 
@@ -147,7 +155,16 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: float = 0.08):
+def _radius_for(motion, body_radius):
+    """``body_radius``, or ``apply``'s default for the character's size when None."""
+    if body_radius is not None:
+        return float(body_radius)
+    from usdlattice.solve.size import default_scale
+
+    return BODY_RADIUS * default_scale(motion.positions, motion.parents)
+
+
+def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: float | None = None):
     """QA contact sheet of a stage, or of a ``STEM.deformed.usda`` against its source.
 
     Where meshes are bound to the Skeleton the sheet draws the skinned mesh and its
@@ -160,6 +177,7 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     sd = read.read_skeleton(stage, info, skel_prim, anim_prim)
     source_P = sd.motion.positions
     source_W = sd.motion.world
+    body_radius = _radius_for(sd.motion, body_radius)
     src_path = readback.source_of(stage)
     if src_path is not None:
         s_stage = read.open_stage(src_path)
