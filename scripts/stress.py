@@ -175,7 +175,7 @@ def sized(info, spheres, k=1.0):
     return replace(info, meters_per_unit=info.meters_per_unit * k), out
 
 
-LENGTH_KEYS = ("pen_before_cm", "pen_after_cm", "slip_cm", "idle_mm", "hips_drop_cm")
+LENGTH_KEYS = ("pen_before_cm", "pen_after_cm", "slip_cm", "idle_mm", "idle_pose_mm", "hips_drop_cm")
 
 
 def row_of(name, sk, k=1.0) -> dict:
@@ -187,7 +187,9 @@ def row_of(name, sk, k=1.0) -> dict:
     pl = me["plausibility"]
     row = {"case": name, "pen_before_cm": 100 * pm["before"]["max"],
            "pen_after_cm": 100 * pm["after"]["max"], "slip_cm": 100 * me["foot_slip_m"]["max"],
-           "idle_mm": 1000 * me["idle_displacement_m"]["mean"], "accel": me["acceleration_ratio"],
+           "idle_mm": 1000 * me["idle_displacement_m"]["mean"],
+           "idle_pose_mm": 1000 * me["idle_displacement_m"]["pose_mean"],
+           "accel": me["acceleration_ratio"],
            "peak_accel": pl["peak_acceleration_ratio"], "peak_speed": pl["peak_speed_ratio"],
            "hinge_frames": pl["hinge_reversal_frames"], "twist_deg": pl["twist_change_deg"]["max"],
            "rom_deg": pl["rom_excess_deg"]["max"], "hips_drop_cm": 100 * pl["hips_drop_m"],
@@ -261,10 +263,11 @@ def main(argv=None) -> int:
         return 0
     n, mm = (2, 2) if a.quick else (a.cases, None)
     rows = []
-    print("| case | pen. max before → after (cm) | foot slide (cm) | idle (mm) | mean accel. × "
+    print("| case | pen. max before → after (cm) | foot slide (cm) | idle (mm) | idle pose (mm) "
+          "| mean accel. × "
           "| peak accel. × | fastest × | hinge rev. frames | twist max (°) | ROM excess (°) "
           "| hips drop (cm) | iterations | notes |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         gen = cases(a.motions, n, a.seed, mm)
@@ -272,12 +275,13 @@ def main(argv=None) -> int:
             stage = write_spheres_shot(tmp / f"case{i}.usda", mp, *sized(info, spheres, a.size))
             sk = run(stage, tmp)
             if sk is None:
-                print(f"| {name} | error | | | | | | | | | | | |")
+                print(f"| {name} | error | | | | | | | | | | | | |")
                 continue
             r = row_of(name, sk, a.size)
             rows.append(r)
             print(f"| {name} | {r['pen_before_cm']:.1f} → {r['pen_after_cm']:.1f} "
-                  f"| {r['slip_cm']:.2f} | {r['idle_mm']:.2f} | {r['accel']:.2f} "
+                  f"| {r['slip_cm']:.2f} | {r['idle_mm']:.2f} | {r['idle_pose_mm']:.2f} "
+                  f"| {r['accel']:.2f} "
                   f"| {r['peak_accel']:.2f} | {r['peak_speed']:.2f} | {r['hinge_frames']} "
                   f"| {r['twist_deg']:.0f} | {r['rom_deg']:.0f} | {r['hips_drop_cm']:.1f} "
                   f"| {r['iterations']} | {'best effort' if r['notes'] else ''} |", flush=True)

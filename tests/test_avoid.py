@@ -178,6 +178,34 @@ def test_plant_slide_measures_drift_not_shift():
     assert plant_slide_max(d, plant) == 0.0
 
 
+def test_idle_pose_change_takes_out_the_whole_body_move_only():
+    """The report's ``idle_displacement_m.pose_mean``: a whole body moved sideways (a
+    stance moved, a path bent) keeps its pose, a limb moved alone does not, nor does a
+    body lifted (the move taken out is in the ground plane only)."""
+    from usdlattice.solve.measure import idle_pose_change
+
+    rng = np.random.default_rng(3)
+    F, J, up = 8, 7, 1
+    body = np.ones(J, bool)
+    d = np.zeros((F, J, 3))
+    d[..., 0] = rng.uniform(-0.5, 0.5, (F, 1))       # each frame's body moved along x
+    d[..., 2] = rng.uniform(-0.5, 0.5, (F, 1))       # and along z
+    assert np.abs(idle_pose_change(d, body, up)).max() < 1e-12
+    assert np.linalg.norm(d, axis=-1).min() > 0       # (what the idle displacement counts)
+    arm = d.copy()
+    arm[:, 2, 0] += 0.07                              # one joint moved 7 cm on top
+    got = idle_pose_change(arm, body, up)
+    assert np.allclose(got[:, 2], 0.07) and np.abs(np.delete(got, 2, axis=1)).max() < 1e-12
+    lift = d.copy()
+    lift[..., up] += 0.04                             # the whole body lifted 4 cm
+    assert np.allclose(idle_pose_change(lift, body, up), 0.04)
+    # only the body joints count, and they alone are returned
+    body[5] = False
+    d[:, 5, 0] += 1.0
+    assert idle_pose_change(d, body, up).shape == (F, J - 1)
+    assert np.abs(idle_pose_change(d, body, up)).max() < 1e-12
+
+
 def test_a_plant_turned_as_a_whole_is_no_slide():
     """A path detour turns its plants with the path: the source's ankle rolling 4 cm
     within its plant, turned by 20 degrees about the vertical as a whole, is no slide;

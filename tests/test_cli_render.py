@@ -469,6 +469,8 @@ def test_evaluate_table(applied, capsys):
     assert float(rows["foot slip max (m)"][0]) == pytest.approx(m["foot_slip_m"]["max"], abs=6e-5)
     assert float(rows["idle displacement (m)"][0]) == pytest.approx(
         m["idle_displacement_m"]["mean"], abs=6e-5)
+    assert float(rows["of it, the pose (m)"][0]) == pytest.approx(
+        m["idle_displacement_m"]["pose_mean"], abs=6e-5)
     assert float(rows["acceleration ratio"][0]) == pytest.approx(m["acceleration_ratio"], abs=6e-4)
 
 

@@ -98,6 +98,14 @@ def test_hard_case_is_never_broken_and_says_what_remains(tmp_path, motion, name)
         n.startswith(("the whole stance moved", "the path bends around")) for n in sk["notes"])
     if row["pen_after_cm"] > 1.0:
         assert any(n.startswith("plausibility before clearance") for n in sk["notes"])
+    if any(n.startswith("the whole stance moved") for n in sk["notes"]):
+        # the stance moves as a whole: the idle frames' displacement is its offset alone,
+        # their pose is the source's (the kick: 499 mm of idle displacement, 0.00 mm of
+        # pose change; the punch has no idle frame)
+        assert row["idle_pose_mm"] <= 1e-4 * row["idle_mm"], (row["idle_pose_mm"],
+                                                              row["idle_mm"])
+        idle = sk["metrics"]["idle_displacement_m"]
+        assert idle["frames"] == 0 or row["idle_mm"] > 100, idle
     # hips well over 10 cm low (6 % of these characters' 1.6-1.8 m): the report says the
     # body ducks, and a note says so only when they are more than 6 % of the height low
     notes = [n for n in sk["notes"] if n.startswith("the hips drop")]

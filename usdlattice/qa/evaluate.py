@@ -135,6 +135,7 @@ def format_table(result: dict) -> str:
             f"  {'foot slip max (m)':<28}{'':>12}{s['foot_slip_m']['max']:>12.4f}",
             f"  {'plant shift max (m)':<28}{'':>12}{s['plant_shift_m']['max']:>12.4f}",
             f"  {'idle displacement (m)':<28}{'':>12}{s['idle_displacement_m']['mean']:>12.4f}",
+            f"  {'  of it, the pose (m)':<28}{'':>12}{s['idle_displacement_m']['pose_mean']:>12.4f}",
             f"  {'acceleration ratio':<28}{'':>12}{s['acceleration_ratio']:>12.3f}",
             f"  {'bone length change (rel)':<28}{'':>12}{s['bone_length_change']['max_relative']:>12.2e}",
         ]

@@ -10,7 +10,8 @@ from usdlattice import constants as K
 from usdlattice.solve.body import capsule_penetration, frame_penetration, summarize
 from usdlattice.solve.feet import body_height, length_scale, planted
 from usdlattice.solve.measure import (acceleration_ratio, distance_to_obstacles,  # noqa: F401
-                                      foot_plants, idle_frames, mean_acceleration, plant_slide)
+                                      foot_plants, idle_frames, idle_pose_change,
+                                      mean_acceleration, plant_slide)
 
 
 def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcps,
@@ -63,9 +64,11 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     # idle frames: the source body is far from every obstacle
     idle = idle_frames(src_P, bones, obstacles, body_radius, scale)
     sel = disp[idle][:, in_body] if np.any(idle) else np.zeros((0, 0))
+    pose = idle_pose_change(dvec, in_body, up)[idle] if np.any(idle) else np.zeros((0, 0))
     out["idle_displacement_m"] = {"mean": float(sel.mean()) if sel.size else 0.0,
                                   "max": float(sel.max()) if sel.size else 0.0,
-                                  "frames": int(idle.sum())}
+                                  "frames": int(idle.sum()),
+                                  "pose_mean": float(pose.mean()) if pose.size else 0.0}
     out["acceleration_ratio"] = acceleration_ratio(src_P[:, in_body], res_P[:, in_body], secs,
                                                    K.ACCEL_FLOOR * scale)
     out["mean_acceleration_m_s2"] = {"source": mean_acceleration(src_P[:, in_body], secs),

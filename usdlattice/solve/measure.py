@@ -27,6 +27,33 @@ def idle_frames(P: np.ndarray, bones, obstacles, body_radius, scale: float) -> n
     return distance_to_obstacles(P, bones, obstacles, body_radius) > K.IDLE_DISTANCE * scale
 
 
+def idle_pose_change(dvec: np.ndarray, in_body: np.ndarray, up: int) -> np.ndarray:
+    """How far each body joint moves from the source beyond its frame's whole-body move
+    in the ground plane: what is left of a displacement once a moved stance or a bent path
+    (which move the whole body sideways) is taken out, the pose's own change. The
+    whole-body move is the median of the body joints' horizontal displacements (per
+    axis), so that a limb moved alone is not taken for one.
+
+    Parameters
+    ----------
+    dvec : (F,J,3) float
+        Displacement of every joint from the source.
+    in_body : (J,) bool
+    up : int
+
+    Returns
+    -------
+    (F,B) float
+        Per frame and body joint (m).
+    """
+    d = dvec[:, np.asarray(in_body, bool)]
+    if d.shape[1] == 0:
+        return np.zeros(d.shape[:2])
+    shift = np.median(d, axis=1, keepdims=True)
+    shift[..., up] = 0.0
+    return np.linalg.norm(d - shift, axis=-1)
+
+
 def plant_slide(dvec: np.ndarray, plant: np.ndarray, src: np.ndarray | None = None,
                 up: int | None = None) -> np.ndarray:
     """How far each planted foot slides within its plant.
@@ -148,5 +175,5 @@ def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray,
     return float(a_r / max(a_s, floor))
 
 
-__all__ = ["foot_plants", "idle_frames", "plant_slide", "plant_spreads", "distance_to_obstacles", "mean_acceleration",
+__all__ = ["foot_plants", "idle_frames", "idle_pose_change", "plant_slide", "plant_spreads", "distance_to_obstacles", "mean_acceleration",
            "acceleration_ratio"]
