@@ -474,6 +474,40 @@ def test_evaluate_table(applied, capsys):
     assert float(rows["acceleration ratio"][0]) == pytest.approx(m["acceleration_ratio"], abs=6e-4)
 
 
+def test_evaluate_takes_the_radius_apply_used(tmp_path, capsys):
+    """``apply --body-radius 0.05 --rom-margin 10``, then ``evaluate`` with neither: it reads
+    the 0.05 m and the 10 degrees apply recorded in the result's layers and measures what
+    the report measured (with a person's 0.08 m it measured deeper); a radius given still
+    wins."""
+    shutil.copyfile(WALK, tmp_path / WALK.name)
+    rep = tmp_path / "r.json"
+    res = tmp_path / "out" / "walk_still_sphere.deformed.usda"
+    r = run_cli(capsys, ["apply", tmp_path / WALK.name, "--out", tmp_path / "out", "--method",
+                         "paper", "--quiet", "--report", rep, "--body-radius", "0.05",
+                         "--rom-margin", "10"])
+    assert r.code == 0, r.err
+    (sk,) = json.loads(rep.read_text())["skeletons"]
+    r = run_cli(capsys, ["evaluate", tmp_path / WALK.name, res, "--json"])
+    assert r.code == 0, r.err
+    got = json.loads(r.out)
+    assert got["body_radius_m"] == 0.05
+    (ev,) = got["skeletons"]
+    for when in ("before", "after"):
+        assert ev["penetration_m"][when]["max"] == pytest.approx(
+            sk["penetration_m"][when]["max"], abs=1e-6)
+    # and the range-of-motion margin apply used (10 degrees)
+    assert ev["plausibility"]["rom_excess_deg"]["margin_deg"] == 10.0
+    assert ev["plausibility"]["rom_excess_deg"] == sk["metrics"]["plausibility"]["rom_excess_deg"]
+    r = run_cli(capsys, ["evaluate", tmp_path / WALK.name, res, "--json", "--body-radius", "0.08"])
+    given = json.loads(r.out)
+    assert given["body_radius_m"] == 0.08
+    assert given["skeletons"][0]["penetration_m"]["before"]["max"] > \
+        ev["penetration_m"]["before"]["max"] + 0.02
+    # the source itself records nothing: the default for the character's size
+    r = run_cli(capsys, ["evaluate", tmp_path / WALK.name, tmp_path / WALK.name, "--json"])
+    assert json.loads(r.out)["body_radius_m"] == 0.08
+
+
 def test_evaluate_source_against_itself(applied, capsys):
     src, _, _ = applied
     r = run_cli(capsys, ["evaluate", src, src, "--json"])

@@ -151,10 +151,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--skeleton", metavar="PRIM_PATH", nargs="+", action="extend", dest="skeletons")
     e.add_argument("--obstacles", metavar="PRIM_PATH", nargs="+", action="extend")
     e.add_argument("--body-radius", metavar="METERS", type=_meters,
-                   help=f"capsule radius in meters (default: apply's, {K.BODY_RADIUS} "
-                        "for a person, in proportion for a toy or a giant)")
-    e.add_argument("--rom-margin", metavar="DEG", type=_rom_margin, default=K.ROM_MARGIN_DEG,
-                   help="widening of the source's range of motion, degrees")
+                   help="capsule radius in meters (default: the one apply recorded in the "
+                        f"result's layers, else apply's default: {K.BODY_RADIUS} for a "
+                        "person, in proportion for a toy or a giant)")
+    e.add_argument("--rom-margin", metavar="DEG", type=_rom_margin,
+                   help="widening of the source's range of motion, degrees (default: the one "
+                        f"apply recorded in the result's layers, else {K.ROM_MARGIN_DEG:g})")
     e.add_argument("--json", action="store_true", help="print JSON instead of a table")
     e.add_argument("--debug", action="store_true", help="show tracebacks")
 
@@ -164,8 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--frame", metavar="T", type=float, nargs="+", action="extend", dest="frames")
     r.add_argument("--skeleton", metavar="PRIM_PATH")
     r.add_argument("--body-radius", metavar="METERS", type=_meters,
-                   help=f"capsule radius in meters (default: apply's, {K.BODY_RADIUS} "
-                        "for a person, in proportion for a toy or a giant)")
+                   help="capsule radius in meters (default: the one apply recorded in the "
+                        f"result's layers, else apply's default: {K.BODY_RADIUS} for a "
+                        "person, in proportion for a toy or a giant)")
     r.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 

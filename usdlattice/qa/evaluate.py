@@ -28,11 +28,13 @@ def _load(path, skeletons=None):
 
 
 def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
-                    body_radius: float | None = None, rom_margin: float = ROM_MARGIN_DEG) -> dict:
+                    body_radius: float | None = None, rom_margin: float | None = None) -> dict:
     """Metrics of ``result`` against ``source``.
 
-    ``body_radius`` None: ``apply``'s default for each character's size (``BODY_RADIUS``,
-    scaled for a toy or a giant: :func:`usdlattice.solve.size.default_scale`).
+    ``body_radius`` None: for each skeleton, the radius ``apply`` recorded in
+    ``result``'s layers, else ``apply``'s default for the character's size
+    (``BODY_RADIUS``, scaled for a toy or a giant: :func:`usdlattice.solve.size.default_scale`).
+    ``rom_margin`` None: the one ``apply`` recorded, else ``ROM_MARGIN_DEG``.
 
     Returns
     -------
@@ -55,7 +57,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         from usdlattice.solve import broadphase
 
         rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim).motion
-        radius = _radius_for(sd.motion, body_radius)
+        radius = _radius_for(sd.motion, body_radius, r_stage)
         if out["body_radius_m"] is None:
             out["body_radius_m"] = radius
         res_W = rd.world
@@ -77,7 +79,9 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         m["plausibility"] = plausibility(sd.motion.world, res_W, sd.motion.skel_world,
                                          sd.motion.parents, chained, in_body,
                                          sd.motion.times / float(s_info.tcps), sd.motion.up,
-                                         ground, sd.motion.joints, rom_margin)
+                                         ground, sd.motion.joints,
+                                         _recorded(r_stage, path, "rom_margin_deg", rom_margin,
+                                                   ROM_MARGIN_DEG))
         _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit)
         m.update({"skeleton": path, "frames": sd.motion.n_frames})
         out["skeletons"].append(m)
@@ -156,10 +160,28 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _radius_for(motion, body_radius):
-    """``body_radius``, or ``apply``'s default for the character's size when None."""
+def _recorded(stage, skel_path, key, given, default):
+    """``given``; when None, the setting ``key`` ``apply`` recorded for ``skel_path`` in
+    ``stage``'s layers (a finite number, not negative), else ``default``."""
+    if given is not None:
+        return float(given)
+    from usdlattice.usd.readback import applied_settings
+
+    v = (applied_settings(stage, skel_path) or {}).get(key)
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v >= 0:
+        return float(v)
+    return default
+
+
+def _radius_for(motion, body_radius, result_stage=None):
+    """``body_radius``; when None, the radius ``apply`` recorded for this skeleton in
+    ``result_stage``'s layers, else ``apply``'s default for the character's size."""
     if body_radius is not None:
         return float(body_radius)
+    r = _recorded(result_stage, motion.skeleton, "body_radius_m", None, None) \
+        if result_stage is not None else None
+    if r is not None and r > 0:
+        return r
     from usdlattice.solve.size import default_scale
 
     return BODY_RADIUS * default_scale(motion.positions, motion.parents)
@@ -178,7 +200,7 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     sd = read.read_skeleton(stage, info, skel_prim, anim_prim)
     source_P = sd.motion.positions
     source_W = sd.motion.world
-    body_radius = _radius_for(sd.motion, body_radius)
+    body_radius = _radius_for(sd.motion, body_radius, stage)
     src_path = readback.source_of(stage)
     if src_path is not None:
         s_stage = read.open_stage(src_path)

@@ -20,6 +20,25 @@ def source_of(stage):
     return layer.realPath if layer is not None else None
 
 
+def applied_settings(stage, skel_path) -> dict | None:
+    """The effective settings ``apply`` recorded for ``skel_path`` in the layers of a
+    result stage (``cell_size_m``, ``body_radius_m``, ...), or None where no layer of
+    the stage's layer stack is ``apply``'s or it did not deform that skeleton."""
+    import json
+
+    for layer in stage.GetLayerStack(includeSessionLayers=False):
+        mine = (layer.customLayerData or {}).get(MARKER)
+        if not isinstance(mine, dict) or "settings" not in mine:
+            continue
+        try:
+            found = json.loads(mine["settings"]).get(str(skel_path))
+        except (TypeError, ValueError, AttributeError):
+            continue
+        if isinstance(found, dict):
+            return found
+    return None
+
+
 def _lattice_scope(stage, skel_path):
     """The ``/UsdLattice/<name>`` scope ``apply`` wrote for ``skel_path``, or None.
 
