@@ -178,6 +178,32 @@ def test_plant_slide_measures_drift_not_shift():
     assert plant_slide_max(d, plant) == 0.0
 
 
+def test_minimax_plant_offset_leaves_the_hip_least_out_of_reach():
+    """``ik._minimax_offset``: for discs around the hip's foot points that have no common
+    place, the place whose worst disc it is farthest out of is nearest; it never does
+    worse than where it starts."""
+    from usdlattice.solve.ik import _minimax_offset, _worst
+
+    # two hips 1 m apart, each reaching 0.3 m: halfway, 0.2 m out of both
+    c = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    r = np.array([0.3, 0.3])
+    o, w = _minimax_offset(c, r, np.zeros(3))
+    assert np.allclose(o, [0.5, 0, 0], atol=1e-6) and abs(w - 0.2) < 1e-6
+    assert _worst(c, r, np.zeros(3)) == pytest.approx(0.7)
+    # a heel strike with the leg straight (reach 0) 0.5 m from the rest of the plant's
+    # hips (reach 0.3): the plant goes 0.4 m toward it, 0.1 m out of reach at worst
+    c = np.array([[0.5, 0, 0]] + [[0.0, 0, 0]] * 9)
+    r = np.array([0.0] + [0.3] * 9)
+    o, w = _minimax_offset(c, r, np.zeros(3))
+    assert np.allclose(o, [0.4, 0, 0], atol=1e-6) and abs(w - 0.1) < 1e-6
+    # three discs: the point equally far out of all three
+    c = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.5, 0, 0.8]])
+    r = np.array([0.3, 0.3, 0.1])
+    o, w = _minimax_offset(c, r, np.zeros(3))
+    d = np.linalg.norm(c - o, axis=-1) - r
+    assert np.ptp(d) < 1e-6 and w == pytest.approx(d.max())
+
+
 def test_idle_pose_change_takes_out_the_whole_body_move_only():
     """The report's ``idle_displacement_m.pose_mean``: a whole body moved sideways (a
     stance moved, a path bent) keeps its pose, a limb moved alone does not, nor does a

@@ -132,10 +132,12 @@ def test_compare_lists_each_case_with_the_bounds_it_misses():
 def test_a_walk_into_a_ball_steps_around_it_rather_than_ducking(tmp_path):
     """The Blender walk with a ball at chest height on its path: ducking under it cleared
     all but 7.7 cm with the hips 18 cm low (two faults), the detour clears it with the
-    hips up but its plants slide 3.2 cm and its fades move far frames (three, one of them
-    the guard's). A hips drop counts twice among the faults, so the walk steps around."""
+    hips up and its fades move far frames. A hips drop counts twice among the faults, so
+    the walk steps around. Its plants no longer slide (2.9 cm before PLANT_MINIMAX: at the
+    heel strikes the shifted hip could not reach a plant left where the source put it)."""
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert row["pen_after_cm"] <= 1.0
+    assert row["slip_cm"] <= 1.0, row["slip_cm"]
     assert row["hips_drop_cm"] <= 10.0, row["hips_drop_cm"]
     note = [n for n in sk["notes"] if n.startswith("the path bends around")]
     assert note
@@ -148,13 +150,25 @@ def test_a_walk_into_a_ball_steps_around_it_rather_than_ducking(tmp_path):
 
 def test_swing_feet_are_not_flung_beyond_a_detour(tmp_path, monkeypatch):
     """With CARRY_EXCESS off, the Blender walk's detour round its ball carries a swing foot
-    a plant's whole offset on top of the body's own shift: over 15 cm beyond the hips."""
+    a plant's whole offset on top of the body's own shift: over 5 cm beyond the hips (9.2
+    cm; 22 cm before PLANT_MINIMAX; 2.3 cm short of them with it on)."""
     from usdlattice.methods import default as D
     monkeypatch.setattr(D, "CARRY_EXCESS", False)
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     with pytest.raises(AssertionError, match="beyond the hips"):
-        _assert_feet_go_with_the_hips(tmp_path, limit=0.15)
+        _assert_feet_go_with_the_hips(tmp_path, limit=0.05)
+
+
+def test_a_detour_plant_goes_where_the_hip_is_least_out_of_reach(tmp_path, monkeypatch):
+    """With PLANT_MINIMAX off, a plant of the Blender walk's detour that no place lets the
+    hip reach on every frame stays where the source put it, and the foot slides over 2 cm
+    (2.9 cm) at the heel strike the hip cannot reach."""
+    from usdlattice.methods import default as D
+    monkeypatch.setattr(D, "PLANT_MINIMAX", False)
+    sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
+    assert any(n.startswith("the path bends around") for n in sk["notes"])
+    assert row["slip_cm"] > 2.0, row["slip_cm"]
 
 
 def test_a_turned_detour_turns_the_body_no_more_than_a_walk(tmp_path, monkeypatch):
@@ -214,8 +228,10 @@ def test_held_hips_keep_a_stance_foot_planted(tmp_path, monkeypatch):
     assert row["slip_cm"] <= 1.0 and row["pen_after_cm"] <= 1.0
     monkeypatch.setattr(D, "HIP_HOLD", False)
     # the hold alone: without it (and without keep_plants, which would take the pose
-    # back toward the source there instead, leaving the elbow in the sphere) the foot slides
+    # back toward the source there instead, leaving the elbow in the sphere) the foot slides;
+    # on the deformation as it stands (since PLANT_MINIMAX, unheld, the path detour wins)
     monkeypatch.setattr(D, "KEEP_PLANTS", False)
+    monkeypatch.setattr(D, "PATH_DETOUR", False)
     sk, row = _case(tmp_path / "free", "motions/bandai_walk.usda", "bandai_walk_elbow@121_d5_still")
     assert not sk["hips_held"]
     assert row["slip_cm"] > 3.0, row["slip_cm"]
@@ -317,6 +333,8 @@ def test_the_hips_stay_up_and_the_body_bends_above_them(tmp_path, monkeypatch):
     failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
     assert not failed, failed
     monkeypatch.setattr(D, "HIPS_CAP", False)
+    # on the deformation as it stands (since PLANT_MINIMAX, uncapped, the path detour wins)
+    monkeypatch.setattr(D, "PATH_DETOUR", False)
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert row["hips_drop_cm"] > 12.0, row["hips_drop_cm"]
@@ -344,11 +362,19 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     """``stress.py --seed 7``: a sphere at hip height sweeping after the Bandai walk. The
     detour cannot clear it; its slides were taken back toward the source, leaving 28 cm
     and a 3.9 cm slide, and it won on its faults against 14.7 cm. A detour that leaves
-    deeper penetration than the best run so far is no longer kept (``DETOUR_CLEARS``)."""
+    deeper penetration than the best run so far is no longer kept (``DETOUR_CLEARS``).
+    Since PLANT_MINIMAX the detour's plants go where its hips reach them and it clears all
+    but 6.5 cm of the 27.9 cm, so it is kept; the rule is shown on the detour as it was
+    (PLANT_MINIMAX off)."""
     from usdlattice.methods import default as D
 
     case = ("motions/bandai_walk.usda", "bandai_walk_hand_r@65_d7_sweep")
     sk, row = _case(tmp_path, *case, seed=7)
+    assert any(n.startswith("the path bends around") for n in sk["notes"])
+    assert row["pen_after_cm"] < 10.0 < row["pen_before_cm"], row["pen_after_cm"]
+    monkeypatch.setattr(D, "PLANT_MINIMAX", False)
+    (tmp_path / "was").mkdir()
+    sk, row = _case(tmp_path / "was", *case, seed=7)
     assert not any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["slip_cm"] <= 1.0, row["slip_cm"]
     monkeypatch.setattr(D, "DETOUR_CLEARS", False)

@@ -215,6 +215,9 @@ HIPS_FAULTS = 2
 #: The fastest joint and the largest one-frame acceleration (over 1.5x the source's)
 #: count among the faults too, as the other bounds of issue 14 do.
 SPEED_FAULTS = True
+#: On a path detour, a plant no place of which the hip reaches on every frame goes where
+#: the hip is least out of reach at its worst frame (solve/ik.py plant_offsets minimax).
+PLANT_MINIMAX = True
 #: Two plants of a foot whose offsets differ by more than the performer's fastest joint
 #: covers in the gap between them take one offset (ik.plant_offsets).
 PLANT_JUMP = True
@@ -924,7 +927,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                     short[:] = 0.0
                     return plant_offsets(world_, motion.world, push_, chains, plants, up, beta,
                                          short, cap=push_cap,
-                                         min_shift=K.PLANT_SHIFT_MIN * scale, **jump)
+                                         min_shift=K.PLANT_SHIFT_MIN * scale,
+                                         minimax=PLANT_MINIMAX and detour == "apply", **jump)
 
                 push0, spin, sweep = Q - P, None, None
                 if turn is not None:    # each plant turns and moves with the path as a whole

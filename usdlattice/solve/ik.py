@@ -124,11 +124,38 @@ def leg_chains(parents: np.ndarray, P: np.ndarray, feet: np.ndarray,
     return chains
 
 
+def _worst(c_h, r, o):
+    """How far (m) the hip is out of reach of a foot offset by ``o`` at its worst frame."""
+    return float(np.max(np.linalg.norm(c_h - o, axis=-1) - r))
+
+
+def _minimax_offset(c_h, r, o, steps=200):
+    """The offset (3,) in the ground plane whose worst frame leaves the hip least out of
+    reach, ``max_f |c_h[f] - o| - r[f]`` smallest, by steps toward the worst frame's
+    hip that halve when they no longer help; and that worst shortfall (m)."""
+    best, bw = o.copy(), _worst(c_h, r, o)
+    step = bw
+    cur = o.copy()
+    for _ in range(steps):
+        g = c_h - cur
+        dist = np.linalg.norm(g, axis=-1)
+        f = int(np.argmax(dist - r))
+        if dist[f] <= 0 or step <= 1e-12:
+            break
+        cand = cur + g[f] / dist[f] * step
+        w = _worst(c_h, r, cand)
+        if w < bw:
+            best, bw, cur = cand, w, cand
+        else:
+            step *= 0.5
+    return best, bw
+
+
 def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                   plants: np.ndarray, up: int, beta: np.ndarray | None = None,
                   shortfall: np.ndarray | None = None, cap: float | None = None,
                   min_shift: float = PLANT_SHIFT_MIN, secs: np.ndarray | None = None,
-                  jump_speed: float | None = None) -> np.ndarray:
+                  jump_speed: float | None = None, minimax: bool = False) -> np.ndarray:
     """Where each foot plant goes: one horizontal offset per plant, never a slide.
 
     A planted foot is put back where the source planted it (:func:`foot_ik`),
@@ -175,6 +202,10 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
         With ``secs``: two plants of a foot whose offsets differ by more than this speed
         (m/s) covers in the gap between them (a foot lifted for a few frames) take one
         offset, computed over both.
+    minimax : bool, optional
+        Where no place lets the hip reach the foot on every frame of a plant, the plant
+        goes to the place that leaves the hip least out of reach at its worst frame (when
+        that beats the push alone) instead of taking the push alone.
 
     Returns
     -------
@@ -230,6 +261,13 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                 # deformation's push alone, and the IK stretches the leg as far as it
                 # goes; the foot slides by what is out of reach (the report shows it)
                 o = o0
+                if minimax:
+                    # unless a place leaves the hip less out of reach at its worst frame
+                    # than the push does: the plant goes there, and the foot slides by
+                    # what is out of reach from it, less than from the push
+                    om, worst = _minimax_offset(c_h, r, o0)
+                    if worst < _worst(c_h, r, o0) - 10.0 * tol:
+                        o = om
             sf = None
             if over <= 10.0 * tol and np.linalg.norm(o0) > min_shift:
                 # only what the foot's own push lacks, along that push: a plant
