@@ -492,6 +492,7 @@ def test_evaluate_takes_the_radius_apply_used(tmp_path, capsys):
     got = json.loads(r.out)
     assert got["body_radius_m"] == 0.05
     (ev,) = got["skeletons"]
+    assert ev["body_radius_m"] == 0.05
     for when in ("before", "after"):
         assert ev["penetration_m"][when]["max"] == pytest.approx(
             sk["penetration_m"][when]["max"], abs=1e-6)

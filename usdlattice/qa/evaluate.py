@@ -39,7 +39,8 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
     Returns
     -------
     dict
-        ``{"source", "result", "body_radius_m", "skeletons": [{"skeleton", "frames", ...metrics}]}``
+        ``{"source", "result", "body_radius_m" (the first skeleton's), "skeletons":
+        [{"skeleton", "frames", "body_radius_m", ...metrics}]}``
     """
     from usdlattice.usd import read, scene
 
@@ -83,7 +84,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
                                          _recorded(r_stage, path, "rom_margin_deg", rom_margin,
                                                    ROM_MARGIN_DEG))
         _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit)
-        m.update({"skeleton": path, "frames": sd.motion.n_frames})
+        m.update({"skeleton": path, "frames": sd.motion.n_frames, "body_radius_m": radius})
         out["skeletons"].append(m)
     if out["body_radius_m"] is None:
         out["body_radius_m"] = BODY_RADIUS
