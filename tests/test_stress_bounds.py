@@ -129,6 +129,49 @@ def test_compare_lists_each_case_with_the_bounds_it_misses():
     assert row == "| a | — (all met) | pen. 5, peak acc. 2.5, hinge 3 |"
 
 
+def test_a_sized_case_keeps_the_shot_s_numbers_and_rows_are_in_its_own_terms(tmp_path):
+    """``stress.py --size K``: the shot's metersPerUnit is K times the motion's and its
+    spheres' numbers are unchanged (a character and spheres K times the size); the rows
+    divide lengths by K and leave ratios alone."""
+    from usdlattice.usd.read import StageInfo
+
+    info = StageInfo(path="m.usda", meters_per_unit=0.01, up_axis="Y", up=1, tcps=30.0,
+                     fps=30.0, start=0.0, end=10.0, default_prim="Character")
+    spheres = [([np.array([0.5, 1.0, -0.25])], None, 0.2),
+               ([np.array([0.0, 1.0, 0.0]), np.array([0.3, 1.0, 0.0])], [0.0, 5.0], 0.15)]
+    texts = {}
+    for k in (1.0, 0.07):
+        inf, sph = stress.sized(info, spheres, k)
+        assert inf.meters_per_unit == pytest.approx(0.01 * k)
+        texts[k] = write_spheres_shot(tmp_path / f"s{k}.usda", tmp_path / "m.usda", inf,
+                                      sph).read_text()
+    import re
+    num = re.compile(r"[-+]?\d+\.?\d*(?:[eE][-+]?\d+)?")
+    a, b = (t.splitlines() for t in (texts[1.0], texts[0.07]))
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        if "metersPerUnit" in x:
+            assert float(y.split("=")[1]) == pytest.approx(0.0007)
+            continue
+        assert num.sub("#", x) == num.sub("#", y), (x, y)
+        assert np.allclose([float(v) for v in num.findall(x)], [float(v) for v in num.findall(y)],
+                           rtol=1e-12, atol=0), (x, y)
+    sk = {"metrics": {"foot_slip_m": {"max": 0.007}, "idle_displacement_m": {"mean": 0.0007,
+                                                                           "pose_mean": 0.00007},
+                      "acceleration_ratio": 1.2, "bone_length_change": {"max_relative": 0.0},
+                      "plausibility": {"peak_acceleration_ratio": 1.3, "peak_speed_ratio": 1.1,
+                                       "hinge_reversal_frames": 0,
+                                       "twist_change_deg": {"max": 10.0},
+                                       "rom_excess_deg": {"max": 0.0}, "hips_drop_m": 0.0035}},
+          "penetration_m": {"before": {"max": 0.014}, "after": {"max": 0.0007}},
+          "iterations": 2, "notes": []}
+    r = stress.row_of("c", sk, 0.07)
+    assert r["pen_before_cm"] == pytest.approx(20.0) and r["pen_after_cm"] == pytest.approx(1.0)
+    assert r["slip_cm"] == pytest.approx(10.0) and r["idle_mm"] == pytest.approx(10.0)
+    assert r["idle_pose_mm"] == pytest.approx(1.0) and r["hips_drop_cm"] == pytest.approx(5.0)
+    assert r["accel"] == 1.2 and r["peak_accel"] == 1.3 and r["twist_deg"] == 10.0
+
+
 def test_a_walk_into_a_ball_steps_around_it_rather_than_ducking(tmp_path):
     """The Blender walk with a ball at chest height on its path: ducking under it cleared
     all but 7.7 cm with the hips 18 cm low (two faults), the detour clears it with the
