@@ -525,14 +525,12 @@ def _write(job: _Job, done: list, opts: Options, progress):
 def _warn_coarse_lattice(motion, settings, warn):
     """Warn when the body spans fewer than 3 lattice cells along its longest axis, i.e. the
     character is tiny for the cell size (and suggest a cell size from the body height)."""
-    from usdlattice.solve.body import joint_classes
+    from usdlattice.solve.body import body_extent
 
     P = motion.positions
     if P.size == 0:
         return
-    _, in_body = joint_classes(P, motion.parents)
-    sel = P[:, in_body] if np.count_nonzero(in_body) >= 2 else P
-    ext = (sel.max(axis=1) - sel.min(axis=1)).max(axis=0)  # largest per-frame extent, per axis
+    ext = body_extent(P, motion.parents)  # largest per-frame extent, per axis
     if not np.all(np.isfinite(ext)):
         return
     a = int(np.argmax(ext))  # the body's height for a standing character

@@ -1309,10 +1309,10 @@ def _plant_turn(push, P, chains, plants, beta, turn, pivot, follow):
         # the deformation's own push of the ankle, in the source's frame
         d = np.einsum("fji,fj->fi", turn, Qa - follow - pivot) + pivot - P[:, a]
         for run in _runs(plants[:, c]):
-            m = run[len(run) // 2]
+            i = len(run) // 2           # the plant's middle frame
+            m = run[i]
             X = P[run, a] + d[run] - pivot[m]
             rigid = pivot[m] + X @ turn[m].T + follow[m] - P[run, a]
-            i = int(np.argmin(np.abs(run - m)))
             push[run, a] = rigid[i]
             sweep[run, c] = rigid - rigid[i]
             spin[run, c] = turn[m]

@@ -43,6 +43,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         [{"skeleton", "frames", "body_radius_m", ...metrics}]}``
     """
     from usdlattice.usd import read, scene
+    from usdlattice.usd.readback import applied_settings
 
     s_stage, s_info, s_sel = _load(source, skeletons)
     r_stage, r_info, _ = _load(result, None)
@@ -58,7 +59,8 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         from usdlattice.solve import broadphase
 
         rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim).motion
-        radius = _radius_for(sd.motion, body_radius, r_stage)
+        rec = applied_settings(r_stage, path)   # what apply recorded, where it made the result
+        radius = _radius_for(sd.motion, body_radius, rec)
         if out["body_radius_m"] is None:
             out["body_radius_m"] = radius
         res_W = rd.world
@@ -81,7 +83,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
                                          sd.motion.parents, chained, in_body,
                                          sd.motion.times / float(s_info.tcps), sd.motion.up,
                                          ground, sd.motion.joints,
-                                         _recorded(r_stage, path, "rom_margin_deg", rom_margin,
+                                         _recorded(rec, "rom_margin_deg", rom_margin,
                                                    ROM_MARGIN_DEG))
         _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit)
         m.update({"skeleton": path, "frames": sd.motion.n_frames, "body_radius_m": radius})
@@ -161,26 +163,22 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _recorded(stage, skel_path, key, given, default):
-    """``given``; when None, the setting ``key`` ``apply`` recorded for ``skel_path`` in
-    ``stage``'s layers (a finite number, not negative), else ``default``."""
+def _recorded(rec, key, given, default):
+    """``given``; when None, the setting ``key`` of ``rec`` (what ``apply`` recorded for a
+    skeleton, :func:`usdlattice.usd.readback.applied_settings`) where it is a finite
+    number, not negative; else ``default``."""
     if given is not None:
         return float(given)
-    from usdlattice.usd.readback import applied_settings
-
-    v = (applied_settings(stage, skel_path) or {}).get(key)
+    v = (rec or {}).get(key)
     if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v >= 0:
         return float(v)
     return default
 
 
-def _radius_for(motion, body_radius, result_stage=None):
-    """``body_radius``; when None, the radius ``apply`` recorded for this skeleton in
-    ``result_stage``'s layers, else ``apply``'s default for the character's size."""
-    if body_radius is not None:
-        return float(body_radius)
-    r = _recorded(result_stage, motion.skeleton, "body_radius_m", None, None) \
-        if result_stage is not None else None
+def _radius_for(motion, body_radius, rec=None):
+    """``body_radius``; when None, the radius ``apply`` recorded for this skeleton
+    (``rec``), else ``apply``'s default for the character's size."""
+    r = _recorded(rec, "body_radius_m", body_radius, None)
     if r is not None and r > 0:
         return r
     from usdlattice.solve.size import default_scale
@@ -201,7 +199,8 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     sd = read.read_skeleton(stage, info, skel_prim, anim_prim)
     source_P = sd.motion.positions
     source_W = sd.motion.world
-    body_radius = _radius_for(sd.motion, body_radius, stage)
+    body_radius = _radius_for(sd.motion, body_radius,
+                              readback.applied_settings(stage, sd.motion.skeleton))
     src_path = readback.source_of(stage)
     if src_path is not None:
         s_stage = read.open_stage(src_path)

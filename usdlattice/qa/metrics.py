@@ -64,7 +64,7 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     # idle frames: the source body is far from every obstacle
     idle = idle_frames(src_P, bones, obstacles, body_radius, scale)
     sel = disp[idle][:, in_body] if np.any(idle) else np.zeros((0, 0))
-    pose = idle_pose_change(dvec, in_body, up)[idle] if np.any(idle) else np.zeros((0, 0))
+    pose = idle_pose_change(dvec[idle], in_body, up) if np.any(idle) else np.zeros((0, 0))
     out["idle_displacement_m"] = {"mean": float(sel.mean()) if sel.size else 0.0,
                                   "max": float(sel.max()) if sel.size else 0.0,
                                   "frames": int(idle.sum()),

@@ -83,6 +83,23 @@ def body_points(P: np.ndarray, in_body: np.ndarray) -> np.ndarray:
     return P[:, in_body] if np.any(in_body) else P
 
 
+def body_extent(P: np.ndarray, parents: np.ndarray) -> np.ndarray:
+    """The body's largest extent at one frame along each axis, ``(3,)`` (m): its height
+    standing, its length lying down. Body joints only (:func:`joint_classes`), all
+    joints where fewer than two are; zeros for an empty clip.
+
+    Parameters
+    ----------
+    P : (F,J,3) float
+    parents : (J,) int
+    """
+    if P.size == 0:
+        return np.zeros(3)
+    _, in_body = joint_classes(P, parents)
+    sel = P[:, in_body] if np.count_nonzero(in_body) >= 2 else P
+    return (sel.max(axis=1) - sel.min(axis=1)).max(axis=0)
+
+
 def segment_distance(X: np.ndarray, A: np.ndarray, B: np.ndarray):
     """Distance from points to segments, and the closest parameter.
 

@@ -12,24 +12,23 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice import constants as K
+from .body import body_extent
 
 
-def default_scale(P: np.ndarray, parents: np.ndarray | None = None) -> float:
+def default_scale(P: np.ndarray, parents: np.ndarray) -> float:
     """The factor on the default cell size, body radius and margin for a character.
 
     The character's size is the largest extent of its body joints along any axis at any
-    one frame (its height standing, its length lying down), over ``REFERENCE_HEIGHT``:
-    ``s``. With the band ``(lo, hi)``, the factor is 1 for ``lo <= s <= hi``, ``s`` itself
-    for ``s <= lo**2`` and ``s >= hi**2``, and ``(s / hi)**2`` (``(s / lo)**2``) between:
-    continuous and increasing in ``s``.
+    one frame (:func:`usdlattice.solve.body.body_extent`: its height standing, its length
+    lying down), over ``REFERENCE_HEIGHT``: ``s``. With the band ``(lo, hi)``, the factor
+    is 1 for ``lo <= s <= hi``, ``s`` itself for ``s <= lo**2`` and ``s >= hi**2``, and
+    ``(s / hi)**2`` (``(s / lo)**2``) between: continuous and increasing in ``s``.
 
     Parameters
     ----------
     P : (F,J,3) float
         Joint positions (m).
-    parents : (J,) int, optional
-        With it, only the body joints count (:func:`usdlattice.solve.body.joint_classes`;
-        all of them where fewer than two are).
+    parents : (J,) int
 
     Returns
     -------
@@ -39,13 +38,7 @@ def default_scale(P: np.ndarray, parents: np.ndarray | None = None) -> float:
     P = np.asarray(P, float)
     if P.ndim != 3 or P.shape[0] == 0 or P.shape[1] == 0:
         return 1.0
-    if parents is not None:
-        from .body import joint_classes
-
-        in_body = joint_classes(P, np.asarray(parents))[1]
-        if np.count_nonzero(in_body) >= 2:
-            P = P[:, in_body]
-    ext = float((P.max(axis=1) - P.min(axis=1)).max())
+    ext = float(body_extent(P, np.asarray(parents)).max())
     if not (np.isfinite(ext) and ext > 0):
         return 1.0
     return _band_factor(ext / K.REFERENCE_HEIGHT)
