@@ -125,3 +125,54 @@ def test_the_fastest_joint_and_the_largest_pop_count_among_the_faults(tmp_path, 
         D.plausibility_faults(motion, res, obstacles, settings)[0]
     assert on == off + 2, (on, off)
     assert on_kept == off_kept
+
+
+def test_a_dodge_steps_aside_for_the_contact_only_and_longer_for_a_longer_step():
+    """``_window_profile`` (``STANCE_WINDOW``): 1 on the contact frames, 0 on frames
+    farther than one ramp from them, a smoothstep in between; the ramp is the one that
+    carries the step at the performer's pace (``timing.ramp_seconds``, at least
+    ``DETOUR_MIN_S``), so a longer step starts earlier; two contacts closer than two
+    ramps keep the stance aside between them."""
+    from usdlattice.methods.default import _window_profile
+    from usdlattice.solve.timing import ramp_seconds
+
+    secs = np.arange(600) / 60.0
+    contact = np.zeros(600, bool)
+    contact[300:330] = True
+    w = _window_profile(contact, secs, 0.3, 2.0, 40.0)
+    assert np.all(w[contact] == 1.0)
+    T = max(ramp_seconds(0.3, 2.0, 40.0), K.DETOUR_MIN_S)
+    far = np.abs(secs - secs[300]) > T + 1e-9
+    far &= np.abs(secs - secs[329]) > T + 1e-9
+    far &= ~contact
+    assert np.all(w[far] == 0.0) and far.sum() > 400
+    assert 0.0 < w[300 - int(T * 60) // 2] < 1.0
+    assert np.all(np.diff(w[:300]) >= 0) and np.all(np.diff(w[330:]) <= 0)
+    # a step ten times as long at a slow performer's pace starts earlier
+    long_ = _window_profile(contact, secs, 3.0, 0.5, 5.0)
+    T2 = min(max(ramp_seconds(3.0, 0.5, 5.0), K.DETOUR_MIN_S), K.RAMP_MAX_S)
+    assert T2 > T
+    assert np.flatnonzero(long_ > 0)[0] < np.flatnonzero(w > 0)[0]
+    # a second contact one ramp later: aside all the way between
+    two = contact.copy()
+    two[330 + int(T * 60):360 + int(T * 60)] = True
+    w2 = _window_profile(two, secs, 0.3, 2.0, 40.0)
+    assert np.all(w2[300:360 + int(T * 60)] == 1.0)
+    assert not _window_profile(np.zeros(600, bool), secs, 0.3, 2.0, 40.0).any()
+
+
+def test_only_obstacles_that_travel_farther_than_the_body_is_wide_may_be_dodged():
+    """``_moves``: a still ball, or one that drifts less than the reach given, does not
+    move; one that sweeps past does, and frames it is absent (radius 0) do not count."""
+    from usdlattice.methods.default import _moves
+
+    c, r = _sphere()
+    assert not _moves(c, r, 0.08)
+    c2 = c.copy()
+    c2[:, 0, 0] += np.linspace(0, 0.05, F)
+    assert not _moves(c2, r, 0.08)
+    c2[:, 0, 0] += np.linspace(0, 1.0, F)
+    assert _moves(c2, r, 0.08)
+    r2 = r.copy()
+    r2[3:] = 0.0         # it is only there for three frames, while it moves 5 cm
+    assert not _moves(c2, r2, 0.08)

@@ -79,7 +79,8 @@ def test_stress_case_meets_every_bound(tmp_path, motion, name):
     never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
     assert not never, never
     # nothing left to say but, for a character standing in an obstacle, that it stepped away
-    assert not [n for n in sk["notes"] if not n.startswith("the whole stance moved")]
+    assert not [n for n in sk["notes"] if not n.startswith(("the whole stance moved",
+                                                            "the whole stance steps aside"))]
 
 
 @pytest.mark.parametrize("motion,name", HARD, ids=[c[1] for c in HARD])
@@ -95,7 +96,8 @@ def test_hard_case_is_never_broken_and_says_what_remains(tmp_path, motion, name)
     # the guard took something back, or the whole stance moved; where penetration remains
     # the report says why
     assert sk["guard"].get("frames", 0) > 0 or any(
-        n.startswith(("the whole stance moved", "the path bends around")) for n in sk["notes"])
+        n.startswith(("the whole stance moved", "the whole stance steps aside",
+                      "the path bends around")) for n in sk["notes"])
     if row["pen_after_cm"] > 1.0:
         assert any(n.startswith("plausibility before clearance") for n in sk["notes"])
     if any(n.startswith("the whole stance moved") for n in sk["notes"]):
@@ -446,3 +448,24 @@ def test_a_still_sphere_beside_a_standing_kick_moves_its_stance(tmp_path, monkey
     sk, row = _case(tmp_path / "off", *case, seed=7)
     # 19.4 cm at f75b508; 8.5 cm since CARRY_EXCESS
     assert row["pen_after_cm"] > 5.0, row["pen_after_cm"]
+
+
+def test_a_standing_kick_steps_aside_while_a_sphere_sweeps_past_and_back(tmp_path,
+                                                                        monkeypatch):
+    """``stress.py --seed 7``: a sphere sweeping past the spinning kick's head. Moved for
+    the whole clip, the stance stood 25.8 cm aside on every frame (idle 258 mm) for a
+    sphere that passes in a moment. The stance now steps aside only while it passes, and
+    back (``STANCE_WINDOW``): idle 26.7 mm, every other bound met, the sphere cleared."""
+    from usdlattice.methods import default as D
+
+    case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_head@118_d9_sweep")
+    sk, row = _case(tmp_path, *case, seed=7)
+    assert any(n.startswith("the whole stance steps aside") for n in sk["notes"])
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert set(failed) <= {"idle ≤ 5 mm"}, failed
+    assert row["idle_mm"] < 50.0, row["idle_mm"]
+    monkeypatch.setattr(D, "STANCE_WINDOW", False)
+    (tmp_path / "off").mkdir()
+    sk, off = _case(tmp_path / "off", *case, seed=7)
+    assert any(n.startswith("the whole stance moved") for n in sk["notes"])
+    assert off["idle_mm"] > 5 * row["idle_mm"], (off["idle_mm"], row["idle_mm"])

@@ -63,6 +63,10 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
 10. **Step away or walk around** (:func:`deform_default`): where the result as it stands
     has faults, a moved stance (:mod:`usdlattice.solve.stance`) or a path detour
     (:mod:`usdlattice.solve.path`) is tried, and the one with the fewer faults kept;
+    where the obstacles a standing character meets move (``STANCE_WINDOW``), the stance
+    may also step aside only while they pass, and back (a dodge: the stance's offset
+    faded in before the contact and out after, :func:`_window_profile`, its plants moved
+    as a detour's are), so that frames far from them stay where they were;
     where the kept one held its hips back (item 4), the same with the hips free is tried.
     Penetration left at the trunk of a travelling character counts twice
     (``TRUNK_PEN_FAULTS``).
@@ -177,6 +181,11 @@ CARRY_EXCESS = True
 REPLANT_CARRY = True
 #: A standing character that stays in an obstacle moves as a whole, once (solve/stance.py).
 STANCE_SHIFT = True
+#: Where the obstacles it meets move (a sphere sweeping past), it may also step aside
+#: only while they pass, and back (a dodge, _window_profile): moved for the whole clip,
+#: seed 7's spinning kick stood 25.8 cm aside on every frame for a sphere that passes its
+#: head (idle 258 mm; stepping aside for the pass, 26.7 mm).
+STANCE_WINDOW = True
 #: The last stage scales broken joints and pops back toward the source (solve/guard.py).
 GUARD = True
 #: Where the guard moved feet off their plants, the leg IK once more, guarded in turn.
@@ -491,7 +500,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     The motion is deformed as it stands first. Where that result is not one a TD would
     keep (:func:`plausibility_faults`), and the character either stands in place with its
     body in an obstacle (on more than ``STANCE_CONTACT_FRAC`` of its frames, 0 by default)
-    (:func:`usdlattice.solve.stance.stance_shift`: the whole stance is moved once) or
+    (:func:`usdlattice.solve.stance.stance_shift`: the whole stance is moved once; where
+    the obstacles it meets move, also the same offset for the contact only,
+    ``STANCE_WINDOW``) or
     travels into an obstacle at its trunk or in its legs' way
     (:func:`usdlattice.solve.path.trunk_detour`: its path bends around it), the method runs again with that edit, and the result with the
     fewer faults is kept (the one as it stands when even; among as many faults, the one
@@ -541,6 +552,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     :func:`deform_default`)."""
     tries = []
     if res.stance.get("eligible"):
+        if STANCE_WINDOW and res.stance.get("moving"):
+            tries.append({"stance": "window"})
         tries.append({"stance": "search"})
     if res.detour.get("eligible"):
         tries.append({"detour": "apply"})
@@ -568,7 +581,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         if alt is None:     # the stance found no offset
             continue
         f = plausibility_faults(motion, alt, obstacles, settings, trunk=trunk)
-        name = ("stance_moved" if "stance" in kw else "path_detour" if "detour" in kw
+        name = ("stance_window" if kw.get("stance") == "window" else
+                "stance_moved" if "stance" in kw else "path_detour" if "detour" in kw
                 else "as_it_stands")
         faults[name + ("_hips_free" if "hold" in kw else "")] = int(f[0])
         if "hold" in kw and _deepest(best) <= K.GOOD_PENETRATION * scale < _deepest(alt):
@@ -589,6 +603,40 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     best.timings["tries"] = time.perf_counter() - t0 - sum(best.timings.values())
     best.stance["faults"] = faults
     return best
+
+
+def _moves(centers, radii, reach) -> bool:
+    """Whether any of these spheres ``(F,S,3)``, ``(F,S)`` travels farther than
+    ``reach`` (m) over the frames it is present."""
+    for s in range(centers.shape[1]):
+        c = centers[radii[:, s] > 0, s]
+        if len(c) > 1 and float(np.linalg.norm(c.max(0) - c.min(0))) > reach:
+            return True
+    return False
+
+
+def _window_profile(contact, secs, amount, speed, accel):
+    """``(F,)`` weights in [0, 1]: 1 on the contact frames and between contacts closer
+    than two ramps, faded in before and out after over the ramp that carries ``amount``
+    (m) at the performer's pace (:func:`usdlattice.solve.timing.ramp_seconds`, at least
+    ``DETOUR_MIN_S``, at most ``RAMP_MAX_S``)."""
+    F = len(secs)
+    w = np.zeros(F)
+    idx = np.flatnonzero(contact)
+    if not idx.size:
+        return w
+    T = min(max(ramp_seconds(float(amount), speed, accel), K.DETOUR_MIN_S), K.RAMP_MAX_S)
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    for r in runs:
+        a, b = secs[r[0]], secs[r[-1]]
+        u = np.where(secs < a, 1.0 - (a - secs) / T, np.where(secs > b, 1.0 - (secs - b) / T, 1.0))
+        u = np.clip(u, 0.0, 1.0)
+        w = np.maximum(w, u * u * (3 - 2 * u))
+    # a gap shorter than two ramps stays stepped aside
+    for r0, r1 in zip(runs[:-1], runs[1:]):
+        if secs[r1[0]] - secs[r0[-1]] < 2 * T:
+            w[r0[-1]:r1[0] + 1] = 1.0
+    return w
 
 
 def _deepest(res: Deformation) -> float:
@@ -653,12 +701,14 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             stance=None, detour=None, hold=None) -> Deformation:
     """One run of the default method; ``stance``: ``None`` (as it stands), ``"check"`` (as
     it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
-    :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one); ``detour``:
+    :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one) or
+    ``"window"`` (that offset over the contact only, faded in and out, carried as a
+    detour is); ``detour``:
     ``None``, ``"check"`` (recording whether there is a path detour to take) or ``"apply"``
     (the path bent by :func:`usdlattice.solve.path.trunk_detour`); ``hold``: whether the
     hips are held within reach of planted feet (:func:`usdlattice.solve.ik.hip_hold`;
     default ``HIP_HOLD``). Parameters and result as :func:`deform_default`'s; ``None``
-    when ``stance="search"`` finds no offset.
+    when ``stance="search"`` or ``"window"`` finds no offset.
     """
     tm = {"lattice": 0.0, "constraints": 0.0, "arap": 0.0, "pose": 0.0, "feet": 0.0}
     t0 = time.perf_counter()
@@ -711,9 +761,20 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             def body_depth(s):
                 return skin.penetration(W0, centers - s, radii, mg)[0]
         shift, stance_info = stance_shift(P, bones, motion.parents, in_body, up, body_depth,
-                                          scale, search=stance == "search")
+                                          scale, search=stance in ("search", "window"))
         stance_info["shift"] = shift
-        if np.any(shift):
+        if stance == "check" and stance_info.get("eligible"):
+            # whether the obstacles the body meets move: those it may dodge (STANCE_WINDOW)
+            met = body_depth(np.zeros(3)).max(axis=(0, 1)) > 0
+            stance_info["moving"] = bool(np.any(met) and _moves(centers[:, met], radii[:, met],
+                                                                  rmax))
+        if stance == "window":
+            # the stance moves for its contact only (a dodge): the offset faded in before
+            # the body meets the obstacles and out after, like a detour (below)
+            contact_w = body_depth(np.zeros(3)).max(axis=(1, 2)) > 0
+            window_shift = shift if np.any(shift) else None
+            stance_info["window"] = True
+        elif np.any(shift):
             moved = motion.world.copy()
             moved[:, :, 3, :3] += shift
             motion = replace(motion, world=moved)
@@ -724,7 +785,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                          f"{stance_info['contact_frac'] * 100:.0f} % of the frames and does not "
                          "travel, and this gave a more plausible result than deforming the "
                          "body (frames far from them move too)")
-    if stance == "search" and not np.any(stance_info.get("shift", 0)):
+    if stance in ("search", "window") and not np.any(stance_info.get("shift", 0)):
         return None     # no offset found: nothing to try beyond the result as it stands
     active = gap < mg
     if not np.any(active) or len(bones) == 0:
@@ -786,7 +847,22 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
     detour_info = {}
     turn = pivot = None         # the detour's turn of the body (F,3,3) about the pelvis
-    if detour is not None:
+    if stance == "window":
+        follow = _window_profile(contact_w, secs, np.linalg.norm(window_shift), v_max,
+                                 a_max)[:, None] * window_shift
+        detour = "apply"
+        detour_info = {"eligible": True, "shift_m": float(np.linalg.norm(window_shift)),
+                       "window": True}
+        notes.append(f"the whole stance steps aside by {np.linalg.norm(window_shift) * 100:.1f}"
+                     f" cm while the moving obstacles pass, and back: the body is in them on "
+                     f"{stance_info['contact_frac'] * 100:.0f} % of the frames and does not "
+                     "travel, and this gave a more plausible result than deforming the body "
+                     "or moving the stance for the whole clip (the step fades in before they "
+                     "meet the body and out after)")
+        world = motion.world.copy()
+        world[:, :, 3, :3] += follow[:, None, :]
+        cur = world[:, :, 3, :3]
+    elif detour is not None:
         # an obstacle at the trunk or in the legs' way of a travelling character: step
         # around it (solve/path.py); "check" only records whether there is a detour to take
         follow, _ = trunk_detour(P, motion.parents, in_body, up, centers, radii, rj, mg, secs,
