@@ -147,3 +147,37 @@ def test_swing_foot_carries_the_offset_between_plants():
     assert sw[0] < 0.01 and sw[-1] > 0.19
     assert 0.0 < carry[75, 0, 0] < 0.2 and carry[89, 0, 0] < 0.01   # and fades out after it
     assert not np.any(swing_offsets(np.zeros_like(off), plants, SECS))
+
+
+def test_two_balls_close_in_time_are_passed_on_one_side(monkeypatch):
+    """Two balls on the chest's path 0.67 s apart, one a little to +x (alone: passed on
+    -x), the other a little to -x (alone: passed on +x). Their fades overlap: each on its
+    own side, the path jumped from one side to the other in one frame. Passed on one
+    side (``DETOUR_ONE_SIDE``, the side needing the smaller detour), the shift keeps its
+    sign, has no jump, and the upper body clears both. Without it, each ball is passed on
+    its own side and the path crosses between them over a ramp at the pace, not in one
+    frame (-24 to +22 cm between two frames before the crossing)."""
+    from usdlattice.solve import path
+
+    P = _walk()
+    f1, f2 = 35, 55
+    C = np.repeat(np.stack([P[f1, 2] + [0.03, 0, 0], P[f2, 2] + [-0.03, 0, 0]])[None], F, 0)
+    R = np.full((F, 2), 0.2)
+    body = np.ones(len(PARENTS), bool)
+
+    def run():
+        s, _ = trunk_detour(P, PARENTS, body, 1, C, R, 0.08, 0.01, SECS, 1.0, 3.0, 60.0)
+        return s[:, 0]
+
+    x = run()
+    assert np.all(x >= -1e-12) or np.all(x <= 1e-12)
+    assert np.abs(np.diff(x)).max() < 0.05
+    upper = [0, 1, 2, 3, 10, 11]
+    Ps = P.copy()
+    Ps[..., 0] += x[:, None]
+    gap = np.linalg.norm(Ps[:, upper, None] - C[:, None], axis=-1) - R[:, None] - 0.08
+    assert gap.min() > -1e-6
+    monkeypatch.setattr(path, "DETOUR_ONE_SIDE", False)
+    x0 = run()
+    assert x0.min() < -0.1 and x0.max() > 0.1            # each ball on its own side
+    assert np.abs(np.diff(x0)).max() < 0.1               # crossing at the pace

@@ -409,15 +409,16 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     and a 3.9 cm slide, and it won on its faults against 14.7 cm. A detour that leaves
     deeper penetration than the best run so far is no longer kept (``DETOUR_CLEARS``).
     Since PLANT_MINIMAX the detour's plants go where its hips reach them and it clears all
-    but 6.5 cm of the 27.9 cm, so it is kept; the rule is shown on the detour as it was
-    (PLANT_MINIMAX off)."""
+    but 6.5 cm of the 27.9 cm (since DETOUR_ONE_SIDE, all of it), so it is kept; the rule
+    is shown with each contact passed on its own side (DETOUR_ONE_SIDE off)."""
     from usdlattice.methods import default as D
+    from usdlattice.solve import path
 
     case = ("motions/bandai_walk.usda", "bandai_walk_hand_r@65_d7_sweep")
     sk, row = _case(tmp_path, *case, seed=7)
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["pen_after_cm"] < 10.0 < row["pen_before_cm"], row["pen_after_cm"]
-    monkeypatch.setattr(D, "PLANT_MINIMAX", False)
+    monkeypatch.setattr(path, "DETOUR_ONE_SIDE", False)
     (tmp_path / "was").mkdir()
     sk, row = _case(tmp_path / "was", *case, seed=7)
     assert not any(n.startswith("the path bends around") for n in sk["notes"])
@@ -469,3 +470,27 @@ def test_a_standing_kick_steps_aside_while_a_sphere_sweeps_past_and_back(tmp_pat
     sk, off = _case(tmp_path / "off", *case, seed=7)
     assert any(n.startswith("the whole stance moved") for n in sk["notes"])
     assert off["idle_mm"] > 5 * row["idle_mm"], (off["idle_mm"], row["idle_mm"])
+
+
+def test_a_walk_between_two_sweeping_spheres_passes_both_on_one_side(tmp_path, monkeypatch):
+    """``stress.py`` (seed 14): three spheres on the Blender walk, two of them sweeping
+    across its path half a second apart, one a little to each side. Each passed on its
+    own side, the detour jumped from 30 cm one way to 30 cm the other in one frame, its
+    plants slid, ``keep_plants`` took the pose back and the walk went 31 cm into them
+    (crossing between the sides at the pace, as it now does where one side will not do,
+    the body meets the spheres on the way across: 31 cm still). Contacts whose fades
+    overlap are now passed on one side (``path.DETOUR_ONE_SIDE``): cleared, no foot
+    sliding over 1 cm, the hips within 10 cm."""
+    from usdlattice.solve import path
+
+    case = ("usdskel/blender_walk.usda", "blender_walk_three_spheres")
+    sk, row = _case(tmp_path, *case)
+    assert any(n.startswith("the path bends around") for n in sk["notes"])
+    assert row["pen_after_cm"] <= 1.0 < row["pen_before_cm"], row["pen_after_cm"]
+    assert row["slip_cm"] <= 1.0 and row["hips_drop_cm"] <= 10.0, row
+    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    assert not never, never
+    monkeypatch.setattr(path, "DETOUR_ONE_SIDE", False)
+    (tmp_path / "off").mkdir()
+    sk, off = _case(tmp_path / "off", *case)
+    assert off["pen_after_cm"] > 10.0, off["pen_after_cm"]

@@ -8,7 +8,10 @@ sliding). :func:`trunk_detour` gives the whole body a sideways shift in the
 ground plane, across the direction of travel, just large enough for the upper body (and,
 where the legs meet the obstacle, the legs) to clear,
 faded in and out at the performer's own pace (:func:`usdlattice.solve.timing.ramp_seconds`:
-a larger detour starts earlier and ends later). The default method moves the body by it
+a larger detour starts earlier and ends later). Contacts whose fades overlap are passed
+on one side, the one needing the smaller detour (``DETOUR_ONE_SIDE``); where that does
+not clear them, each on its own side, crossing between them over the ramp that carries
+the change. The default method moves the body by it
 before its first iteration; the foot plants it pushes move as whole plants
 (:func:`usdlattice.solve.ik.plant_offsets`) and the swing feet carry them
 (:func:`usdlattice.solve.ik.swing_offsets`), so no foot slides. This is the path
@@ -34,6 +37,11 @@ LEG_DETOUR = True
 DETOUR_HEADING_RAMP = False
 #: The body turns with the path (:func:`detour_turn`), its plants as whole plants.
 DETOUR_TURN = False
+#: Contacts whose fades overlap are passed on one side (the one needing the smaller
+#: detour) where that clears them; else, and with this off, each on its own side, the
+#: path crossing between them over the ramp that carries the change (it had jumped
+#: across in one frame).
+DETOUR_ONE_SIDE = True
 
 
 def hips_joint(parents: np.ndarray, in_body: np.ndarray) -> int:
@@ -204,34 +212,91 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     if idx.size:
         for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
             sgn[run] = 1.0 if lean[run].sum() >= 0 else -1.0
-    s_abs = np.maximum(np.sqrt(np.maximum(need_h ** 2 - b2, 0.0)) - sgn[:, None, None] * a, 0.0)
-    need = np.where(inside, s_abs, 0.0).reshape(F, -1).max(axis=1)
-    amount = np.zeros(F)
-    signed = np.zeros(F)
+    root = np.sqrt(np.maximum(need_h ** 2 - b2, 0.0))
+
+    def need_for(sg):       # per frame, the shift each side of the heading needs
+        s_abs = np.maximum(root - np.asarray(sg, float).reshape(-1, 1, 1) * a, 0.0)
+        return np.where(inside, s_abs, 0.0).reshape(F, -1).max(axis=1)
+
     # the pace across the heading: a smoothstep of length T carrying n has a largest slope
     # of 1.5 n / T, which must stay within tan(DETOUR_TURN_MAX_DEG) of the travel speed
     v_travel = float(np.median(np.linalg.norm(head, axis=-1)))
     turn_rate = np.tan(np.radians(K.DETOUR_TURN_MAX_DEG)) * v_travel
-    for f in np.flatnonzero(need > 0):
-        T = max(ramp_seconds(float(need[f]), speed, accel), K.DETOUR_MIN_S)
+
+    def ramp(n):
+        T = max(ramp_seconds(float(n), speed, accel), K.DETOUR_MIN_S)
         if DETOUR_HEADING_RAMP and turn_rate > 0:
-            T = max(T, 1.5 * float(need[f]) / turn_rate)
-        T = min(T, K.RAMP_MAX_S)
-        u = np.clip(1.0 - np.abs(secs - secs[f]) / max(T, 1e-9), 0.0, 1.0)
-        w = need[f] * u * u * (3 - 2 * u)
-        better = w > amount
-        amount[better] = w[better]
-        signed[better] = sgn[f]
-    shift = (amount * signed)[:, None] * side
+            T = max(T, 1.5 * float(n) / turn_rate)
+        return min(T, K.RAMP_MAX_S)
+
+    def profile(sg):
+        """The signed shift across the heading for these sides, ``(F,)``: each frame's
+        need faded in and out at the pace (the largest wins); where the side changes
+        between two contacts, it passes from one to the other by a smoothstep as long as
+        the ramp that carries the change (centred on the gap between them) instead of
+        jumping across where one fade overtakes the other."""
+        need = need_for(sg)
+        amount = np.zeros(F)
+        signed = np.zeros(F)
+        for f in np.flatnonzero(need > 0):
+            u = np.clip(1.0 - np.abs(secs - secs[f]) / max(ramp(need[f]), 1e-9), 0.0, 1.0)
+            w = need[f] * u * u * (3 - 2 * u)
+            better = w > amount
+            amount[better] = w[better]
+            signed[better] = sg[f]
+        x = amount * signed
+        nz = np.flatnonzero(need > 0)
+        for e, b in zip(nz[:-1], nz[1:]):
+            if sg[e] == sg[b] or np.any(amount[e:b + 1] == 0.0):
+                continue    # one side, or the fades part before the other side's begins
+            # the crossing lasts at least the ramp that carries it, centred on the gap
+            mid = 0.5 * (secs[e] + secs[b])
+            half = 0.5 * max(secs[b] - secs[e], ramp(abs(x[b] - x[e])))
+            lo = int(np.searchsorted(secs, mid - half, side="right")) - 1
+            hi = int(np.searchsorted(secs, mid + half, side="left"))
+            lo, hi = max(lo, 0), min(hi, F - 1)
+            if hi - lo < 2:
+                continue
+            t = (secs[lo + 1:hi] - secs[lo]) / max(secs[hi] - secs[lo], 1e-12)
+            x[lo + 1:hi] = x[lo] + (x[hi] - x[lo]) * t * t * (3 - 2 * t)
+        return x
+
     # keep the detour only where it does what it is for: the joints it clears, moved, must go
     # at most half as deep into the obstacles as it did (a sphere sweeping across the
     # path can meet the body on the side it steps to)
     def deep(off):
         dd = np.linalg.norm(P[:, tj, None, :] + off[:, None, None, :] - centers[:, None], axis=-1)
         return float(np.sum(np.where(radii[:, None, :] > 0, np.maximum(R - dd, 0.0), 0.0)))
-    if deep(shift) > K.DETOUR_KEEP * deep(np.zeros((F, 3))):
-        return np.zeros((F, 3)), trunk
-    return shift, trunk
+
+    sides = [sgn]
+    if DETOUR_ONE_SIDE and idx.size:
+        # contacts whose ramps overlap pass on one side, the one that needs the smaller
+        # detour, where that does what a detour is for: sides that change between them
+        # swing the body across (seed 14's Blender walk between two sweeping spheres
+        # jumped from -30 to +30 cm in one frame)
+        need = need_for(sgn)
+        runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+        groups = [[runs[0]]]
+        for r in runs[1:]:
+            prev = groups[-1][-1]
+            gap = secs[r[0]] - secs[prev[-1]]
+            if gap < ramp(need[prev].max()) + ramp(need[r].max()):
+                groups[-1].append(r)
+            else:
+                groups.append([r])
+        one = sgn.copy()
+        for g in groups:
+            fr = np.concatenate(g)
+            if len(g) > 1 and len(np.unique(sgn[fr])) > 1:
+                one[fr] = min((1.0, -1.0), key=lambda sg: float(need_for(np.full(F, sg))[fr].max()))
+        if np.any(one != sgn):
+            sides = [one, sgn]
+    base = deep(np.zeros((F, 3)))
+    for sg in sides:
+        shift = profile(sg)[:, None] * side
+        if deep(shift) <= K.DETOUR_KEEP * base:
+            return shift, trunk
+    return np.zeros((F, 3)), trunk
 
 
 def detour_turn(P, parents, in_body, up, shift, secs) -> np.ndarray:
