@@ -895,6 +895,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     push_cap = float(radii.max()) + rmax + mg if radii.size else rmax + mg
     # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
     last_ik = None
+    turn_mv = None      # what the detour's turn moves the ankles by (CARRY_EXCESS)
     pool = WindowPool(windows, settings.jobs)
     best = None     # (deficit, iteration, world, Q, last_ik, held, held_hips) (KEEP_BEST)
     # plants whose offsets a foot could not carry across the gap between them (PLANT_JUMP)
@@ -1053,10 +1054,10 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                         # the whole body's move (the path's detour and turn, the hips
                         # following their plants) is the swing foot's already: only the
                         # rest of each moved plant's offset is carried
-                        ank = [a for (_, _, a) in chains]
-                        Pa = P[:, ank]
-                        mv = (Pa if turn is None else _turn_points(Pa, turn, pivot)) - Pa
-                        mv = mv + follow[:, None, :]
+                        if turn_mv is None:     # the turn's share: the same each iteration
+                            Pa = P[:, [a for (_, _, a) in chains]]
+                            turn_mv = (Pa if turn is None else _turn_points(Pa, turn, pivot)) - Pa
+                        mv = turn_mv + follow[:, None, :]
                         mv[..., up] = 0.0
                         exc = np.where(np.any(offs != 0, axis=2, keepdims=True), offs - mv, 0.0)
                     carry = swing_offsets(exc, plants, secs)

@@ -129,11 +129,12 @@ def _worst(c_h, r, o):
     return float(np.max(np.linalg.norm(c_h - o, axis=-1) - r))
 
 
-def _minimax_offset(c_h, r, o, steps=200):
+def _minimax_offset(c_h, r, o, steps=200, start=None):
     """The offset (3,) in the ground plane whose worst frame leaves the hip least out of
     reach, ``max_f |c_h[f] - o| - r[f]`` smallest, by steps toward the worst frame's
-    hip that halve when they no longer help; and that worst shortfall (m)."""
-    best, bw = o.copy(), _worst(c_h, r, o)
+    hip that halve when they no longer help; and that worst shortfall (m). ``start``:
+    ``_worst(c_h, r, o)`` when the caller has it already."""
+    best, bw = o.copy(), (_worst(c_h, r, o) if start is None else float(start))
     step = bw
     cur = o.copy()
     for _ in range(steps):
@@ -265,8 +266,9 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                     # unless a place leaves the hip less out of reach at its worst frame
                     # than the push does: the plant goes there, and the foot slides by
                     # what is out of reach from it, less than from the push
-                    om, worst = _minimax_offset(c_h, r, o0)
-                    if worst < _worst(c_h, r, o0) - 10.0 * tol:
+                    w0 = _worst(c_h, r, o0)
+                    om, worst = _minimax_offset(c_h, r, o0, start=w0)
+                    if worst < w0 - 10.0 * tol:
                         o = om
             sf = None
             if over <= 10.0 * tol and np.linalg.norm(o0) > min_shift:

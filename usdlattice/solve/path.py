@@ -288,7 +288,8 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
         for g in groups:
             fr = np.concatenate(g)
             if len(g) > 1 and len(np.unique(sgn[fr])) > 1:
-                one[fr] = min((1.0, -1.0), key=lambda sg: float(need_for(np.full(F, sg))[fr].max()))
+                one[fr] = min((1.0, -1.0),
+                              key=lambda sg: float(need_for(np.full(F, sg))[fr].max()))
         if np.any(one != sgn):
             sides = [one, sgn]
     base = deep(np.zeros((F, 3)))
