@@ -620,18 +620,13 @@ def _window_profile(contact, secs, amount, speed, accel):
     than two ramps, faded in before and out after over the ramp that carries ``amount``
     (m) at the performer's pace (:func:`usdlattice.solve.timing.ramp_seconds`, at least
     ``DETOUR_MIN_S``, at most ``RAMP_MAX_S``)."""
-    F = len(secs)
-    w = np.zeros(F)
-    idx = np.flatnonzero(contact)
-    if not idx.size:
-        return w
+    w = np.asarray(contact, bool).astype(float)
+    runs = _runs(contact)
     T = min(max(ramp_seconds(float(amount), speed, accel), K.DETOUR_MIN_S), K.RAMP_MAX_S)
-    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
     for r in runs:
-        a, b = secs[r[0]], secs[r[-1]]
-        u = np.where(secs < a, 1.0 - (a - secs) / T, np.where(secs > b, 1.0 - (secs - b) / T, 1.0))
-        u = np.clip(u, 0.0, 1.0)
-        w = np.maximum(w, u * u * (3 - 2 * u))
+        for edge, step in ((r[0], -1), (r[-1], 1)):
+            fr, b = _ramp(secs, edge, step, T)
+            w[fr] = np.maximum(w[fr], b)
     # a gap shorter than two ramps stays stepped aside
     for r0, r1 in zip(runs[:-1], runs[1:]):
         if secs[r1[0]] - secs[r0[-1]] < 2 * T:
@@ -765,13 +760,13 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         stance_info["shift"] = shift
         if stance == "check" and stance_info.get("eligible"):
             # whether the obstacles the body meets move: those it may dodge (STANCE_WINDOW)
-            met = body_depth(np.zeros(3)).max(axis=(0, 1)) > 0
+            met = stance_info["met"]
             stance_info["moving"] = bool(np.any(met) and _moves(centers[:, met], radii[:, met],
                                                                   rmax))
         if stance == "window":
             # the stance moves for its contact only (a dodge): the offset faded in before
             # the body meets the obstacles and out after, like a detour (below)
-            contact_w = body_depth(np.zeros(3)).max(axis=(1, 2)) > 0
+            contact_w = stance_info.get("contact")
             window_shift = shift if np.any(shift) else None
             stance_info["window"] = True
         elif np.any(shift):
@@ -850,7 +845,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     if stance == "window":
         follow = _window_profile(contact_w, secs, np.linalg.norm(window_shift), v_max,
                                  a_max)[:, None] * window_shift
-        detour = "apply"
+        detour = "apply"    # from here on carried as a detour is (plants, keep_plants)
         detour_info = {"eligible": True, "shift_m": float(np.linalg.norm(window_shift)),
                        "window": True}
         notes.append(f"the whole stance steps aside by {np.linalg.norm(window_shift) * 100:.1f}"

@@ -209,14 +209,16 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     touch = inside[:, tr_sel].any(axis=(1, 2))
     sgn = np.ones(F)
     idx = np.flatnonzero(touch)
-    if idx.size:
-        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
-            sgn[run] = 1.0 if lean[run].sum() >= 0 else -1.0
+    runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1) if idx.size else []
+    for run in runs:
+        sgn[run] = 1.0 if lean[run].sum() >= 0 else -1.0
+    # per frame, the shift each side of the heading needs (+1: along ``side``)
     root = np.sqrt(np.maximum(need_h ** 2 - b2, 0.0))
+    need_side = {sg: np.where(inside, np.maximum(root - sg * a, 0.0), 0.0).reshape(F, -1)
+                 .max(axis=1) for sg in (1.0, -1.0)}
 
-    def need_for(sg):       # per frame, the shift each side of the heading needs
-        s_abs = np.maximum(root - np.asarray(sg, float).reshape(-1, 1, 1) * a, 0.0)
-        return np.where(inside, s_abs, 0.0).reshape(F, -1).max(axis=1)
+    def need_for(sg):       # the need of each frame on its side ``sg`` (F,)
+        return np.where(sg > 0, need_side[1.0], need_side[-1.0])
 
     # the pace across the heading: a smoothstep of length T carrying n has a largest slope
     # of 1.5 n / T, which must stay within tan(DETOUR_TURN_MAX_DEG) of the travel speed
@@ -275,7 +277,6 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
         # swing the body across (seed 14's Blender walk between two sweeping spheres
         # jumped from -30 to +30 cm in one frame)
         need = need_for(sgn)
-        runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
         groups = [[runs[0]]]
         for r in runs[1:]:
             prev = groups[-1][-1]
@@ -288,8 +289,7 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
         for g in groups:
             fr = np.concatenate(g)
             if len(g) > 1 and len(np.unique(sgn[fr])) > 1:
-                one[fr] = min((1.0, -1.0),
-                              key=lambda sg: float(need_for(np.full(F, sg))[fr].max()))
+                one[fr] = min((1.0, -1.0), key=lambda sg: float(need_side[sg][fr].max()))
         if np.any(one != sgn):
             sides = [one, sgn]
     base = deep(np.zeros((F, 3)))

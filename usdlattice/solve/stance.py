@@ -56,7 +56,9 @@ def stance_shift(P: np.ndarray, bones: np.ndarray, parents: np.ndarray, in_body:
         Zero when the character travels, the contact is short, or no offset helps enough.
     info : dict
         ``eligible``, ``contact_frac``, ``before_m`` and ``after_m`` (the depth summed
-        over the frames) of the choice.
+        over the frames) of the choice; where the body was measured, ``contact`` (F,)
+        bool, the frames it is in an obstacle, and ``met`` (S,) bool, the obstacles it
+        is in at some frame (as it stands).
     """
     F = P.shape[0]
     zero = np.zeros(3)
@@ -69,6 +71,7 @@ def stance_shift(P: np.ndarray, bones: np.ndarray, parents: np.ndarray, in_body:
         return zero, info
     d0 = d.max(axis=(1, 2))
     contact = d0 > 0
+    info["contact"], info["met"] = contact, d.max(axis=(0, 1)) > 0
     info["contact_frac"] = float(contact.mean())
     info["before_m"] = float(d0.sum())
     if contact.mean() <= K.STANCE_CONTACT_FRAC:
