@@ -313,3 +313,70 @@ def test_shared_shots_match_the_per_frame_reader():
         (sk, an), = read.select_skeletons(st, str(path))
         times = read.read_skeleton(st, info, sk, an).motion.times
         _assert_same(st, info, times)
+
+
+def _shapes_stage(tmp_path, enabled_false=False):
+    """A figure with its hand sphere, and beside it a cube, a capsule and a mesh under
+    /Obstacles (the cube disabled with ``enabled_false``)."""
+    from pxr import Sdf, UsdGeom
+
+    path, clip, sp, ap = sb.figure_stage(tmp_path / "shapes.usda")
+    stage = read.open_stage(str(path))
+    cube = UsdGeom.Cube.Define(stage, "/Obstacles/Box")
+    cube.CreateSizeAttr(0.3)
+    if enabled_false:
+        cube.GetPrim().CreateAttribute("usdlattice:enabled",
+                                       Sdf.ValueTypeNames.Bool).Set(False)
+    UsdGeom.Capsule.Define(stage, "/Obstacles/Post")
+    mesh = UsdGeom.Mesh.Define(stage, "/Obstacles/Wall")
+    mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0)])
+    mesh.CreateFaceVertexCountsAttr([3])
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 2])
+    stage.GetRootLayer().Save()
+    return path, clip
+
+
+@pytest.mark.parametrize("roots", [None, ["/Obstacles"]])
+def test_shapes_that_are_not_spheres_are_said_once(tmp_path, roots):
+    """A cube or capsule a TD placed as an obstacle is no obstacle (only spheres are):
+    one warning names how many and the first, so the body passing through it is no
+    surprise; a mesh is named only inside --obstacles (a stage has meshes that are not
+    meant as obstacles). The sphere beside them is read as before."""
+    path, clip = _shapes_stage(tmp_path)
+    st = read.open_stage(str(path))
+    info = read.stage_info(st, str(path))
+    said = []
+    res = scene.read_sphere_set(st, info, clip.times, roots, said.append)
+    assert res.names == ["/Obstacles/S0"]
+    shapes = [w for w in said if "are not obstacles" in w]
+    assert len(shapes) == 1, said
+    want = "3 Capsule/Cube/Mesh" if roots else "2 Capsule/Cube"
+    assert shapes[0].startswith(want) and "/Obstacles/Box, a Cube" in shapes[0], shapes[0]
+
+
+def test_a_disabled_shape_is_not_said(tmp_path):
+    path, clip = _shapes_stage(tmp_path, enabled_false=True)
+    st = read.open_stage(str(path))
+    info = read.stage_info(st, str(path))
+    said = []
+    scene.read_sphere_set(st, info, clip.times, None, said.append)
+    assert [w for w in said if "are not obstacles" in w] == \
+        [w for w in said if w.startswith("1 Capsule prim(s)")], said
+    assert len(said) == 1
+
+
+def test_the_report_holds_every_warning(tmp_path, capsys):
+    """The --report JSON's ``warnings`` are the lines the run printed as warnings."""
+    import json
+
+    from helpers import run_cli
+
+    path, _ = _shapes_stage(tmp_path)
+    rep = tmp_path / "r.json"
+    r = run_cli(capsys, ["apply", str(path), "--out", str(tmp_path / "out"), "--report",
+                         str(rep), "--quiet"])
+    assert r.code == 0
+    printed = [ln[len("usdlattice: warning: "):] for ln in r.err.splitlines()
+               if ln.startswith("usdlattice: warning: ")]
+    warnings = json.loads(rep.read_text())["warnings"]
+    assert warnings == printed and any("are not obstacles" in w for w in warnings), (warnings, r.err)

@@ -197,9 +197,14 @@ class _Say:
     """The caller's warning and summary callbacks (each obstacle warning said once)."""
 
     def __init__(self, warn, info):
-        self.warn = warn or (lambda m: None)
+        self._warn = warn or (lambda m: None)
         self.info = info or (lambda m: None)
         self._said = set()
+        self.warnings = []      # every warning said, in order (the report's ``warnings``)
+
+    def warn(self, msg):
+        self.warnings.append(msg)
+        self._warn(msg)
 
     def once(self, msg):
         if msg not in self._said:
@@ -252,7 +257,7 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     report = {"usdlattice": __version__, "source": opts.stage,
               "outputs": {"lattice": job.paths.lattice, "anim": job.paths.anim,
                           "root": job.paths.root},
-              "skeletons": [d.report for d in done], "warnings": [], "timings_s": {}}
+              "skeletons": [d.report for d in done], "warnings": say.warnings, "timings_s": {}}
     if opts.render or opts.movie:
         t0 = time.perf_counter()
         report["renders"] = _render(opts, job.info, done, job.paths, job.out_dir)

@@ -205,6 +205,7 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
     sphere_type = UsdGeom.Sphere
     Xformable = UsdGeom.Xformable
     out, skin_caches, parents, vary_memo, vis_memo = [], {}, {}, {}, {}
+    ignored = []    # (path, type) of the shapes that are not spheres (and not the character's)
     it = iter(Usd.PrimRange.Stage(stage, _predicate()))
     for prim in it:
         if skip or roots:
@@ -217,6 +218,14 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
                     it.PruneChildren()  # neither inside a root nor above one
                 continue
         if not prim.IsA(sphere_type):
+            # a box, capsule, cylinder or cone (or, under --obstacles, a mesh) a TD may
+            # take for an obstacle: said once below, so the character passing through it
+            # is no surprise
+            kind = _ignored_kind(prim, bool(roots))
+            if kind and not (OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames() and
+                             not obstacle_settings(prim)[0]) and \
+                    not _in_character(prim, parents, vary_memo, vis_memo, skin_caches):
+                ignored.append((str(prim.GetPath()), kind))
             continue
         sdf_path = prim.GetPath()
         path = str(sdf_path)
@@ -244,7 +253,38 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
         sp.v_vary = parent.v_vary or ("visibility" in authored and
                                       prim.GetAttribute("visibility").ValueMightBeTimeVarying())
         out.append(sp)
+    if ignored:
+        kinds = sorted({k for _, k in ignored})
+        warn(f"{len(ignored)} {'/'.join(kinds)} prim(s) "
+             f"{'under --obstacles ' if roots else ''}are not obstacles, only UsdGeom.Sphere "
+             f"prims are (the first: {ignored[0][0]}, a {ignored[0][1]}); the body is not "
+             "kept out of them: stand spheres in for them to avoid them")
     return out
+
+
+#: Closed shapes other than spheres a TD may take for obstacles (prim type names; the
+#: ``_1`` types are USD 24's with a top and bottom radius).
+SOLID_TYPES = {"Cube": "Cube", "Capsule": "Capsule", "Capsule_1": "Capsule",
+               "Cylinder": "Cylinder", "Cylinder_1": "Cylinder", "Cone": "Cone"}
+
+
+def _ignored_kind(prim, mesh_too: bool):
+    """The type name of a shape that is no obstacle here although a TD may take it for
+    one: a cube, capsule, cylinder or cone; with ``mesh_too`` (inside ``--obstacles``),
+    also a mesh. ``None`` for anything else."""
+    name = str(prim.GetTypeName())
+    if name in SOLID_TYPES:
+        return SOLID_TYPES[name]
+    return "Mesh" if mesh_too and name == "Mesh" else None
+
+
+def _in_character(prim, parents, vary_memo, vis_memo, skin_caches) -> bool:
+    """Whether ``prim`` is skinned by a skeleton of its SkelRoot (part of a character)."""
+    pkey = prim.GetPath().GetParentPath()
+    parent = parents.get(pkey)
+    if parent is None:
+        parent = parents[pkey] = _Parent(prim.GetParent(), vary_memo, vis_memo)
+    return parent.skel_root is not None and _is_skinned(prim, skin_caches, parent.skel_root)
 
 
 def _world_matrices(xc, found, ids, t, errs, failed=None) -> np.ndarray:
