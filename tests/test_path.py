@@ -181,3 +181,32 @@ def test_two_balls_close_in_time_are_passed_on_one_side(monkeypatch):
     x0 = run()
     assert x0.min() < -0.1 and x0.max() > 0.1            # each ball on its own side
     assert np.abs(np.diff(x0)).max() < 0.1               # crossing at the pace
+
+
+def test_a_small_detour_fades_over_a_shorter_time(monkeypatch):
+    """A ball grazing the trunk's side needs a shift of a few cm: it fades in and out over
+    a share of ``DETOUR_MIN_S`` in proportion to the shift (at least ``DETOUR_MIN_FRAC``
+    of it), where with ``DETOUR_MIN_SCALES`` off it takes the whole half second each way;
+    the body clears either way. A detour of ``DETOUR_MIN_SHIFT`` or more is the same."""
+    from usdlattice import constants as K
+    from usdlattice.solve import path
+    P = _walk()
+    f = 45
+    graze = P[f, 2] + [-0.22, 0, 0]                         # beside the chest, no arm there
+    (on, _), C, R = _detour(P, graze)
+    monkeypatch.setattr(path, "DETOUR_MIN_SCALES", False)
+    (off, _), _, _ = _detour(P, graze)
+    assert 0.03 < np.abs(on[:, 0]).max() < 0.1              # a few cm
+    for shift in (on, off):
+        gap = np.linalg.norm(P[:, [0, 1, 2, 3]] + shift[:, None] - C, axis=-1) - R - 0.08
+        assert gap.min() > -1e-6                            # the trunk clears
+        assert np.abs(np.diff(shift[:, 0])).max() < 0.03
+    n_on, n_off = int(np.count_nonzero(on[:, 0])), int(np.count_nonzero(off[:, 0]))
+    # each fade (0.5 - 0.25) s = 7.5 frames shorter at 30 fps
+    short = 2 * (1 - K.DETOUR_MIN_FRAC) * K.DETOUR_MIN_S * 30
+    assert n_on <= n_off - 0.8 * short, (n_on, n_off)
+    # a ball on the chest needs more than DETOUR_MIN_SHIFT: the same detour either way
+    (big_off, _), _, _ = _detour(P, P[f, 2] + [0.03, 0, 0])
+    monkeypatch.setattr(path, "DETOUR_MIN_SCALES", True)
+    (big_on, _), _, _ = _detour(P, P[f, 2] + [0.03, 0, 0])
+    assert np.abs(big_on).max() > K.DETOUR_MIN_SHIFT and np.array_equal(big_on, big_off)

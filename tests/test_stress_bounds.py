@@ -410,7 +410,9 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     deeper penetration than the best run so far is no longer kept (``DETOUR_CLEARS``).
     Since PLANT_MINIMAX the detour's plants go where its hips reach them and it clears all
     but 6.5 cm of the 27.9 cm (since DETOUR_ONE_SIDE, all of it), so it is kept; the rule
-    is shown with each contact passed on its own side (DETOUR_ONE_SIDE off)."""
+    is shown with each contact passed on its own side (DETOUR_ONE_SIDE off), and with
+    BIG_SLIDE_FAULTS off (its 3.9 cm slide, over three times the bound, counting twice
+    would keep that detour out on its faults alone)."""
     from usdlattice.methods import default as D
     from usdlattice.solve import path
 
@@ -423,6 +425,7 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     sk, row = _case(tmp_path / "was", *case, seed=7)
     assert not any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["slip_cm"] <= 1.0, row["slip_cm"]
+    monkeypatch.setattr(D, "BIG_SLIDE_FAULTS", False)
     monkeypatch.setattr(D, "DETOUR_CLEARS", False)
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
@@ -494,3 +497,39 @@ def test_a_walk_between_two_sweeping_spheres_passes_both_on_one_side(tmp_path, m
     (tmp_path / "off").mkdir()
     sk, off = _case(tmp_path / "off", *case)
     assert off["pen_after_cm"] > 10.0, off["pen_after_cm"]
+
+
+def test_a_small_sidestep_fades_over_a_shorter_time(tmp_path, monkeypatch):
+    """``stress.py --seed 7``: a still sphere beside the Blender walk's knee, stepped
+    around by a few centimetres. Faded over half a second each way, the sidestep moved
+    the frames 0.25 m from the sphere by 6.6 mm on average; faded over a share of that
+    in proportion to the shift (``path.DETOUR_MIN_SCALES``), the case meets every bound."""
+    from usdlattice.solve import path
+
+    case = ("usdskel/blender_walk.usda", "blender_walk_knee@173_d7_still")
+    sk, row = _case(tmp_path, *case, seed=7)
+    assert any(n.startswith("the path bends around") for n in sk["notes"])
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    monkeypatch.setattr(path, "DETOUR_MIN_SCALES", False)
+    (tmp_path / "off").mkdir()
+    _, off = _case(tmp_path / "off", *case, seed=7)
+    assert off["idle_mm"] > 5.0 and off["idle_mm"] > row["idle_mm"] + 1.0, \
+        (off["idle_mm"], row["idle_mm"])
+
+
+def test_a_big_slide_does_not_win_on_one_fault_fewer(tmp_path, monkeypatch):
+    """``stress.py --seed 7``: the Bandai walk with a sphere sweeping at its right hand,
+    stepped around. With its hips held its plants slide 1.5 cm and the guard takes back
+    some frames; with the hips freed a plant slides 5.4 cm and nothing is taken back, one
+    fault fewer. A slide over three times its bound counts twice (``BIG_SLIDE_FAULTS``): the
+    held run is kept, its slide under 2 cm, where with the rule off the 5 cm slide wins."""
+    from usdlattice.methods import default as D
+
+    case = ("motions/bandai_walk.usda", "bandai_walk_hand_r@65_d7_sweep")
+    _, row = _case(tmp_path, *case, seed=7)
+    assert row["slip_cm"] < 2.0 and row["pen_after_cm"] <= 1.0, row
+    monkeypatch.setattr(D, "BIG_SLIDE_FAULTS", False)
+    (tmp_path / "off").mkdir()
+    _, off = _case(tmp_path / "off", *case, seed=7)
+    assert off["slip_cm"] > 4.0, off["slip_cm"]

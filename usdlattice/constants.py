@@ -153,6 +153,11 @@ DEPOP_SIGMAS_S = (0.03, 0.06, 0.12, 0.25)
 DETOUR_TRAVEL = 0.5
 DETOUR_HEADING_S = 0.25
 DETOUR_MIN_S = 0.5
+#: ... that shortest fade for a shift of at least DETOUR_MIN_SHIFT (m, scaled); a smaller
+#: shift fades over a shorter one, in proportion, down to DETOUR_MIN_FRAC of it (a
+#: plant the fade crosses has less to take up: path.DETOUR_MIN_SCALES).
+DETOUR_MIN_SHIFT = 0.2
+DETOUR_MIN_FRAC = 0.5
 #: A detour's fades are long enough that its path turns by at most this many degrees from
 #: the source's heading (a person steps around at a walk, not sideways at a run), up to
 #: RAMP_MAX_S; the body's facing turns with the path (solve/path.py detour_turn).
@@ -195,4 +200,7 @@ STANCE_REACH = 3.0
 #: slide beyond these (m, scaled with the character), idle displacement beyond this mean.
 GOOD_PENETRATION = 0.01
 GOOD_SLIDE = 0.01
+#: A slide over this many times GOOD_SLIDE counts twice among a result's faults
+#: (methods/default.py BIG_SLIDE_FAULTS).
+BIG_SLIDE_RATIO = 3.0
 GOOD_IDLE = 0.005

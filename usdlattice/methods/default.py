@@ -221,6 +221,11 @@ CAP_FOLLOW = True
 KEEP_BEST = True
 #: What a hips drop over HIPS_DROP_FRAC of the height counts among the faults.
 HIPS_FAULTS = 2
+#: A foot slide over BIG_SLIDE_RATIO times its bound counts twice among the faults: a 5 cm
+#: slide is a broken step, not a near miss (seed 7's Bandai walk with a sweep at its
+#: hand: its hips freed slid 5.4 cm, one fault fewer than its held run's 1.5 cm slide
+#: with frames the guard took back).
+BIG_SLIDE_FAULTS = True
 #: The fastest joint and the largest one-frame acceleration (over 1.5x the source's)
 #: count among the faults too, as the other bounds of issue 14 do.
 SPEED_FAULTS = True
@@ -651,7 +656,8 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     missed, of each measure over its bound (a 13 cm penetration weighs more than a 2 cm
     slide). The measures are the report's (:mod:`usdlattice.solve.measure`). With
     ``trunk`` (an obstacle a path detour applies to), penetration over its
-    bound counts ``TRUNK_PEN_FAULTS`` times."""
+    bound counts ``TRUNK_PEN_FAULTS`` times; with ``BIG_SLIDE_FAULTS``, a slide over
+    ``BIG_SLIDE_RATIO`` times its bound counts twice."""
     P, R = motion.positions, res.world[:, :, 3, :3]
     up = motion.up
     body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
@@ -682,6 +688,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     # folding under an obstacle instead of stepping around it is the fault a TD sees
     # first (issue 14): the hips' drop counts twice
     faults = len(missed) + int(hips > 1.0) * (HIPS_FAULTS - 1) + \
+        int(BIG_SLIDE_FAULTS and ratios[1] > K.BIG_SLIDE_RATIO) + \
         int(trunk and ratios[0] > 1.0) * (TRUNK_PEN_FAULTS - 1) + \
         int(res.guard.get("frames", 0) > 0)
     depth = float(sum(missed))

@@ -42,6 +42,11 @@ DETOUR_TURN = False
 #: path crossing between them over the ramp that carries the change (it had jumped
 #: across in one frame).
 DETOUR_ONE_SIDE = True
+#: A detour's shortest fade (``DETOUR_MIN_S``) is for a shift of ``DETOUR_MIN_SHIFT`` or
+#: more; a smaller one fades over a shorter one, in proportion, down to
+#: ``DETOUR_MIN_FRAC`` of it: a plant the fade crosses has that much less to take up (a
+#: 10 cm sidestep round a knee had faded over half a second, moving far frames).
+DETOUR_MIN_SCALES = True
 
 
 def hips_joint(parents: np.ndarray, in_body: np.ndarray) -> int:
@@ -226,7 +231,11 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     turn_rate = np.tan(np.radians(K.DETOUR_TURN_MAX_DEG)) * v_travel
 
     def ramp(n):
-        T = max(ramp_seconds(float(n), speed, accel), K.DETOUR_MIN_S)
+        shortest = K.DETOUR_MIN_S
+        if DETOUR_MIN_SCALES:
+            shortest *= float(np.clip(float(n) / (K.DETOUR_MIN_SHIFT * scale),
+                                      K.DETOUR_MIN_FRAC, 1.0))
+        T = max(ramp_seconds(float(n), speed, accel), shortest)
         if DETOUR_HEADING_RAMP and turn_rate > 0:
             T = max(T, 1.5 * float(n) / turn_rate)
         return min(T, K.RAMP_MAX_S)
