@@ -227,12 +227,8 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
                     not _in_character(prim, parents, vary_memo, vis_memo, skin_caches):
                 ignored.append((str(prim.GetPath()), kind))
             continue
-        sdf_path = prim.GetPath()
-        path = str(sdf_path)
-        pkey = sdf_path.GetParentPath()
-        parent = parents.get(pkey)
-        if parent is None:
-            parent = parents[pkey] = _Parent(prim.GetParent(), vary_memo, vis_memo)
+        path = str(prim.GetPath())
+        parent = _parent_of(prim, parents, vary_memo, vis_memo)
         if parent.skel_root is not None and _is_skinned(prim, skin_caches, parent.skel_root):
             warn(f"{path}: skinned by a skeleton (part of a character), not an obstacle")
             continue
@@ -278,12 +274,18 @@ def _ignored_kind(prim, mesh_too: bool):
     return "Mesh" if mesh_too and name == "Mesh" else None
 
 
-def _in_character(prim, parents, vary_memo, vis_memo, skin_caches) -> bool:
-    """Whether ``prim`` is skinned by a skeleton of its SkelRoot (part of a character)."""
+def _parent_of(prim, parents, vary_memo, vis_memo) -> "_Parent":
+    """What ``prim`` shares with its siblings (:class:`_Parent`), made once per parent."""
     pkey = prim.GetPath().GetParentPath()
     parent = parents.get(pkey)
     if parent is None:
         parent = parents[pkey] = _Parent(prim.GetParent(), vary_memo, vis_memo)
+    return parent
+
+
+def _in_character(prim, parents, vary_memo, vis_memo, skin_caches) -> bool:
+    """Whether ``prim`` is skinned by a skeleton of its SkelRoot (part of a character)."""
+    parent = _parent_of(prim, parents, vary_memo, vis_memo)
     return parent.skel_root is not None and _is_skinned(prim, skin_caches, parent.skel_root)
 
 
