@@ -101,6 +101,7 @@ from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
 from usdlattice.solve.timing import frame_kinematics, peak_kinematics, ramp_seconds
+from usdlattice.solve.timing import smoothstep as _smoothstep
 from usdlattice.types import Motion, Obstacles
 
 from .common import (Deformation, LatticeSolve, animated_mask, body_lattice, ground_height,
@@ -296,11 +297,6 @@ def _along(P, bones, centers):
     AC = centers[:, None, :, :] - A
     den = np.maximum(np.sum(AB * AB, axis=-1), 1e-24)
     return np.clip(np.sum(AC * AB, axis=-1) / den, 0.0, 1.0)
-
-
-def _smoothstep(x):
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3 - 2 * x)
 
 
 def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
@@ -773,8 +769,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if stance == "window":
             # the stance moves for its contact only (a dodge): the offset faded in before
             # the body meets the obstacles and out after, like a detour (below)
-            contact_w = stance_info.get("contact")
-            window_shift = shift if np.any(shift) else None
+            contact_w, window_shift = stance_info.get("contact"), shift
             stance_info["window"] = True
         elif np.any(shift):
             moved = motion.world.copy()
@@ -850,20 +845,16 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     detour_info = {}
     turn = pivot = None         # the detour's turn of the body (F,3,3) about the pelvis
     if stance == "window":
-        follow = _window_profile(contact_w, secs, np.linalg.norm(window_shift), v_max,
-                                 a_max)[:, None] * window_shift
+        aside = float(np.linalg.norm(window_shift))
+        follow = _window_profile(contact_w, secs, aside, v_max, a_max)[:, None] * window_shift
         detour = "apply"    # from here on carried as a detour is (plants, keep_plants)
-        detour_info = {"eligible": True, "shift_m": float(np.linalg.norm(window_shift)),
-                       "window": True}
-        notes.append(f"the whole stance steps aside by {np.linalg.norm(window_shift) * 100:.1f}"
+        detour_info = {"eligible": True, "shift_m": aside, "window": True}
+        notes.append(f"the whole stance steps aside by {aside * 100:.1f}"
                      f" cm while the moving obstacles pass, and back: the body is in them on "
                      f"{stance_info['contact_frac'] * 100:.0f} % of the frames and does not "
                      "travel, and this gave a more plausible result than deforming the body "
                      "or moving the stance for the whole clip (the step fades in before they "
                      "meet the body and out after)")
-        world = motion.world.copy()
-        world[:, :, 3, :3] += follow[:, None, :]
-        cur = world[:, :, 3, :3]
     elif detour is not None:
         # an obstacle at the trunk or in the legs' way of a travelling character: step
         # around it (solve/path.py); "check" only records whether there is a detour to take
@@ -887,11 +878,12 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                          f"{detour_info['shift_m'] * 100:.1f} cm{turn_note} and this gave a more "
                          "plausible result than deforming the body (the detour starts and "
                          "ends farther from them)")
-            world = motion.world.copy()
-            if turn is not None:
-                world = _turn_world(world, turn, pivot)
-            world[:, :, 3, :3] += follow[:, None, :]
-            cur = world[:, :, 3, :3]
+    if np.any(follow):      # the whole body moved by the dodge or the detour (turned first)
+        world = motion.world.copy()
+        if turn is not None:
+            world = _turn_world(world, turn, pivot)
+        world[:, :, 3, :3] += follow[:, None, :]
+        cur = world[:, :, 3, :3]
     held = np.zeros(F)          # how far the joint limits hold each frame back (m)
     held_hips = np.zeros(F)     # how far the hips were held within their plants' reach (m)
     push_cap = float(radii.max()) + rmax + mg if radii.size else rmax + mg
@@ -1325,8 +1317,7 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None):
         fade = float(np.median(gaps)) if gaps.size else K.RAMP_MAX_S
         for s_, e_ in zip(starts[1:], ends[:-1]):
             fr = np.arange(e_ + 1, s_)
-            u = (secs[fr] - secs[e_]) / max(secs[s_] - secs[e_], 1e-12)
-            u = u * u * (3 - 2 * u)
+            u = _smoothstep((secs[fr] - secs[e_]) / max(secs[s_] - secs[e_], 1e-12))
             carry[fr, c] = (1 - u)[:, None] * err[e_] + u[:, None] * err[s_]
         for edge, step in ((starts[0], -1), (ends[-1], 1)):
             fr, b = _ramp(secs, edge, step, fade)

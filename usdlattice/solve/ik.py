@@ -12,6 +12,7 @@ from usdlattice.constants import (FOOT_TWIST_DEG, HIP_SLACK, LEG_RESERVE, PLANT_
                                   ZERO_BONE)
 from .limits import _unit, quat_exp, quat_mul, twist_angle
 from .pose import matrix_to_quat, polar, quat_to_matrix, swing
+from .timing import smoothstep
 
 
 def subtree(parents: np.ndarray, j: int) -> np.ndarray:
@@ -477,8 +478,7 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray) -> 
         ko.append(np.zeros(3))
         kt, ko = np.array(kt), np.array(ko)
         k = np.clip(np.searchsorted(kt, secs, side="right") - 1, 0, len(kt) - 2)
-        u = np.clip((secs - kt[k]) / np.maximum(kt[k + 1] - kt[k], 1e-12), 0.0, 1.0)
-        u = u * u * (3 - 2 * u)
+        u = smoothstep((secs - kt[k]) / np.maximum(kt[k + 1] - kt[k], 1e-12))
         o = (1 - u)[:, None] * ko[k] + u[:, None] * ko[k + 1]
         o[(secs < kt[0]) | (secs > kt[-1])] = 0.0
         o[idx] = 0.0
@@ -527,8 +527,7 @@ def _knee_pole(Wsrc, W, h, k, a, e):
     cn = np.linalg.norm(cur, axis=-1, keepdims=True)
     cur = cur / np.maximum(cn, 1e-12)
     # from one to the other smoothly (a switch between frames would snap the knee across)
-    u = np.clip(np.sum(cur * side, axis=-1) / POLE_BLEND_COS, 0.0, 1.0)
-    w = np.where(pn[:, 0] > 1e-6, u * u * (3 - 2 * u), 1.0)
+    w = np.where(pn[:, 0] > 1e-6, smoothstep(np.sum(cur * side, axis=-1) / POLE_BLEND_COS), 1.0)
     w = np.where(cn[:, 0] > 1e-6, w, 0.0)
     pole = w[:, None] * cur + (1 - w)[:, None] * side
     return _unit(np.where(np.linalg.norm(pole, axis=-1, keepdims=True) > 1e-9, pole, side))
@@ -563,8 +562,7 @@ def _knee_axis(W_src, h, k, a):
     mean = loc.sum(axis=0)          # |n| = |t||s| sin: weighted by the bend already
     mean = mean[None] - np.sum(mean * _unit(tl), axis=-1, keepdims=True) * _unit(tl)
     lo, hi = (np.sin(np.radians(POLE_BEND_DEG * x)) for x in KNEE_AXIS_BLEND)
-    u = np.clip((sin - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
-    w = (u * u * (3 - 2 * u))[:, None]
+    w = smoothstep((sin - lo) / max(hi - lo, 1e-12))[:, None]
     mix = w * _unit(loc) + (1 - w) * _unit(mean)
     ok = (np.linalg.norm(mix, axis=-1) > 0.5)[:, None]
     return _unit(np.where(ok, mix, mean))

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice import constants as K
-from .timing import ramp_seconds
+from .timing import ramp_seconds, smoothstep
 
 
 #: An obstacle the legs of a travelling character meet bends its path too (issue 14: a
@@ -250,8 +250,7 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
         amount = np.zeros(F)
         signed = np.zeros(F)
         for f in np.flatnonzero(need > 0):
-            u = np.clip(1.0 - np.abs(secs - secs[f]) / max(ramp(need[f]), 1e-9), 0.0, 1.0)
-            w = need[f] * u * u * (3 - 2 * u)
+            w = smoothstep(1.0 - np.abs(secs - secs[f]) / max(ramp(need[f]), 1e-9), need[f])
             better = w > amount
             amount[better] = w[better]
             signed[better] = sg[f]
@@ -269,7 +268,7 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
             if hi - lo < 2:
                 continue
             t = (secs[lo + 1:hi] - secs[lo]) / max(secs[hi] - secs[lo], 1e-12)
-            x[lo + 1:hi] = x[lo] + (x[hi] - x[lo]) * t * t * (3 - 2 * t)
+            x[lo + 1:hi] = x[lo] + smoothstep(t, x[hi] - x[lo])
         return x
 
     # keep the detour only where it does what it is for: the joints it clears, moved, must go

@@ -13,6 +13,25 @@ import numpy as np
 from usdlattice import constants as K
 
 
+def smoothstep(x, amplitude=1.0):
+    """The smoothstep ``3 x^2 - 2 x^3`` of ``x`` clipped to [0, 1], times ``amplitude``:
+    the shape of every fade and blend the method makes (zero slope at both ends).
+
+    Parameters
+    ----------
+    x : float or (...,) float
+    amplitude : float or (...,) float
+        What the ramp carries; multiplied in first, as ``amplitude * x * x * (3 - 2 x)``.
+
+    Returns
+    -------
+    float or (...,) float
+        From 0 to ``amplitude``.
+    """
+    x = np.clip(x, 0.0, 1.0)
+    return amplitude * x * x * (3 - 2 * x)
+
+
 def joint_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
     """One-frame speed and acceleration of every joint (finite differences on uneven
     samples): the one computation behind the method's and the report's pace measures.
@@ -114,4 +133,5 @@ def ramp_seconds(displacement: float, speed: float, accel: float) -> float:
     return t
 
 
-__all__ = ["joint_kinematics", "peak_kinematics", "frame_kinematics", "ramp_seconds"]
+__all__ = ["joint_kinematics", "peak_kinematics", "frame_kinematics", "ramp_seconds",
+           "smoothstep"]
