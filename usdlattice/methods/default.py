@@ -100,7 +100,7 @@ from usdlattice.solve.feet import body_height, length_scale
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
 from usdlattice.solve.skin import fit_skin, joint_reach
-from usdlattice.solve.timing import frame_kinematics, peak_kinematics, ramp_seconds
+from usdlattice.solve.timing import fade_seconds, frame_kinematics, peak_kinematics
 from usdlattice.solve.timing import smoothstep as _smoothstep
 from usdlattice.types import Motion, Obstacles
 
@@ -342,7 +342,7 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
         around = (secs >= secs[s] - K.RAMP_MAX_S) & (secs <= secs[e] + K.RAMP_MAX_S)
         v_ref = float(np.max(np.broadcast_to(speed, (F,))[around]))
         a_ref = float(np.max(np.broadcast_to(accel, (F,))[around]))
-        need = min(ramp_seconds(carry, v_ref, a_ref), K.RAMP_MAX_S)
+        need = fade_seconds(carry, v_ref, a_ref)
         for edge, step in ((s, -1), (e, 1)):
             # ramp length: until the gap exceeds IDLE_DISTANCE, within RAMP_S
             j = edge
@@ -623,7 +623,7 @@ def _window_profile(contact, secs, amount, speed, accel):
     ``DETOUR_MIN_S``, at most ``RAMP_MAX_S``)."""
     w = np.asarray(contact, bool).astype(float)
     runs = _runs(contact)
-    T = min(max(ramp_seconds(float(amount), speed, accel), K.DETOUR_MIN_S), K.RAMP_MAX_S)
+    T = fade_seconds(float(amount), speed, accel, K.DETOUR_MIN_S)
     for r in runs:
         for edge, step in ((r[0], -1), (r[-1], 1)):
             fr, b = _ramp(secs, edge, step, T)
@@ -1291,8 +1291,7 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None):
         goal = motion.world[:, a, 3, :3] + offs[:, c]
         dev = np.linalg.norm(world[:, a, 3, :3] - goal, axis=-1)
         for run in _runs(full):
-            T = min(max(ramp_seconds(float(dev[run].max()), speed, accel), PLANT_BLEND_S),
-                    K.RAMP_MAX_S)
+            T = fade_seconds(float(dev[run].max()), speed, accel, PLANT_BLEND_S)
             for edge, step in ((run[0], -1), (run[-1], 1)):
                 fr, b = _ramp(secs, edge, step, T)
                 up = b > beta2[fr, c]

@@ -34,7 +34,7 @@ from .ik import ancestors
 from .measure import plant_spreads
 from .offsets import apply_offsets, local_offsets
 from .pose import matrix_to_quat
-from .timing import joint_kinematics, ramp_seconds
+from .timing import fade_seconds, joint_kinematics, ramp_seconds
 
 
 @dataclass
@@ -320,8 +320,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
         r = 1.0 - cut
         for legup, run in runs:     # a planted leg is taken back by one scale per plant
             r[np.ix_(run, legup)] = r[np.ix_(run, legup)].max(axis=0)
-        Tj = {j: 0.5 * min(max(ramp_seconds(float((r[:, j] * mag[:, j]).max()), speed, accel),
-                               dt), K.RAMP_MAX_S)
+        Tj = {j: 0.5 * fade_seconds(float((r[:, j] * mag[:, j]).max()), speed, accel, dt)
               for j in np.flatnonzero(r.max(axis=0) > 0)}
         R = np.zeros_like(r)
         for j, T in Tj.items():

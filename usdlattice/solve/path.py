@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice import constants as K
-from .timing import ramp_seconds, smoothstep
+from .timing import fade_seconds, smoothstep
 
 
 #: An obstacle the legs of a travelling character meet bends its path too (issue 14: a
@@ -235,10 +235,9 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
         if DETOUR_MIN_SCALES:
             shortest *= float(np.clip(float(n) / (K.DETOUR_MIN_SHIFT * scale),
                                       K.DETOUR_MIN_FRAC, 1.0))
-        T = max(ramp_seconds(float(n), speed, accel), shortest)
         if DETOUR_HEADING_RAMP and turn_rate > 0:
-            T = max(T, 1.5 * float(n) / turn_rate)
-        return min(T, K.RAMP_MAX_S)
+            shortest = max(shortest, 1.5 * float(n) / turn_rate)
+        return fade_seconds(float(n), speed, accel, shortest)
 
     def profile(sg):
         """The signed shift across the heading for these sides, ``(F,)``: each frame's

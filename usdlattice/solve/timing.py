@@ -133,5 +133,23 @@ def ramp_seconds(displacement: float, speed: float, accel: float) -> float:
     return t
 
 
+def fade_seconds(displacement: float, speed: float, accel: float, shortest: float = 0.0,
+                 longest: float = K.RAMP_MAX_S) -> float:
+    """How long a fade lasts that carries ``displacement`` (m) at the performer's pace:
+    :func:`ramp_seconds`, at least ``shortest`` and at most ``longest`` (s). The one rule of
+    the detour's and the dodge's fades, the plants' blends and the guard's take-backs.
+
+    Parameters
+    ----------
+    displacement : float
+        m.
+    speed, accel : float
+        The source's fastest joint (m/s) and largest acceleration (m/s^2).
+    shortest, longest : float
+        s.
+    """
+    return min(max(ramp_seconds(displacement, speed, accel), shortest), longest)
+
+
 __all__ = ["joint_kinematics", "peak_kinematics", "frame_kinematics", "ramp_seconds",
-           "smoothstep"]
+           "fade_seconds", "smoothstep"]
