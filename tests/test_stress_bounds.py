@@ -186,6 +186,11 @@ def test_a_walk_into_a_ball_steps_around_it_rather_than_ducking(tmp_path):
     assert row["hips_drop_cm"] <= 10.0, row["hips_drop_cm"]
     note = [n for n in sk["notes"] if n.startswith("the path bends around")]
     assert note
+    # the report says which edits were tried and why the detour was kept: the run as it
+    # stands (ducking) has more faults than the kept detour, which has the fewest
+    ed = sk["edits"]
+    assert ed["kept"].startswith("path_detour"), ed
+    assert ed["faults"]["as_it_stands"] > ed["faults"][ed["kept"]] == min(ed["faults"].values())
     never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
     assert not never, never
     # the swing feet go with the body, not beyond it: before CARRY_EXCESS a swing foot was

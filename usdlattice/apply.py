@@ -485,6 +485,8 @@ def _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts) -> dict:
         "settings": eff_out,
         "guard": dict(res.guard),
         "hips_held": dict(res.hold),
+        "edits": {"kept": res.edits.get("kept", "as_it_stands"),
+                  "faults": dict(res.edits.get("faults", {}))},
         "notes": list(res.notes),
         "timings_s": {k: round(v, 4) for k, v in ts.items()},
     }

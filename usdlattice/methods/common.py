@@ -85,6 +85,11 @@ class Deformation:
     #: Where the hips were held within reach of planted feet (usdlattice.solve.ik.hip_hold):
     #: frames and the largest hold (m).
     hold: dict = field(default_factory=dict)
+    #: The edits the default method tried after deforming as it stands (a moved stance, a
+    #: step aside, a path detour, the hips freed): ``{"kept": run, "faults": {run: n}}``,
+    #: each run's count of issue 14's bounds missed (``plausibility_faults``); empty
+    #: where none was tried.
+    edits: dict = field(default_factory=dict)
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

@@ -560,7 +560,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         tries.append({"detour": "apply"})
     if not (tries or res.hold.get("frames")):
         return res
-    best, best_kw = res, {}
+    best, best_kw, kept = res, {}, "as_it_stands"
     # an obstacle a detour applies to (at the trunk or in the legs' way of a travelling
     # character): a run left in it counts its penetration twice (issue 14: step around,
     # do not fold), a detour too (one whose plants took it back toward the source did not
@@ -584,8 +584,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         f = plausibility_faults(motion, alt, obstacles, settings, trunk=trunk)
         name = ("stance_window" if kw.get("stance") == "window" else
                 "stance_moved" if "stance" in kw else "path_detour" if "detour" in kw
-                else "as_it_stands")
-        faults[name + ("_hips_free" if "hold" in kw else "")] = int(f[0])
+                else "as_it_stands") + ("_hips_free" if "hold" in kw else "")
+        faults[name] = int(f[0])
         if "hold" in kw and _deepest(best) <= K.GOOD_PENETRATION * scale < _deepest(alt):
             # the hips are freed to clear what their hold kept in the obstacles: where the
             # held run clears, a freed one that does not has no reason to win (the
@@ -600,9 +600,9 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # sweeping after it: 28.3 cm left and a 3.9 cm slide, against 14.7 cm)
             continue
         if f < best_f:
-            best, best_f, best_kw = alt, f, kw
+            best, best_f, best_kw, kept = alt, f, kw, name
     best.timings["tries"] = time.perf_counter() - t0 - sum(best.timings.values())
-    best.stance["faults"] = faults
+    best.edits = {"kept": kept, "faults": faults}
     return best
 
 
