@@ -316,18 +316,21 @@ def test_shared_shots_match_the_per_frame_reader():
 
 
 def _shapes_stage(tmp_path, enabled_false=False):
-    """A figure with its hand sphere, and beside it a cube, a capsule and a mesh under
-    /Obstacles (the cube disabled with ``enabled_false``)."""
+    """A figure with its hand sphere, and beside it a cone, a cube, a capsule and a mesh
+    under /Obstacles (the cone disabled with ``enabled_false``). The cube and the capsule
+    are obstacles (tests/test_shapes.py), the cone and the mesh are not."""
     from pxr import Sdf, UsdGeom
 
     path, clip, sp, ap = sb.figure_stage(tmp_path / "shapes.usda")
     stage = read.open_stage(str(path))
-    cube = UsdGeom.Cube.Define(stage, "/Obstacles/Box")
-    cube.CreateSizeAttr(0.3)
+    cone = UsdGeom.Cone.Define(stage, "/Obstacles/Cone")
     if enabled_false:
-        cube.GetPrim().CreateAttribute("usdlattice:enabled",
+        cone.GetPrim().CreateAttribute("usdlattice:enabled",
                                        Sdf.ValueTypeNames.Bool).Set(False)
+    UsdGeom.Cube.Define(stage, "/Obstacles/Box").CreateSizeAttr(0.3)
+    UsdGeom.Xformable(stage.GetPrimAtPath("/Obstacles/Box")).AddTranslateOp().Set((5, 0, 0))
     UsdGeom.Capsule.Define(stage, "/Obstacles/Post")
+    UsdGeom.Xformable(stage.GetPrimAtPath("/Obstacles/Post")).AddTranslateOp().Set((-5, 0, 0))
     mesh = UsdGeom.Mesh.Define(stage, "/Obstacles/Wall")
     mesh.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0)])
     mesh.CreateFaceVertexCountsAttr([3])
@@ -338,20 +341,22 @@ def _shapes_stage(tmp_path, enabled_false=False):
 
 @pytest.mark.parametrize("roots", [None, ["/Obstacles"]])
 def test_shapes_that_are_not_spheres_are_said_once(tmp_path, roots):
-    """A cube or capsule a TD placed as an obstacle is no obstacle (only spheres are):
-    one warning names how many and the first, so the body passing through it is no
-    surprise; a mesh is named only inside --obstacles (a stage has meshes that are not
-    meant as obstacles). The sphere beside them is read as before."""
+    """A cone a TD placed as an obstacle is no obstacle (spheres, cubes, capsules and
+    cylinders are): one warning names how many and the first, so the body passing through
+    it is no surprise; a mesh is named only inside --obstacles (a stage has meshes that
+    are not meant as obstacles). The sphere beside them is read as before, and the cube's
+    and the capsule's covering spheres after it."""
     path, clip = _shapes_stage(tmp_path)
     st = read.open_stage(str(path))
     info = read.stage_info(st, str(path))
     said = []
     res = scene.read_sphere_set(st, info, clip.times, roots, said.append)
-    assert res.names == ["/Obstacles/S0"]
+    assert res.names[0] == "/Obstacles/S0"
+    assert set(res.names) == {"/Obstacles/S0", "/Obstacles/Box", "/Obstacles/Post"}
     shapes = [w for w in said if "are not obstacles" in w]
     assert len(shapes) == 1, said
-    want = "3 Capsule/Cube/Mesh" if roots else "2 Capsule/Cube"
-    assert shapes[0].startswith(want) and "/Obstacles/Box, a Cube" in shapes[0], shapes[0]
+    want = "2 Cone/Mesh" if roots else "1 Cone"
+    assert shapes[0].startswith(want) and "/Obstacles/Cone, a Cone" in shapes[0], shapes[0]
 
 
 def test_a_disabled_shape_is_not_said(tmp_path):
@@ -360,9 +365,8 @@ def test_a_disabled_shape_is_not_said(tmp_path):
     info = read.stage_info(st, str(path))
     said = []
     scene.read_sphere_set(st, info, clip.times, None, said.append)
-    assert [w for w in said if "are not obstacles" in w] == \
-        [w for w in said if w.startswith("1 Capsule prim(s)")], said
-    assert len(said) == 1
+    assert not [w for w in said if "are not obstacles" in w], said
+    assert len(said) == 1 and "covering spheres" in said[0], said
 
 
 def test_the_report_holds_every_warning(tmp_path, capsys):

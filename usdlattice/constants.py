@@ -204,3 +204,11 @@ GOOD_SLIDE = 0.01
 #: (methods/default.py BIG_SLIDE_FAULTS).
 BIG_SLIDE_RATIO = 3.0
 GOOD_IDLE = 0.005
+
+#: Shapes read as obstacles (usd/cover.py): a box or cylinder is covered by one sphere
+#: per cell of a grid, cells COVER_CELL_FRAC of its thinnest extent (coarser where that
+#: passes COVER_MAX_SPHERES spheres), each sphere through its cell's corners; a capsule by
+#: spheres along its axis COVER_CAPSULE_STEP of its radius apart. Relative to the shape.
+COVER_CELL_FRAC = 0.1
+COVER_MAX_SPHERES = 125
+COVER_CAPSULE_STEP = 0.5

@@ -65,6 +65,7 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
     times = np.asarray(times, dtype=np.float64).reshape(-1)
     F = len(times)
     found = _find_spheres(stage, roots, skip_prims, warn)
+    found = _expand_shapes(found, float(times[0]) if F else 0.0, mpu, warn)
     S = len(found)
     names = [sp.path for sp in found]
     r_vary = np.array([sp.r_vary for sp in found], bool)
@@ -81,7 +82,7 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
     R0 = np.full(S, np.nan)
     V0 = np.ones(S, bool)
     ids = np.flatnonzero(~x_vary)
-    M0[ids] = _world_matrices(xc, found, ids, t0, errs)
+    M0[ids] = _pre(found, ids, _world_matrices(xc, found, ids, t0, errs))
     ids = np.flatnonzero(~r_vary)
     R0[ids] = _radii(found, ids, tc0, t0, errs)
     ids = np.flatnonzero(~v_vary)
@@ -119,7 +120,8 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
         for img in vs:
             vis.append(img.ComputeVisibility(tc) != inv)
     if xs:
-        Mm[:, jx] = np.array(Vt.Matrix4dArray(mats), np.float64).reshape(F, len(xs), 4, 4)
+        Mm[:, jx] = _pre(found, mi[jx], np.array(Vt.Matrix4dArray(mats), np.float64)
+                         .reshape(F, len(xs), 4, 4))
     if rs:
         who = np.broadcast_to(mi[jr], (F, len(rs))).ravel().tolist()
         when = np.repeat(times, len(rs)).tolist()
@@ -144,8 +146,12 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
     warned = np.zeros(S, bool)
     for (idx, *_), ck in zip(groups, checked):
         warned[idx] = ck["warn"]
+    said = set()
     for s in np.flatnonzero(warned[:first + 1]).tolist():
-        warn(f"{names[s]}: non-uniform scale makes an ellipsoid; using its bounding sphere")
+        if names[s] not in said:   # (a shape's spheres share its name: said once)
+            said.add(names[s])
+            warn(f"{names[s]}: non-uniform scale makes an ellipsoid; using its bounding "
+                 "sphere")
     if first < S:
         g = 0 if not varying[first] else 1
         idx, gt = groups[g][0], groups[g][1]
@@ -168,7 +174,13 @@ class _Sphere:
     xformOps or visibility, or an ancestor's transform or visibility) and its padding."""
 
     __slots__ = ("prim", "path", "parent", "authored", "radius", "padding", "r_vary",
-                 "x_vary", "v_vary")
+                 "x_vary", "v_vary", "shape", "pre")
+
+    def copy(self):
+        c = _Sphere()
+        for k in self.__slots__:
+            setattr(c, k, getattr(self, k))
+        return c
 
 
 class _Parent:
@@ -217,10 +229,10 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
                 if not any(i.startswith(path + "/") for i in inside):
                     it.PruneChildren()  # neither inside a root nor above one
                 continue
-        if not prim.IsA(sphere_type):
-            # a box, capsule, cylinder or cone (or, under --obstacles, a mesh) a TD may
-            # take for an obstacle: said once below, so the character passing through it
-            # is no surprise
+        shape = _shape_kind(prim)
+        if shape is None and not prim.IsA(sphere_type):
+            # a cone (or, under --obstacles, a mesh) a TD may take for an obstacle: said
+            # once below, so the character passing through it is no surprise
             kind = _ignored_kind(prim, bool(roots))
             if kind and not (OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames() and
                              not obstacle_settings(prim)[0]) and \
@@ -230,7 +242,8 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
         path = str(prim.GetPath())
         parent = _parent_of(prim, parents, vary_memo, vis_memo)
         if parent.skel_root is not None and _is_skinned(prim, skin_caches, parent.skel_root):
-            warn(f"{path}: skinned by a skeleton (part of a character), not an obstacle")
+            if shape is None:   # (a character's boxes and cylinders are its parts: not said)
+                warn(f"{path}: skinned by a skeleton (part of a character), not an obstacle")
             continue
         authored = prim.GetAuthoredPropertyNames()
         if OBSTACLE_ENABLED in authored or OBSTACLE_PADDING in authored:
@@ -248,20 +261,128 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
                                       Xformable(prim).TransformMightBeTimeVarying())
         sp.v_vary = parent.v_vary or ("visibility" in authored and
                                       prim.GetAttribute("visibility").ValueMightBeTimeVarying())
+        sp.shape, sp.pre = shape, None
+        if shape is not None:
+            sp.radius, sp.r_vary = None, False     # its spheres' radii are in ``pre``
         out.append(sp)
     if ignored:
         kinds = sorted({k for _, k in ignored})
         warn(f"{len(ignored)} {'/'.join(kinds)} prim(s) "
-             f"{'under --obstacles ' if roots else ''}are not obstacles, only UsdGeom.Sphere "
-             f"prims are (the first: {ignored[0][0]}, a {ignored[0][1]}); the body is not "
-             "kept out of them: stand spheres in for them to avoid them")
+             f"{'under --obstacles ' if roots else ''}are not obstacles, only UsdGeom "
+             f"Sphere, Cube, Capsule and Cylinder prims are (the first: {ignored[0][0]}, "
+             f"a {ignored[0][1]}); the body is not kept out of them: stand spheres in for "
+             "them to avoid them")
     return out
 
 
 #: Closed shapes other than spheres a TD may take for obstacles (prim type names; the
 #: ``_1`` types are USD 24's with a top and bottom radius).
-SOLID_TYPES = {"Cube": "Cube", "Capsule": "Capsule", "Capsule_1": "Capsule",
-               "Cylinder": "Cylinder", "Cylinder_1": "Cylinder", "Cone": "Cone"}
+SOLID_TYPES = {"Cone": "Cone"}
+#: Shapes read as obstacles, covered by spheres (usd/cover.py): prim type name -> kind
+#: (the ``_1`` types are USD 24's, with a top and a bottom radius).
+SHAPE_TYPES = {"Cube": "Cube", "Capsule": "Capsule", "Capsule_1": "Capsule",
+               "Cylinder": "Cylinder", "Cylinder_1": "Cylinder"}
+
+
+def _shape_kind(prim):
+    """``"Cube"``, ``"Capsule"`` or ``"Cylinder"`` for a shape read as obstacle spheres,
+    else None."""
+    return SHAPE_TYPES.get(str(prim.GetTypeName()))
+
+
+def _shape_dims(sp, tc, t, warn) -> dict:
+    """A shape's dimensions at ``tc`` (stage units; the schema's fallbacks where not
+    authored), checked: a one-line :class:`ObstacleError` for a size, radius or height
+    that is not a positive finite number (a capsule's height may be 0)."""
+    prim, kind = sp.prim, sp.shape
+
+    def get(name):
+        a = prim.GetAttribute(name)
+        if a and a.ValueMightBeTimeVarying():
+            warn(f"{sp.path}: its {name} is animated; the {kind} is read at its size at "
+                 f"time {t:g} for the whole clip")
+        return a.Get(tc) if a else None
+
+    def number(name, value, zero_ok=False):
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            v = float("nan")
+        if not (math.isfinite(v) and (v > 0 or (zero_ok and v == 0))):
+            raise ObstacleError(f"{sp.path}: {kind} {name} {value!r} at time {t:g} must be a "
+                                "positive finite number; fix it or leave the shape out with "
+                                "--obstacles")
+        return v
+
+    if kind == "Cube":
+        return {"size": number("size", get("size"))}
+    names = prim.GetPropertyNames()
+    if "radiusTop" in names or "radiusBottom" in names:     # Capsule_1, Cylinder_1
+        r = max(number("radiusTop", get("radiusTop")), number("radiusBottom", get("radiusBottom")))
+    else:
+        r = number("radius", get("radius"))
+    axis = str(get("axis") or "Z")
+    return {"radius": r, "height": number("height", get("height"), kind == "Capsule"),
+            "axis": {"X": 0, "Y": 1, "Z": 2}.get(axis, 2)}
+
+
+def _expand_shapes(found, t0, mpu, warn) -> list:
+    """Each shape of ``found`` replaced by the spheres that cover it (:mod:`.cover`), built
+    at the first time ``t0`` from its dimensions and its transform's scale along each of its
+    axes: each sphere is the shape's prim with ``pre``, the row-vector matrix that takes a
+    unit sphere at its origin to that sphere in the prim's own frame (its radius over the
+    scale, its centre). A shape whose transform USD cannot compute, or whose scale is
+    degenerate, stays one entry: the sphere checks then say what is wrong with it."""
+    from pxr import Usd, UsdGeom
+
+    from .cover import shape_cover
+
+    if not any(sp.shape is not None for sp in found):
+        return found
+    tc = Usd.TimeCode(t0)
+    xc = UsdGeom.XformCache(tc)
+    out, covered = [], []
+    for sp in found:
+        if sp.shape is None:
+            out.append(sp)
+            continue
+        dims = _shape_dims(sp, tc, t0, warn)
+        try:
+            M = np.array(xc.GetLocalToWorldTransform(sp.prim), np.float64).reshape(4, 4)
+        except Exception:  # noqa: BLE001 - Tf.ErrorException: said by the checks
+            out.append(sp)
+            continue
+        scale = np.linalg.norm(M[:3, :3], axis=1)     # each local axis's length in the world
+        if not (np.all(np.isfinite(scale)) and scale.min() > 1e-12 * max(scale.max(), 1e-300)):
+            out.append(sp)
+            continue
+        centers, radii, beyond = shape_cover(sp.shape, dims, scale)
+        covered.append((sp.path, sp.shape, len(radii), beyond))
+        for c, r in zip(centers, radii):
+            e = sp.copy()
+            pre = np.eye(4)
+            pre[:3, :3] = np.diag(r / scale)
+            pre[3, :3] = c / scale
+            e.pre = pre
+            out.append(e)
+    if covered:
+        kinds = "/".join(sorted({k for _, k, _, _ in covered}))
+        far = max(covered, key=lambda c: c[3])
+        warn(f"{len(covered)} {kinds} prim(s) read as {sum(c[2] for c in covered)} covering "
+             f"spheres: the body keeps up to {far[3] * mpu * 100:.1f} cm farther from them "
+             f"than from their surfaces (the most: {far[0]}), and their penetration is the "
+             "spheres'")
+    return out
+
+
+def _pre(found, ids, M: np.ndarray) -> np.ndarray:
+    """``M`` (..., len(ids), 4, 4) with each shape sphere's ``pre`` applied (``pre @ M``)."""
+    k = [i for i, s in enumerate(ids.tolist()) if found[s].pre is not None]
+    if k:
+        P = np.stack([found[s].pre for s in ids[k].tolist()])
+        M = M.copy()
+        M[..., k, :, :] = P @ M[..., k, :, :]
+    return M
 
 
 def _ignored_kind(prim, mesh_too: bool):
