@@ -266,3 +266,18 @@ def test_a_box_under_a_sheared_parent_is_still_covered(tmp_path):
     q = np.random.default_rng(5).uniform(-0.2, 0.2, (20000, 3))
     w = (np.c_[q, np.ones(len(q))] @ M)[:, :3] * info.meters_per_unit
     assert _inside_union(w, ob.centers[0], ob.radii[0]).all()
+
+
+def test_a_box_s_spheres_are_one_obstacle_on_the_contact_sheet():
+    """The QA pictures show a box as one obstacle: its spheres share one group (by prim
+    path, in order of first appearance), and their near-the-body runs on the penetration
+    plot are merged into one per obstacle."""
+    from usdlattice.qa.plot import _by_obstacle
+    from usdlattice.types import QAData
+
+    g = QAData.groups_of(["/S", "/Box", "/Box", "/Post", "/Box"])
+    assert g.tolist() == [0, 1, 1, 2, 1]
+    runs = [[(0, 3)], [(10, 12)], [(12, 20), (30, 31)], [], [(5, 9)]]
+    assert _by_obstacle(runs, g) == [[(0, 3)], [(5, 20), (30, 31)], []]
+    # one sphere per obstacle: as before
+    assert _by_obstacle(runs, np.arange(5)) is runs

@@ -662,7 +662,7 @@ def _write_report(path, report):
 
 
 def qa_data(sd, res, obstacles_centers, obstacles_radii, settings_body_radius, tcps, title="",
-            defects=None):
+            defects=None, groups=None):
     """Assemble :class:`usdlattice.types.QAData` for the renderers (the skinned mesh is
     drawn where the skin was the body, ``res.body``)."""
     from .types import QAData
@@ -681,11 +681,14 @@ def qa_data(sd, res, obstacles_centers, obstacles_radii, settings_body_radius, t
                   lattice_deformed=sol.U, constraint_rest=V[sol.targets.index],
                   constraint_target=sol.targets.position, pinned=V[sol.pinned], title=title,
                   skin=skin, source_world=sd.motion.world if skin is not None else None,
-                  result_world=res.world if skin is not None else None, defects=defects)
+                  result_world=res.world if skin is not None else None, defects=defects,
+                  groups=groups)
 
 
 def _render(opts, info, done, paths, out_dir):
     from usdlattice.qa import plot, render
+
+    from .types import QAData
 
     stem = os.path.basename(paths.root)[: -len(".deformed.usda")]
     out = {}
@@ -694,7 +697,8 @@ def _render(opts, info, done, paths, out_dir):
         suffix = "" if k == 0 else f".{k}"
         qa = qa_data(sd, res, obst.centers, obst.radii, st.body_radius,
                      info.tcps, title=f"{stem}  {sd.motion.skeleton}",
-                     defects=d.report["metrics"].get("plausibility", {}).get("frames"))
+                     defects=d.report["metrics"].get("plausibility", {}).get("frames"),
+                     groups=QAData.groups_of(obst.names))
         out[sd.motion.skeleton] = {}
         if opts.render:  # --movie alone writes only the movie
             sheet = os.path.join(out_dir, f"{stem}{suffix}.qa.png")

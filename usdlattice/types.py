@@ -136,6 +136,10 @@ class QAData:
         Frame indices of the result's plausibility defects, ``{"hinge": [...], "twist":
         [...], "pop": [...]}`` (the report's ``metrics.plausibility.frames``): marked on
         the penetration plot.
+    groups : (S,) int, optional
+        The obstacle each sphere belongs to (0, 1, ... in order of first appearance): a
+        box, capsule or cylinder is read as many spheres (usd/cover.py), shown and
+        labelled as one obstacle. None: each sphere is its own.
     """
 
     times: np.ndarray
@@ -162,6 +166,21 @@ class QAData:
     source_world: np.ndarray | None = None
     result_world: np.ndarray | None = None
     defects: dict | None = None
+    groups: np.ndarray | None = None
+
+    @staticmethod
+    def groups_of(names) -> np.ndarray:
+        """``(S,) int``: each sphere's obstacle by its prim path, numbered in order of first
+        appearance (a box's covering spheres share its path)."""
+        first = {}
+        return np.array([first.setdefault(n, len(first)) for n in names], int)
+
+    def obstacle_groups(self) -> np.ndarray:
+        """:attr:`groups`, or one obstacle per sphere, ``(S,) int``."""
+        S = self.radii.shape[1] if np.ndim(self.radii) == 2 else 0
+        if self.groups is None or len(self.groups) != S:
+            return np.arange(S)
+        return np.asarray(self.groups, int)
 
     @property
     def has_skin(self) -> bool:

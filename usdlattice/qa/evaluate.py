@@ -251,7 +251,8 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
                 constraint_rest=seg[:, 0], constraint_target=seg[:, 1], pinned=pinned,
                 title=os.path.basename(path), skin=skin,
                 source_world=source_W if skin is not None else None,
-                result_world=sd.motion.world if skin is not None else None)
+                result_world=sd.motion.world if skin is not None else None,
+                groups=QAData.groups_of(obst.names))
     from . import render
 
     d = os.path.dirname(os.path.abspath(out))

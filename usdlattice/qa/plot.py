@@ -27,6 +27,25 @@ INTERVAL_COLORS = ("#d3f9d8", "#e5dbff", "#fff3bf", "#c5f6fa", "#e9ecef", "#f3d9
 LEGEND_SPHERES = 6
 
 
+def _by_obstacle(runs_per_sphere, groups) -> list:
+    """Per obstacle (``groups``: each sphere's), the union of its spheres' runs, in time
+    order: a box's covering spheres are near the body together."""
+    n = int(groups.max()) + 1 if len(groups) else 0
+    if n == len(runs_per_sphere):
+        return runs_per_sphere
+    out = []
+    for g in range(n):
+        runs = sorted(r for s in np.flatnonzero(groups == g) for r in runs_per_sphere[s])
+        merged = []
+        for i, j in runs:
+            if merged and i <= merged[-1][1] + 1:
+                merged[-1] = (merged[-1][0], max(merged[-1][1], j))
+            else:
+                merged.append((i, j))
+        out.append(merged)
+    return out
+
+
 def active_intervals(qa) -> list:
     """Runs of frames where each sphere is near the source body.
 
@@ -103,7 +122,7 @@ def draw_penetration(ax, qa, marks=None, legend_fontsize=10, compact=False):
     after = 100.0 * np.asarray(qa.pen_after, dtype=float)
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / max(float(qa.tcps or 24), 1e-9)
     handles = []
-    runs_all = active_intervals(qa)
+    runs_all = _by_obstacle(active_intervals(qa), qa.obstacle_groups())
     n_legend = 3 if compact else LEGEND_SPHERES
     for s, runs in enumerate(runs_all):
         col = INTERVAL_COLORS[s % len(INTERVAL_COLORS)]
@@ -140,8 +159,9 @@ def draw_penetration(ax, qa, marks=None, legend_fontsize=10, compact=False):
     if extra > 0:
         from matplotlib.patches import Patch
 
-        hs.append(Patch(color="#e9ecef", label=f"+{extra} more spheres"))
-        labels.append(f"+{extra} more spheres")
+        more = "obstacles" if len(runs_all) < len(qa.obstacle_groups()) else "spheres"
+        hs.append(Patch(color="#e9ecef", label=f"+{extra} more {more}"))
+        labels.append(f"+{extra} more {more}")
     if compact:     # above the axes, leaving the plot area to the curves
         ax.legend(hs, labels, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False,
                   fontsize=legend_fontsize, ncol=min(len(hs), 7), borderaxespad=0.1,

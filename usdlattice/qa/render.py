@@ -118,16 +118,27 @@ def _frame_caption(qa, f, sec):
 
 
 def _label_spheres(ax, qa, f, cam, w, h):
-    """Write ``S<i>`` beside every sphere visible at frame ``f`` on an image Axes."""
+    """Write ``S<i>`` beside every obstacle visible at frame ``f`` on an image Axes: once
+    per obstacle, by its sphere farthest up and right on the image (a box's covering
+    spheres are one obstacle, :meth:`QAData.obstacle_groups`)."""
     S = qa.radii.shape[1] if np.ndim(qa.radii) == 2 else 0
+    groups = qa.obstacle_groups()
+    corner = cam.right + cam.up
+    best = {}
     for s in range(S):
         r = float(qa.radii[f, s])
         if r <= 0:
             continue
         c = np.asarray(qa.centers[f, s], float)
-        x, y = cam.project(c + 0.72 * r * (cam.right + cam.up), w, h)[0]
+        p = c + 0.72 * r * corner
+        key = float(p @ corner)
+        g = int(groups[s])
+        if g not in best or key > best[g][0]:
+            best[g] = (key, p)
+    for g, (_, p) in sorted(best.items()):
+        x, y = cam.project(p, w, h)[0]
         if 0 <= x < w - 20 and 12 <= y < h:
-            ax.text(x + 2, y - 2, f"S{s}", ha="left", va="bottom", fontsize=10,
+            ax.text(x + 2, y - 2, f"S{g}", ha="left", va="bottom", fontsize=10,
                     weight="bold", color="#1d4e89")
 
 
@@ -253,9 +264,12 @@ def contact_sheet(qa, path, frames=None, size=(1800, 1000)) -> list:
         fig.text(pad / W, 1 - 12 / H, title, ha="left", va="top",
                  fontsize=_fit(19, title, W - 2 * pad, 0.62), weight="bold")
         S = qa.radii.shape[1] if np.ndim(qa.radii) == 2 else 0
+        n_ob = len(np.unique(qa.obstacle_groups())) if S else 0
+        obs = f"{S} sphere{'s' if S != 1 else ''}" if n_ob == S else \
+            f"{n_ob} obstacle{'s' if n_ob != 1 else ''} ({S} spheres)"
         sub = (f"{len(qa.times)} frames, t = {float(qa.times[0]):g} to {float(qa.times[-1]):g} "
                f"at {float(qa.tcps):g} time codes/s  ·  {_body_caption(qa)}  ·  "
-               f"{S} sphere{'s' if S != 1 else ''}  ·  deepest penetration "
+               f"{obs}  ·  deepest penetration "
                f"{_fmt_cm(np.max(qa.pen_before))} in the source, "
                f"{_fmt_cm(np.max(qa.pen_after))} in the result")
         fig.text(pad / W, 1 - 44 / H, sub, ha="left", va="top",
