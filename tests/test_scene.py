@@ -341,22 +341,27 @@ def _shapes_stage(tmp_path, enabled_false=False):
 
 @pytest.mark.parametrize("roots", [None, ["/Obstacles"]])
 def test_shapes_that_are_not_spheres_are_said_once(tmp_path, roots):
-    """A cone a TD placed as an obstacle is no obstacle (spheres, cubes, capsules and
-    cylinders are): one warning names how many and the first, so the body passing through
-    it is no surprise; a mesh is named only inside --obstacles (a stage has meshes that
-    are not meant as obstacles). The sphere beside them is read as before, and the cube's
-    and the capsule's covering spheres after it."""
+    """A cone a TD placed as an obstacle is no obstacle (spheres are, and boxes, capsules
+    and cylinders when asked for: under --obstacles, or with usdlattice:enabled = true):
+    one warning names how many and the first, and how to make a box one, so the body
+    passing through it is no surprise; a mesh is named only inside --obstacles (a stage has
+    meshes that are not meant as obstacles). The sphere beside them is read as before;
+    under --obstacles the cube's and the capsule's covering spheres after it."""
     path, clip = _shapes_stage(tmp_path)
     st = read.open_stage(str(path))
     info = read.stage_info(st, str(path))
     said = []
     res = scene.read_sphere_set(st, info, clip.times, roots, said.append)
     assert res.names[0] == "/Obstacles/S0"
-    assert set(res.names) == {"/Obstacles/S0", "/Obstacles/Box", "/Obstacles/Post"}
+    want_names = {"/Obstacles/S0", "/Obstacles/Box", "/Obstacles/Post"} if roots else \
+        {"/Obstacles/S0"}
+    assert set(res.names) == want_names
     shapes = [w for w in said if "are not obstacles" in w]
     assert len(shapes) == 1, said
-    want = "2 Cone/Mesh" if roots else "1 Cone"
-    assert shapes[0].startswith(want) and "/Obstacles/Cone, a Cone" in shapes[0], shapes[0]
+    want = "2 Cone/Mesh" if roots else "3 Capsule/Cone/Cube"
+    first = "/Obstacles/Cone, a Cone"
+    assert shapes[0].startswith(want) and first in shapes[0], shapes[0]
+    assert ("usdlattice:enabled = true" in shapes[0]) == (not roots), shapes[0]
 
 
 def test_a_disabled_shape_is_not_said(tmp_path):
@@ -365,8 +370,9 @@ def test_a_disabled_shape_is_not_said(tmp_path):
     info = read.stage_info(st, str(path))
     said = []
     scene.read_sphere_set(st, info, clip.times, None, said.append)
-    assert not [w for w in said if "are not obstacles" in w], said
-    assert len(said) == 1 and "covering spheres" in said[0], said
+    assert [w for w in said if "are not obstacles" in w] == \
+        [w for w in said if w.startswith("2 Capsule/Cube prim(s)")], said
+    assert len(said) == 1
 
 
 def test_the_report_holds_every_warning(tmp_path, capsys):

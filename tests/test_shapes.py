@@ -1,7 +1,8 @@
-"""Boxes, capsules and cylinders are obstacles too (usd/cover.py, usd/scene.py).
+"""Boxes, capsules and cylinders are obstacles when asked for (usd/cover.py, usd/scene.py).
 
-A ``UsdGeom.Cube``, ``Capsule`` (and ``Capsule_1``) or ``Cylinder`` is read as spheres
-whose union holds it: every point inside the shape is inside a sphere, and the spheres
+A ``UsdGeom.Cube``, ``Capsule`` (and ``Capsule_1``) or ``Cylinder`` under ``--obstacles``,
+or with ``usdlattice:enabled = true`` authored on it, is read as spheres whose union
+holds it (elsewhere it is said in a warning and left out: floors and walls are boxes): every point inside the shape is inside a sphere, and the spheres
 reach beyond it by no more than the cover says (and the warning prints). A walk into a
 box then clears the box itself, measured here with the box's own distance field, not
 with the spheres.
@@ -86,9 +87,16 @@ def test_a_capsule_cover_holds_the_capsule_within_a_few_percent(r, h, axis):
     assert reach <= beyond + 1e-9 and beyond <= 0.035 * r, (reach, beyond)
 
 
-def _stage_with(tmp_path, kind, size_m=0.5, ops=None):
+def _enable(prim, on=True):
+    from pxr import Sdf
+
+    prim.CreateAttribute("usdlattice:enabled", Sdf.ValueTypeNames.Bool).Set(on)
+
+
+def _stage_with(tmp_path, kind, size_m=0.5, ops=None, enabled=True):
     """The figure stage with, instead of its sphere, a ``kind`` of that sphere's size at
-    its place (ops: extra xformOps after the translate)."""
+    its place (ops: extra xformOps after the translate), ``usdlattice:enabled = true``
+    authored on it unless ``enabled`` is None."""
     from pxr import Gf, UsdGeom
 
     path, clip, sp, ap = sb.figure_stage(tmp_path / f"{kind}.usda", sphere=False)
@@ -110,6 +118,8 @@ def _stage_with(tmp_path, kind, size_m=0.5, ops=None):
     x.AddTranslateOp().Set(Gf.Vec3d(*c))
     for op, v in (ops or []):
         getattr(x, op)().Set(v)
+    if enabled is not None:
+        _enable(g.GetPrim(), enabled)
     stage.GetRootLayer().Save()
     return path, clip
 
@@ -187,6 +197,12 @@ def test_a_walk_into_a_box_clears_the_box_itself(tmp_path, capsys):
     box.CreateSizeAttr(2 * r)
     UsdGeom.Xformable(box).AddTranslateOp().Set(tuple(c))
     layer.Save()
+    # not asked for, the box is no obstacle: the motion is left as it is, and said
+    res = run_cli(capsys, ["apply", str(shot), "--out", str(tmp_path / "unasked"), "--quiet"])
+    assert res.code == 0 and "no obstacle touches the body" in res.err, res.err
+    assert "are not obstacles" in res.err and "usdlattice:enabled = true" in res.err, res.err
+    _enable(st.GetPrimAtPath(box.GetPath()))
+    layer.Save()
     out, rep = tmp_path / "out", tmp_path / "r.json"
     res = run_cli(capsys, ["apply", str(shot), "--out", str(out), "--report", str(rep),
                            "--quiet", "--body", "capsules"])
@@ -222,6 +238,7 @@ def test_a_moving_box_s_spheres_move_with_it_and_a_disabled_one_is_none(tmp_path
     stage = read.open_stage(str(path))
     box = UsdGeom.Cube.Define(stage, "/Obstacles/Box")
     box.CreateSizeAttr(0.4)
+    _enable(box.GetPrim())
     op = UsdGeom.Xformable(box).AddTranslateOp()
     t0, t1 = float(clip.times[0]), float(clip.times[-1])
     op.Set(Gf.Vec3d(0, 1, 0), t0)
@@ -258,7 +275,7 @@ def test_a_box_under_a_sheared_parent_is_still_covered(tmp_path):
     st = read.open_stage(str(path))
     info = read.stage_info(st, str(path))
     said = []
-    ss = scene.read_sphere_set(st, info, clip.times[:1], None, said.append)
+    ss = scene.read_sphere_set(st, info, clip.times[:1], ["/Obstacles"], said.append)
     ob = ss.take(np.arange(ss.n_spheres))
     assert sum("ellipsoid" in w for w in said) == 1, said
     M = np.array(UsdGeom.Xformable(st.GetPrimAtPath("/Obstacles/Group/Box"))
@@ -281,3 +298,20 @@ def test_a_box_s_spheres_are_one_obstacle_on_the_contact_sheet():
     assert _by_obstacle(runs, g) == [[(0, 3)], [(5, 20), (30, 31)], []]
     # one sphere per obstacle: as before
     assert _by_obstacle(runs, np.arange(5)) is runs
+
+
+@pytest.mark.parametrize("how", ["unasked", "disabled", "roots", "enabled"])
+def test_a_box_is_an_obstacle_only_when_asked_for(tmp_path, how):
+    """A floor or a wall is often a box: a Cube is an obstacle under --obstacles or with
+    usdlattice:enabled = true; otherwise, one warning says how to make it one (none where
+    usdlattice:enabled = false is authored)."""
+    path, clip = _stage_with(tmp_path, "Cube", enabled={"unasked": None, "disabled": False,
+                                                       "roots": None, "enabled": True}[how])
+    st = read.open_stage(str(path))
+    info = read.stage_info(st, str(path))
+    said = []
+    roots = ["/Obstacles"] if how == "roots" else None
+    ss = scene.read_sphere_set(st, info, clip.times, roots, said.append)
+    assert (ss.n_spheres > 1) == (how in ("roots", "enabled"))
+    told = [w for w in said if "are not obstacles" in w]
+    assert len(told) == (1 if how == "unasked" else 0), said

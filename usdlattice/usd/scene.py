@@ -230,6 +230,16 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
                     it.PruneChildren()  # neither inside a root nor above one
                 continue
         shape = _shape_kind(prim)
+        if shape is not None and not roots and not (
+                OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames() and
+                obstacle_settings(prim)[0]):
+            # a box, capsule or cylinder is an obstacle when asked for (under --obstacles,
+            # or usdlattice:enabled authored true): a stage's floors, walls and set
+            # dressing are often boxes the body stands on or beside, not obstacles
+            if not (OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames()) and \
+                    not _in_character(prim, parents, vary_memo, vis_memo, skin_caches):
+                ignored.append((str(prim.GetPath()), shape))
+            continue
         if shape is None and not prim.IsA(sphere_type):
             # a cone (or, under --obstacles, a mesh) a TD may take for an obstacle: said
             # once below, so the character passing through it is no surprise
@@ -267,11 +277,13 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
         out.append(sp)
     if ignored:
         kinds = sorted({k for _, k in ignored})
+        optin = sorted({k for _, k in ignored if k in SHAPE_TYPES.values()})
+        how = (f"; a {'/'.join(optin)} is one under --obstacles or with "
+               "usdlattice:enabled = true authored on it") if optin else \
+            ": stand spheres in for them to avoid them"
         warn(f"{len(ignored)} {'/'.join(kinds)} prim(s) "
-             f"{'under --obstacles ' if roots else ''}are not obstacles, only UsdGeom "
-             f"Sphere, Cube, Capsule and Cylinder prims are (the first: {ignored[0][0]}, "
-             f"a {ignored[0][1]}); the body is not kept out of them: stand spheres in for "
-             "them to avoid them")
+             f"{'under --obstacles ' if roots else ''}are not obstacles (the first: "
+             f"{ignored[0][0]}, a {ignored[0][1]}); the body is not kept out of them{how}")
     return out
 
 
