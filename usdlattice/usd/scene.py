@@ -230,25 +230,22 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
                     it.PruneChildren()  # neither inside a root nor above one
                 continue
         shape = _shape_kind(prim)
-        if shape is not None and not roots and not (
-                OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames() and
-                obstacle_settings(prim)[0]):
+        if shape is not None or not prim.IsA(sphere_type):
             # a box, capsule or cylinder is an obstacle when asked for (under --obstacles,
-            # or usdlattice:enabled authored true): a stage's floors, walls and set
-            # dressing are often boxes the body stands on or beside, not obstacles
-            if not (OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames()) and \
-                    not _in_character(prim, parents, vary_memo, vis_memo, skin_caches):
-                ignored.append((str(prim.GetPath()), shape))
-            continue
-        if shape is None and not prim.IsA(sphere_type):
-            # a cone (or, under --obstacles, a mesh) a TD may take for an obstacle: said
-            # once below, so the character passing through it is no surprise
-            kind = _ignored_kind(prim, bool(roots))
-            if kind and not (OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames() and
-                             not obstacle_settings(prim)[0]) and \
-                    not _in_character(prim, parents, vary_memo, vis_memo, skin_caches):
-                ignored.append((str(prim.GetPath()), kind))
-            continue
+            # or usdlattice:enabled authored true: a stage's floors, walls and set dressing
+            # are often boxes the body stands on or beside); one not asked for, a cone (or,
+            # under --obstacles, a mesh) a TD may take for an obstacle is said once below,
+            # so the character passing through it is no surprise (not where disabled)
+            kind = shape or _ignored_kind(prim, bool(roots))
+            if kind is None:
+                continue
+            on = obstacle_settings(prim)[0] \
+                if OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames() else None
+            if shape is None or not (roots or on):
+                if on is not False and \
+                        not _in_character(prim, parents, vary_memo, vis_memo, skin_caches):
+                    ignored.append((str(prim.GetPath()), kind))
+                continue
         path = str(prim.GetPath())
         parent = _parent_of(prim, parents, vary_memo, vis_memo)
         if parent.skel_root is not None and _is_skinned(prim, skin_caches, parent.skel_root):
