@@ -81,6 +81,26 @@ def test_apply_without_render_never_imports_vtk(tmp_path):
     assert (tmp_path / "out" / "walk_still_sphere.deformed.usda").is_file()
 
 
+def test_apply_never_runs_numpy_f2py_or_testing_yet_both_still_work(tmp_path):
+    # SciPy's array-API shim touches every NumPy name; usdlattice.apply makes the two
+    # submodules it never uses lazy (0.15-0.2 s of start): not executed by a whole apply,
+    # and working as ever on first use
+    code = ("import sys; from usdlattice.cli import main; "
+            f"rc = main(['apply', {str(WALK)!r}, '--out', {str(tmp_path / 'out')!r}, '--quiet']); "
+            "assert rc == 0, rc; "
+            "ran = sorted(m for m in ('numpy.f2py.crackfortran', 'numpy.testing._private.utils') "
+            "if m in sys.modules); "
+            "assert 'scipy.sparse' in sys.modules; "
+            "assert not ran, ran; "
+            "import numpy, numpy.testing as nt; nt.assert_allclose([1.0], [1.0]); "
+            "assert callable(numpy.f2py.run_main); "
+            "print('ok')")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(),
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split()[0] == "ok"
+
+
 # --------------------------------------------------------------------------- apply --render
 def test_apply_render_and_movie_without_display(tmp_path):
     # the walk sample cut to the 24 samples around the contact (frames 32-55), to keep the

@@ -212,11 +212,40 @@ class _Say:
             self.warn(msg)
 
 
+#: NumPy submodules that SciPy's array-API shim (``scipy._lib.array_api_compat``) touches,
+#: with ``hasattr`` on every name NumPy has, and never uses: 0.15-0.2 s of every start.
+LAZY_NUMPY = ("numpy.f2py", "numpy.testing")
+
+
+def _lazy_numpy_extras() -> None:
+    """Make :data:`LAZY_NUMPY` lazy modules (:class:`importlib.util.LazyLoader`) unless
+    they are imported already: each is executed on its first attribute access, so any
+    real use of it works as before, and touching it costs nothing."""
+    import importlib.util
+    import sys
+
+    import numpy
+
+    for name in LAZY_NUMPY:
+        if name in sys.modules:
+            continue
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.loader is None:
+            continue
+        spec.loader = importlib.util.LazyLoader(spec.loader)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+        # numpy's own __getattr__ imports the submodule; with it set, it is not called
+        setattr(numpy, name.rpartition(".")[2], mod)
+
+
 def preload() -> None:
     """Import the libraries a job needs (the methods and metrics with SciPy under them,
     ``pxr.Usd`` and the schemas it reads) before :func:`run` starts its clock: the
     report's timings count the job, and the imports count as process start, as NumPy's
     always did. Importing this module stays light (``--help``, ``evaluate``)."""
+    _lazy_numpy_extras()
     import usdlattice.methods  # noqa: F401
     import usdlattice.qa.metrics  # noqa: F401
     from usdlattice.usd import read
