@@ -17,7 +17,8 @@ from ``../shared/data/usdskel``) gets, from one seeded random generator (determi
 Each case is a small stage in a temporary folder that sublayers the motion untouched
 (penetration is the skinned mesh's where meshes are bound, as the report measures it);
 ``usdlattice apply --report`` runs on it and one row per case lists what the report
-measured. The summary counts the cases that meet each bound of issue 14; ``--quick`` runs
+measured, and the seconds it took in the process. The summary counts the cases that meet
+each bound of issue 14, and gives the cost per case; ``--quick`` runs
 two motions, two cases each. ``--size K`` makes every case a toy or a giant: the shot's
 ``metersPerUnit`` is the motion's times ``K`` (the same numbers, a character ``K`` times
 the size, and spheres with it), ``apply`` runs with no options (its defaults follow the
@@ -194,7 +195,8 @@ def row_of(name, sk, k=1.0) -> dict:
            "hinge_frames": pl["hinge_reversal_frames"], "twist_deg": pl["twist_change_deg"]["max"],
            "rom_deg": pl["rom_excess_deg"]["max"], "hips_drop_cm": 100 * pl["hips_drop_m"],
            "bone_rel": me["bone_length_change"]["max_relative"], "iterations": sk["iterations"],
-           "notes": len(sk["notes"])}
+           "notes": len(sk["notes"]), "frames": sk["frames"],
+           "seconds": float(sum(sk["timings_s"].values()))}
     for key in LENGTH_KEYS:
         row[key] /= k
     return row
@@ -214,6 +216,22 @@ def summary(rows) -> list:
         bad = sum(r[key] > lim for r in rows)
         lines.append(f"| never: {label} | {bad} case(s) |")
     return lines
+
+
+def cost(rows) -> str:
+    """One line: the seconds a case took in the process (its skeleton's stages, the runs
+    the method tried included: the report's ``timings_s``), median and slowest, and per
+    100 frames; rows of earlier ``--json`` files without them give an empty string."""
+    t = np.array([r["seconds"] for r in rows if "seconds" in r])
+    if not t.size:
+        return ""
+    f = np.array([r["frames"] for r in rows if "seconds" in r], float)
+    per = 100.0 * t / np.maximum(f, 1.0)
+    slow = rows[int(np.argmax([r.get("seconds", -1.0) for r in rows]))]
+    return (f"cost per case in the process: median {np.median(t):.1f} s, 90th percentile "
+            f"{np.percentile(t, 90):.1f} s, slowest {t.max():.1f} s ({slow['case']}, "
+            f"{slow['frames']} frames, {slow['iterations']} iterations); per 100 frames: "
+            f"median {np.median(per):.2f} s, slowest {per.max():.2f} s")
 
 
 #: Short labels of the bounds in the per-case comparison.
@@ -266,8 +284,8 @@ def main(argv=None) -> int:
     print("| case | pen. max before → after (cm) | foot slide (cm) | idle (mm) | idle pose (mm) "
           "| mean accel. × "
           "| peak accel. × | fastest × | hinge rev. frames | twist max (°) | ROM excess (°) "
-          "| hips drop (cm) | iterations | notes |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| hips drop (cm) | iterations | seconds | notes |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         gen = cases(a.motions, n, a.seed, mm)
@@ -275,7 +293,7 @@ def main(argv=None) -> int:
             stage = write_spheres_shot(tmp / f"case{i}.usda", mp, *sized(info, spheres, a.size))
             sk = run(stage, tmp)
             if sk is None:
-                print(f"| {name} | error | | | | | | | | | | | | |")
+                print(f"| {name} | error | | | | | | | | | | | | | |")
                 continue
             r = row_of(name, sk, a.size)
             rows.append(r)
@@ -284,9 +302,12 @@ def main(argv=None) -> int:
                   f"| {r['accel']:.2f} "
                   f"| {r['peak_accel']:.2f} | {r['peak_speed']:.2f} | {r['hinge_frames']} "
                   f"| {r['twist_deg']:.0f} | {r['rom_deg']:.0f} | {r['hips_drop_cm']:.1f} "
-                  f"| {r['iterations']} | {'best effort' if r['notes'] else ''} |", flush=True)
+                  f"| {r['iterations']} | {r['seconds']:.1f} "
+                  f"| {'best effort' if r['notes'] else ''} |", flush=True)
     print()
     print("\n".join(summary(rows)))
+    print()
+    print(cost(rows))
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0

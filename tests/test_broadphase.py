@@ -3,6 +3,7 @@ never, and a crowd of far spheres changes nothing in the result."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -212,3 +213,60 @@ def test_within_frame_cull_gives_every_pair_the_same_depth_and_gap():
         m = min_sphere_gap(P, bones, C, R, rb)
         assert np.isinf(m[5]) and np.isinf(g[5])
         np.testing.assert_array_equal(m, g)
+
+
+# --------------------------------------------------------------------------- enclosures
+def test_a_sphere_holding_the_whole_body_on_every_frame_is_an_enclosure():
+    from usdlattice.solve.broadphase import enclosing
+
+    rng = np.random.default_rng(5)
+    F, J = 40, 15
+    P = rng.normal(scale=0.4, size=(F, J, 3)) + [0.0, 1.0, 0.0]
+    far = float(np.linalg.norm(P - [0.0, 1.0, 0.0], axis=-1).max())
+    C = np.zeros((F, 5, 3)) + [0.0, 1.0, 0.0]
+    R = np.zeros((F, 5))
+    R[:, 0] = 100.0                 # a dome
+    R[:, 1] = far + 0.09            # just holds every joint and its 8 cm around it
+    R[:, 2] = far + 0.07            # not quite: a joint's surface reaches out of it
+    R[:, 3] = 100.0
+    C[F // 2:, 3] += [300.0, 0.0, 0.0]    # moves away: half the clip the body is outside
+    R[:10, 4] = 100.0               # there on 10 frames only, holding the body on each
+    obst = Obstacles(names=[f"/S{i}" for i in range(5)], centers=C, radii=R)
+    assert enclosing(obst, P, 0.08).tolist() == [True, True, False, False, True]
+    # a ball over the character, not a dome: smaller than the least radius, an obstacle
+    assert enclosing(obst, P, 0.08, min_radius=far + 1.0).tolist() == [True, False, False,
+                                                                        False, True]
+
+
+def test_a_dome_is_left_out_said_once_and_the_motion_untouched(tmp_path, capsys):
+    # the walk sample with its ball grown to a 100 m dome around the set: apply says so,
+    # leaves the motion as it was (no edit takes a character out of a dome) and evaluate
+    # measures no penetration either
+    src = (Path(__file__).resolve().parents[1] / "samples" / "walk_still_sphere.usda").read_text()
+    assert "double radius = 25" in src
+    stage = tmp_path / "dome.usda"
+    stage.write_text(src.replace("double radius = 25", "double radius = 10000"))
+    rep = tmp_path / "r.json"
+    assert main(["apply", str(stage), "--out", str(tmp_path / "out"), "--report", str(rep)]) == 0
+    err = capsys.readouterr().err
+    said = [ln for ln in err.splitlines() if "hold the whole body" in ln]
+    assert len(said) == 1 and "/Obstacles/Ball, radius 100 m" in said[0], err
+    P0, _, _ = read_world(stage)
+    P1, _, _ = read_world(tmp_path / "out" / "dome.deformed.usda")
+    assert np.array_equal(P0, P1)
+    sk = json.loads(rep.read_text())["skeletons"][0]
+    assert sk["penetration_m"]["before"]["max"] == 0.0
+    capsys.readouterr()
+    assert main(["evaluate", str(stage), str(tmp_path / "out" / "dome.deformed.usda"),
+                 "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["skeletons"][0]["penetration_m"]["before"]["max"] == 0.0
+    # a 3 m ball that holds the walker on every frame (under three times its height) is
+    # still an obstacle: the walk moves out of it
+    stage2 = tmp_path / "boulder.usda"
+    stage2.write_text(src.replace("double radius = 25", "double radius = 300")
+                      .replace("(45, 140, 0)", "(45, 100, 0)"))
+    assert main(["apply", str(stage2), "--out", str(tmp_path / "out2"), "--quiet"]) == 0
+    assert "hold the whole body" not in capsys.readouterr().err
+    P2, _, _ = read_world(tmp_path / "out2" / "boulder.deformed.usda")
+    assert np.abs(P2 - P0).max() > 0.05

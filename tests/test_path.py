@@ -210,3 +210,45 @@ def test_a_small_detour_fades_over_a_shorter_time(monkeypatch):
     monkeypatch.setattr(path, "DETOUR_MIN_SCALES", True)
     (big_on, _), _, _ = _detour(P, P[f, 2] + [0.03, 0, 0])
     assert np.abs(big_on).max() > K.DETOUR_MIN_SHIFT and np.array_equal(big_on, big_off)
+
+
+def test_a_detour_taken_back_is_said_as_taken_back(tmp_path, monkeypatch):
+    """The note says what the result does. The walk sample under a 1.2 m ball bends its
+    path by about 1.2 m and says so; where keeping the motion plausible takes the edit
+    back (here the guard, made to return the source wherever it runs, and the detour run
+    made the one kept), the note says the path was to bend, and how far the body moves
+    aside in the result (none)."""
+    import json
+    from pathlib import Path
+
+    import usdlattice.methods.default as default
+    from usdlattice.cli import main
+
+    src = (Path(__file__).resolve().parents[1] / "samples" / "walk_still_sphere.usda")
+    stage = tmp_path / "ball.usda"
+    stage.write_text(src.read_text().replace("double radius = 25", "double radius = 120"))
+
+    def notes(out):
+        rep = tmp_path / f"{out}.json"
+        assert main(["apply", str(stage), "--out", str(tmp_path / out), "--report", str(rep),
+                     "--quiet"]) == 0
+        sk = json.loads(rep.read_text())["skeletons"][0]
+        return sk["edits"]["kept"], [n for n in sk["notes"] if "path" in n]
+
+    kept, said = notes("kept")
+    assert kept == "path_detour" and len(said) == 1
+    assert said[0].startswith("the path bends around the obstacles on it by up to 1")
+    real = default.guard
+
+    def back(W_src, W, *a, **k):
+        _, held = real(W_src, W, *a, **k)
+        held.frames[:] = True
+        return W_src.copy(), held
+    monkeypatch.setattr(default, "guard", back)
+    monkeypatch.setattr(default, "plausibility_faults", lambda m, res, *a, **k:
+                        (0, 0.0) if any("path" in n for n in res.notes) else (9, 9.0))
+    kept, said = notes("back")
+    assert kept == "path_detour"
+    assert any(n.startswith("the path was to bend around the obstacles on it by up to 1")
+               and n.endswith("the body moves aside by at most 0.0 cm in the result")
+               for n in said), said

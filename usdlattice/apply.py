@@ -352,8 +352,16 @@ def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options,
     P = sd.motion.positions
     sset = scene.read_sphere_set(job.stage, job.info, times, opts.obstacles, say.once)
     reach = broadphase.reach_for(P, sd.motion.up, settings.body_radius, settings.margin)
-    ids = sset.near(P, reach)
-    obst = sset.take(ids)
+    # a sphere with the whole body inside it on every frame is a dome or a set's
+    # enclosure: no edit a TD keeps takes a character out of it
+    obst, ids, enclosed = broadphase.near_obstacles(sset, [P], reach, settings.body_radius,
+                                                      sd.motion.up)
+    if enclosed.size:
+        dome = sset.take(enclosed[:1])
+        say.warn(f"{sd.motion.skeleton}: {enclosed.size} sphere(s) hold the whole body inside "
+                 f"them on every frame (the first, {dome.names[0]}, radius "
+                 f"{float(dome.radii.max()):.3g} m): taken for a dome or an enclosure, not an "
+                 "obstacle, and left out")
     if opts.obstacle_skeletons:
         caps, names = scene.read_capsule_obstacles(job.stage, job.info, times,
                                                   opts.obstacle_skeletons,
@@ -364,7 +372,7 @@ def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options,
         settings.ground_heights = scene.read_ground(job.stage, job.info, eff["ground"], times)
 
     def near_result(Q):
-        more = np.union1d(ids, sset.near(Q, reach))
+        more = np.setdiff1d(np.union1d(ids, sset.near(Q, reach)), enclosed)
         if more.size == ids.size:
             return None
         out = sset.take(more)

@@ -43,6 +43,9 @@ PEN_FRAME_EPS = 0.005
 #: Bodies farther than this (m, scaled) from every obstacle are "idle" for the idle-displacement
 #: metric, and take no deformation in the default method.
 IDLE_DISTANCE = 0.25
+#: A sphere that holds the whole body on every frame and is this many times the body's
+#: height or more is a dome or a set's enclosure, not an obstacle (solve/broadphase.py).
+ENCLOSURE_HEIGHTS = 3.0
 #: Displacements below this (m) are treated as no deformation (source values are kept verbatim).
 UNTOUCHED_EPS = 1e-7
 #: Foot plant detection: height above ground, as a fraction of body height.

@@ -95,7 +95,8 @@ from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, neare
                                  plant_offsets, subtree, swing_offsets)
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.limits import Limits, spread_in_time
-from usdlattice.solve.measure import acceleration_ratio, foot_plants, idle_frames, plant_slide
+from usdlattice.solve.measure import (acceleration_ratio, foot_plants, idle_frames, plant_slide,
+                                      whole_body_shift)
 from usdlattice.solve.feet import body_height, length_scale
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
@@ -220,6 +221,9 @@ CAP_FOLLOW = True
 #: The result is the iteration that left the least penetration (where pushing on made
 #: it worse: hips held, limits holding the body back), not merely the last.
 KEEP_BEST = True
+#: A dodge or a detour of which the result keeps less than this share (its whole-body
+#: move in the ground plane, at most) is said as taken back (the report's notes).
+EDIT_KEPT_FRAC = 0.5
 #: What a hips drop over HIPS_DROP_FRAC of the height counts among the faults.
 HIPS_FAULTS = 2
 #: A foot slide over BIG_SLIDE_RATIO times its bound counts twice among the faults: a 5 cm
@@ -843,12 +847,14 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     cur = P
     follow = np.zeros((F, 3))  # whole-body shift toward plants out of reach
     detour_info = {}
+    edit_note = None            # the note of a dodge or a detour (notes[edit_note])
     turn = pivot = None         # the detour's turn of the body (F,3,3) about the pelvis
     if stance == "window":
         aside = float(np.linalg.norm(window_shift))
         follow = _window_profile(contact_w, secs, aside, v_max, a_max)[:, None] * window_shift
         detour = "apply"    # from here on carried as a detour is (plants, keep_plants)
         detour_info = {"eligible": True, "shift_m": aside, "window": True}
+        edit_note = len(notes)
         notes.append(f"the whole stance steps aside by {aside * 100:.1f}"
                      f" cm while the moving obstacles pass, and back: the body is in them on "
                      f"{stance_info['contact_frac'] * 100:.0f} % of the frames and does not "
@@ -874,6 +880,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                     detour_info["turn_deg"] = float(np.degrees(np.abs(ang).max()))
             turn_note = "," if turn is None else \
                 f", turning by up to {detour_info['turn_deg']:.0f} degrees,"
+            edit_note = len(notes)
             notes.append(f"the path bends around the obstacles on it by up to "
                          f"{detour_info['shift_m'] * 100:.1f} cm{turn_note} and this gave a more "
                          "plausible result than deforming the body (the detour starts and "
@@ -1129,6 +1136,18 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             held_by.slide = int(slid.sum())
             cur = world[:, :, 3, :3]
         tm["guard"] = tm.get("guard", 0.0) + time.perf_counter() - t0
+    if edit_note is not None and np.any(follow) and iterations:
+        # the note says what the result does: a dodge or a detour that the guard or
+        # keep_plants took back (most of it) is said as such, with what is left of it
+        planned = float(detour_info.get("shift_m", 0.0))
+        left = float(np.linalg.norm(whole_body_shift(cur - motion.positions, in_body, up),
+                                    axis=-1).max())
+        if left < EDIT_KEPT_FRAC * planned:
+            what = "the stance was to step aside" if detour_info.get("window") else \
+                "the path was to bend around the obstacles on it"
+            notes[edit_note] = (f"{what} by up to {planned * 100:.1f} cm, but keeping the "
+                                f"motion plausible took most of it back: the body moves "
+                                f"aside by at most {left * 100:.1f} cm in the result")
     pen_after = penetration(world, cur)
     if skin is not None:
         tm["skin"] = skin.seconds

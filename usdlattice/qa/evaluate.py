@@ -72,7 +72,9 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         # the broad phase: only spheres near the source or the result can count
         sset = scene.read_sphere_set(s_stage, s_info, sd.motion.times, obstacles)
         reach = broadphase.reach_for(P, sd.motion.up, radius, 0.0)
-        obst = sset.take(np.union1d(sset.near(P, reach), sset.near(res_P, reach)))
+        # (a sphere holding the whole source body on every frame is no obstacle: apply's rule)
+        obst = broadphase.near_obstacles(sset, [P, res_P], reach, radius,
+                                             sd.motion.up)[0]
         bones, _ = rigid_bones(P, sd.motion.parents)
         _, in_body = joint_classes(P, sd.motion.parents)
         ground = float(body_points(P, in_body)[..., sd.motion.up].min())
@@ -215,7 +217,8 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     # the broad phase: the sheet shows the spheres near the source or the result
     sset = scene.read_sphere_set(stage, info, sd.motion.times)
     reach = broadphase.reach_for(source_P, sd.motion.up, body_radius, 0.0)
-    obst = sset.take(np.union1d(sset.near(source_P, reach), sset.near(sd.motion.positions, reach)))
+    obst = broadphase.near_obstacles(sset, [source_P, sd.motion.positions], reach,
+                                     body_radius, sd.motion.up)[0]
     bones, _ = rigid_bones(source_P, sd.motion.parents)
     _, in_body = joint_classes(source_P, sd.motion.parents)
     from usdlattice.solve.body import frame_penetration

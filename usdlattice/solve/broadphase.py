@@ -236,6 +236,77 @@ def near_in_frames(P: np.ndarray, centers: np.ndarray, radii: np.ndarray, reach:
                                               radii=radii)).near(P, reach)
 
 
+def enclosing(obstacles: Obstacles, P: np.ndarray, body_radius: float,
+              min_radius: float = 0.0) -> np.ndarray:
+    """Spheres that hold the whole body inside them on every frame they are there, and are
+    at least ``min_radius`` large: a dome, a sky or a set's enclosure, not an obstacle to
+    step out of (a ball over a character is one: the method moves it out).
+
+    Parameters
+    ----------
+    obstacles : Obstacles
+        Dense spheres ``(F,S)`` (radius 0 where a sphere is not there).
+    P : (F,J,3) float
+        Joint positions (m).
+    body_radius : float
+        Every joint, this far around it, must be inside.
+    min_radius : float
+        Smaller spheres are obstacles whatever they hold.
+
+    Returns
+    -------
+    (S,) bool
+        Present on some frame, at least ``min_radius`` on each, and on each every joint
+        lies deeper inside than ``body_radius``.
+    """
+    C, R = np.asarray(obstacles.centers, float), np.asarray(obstacles.radii, float)
+    S = R.shape[1] if R.ndim == 2 else 0
+    out = np.zeros(S, bool)
+    P = np.asarray(P, float)
+    if S == 0 or P.size == 0:
+        return out
+    for s in range(S):
+        on = R[:, s] > 0
+        if not on.any():
+            continue
+        far = np.linalg.norm(P[on] - C[on, s][:, None, :], axis=-1).max(axis=1)
+        out[s] = bool(np.all(far + body_radius < R[on, s]) and R[on, s].min() >= min_radius)
+    return out
+
+
+def near_obstacles(sset: SphereSet, poses, reach: float, body_radius: float, up: int):
+    """The spheres that come within ``reach`` of any of ``poses``, less those that hold
+    the first pose's whole body on every frame and are ``ENCLOSURE_HEIGHTS`` times its
+    height or more (:func:`enclosing`).
+
+    Parameters
+    ----------
+    sset : SphereSet
+    poses : list of (F,J,3) float
+        The source's joints first (it decides the enclosures), then any result's.
+    reach, body_radius : float
+    up : int
+
+    Returns
+    -------
+    obstacles : Obstacles
+        The near spheres, dense.
+    ids : (k,) int
+        Their indices in ``sset``.
+    enclosed : (e,) int
+        The indices left out as enclosures (also left out of any later
+        ``near_obstacles`` call that passes them as ``skip``).
+    """
+    ids = sset.near(poses[0], reach)
+    for Q in poses[1:]:
+        ids = np.union1d(ids, sset.near(Q, reach))
+    P = poses[0]
+    height = float(np.ptp(P[..., up])) if P.size else 0.0
+    enc = enclosing(sset.take(ids), P, body_radius, K.ENCLOSURE_HEIGHTS * height)
+    enclosed, ids = ids[enc], ids[~enc]
+    return sset.take(ids), ids, enclosed
+
+
 def cull(obstacles: Obstacles, P: np.ndarray, reach: float):
     """The obstacles with only the spheres near the body (capsule obstacles kept).
 

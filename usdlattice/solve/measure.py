@@ -49,9 +49,31 @@ def idle_pose_change(dvec: np.ndarray, in_body: np.ndarray, up: int) -> np.ndarr
     d = dvec[:, np.asarray(in_body, bool)]
     if d.shape[1] == 0:
         return np.zeros(d.shape[:2])
-    shift = np.median(d, axis=1, keepdims=True)
-    shift[..., up] = 0.0
-    return np.linalg.norm(d - shift, axis=-1)
+    return np.linalg.norm(d - whole_body_shift(dvec, in_body, up)[:, None, :], axis=-1)
+
+
+def whole_body_shift(dvec: np.ndarray, in_body: np.ndarray, up: int) -> np.ndarray:
+    """Each frame's whole-body move in the ground plane: the median, per axis, of the body
+    joints' displacements, with no vertical part (a moved stance, a bent path; a limb
+    moved alone is not one).
+
+    Parameters
+    ----------
+    dvec : (F,J,3) float
+        Displacement of every joint from the source.
+    in_body : (J,) bool
+    up : int
+
+    Returns
+    -------
+    (F,3) float
+    """
+    d = dvec[:, np.asarray(in_body, bool)]
+    if d.shape[1] == 0:
+        return np.zeros((dvec.shape[0], 3))
+    shift = np.median(d, axis=1)
+    shift[:, up] = 0.0
+    return shift
 
 
 def plant_slide(dvec: np.ndarray, plant: np.ndarray, src: np.ndarray | None = None,
@@ -175,5 +197,5 @@ def acceleration_ratio(src: np.ndarray, res: np.ndarray, secs: np.ndarray,
     return float(a_r / max(a_s, floor))
 
 
-__all__ = ["foot_plants", "idle_frames", "idle_pose_change", "plant_slide", "plant_spreads", "distance_to_obstacles", "mean_acceleration",
+__all__ = ["foot_plants", "idle_frames", "idle_pose_change", "whole_body_shift", "plant_slide", "plant_spreads", "distance_to_obstacles", "mean_acceleration",
            "acceleration_ratio"]
