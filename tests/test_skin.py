@@ -89,6 +89,37 @@ def test_fitted_capsules_hold_the_skin():
     assert 0.0 < body.radius.max() < 0.5 * height
 
 
+@requires_shared()
+def test_shifted_depth_is_the_penetration_of_the_moved_skin():
+    # the stance search's measure (skinned once, nearest points from a tree) gives each
+    # frame's deepest point of penetration() for every shift within its reach
+    from usdlattice.solve.body import rigid_bones
+    from usdlattice.solve.skin import fit_skin
+
+    _, _, _, sd, sk = _read(SHOTS / "cesiumman_arm_sphere.usda")
+    m = sd.motion
+    bones, _ = rigid_bones(m.positions, m.parents)
+    body = fit_skin(sk, m.world, bones)
+    F = m.n_frames
+    rng = np.random.default_rng(9)
+    P = m.positions
+    # three spheres: one at the arm, one grazing the body, one gone for half the clip
+    C = np.stack([P[:, 12] + [0.05, 0.0, 0.0], P[:, 3] + [0.25, 0.1, 0.0],
+                  P[:, 0] + [-0.1, 0.0, 0.3]], axis=1)
+    R = np.tile([0.12, 0.2, 0.15], (F, 1))
+    R[: F // 2, 2] = 0.0
+    reach, margin = 0.3, 0.01
+    depth_of = body.shifted_depth(m.world, C, R, margin, reach)
+    hits = 0
+    for _ in range(12):
+        u = rng.normal(size=3)
+        u[m.up] = 0.0
+        s = u / np.linalg.norm(u) * rng.uniform(0.0, reach)
+        want = body.penetration(m.world, C - s, R, margin)[0].max(axis=(1, 2))
+        got = depth_of(s)
+        assert np.allclose(got, want, rtol=0, atol=1e-12)
+        hits += int(np.count_nonzero(want))
+    assert hits > 0             # the shifts left some penetration to measure
 # --------------------------------------------------------------------------- the skin clears
 
 def _skin_after(shot, out, *extra):

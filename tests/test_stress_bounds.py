@@ -166,8 +166,12 @@ def test_a_sized_case_keeps_the_shot_s_numbers_and_rows_are_in_its_own_terms(tmp
                                        "twist_change_deg": {"max": 10.0},
                                        "rom_excess_deg": {"max": 0.0}, "hips_drop_m": 0.0035}},
           "penetration_m": {"before": {"max": 0.014}, "after": {"max": 0.0007}},
-          "iterations": 2, "notes": []}
+          "iterations": 2, "notes": [], "frames": 11,
+          "timings_s": {"read": 0.25, "pose": 1.5, "tries": 2.0}}
     r = stress.row_of("c", sk, 0.07)
+    # the case's seconds in the process are its stages' (the runs not kept included)
+    assert r["seconds"] == pytest.approx(3.75) and r["frames"] == 11
+    assert stress.cost([r]).startswith("cost per case in the process: median 3.8 s")
     assert r["pen_before_cm"] == pytest.approx(20.0) and r["pen_after_cm"] == pytest.approx(1.0)
     assert r["slip_cm"] == pytest.approx(10.0) and r["idle_mm"] == pytest.approx(10.0)
     assert r["idle_pose_mm"] == pytest.approx(1.0) and r["hips_drop_cm"] == pytest.approx(5.0)

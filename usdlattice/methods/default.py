@@ -762,8 +762,12 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         else:   # the skin moved by s is the skin against spheres moved by -s
             def body_depth(s):
                 return skin.penetration(W0, centers - s, radii, mg)[0]
+        # the skin's candidates: skinned once, only the points within the search's reach
+        shifted = None if skin is None else \
+            (lambda reach: skin.shifted_depth(W0, centers, radii, mg, reach))
         shift, stance_info = stance_shift(P, bones, motion.parents, in_body, up, body_depth,
-                                          scale, search=stance in ("search", "window"))
+                                          scale, search=stance in ("search", "window"),
+                                          shifted=shifted)
         stance_info["shift"] = shift
         if stance == "check" and stance_info.get("eligible"):
             # whether the obstacles the body meets move: those it may dodge (STANCE_WINDOW)

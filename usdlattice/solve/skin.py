@@ -273,6 +273,82 @@ class SkinBody:
                 par[f[ii], bb, ss] = s_par
         return depth, par
 
+    def shifted_depth(self, world: np.ndarray, centers: np.ndarray, radii: np.ndarray,
+                      margin: float, reach: float):
+        """Each frame's deepest skin inside the spheres moved by ``-s``, as a function of
+        ``s``: what a moved stance leaves (:func:`usdlattice.solve.stance.stance_shift`
+        tries hundreds of ``s``).
+
+        The skin is skinned once, and only its points within ``reach`` of some sphere's
+        clearance (radius plus ``margin``) are kept: for any ``s`` no longer than
+        ``reach`` the others cannot be inside. Each kept point's depth is computed as in
+        :meth:`penetration`, so the result is its ``depth.max(axis=(1, 2))`` to the bit.
+
+        Parameters
+        ----------
+        world : (F,J,4,4) float
+        centers : (F,S,3) float
+        radii : (F,S) float
+        margin, reach : float
+
+        Returns
+        -------
+        callable
+            ``depth_of(s)``, ``s`` (3,) float, ``|s| <= reach``: ``(F,)`` float.
+        """
+        P = world[:, :, 3, :3]
+        F, S = P.shape[0], centers.shape[1]
+        if len(self.bones) == 0 or S == 0 or self._order.size == 0:
+            return lambda s: np.zeros(F)
+        keep_f, keep_x = [], []
+        step = _chunk(self.skin, PENETRATION_CHUNK_BYTES)
+        for k in range(0, F, step):
+            f = np.arange(k, min(k + step, F))
+            X = self._points_by_bone(world[f])                                # (V',3,n)
+            c = centers[f].transpose(2, 0, 1)                                 # (3,n,S)
+            d2 = np.zeros((X.shape[0], len(f), S))
+            for a in range(3):
+                dx = X[:, a, :, None] - c[a][None]
+                d2 += dx * dx
+            r = radii[f]
+            near = (np.sqrt(d2) < (r + margin + reach)[None]) & (r > 0)[None]
+            v, i = np.nonzero(near.any(axis=2))
+            keep_f.append(f[i])
+            keep_x.append(X[v, :, i])                                           # (N,3)
+        fi = np.concatenate(keep_f)
+        X = np.concatenate(keep_x)
+        if not fi.size:
+            return lambda s: np.zeros(F)
+        from scipy.spatial import cKDTree
+
+        # one tree over every frame's points, each frame apart along a fourth axis (more
+        # than the points' and the spheres' whole extent), so a query finds its own
+        # frame's nearest point; that point's distance is then computed as above
+        lo = min(float(X.min()), float(centers.min()))
+        hi = max(float(X.max()), float(centers.max()))
+        gap = 4.0 * (hi - lo + reach + 1.0)
+        tree = cKDTree(np.column_stack([X, fi * gap]))
+        ff = np.repeat(np.arange(F), S)
+        r = radii.reshape(-1)
+        off = r <= 0
+
+        def depth_of(s):
+            q = (centers - s).reshape(-1, 3)                                   # (F*S,3)
+            _, i = tree.query(np.column_stack([q, ff * gap]))
+            x = X[i]
+            dx = x[:, 0] - q[:, 0]
+            d2 = dx * dx
+            dx = x[:, 1] - q[:, 1]
+            d2 += dx * dx
+            dx = x[:, 2] - q[:, 2]
+            d2 += dx * dx
+            dv = np.subtract(r + margin, np.sqrt(d2))
+            # a frame without kept points (its nearest is another frame's) is clear
+            dv[off | (fi[i] != ff)] = -np.inf
+            return np.maximum(dv.reshape(F, S).max(axis=1), 0.0)
+
+        return depth_of
+
     def _padded_pos(self) -> np.ndarray:
         """:meth:`_padded` as positions in ``_order`` (bone order), ``(B, n_max) int``."""
         if getattr(self, "_pad_pos", None) is None:

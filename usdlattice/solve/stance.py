@@ -29,7 +29,7 @@ from .path import travels
 
 
 def stance_shift(P: np.ndarray, bones: np.ndarray, parents: np.ndarray, in_body: np.ndarray,
-                 up: int, depth, scale: float = 1.0, search: bool = True):
+                 up: int, depth, scale: float = 1.0, search: bool = True, shifted=None):
     """The one offset that moves a standing character's whole stance out of its obstacles.
 
     Parameters
@@ -49,6 +49,11 @@ def stance_shift(P: np.ndarray, bones: np.ndarray, parents: np.ndarray, in_body:
         with it).
     search : bool
         ``False``: only whether the stance may move (``info["eligible"]``), no search.
+    shifted : callable, optional
+        ``shifted(reach)`` gives ``depth_of(shift)``, each frame's largest ``depth(shift)``
+        ``(F,)`` for shifts up to ``reach`` long, at less cost (the skin's
+        :meth:`usdlattice.solve.skin.SkinBody.shifted_depth`): the search's candidates are
+        measured with it.
 
     Returns
     -------
@@ -84,13 +89,18 @@ def stance_shift(P: np.ndarray, bones: np.ndarray, parents: np.ndarray, in_body:
     t_max = float(d0.max())
     axes = [a for a in range(3) if a != up]
     tried = []
+    if shifted is None:
+        def frame_depth(sh):
+            return depth(sh).max(axis=(1, 2))
+    else:
+        frame_depth = shifted(t_max * K.STANCE_REACH)
     for k in range(K.STANCE_DIRECTIONS):
         ang = 2 * np.pi * k / K.STANCE_DIRECTIONS
         u = np.zeros(3)
         u[axes[0]], u[axes[1]] = np.cos(ang), np.sin(ang)
         for i in range(1, int(round(K.STANCE_STEPS * K.STANCE_REACH)) + 1):
             sh = u * t_max * i / K.STANCE_STEPS
-            tried.append((float(depth(sh).max(axis=(1, 2)).sum()), i, k, sh))
+            tried.append((float(frame_depth(sh).sum()), i, k, sh))
     low = min(t[0] for t in tried)
     # the least penetration; the shortest offset among those (nearly) as good
     best_sum, _, _, best = min((t for t in tried if t[0] <= low * (1 + 1e-3) + 1e-12),
