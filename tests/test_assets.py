@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import stagebuilder as sb
-from helpers import assert_shared_shot_bounds
+from helpers import assert_shared_shot_bounds, requires_shared
 from usdlattice.usd import read, scene
 from usdlattice.cli import main
 import assets_table  # scripts/, on sys.path by tests/conftest.py
@@ -187,3 +187,88 @@ def test_blender_shot_reads_back_as_the_solver_left_it(blender_shot):
     assert anim.timeCodesPerSecond == 24
     assert list(anim.ListTimeSamplesForPath(f"{sd.anim.path}.rotations")) == \
         list(np.arange(1.0, 196.0))
+
+
+# --------------------------------------------------------------------------- a production rig
+def _big_rig(path: Path) -> list:
+    """The Bandai walk with 150 more joints, as a production rig has them: five 3-joint
+    fingers on each hand, 120 face joints under the head, each animated with its rest
+    transform. Returns the added joints' paths."""
+    from pxr import Gf, Sdf, Usd, UsdSkel, Vt
+
+    src = ROOT / ".." / "shared" / "data" / "motions" / "bandai_walk.usda"
+    layer = Sdf.Layer.CreateNew(str(path))
+    layer.TransferContent(Sdf.Layer.FindOrOpen(str(src)))
+    layer.Save()
+    st = Usd.Stage.Open(str(path))
+    skel = UsdSkel.Skeleton(st.GetPrimAtPath("/Character/Skel"))
+    anim = next(UsdSkel.Animation(p) for p in st.Traverse() if p.IsA(UsdSkel.Animation))
+    joints = list(skel.GetJointsAttr().Get())
+    named = {j.split("/")[-1].lower(): j for j in joints}
+    new, local = [], []
+    for hand, side in ((named["hand_l"], 1.0), (named["hand_r"], -1.0)):
+        for f in range(5):
+            parent = hand
+            for k in range(3):
+                parent = f"{parent}/F{f}_{k}"
+                new.append(parent)
+                local.append((side * (4.0 if k == 0 else 2.5), 1.6 - 0.8 * f if k == 0 else 0.0, 0.0))
+    for i in range(120):
+        a = 2 * np.pi * i / 120
+        new.append(f"{named['head']}/Face{i}")
+        local.append((6 * np.cos(a), 4 + 3 * np.sin(3 * a), 8 * np.sin(a)))
+    rest = list(skel.GetRestTransformsAttr().Get())
+    bind = list(skel.GetBindTransformsAttr().Get())
+    world = dict(zip(joints, bind))
+    for name, t in zip(new, local):
+        m = Gf.Matrix4d(1.0)
+        m.SetTranslateOnly(Gf.Vec3d(*t))
+        world[name] = m * world[name.rsplit("/", 1)[0]]
+        rest.append(m)
+        bind.append(world[name])
+    skel.GetJointsAttr().Set(Vt.TokenArray(joints + new))
+    skel.GetRestTransformsAttr().Set(Vt.Matrix4dArray(rest))
+    skel.GetBindTransformsAttr().Set(Vt.Matrix4dArray(bind))
+    anim.GetJointsAttr().Set(Vt.TokenArray(list(anim.GetJointsAttr().Get()) + new))
+    for attr, extra in ((anim.GetTranslationsAttr(), [Gf.Vec3f(*t) for t in local]),
+                        (anim.GetRotationsAttr(), [Gf.Quatf(1, 0, 0, 0)] * len(new)),
+                        (anim.GetScalesAttr(), [Gf.Vec3h(1, 1, 1)] * len(new))):
+        for tc in attr.GetTimeSamples() or [Usd.TimeCode.Default()]:
+            v = attr.Get(tc)
+            attr.Set(type(v)(list(v) + extra), tc)
+    st.GetRootLayer().Save()
+    return new
+
+
+@requires_shared()
+def test_a_rig_with_fingers_and_a_face_clears_like_the_bare_skeleton(tmp_path):
+    """Held-out skeleton layouts have many more joints than the mocap: the shared walk
+    shot over the walk with 150 finger and face joints added (172 in all) meets the shared
+    shots' bounds, its knees and elbows keep their side, no twist over 30 degrees, and the
+    face joints are written with their local transforms unchanged."""
+    from pxr import Usd, UsdSkel
+
+    motion = tmp_path / "walk_rig.usda"
+    added = _big_rig(motion)
+    shot = tmp_path / "walk_rig_shot.usda"
+    shot.write_text((ROOT / ".." / "shared" / "data" / "shots" / "walk_still_sphere.usda")
+                    .read_text().replace("@../motions/bandai_walk.usda@", f"@{motion}@"))
+    rep = tmp_path / "r.json"
+    assert main(["apply", str(shot), "--out", str(tmp_path / "out"), "--report", str(rep),
+                 "--quiet"]) == 0
+    sk = json.loads(rep.read_text())["skeletons"][0]
+    assert sk["joints"] == 172
+    assert_shared_shot_bounds(sk)
+    pl = sk["metrics"]["plausibility"]
+    assert pl["hinge_reversal_frames"] == 0 and pl["twist_change_deg"]["max"] <= 30.0
+    res = Usd.Stage.Open(str(tmp_path / "out" / "walk_rig_shot.deformed.usda"))
+    anim = UsdSkel.Animation(res.GetPrimAtPath("/Character/Skel/Anim"))
+    names = list(anim.GetJointsAttr().Get())
+    face = [names.index(j) for j in added if "/Face" in j]
+    src_stage = Usd.Stage.Open(str(motion))
+    src = UsdSkel.Animation(src_stage.GetPrimAtPath("/Character/Skel/Anim"))
+    for tc in anim.GetRotationsAttr().GetTimeSamples()[::20]:
+        for get in ("GetRotationsAttr", "GetTranslationsAttr"):
+            a = np.array(getattr(anim, get)().Get(tc))[face]
+            b = np.array(getattr(src, get)().Get(tc))[face]
+            assert np.array_equal(a, b)
