@@ -272,3 +272,37 @@ def test_a_rig_with_fingers_and_a_face_clears_like_the_bare_skeleton(tmp_path):
             a = np.array(getattr(anim, get)().Get(tc))[face]
             b = np.array(getattr(src, get)().Get(tc))[face]
             assert np.array_equal(a, b)
+
+
+@requires_shared()
+def test_a_character_5_km_from_the_origin_gets_the_same_joints(tmp_path):
+    """Sets are laid out far from the origin: the shared walk shot referenced under an
+    Xform 5 km away (character and sphere together) gives the origin's joints, moved."""
+    from helpers import read_world
+
+    shot = ROOT / ".." / "shared" / "data" / "shots" / "walk_still_sphere.usda"
+    far = tmp_path / "far.usda"
+    head = shot.read_text().split(")", 1)[0] + ")"
+    head = head.split("subLayers")[0] + head[head.index("timeCodesPerSecond"):]
+    far.write_text(head.replace('defaultPrim = "Character"', 'defaultPrim = "World"') + f'''
+
+def Xform "World"
+{{
+    double3 xformOp:translate = (500000, 0, -300000)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+
+    def "Character" (prepend references = @{shot.resolve()}@</Character>)
+    {{
+    }}
+
+    def "Obstacles" (prepend references = @{shot.resolve()}@</Obstacles>)
+    {{
+    }}
+}}
+''')
+    for stage, out in ((shot, "near"), (far, "far")):
+        assert main(["apply", str(stage), "--out", str(tmp_path / out), "--quiet"]) == 0
+    P0, _, _ = read_world(tmp_path / "near" / "walk_still_sphere.deformed.usda")
+    P1, _, _ = read_world(tmp_path / "far" / "far.deformed.usda", "/World/Character/Skel")
+    assert np.abs(P0 - read_world(shot)[0]).max() > 0.05          # the walk was deformed
+    assert np.abs(P1 - [5000.0, 0.0, -3000.0] - P0).max() < 1e-6
