@@ -259,7 +259,12 @@ def test_a_dome_is_left_out_said_once_and_the_motion_untouched(tmp_path, capsys)
     capsys.readouterr()
     assert main(["evaluate", str(stage), str(tmp_path / "out" / "dome.deformed.usda"),
                  "--json"]) == 0
-    ev = json.loads(capsys.readouterr().out)
+    got = capsys.readouterr()
+    ev = json.loads(got.out)
+    # evaluate says it as apply does: one warning line, and in its JSON
+    assert [ln for ln in got.err.splitlines() if "hold the whole body" in ln] == \
+        [f"usdlattice: warning: {w}" for w in ev["warnings"]]
+    assert len(ev["warnings"]) == 1 and said[0].endswith(ev["warnings"][0])
     assert ev["skeletons"][0]["penetration_m"]["before"]["max"] == 0.0
     # a 3 m ball that holds the walker on every frame (under three times its height) is
     # still an obstacle: the walk moves out of it

@@ -357,11 +357,7 @@ def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options,
     obst, ids, enclosed = broadphase.near_obstacles(sset, [P], reach, settings.body_radius,
                                                       sd.motion.up)
     if enclosed.size:
-        dome = sset.take(enclosed[:1])
-        say.warn(f"{sd.motion.skeleton}: {enclosed.size} sphere(s) hold the whole body inside "
-                 f"them on every frame (the first, {dome.names[0]}, radius "
-                 f"{float(dome.radii.max()):.3g} m): taken for a dome or an enclosure, not an "
-                 "obstacle, and left out")
+        say.warn(f"{sd.motion.skeleton}: {broadphase.enclosure_note(sset, enclosed)}")
     if opts.obstacle_skeletons:
         caps, names = scene.read_capsule_obstacles(job.stage, job.info, times,
                                                   opts.obstacle_skeletons,

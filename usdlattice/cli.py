@@ -269,6 +269,8 @@ def _cmd_evaluate(args) -> int:
 
     result = evaluate_stages(args.source, args.result, args.skeletons, args.obstacles,
                              args.body_radius, args.rom_margin)
+    for w in result["warnings"]:
+        sys.stderr.write(f"usdlattice: warning: {w}\n")
     if args.json:
         sys.stdout.write(json.dumps(result, indent=2, sort_keys=True) + "\n")
     else:

@@ -40,14 +40,16 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
     -------
     dict
         ``{"source", "result", "body_radius_m" (the first skeleton's), "skeletons":
-        [{"skeleton", "frames", "body_radius_m", ...metrics}]}``
+        [{"skeleton", "frames", "body_radius_m", ...metrics}], "warnings": [one line each]}``
+        (a sphere left out as an enclosure, as ``apply`` leaves it out, is a warning)
     """
     from usdlattice.usd import read, scene
     from usdlattice.usd.readback import applied_settings
 
     s_stage, s_info, s_sel = _load(source, skeletons)
     r_stage, r_info, _ = _load(result, None)
-    out = {"source": source, "result": result, "body_radius_m": body_radius, "skeletons": []}
+    out = {"source": source, "result": result, "body_radius_m": body_radius, "skeletons": [],
+           "warnings": []}
     for skel_prim, anim_prim in s_sel:
         sd = read.read_skeleton(s_stage, s_info, skel_prim, anim_prim)
         path = sd.motion.skeleton
@@ -73,8 +75,10 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         sset = scene.read_sphere_set(s_stage, s_info, sd.motion.times, obstacles)
         reach = broadphase.reach_for(P, sd.motion.up, radius, 0.0)
         # (a sphere holding the whole source body on every frame is no obstacle: apply's rule)
-        obst = broadphase.near_obstacles(sset, [P, res_P], reach, radius,
-                                             sd.motion.up)[0]
+        obst, _, enclosed = broadphase.near_obstacles(sset, [P, res_P], reach, radius,
+                                                      sd.motion.up)
+        if enclosed.size:
+            out["warnings"].append(f"{path}: {broadphase.enclosure_note(sset, enclosed)}")
         bones, _ = rigid_bones(P, sd.motion.parents)
         _, in_body = joint_classes(P, sd.motion.parents)
         ground = float(body_points(P, in_body)[..., sd.motion.up].min())

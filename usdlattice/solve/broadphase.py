@@ -307,6 +307,18 @@ def near_obstacles(sset: SphereSet, poses, reach: float, body_radius: float, up:
     return sset.take(ids), ids, enclosed
 
 
+def enclosure_note(sset: SphereSet, enclosed) -> str:
+    """The one line that says which spheres :func:`near_obstacles` left out as enclosures
+    ("" for none)."""
+    enclosed = np.asarray(enclosed, np.int64)
+    if not enclosed.size:
+        return ""
+    dome = sset.take(enclosed[:1])
+    return (f"{enclosed.size} sphere(s) hold the whole body inside them on every frame (the "
+            f"first, {dome.names[0]}, radius {float(dome.radii.max()):.3g} m): taken for a dome "
+            "or an enclosure, not an obstacle, and left out")
+
+
 def cull(obstacles: Obstacles, P: np.ndarray, reach: float):
     """The obstacles with only the spheres near the body (capsule obstacles kept).
 
