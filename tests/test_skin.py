@@ -66,15 +66,23 @@ def test_numpy_skinning_matches_pixar_baked_lbs():
     assert checked >= len(sd.motion.times)
 
 
-@requires_shared()
-def test_fitted_capsules_hold_the_skin():
-    from usdlattice.solve.body import rigid_bones, segment_distance
-    from usdlattice.solve.skin import fit_skin, skin_points
+def _cesiumman_body():
+    """The shared CesiumMan shot's motion, skin, rigid bones and fitted skin body."""
+    from usdlattice.solve.body import rigid_bones
+    from usdlattice.solve.skin import fit_skin
 
     _, _, _, sd, sk = _read(SHOTS / "cesiumman_arm_sphere.usda")
     m = sd.motion
     bones, _ = rigid_bones(m.positions, m.parents)
-    body = fit_skin(sk, m.world, bones)
+    return m, sk, bones, fit_skin(sk, m.world, bones)
+
+
+@requires_shared()
+def test_fitted_capsules_hold_the_skin():
+    from usdlattice.solve.body import segment_distance
+    from usdlattice.solve.skin import skin_points
+
+    m, sk, bones, body = _cesiumman_body()
     assert np.all(body.vbone >= 0)
     X = skin_points(sk, m.world)
     P = m.positions
@@ -93,13 +101,7 @@ def test_fitted_capsules_hold_the_skin():
 def test_shifted_depth_is_the_penetration_of_the_moved_skin():
     # the stance search's measure (skinned once, nearest points from a tree) gives each
     # frame's deepest point of penetration() for every shift within its reach
-    from usdlattice.solve.body import rigid_bones
-    from usdlattice.solve.skin import fit_skin
-
-    _, _, _, sd, sk = _read(SHOTS / "cesiumman_arm_sphere.usda")
-    m = sd.motion
-    bones, _ = rigid_bones(m.positions, m.parents)
-    body = fit_skin(sk, m.world, bones)
+    m, _, _, body = _cesiumman_body()
     F = m.n_frames
     rng = np.random.default_rng(9)
     P = m.positions

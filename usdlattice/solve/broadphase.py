@@ -294,8 +294,7 @@ def near_obstacles(sset: SphereSet, poses, reach: float, body_radius: float, up:
     ids : (k,) int
         Their indices in ``sset``.
     enclosed : (e,) int
-        The indices left out as enclosures (also left out of any later
-        ``near_obstacles`` call that passes them as ``skip``).
+        The indices left out as enclosures.
     """
     ids = sset.near(poses[0], reach)
     for Q in poses[1:]:

@@ -29,10 +29,9 @@ def idle_frames(P: np.ndarray, bones, obstacles, body_radius, scale: float) -> n
 
 def idle_pose_change(dvec: np.ndarray, in_body: np.ndarray, up: int) -> np.ndarray:
     """How far each body joint moves from the source beyond its frame's whole-body move
-    in the ground plane: what is left of a displacement once a moved stance or a bent path
-    (which move the whole body sideways) is taken out, the pose's own change. The
-    whole-body move is the median of the body joints' horizontal displacements (per
-    axis), so that a limb moved alone is not taken for one.
+    in the ground plane (:func:`whole_body_shift`): what is left of a displacement once a
+    moved stance or a bent path (which move the whole body sideways) is taken out, the
+    pose's own change.
 
     Parameters
     ----------

@@ -296,8 +296,7 @@ class SkinBody:
         callable
             ``depth_of(s)``, ``s`` (3,) float, ``|s| <= reach``: ``(F,)`` float.
         """
-        P = world[:, :, 3, :3]
-        F, S = P.shape[0], centers.shape[1]
+        F, S = world.shape[0], centers.shape[1]
         if len(self.bones) == 0 or S == 0 or self._order.size == 0:
             return lambda s: np.zeros(F)
         keep_f, keep_x = [], []
