@@ -248,3 +248,47 @@ def test_the_guard_takes_back_the_hips_above_a_planted_leg_it_takes_back():
     # planted frames: the pelvis goes back as far as the leg; swing frames are left
     assert np.all(cut[75:80, pelvis] == 0.25) and np.all(cut[70:75, pelvis] == 1.0)
     assert np.all(cut[:, NAMES.index("spine")] == 1.0)
+
+
+def _lock(W0, W1, plant_frames):
+    """The default method's plant lock (methods/default.py _lock_plants) on the leg, with a
+    plant of its foot (ankle and toe) on ``plant_frames``."""
+    from types import SimpleNamespace
+
+    from usdlattice.methods.default import _lock_plants
+    plant = np.zeros((F, len(PARENTS)), bool)
+    plant[plant_frames, NAMES.index("end")] = True
+    plant[plant_frames, NAMES.index("toe")] = True
+    chains = [tuple(NAMES.index(n) for n in ("hip", "mid", "end"))]
+    plants = plant[:, [NAMES.index("end")]]
+    v, a = frame_kinematics(W0[:, :, 3, :3], SECS)
+    out, n = _lock_plants(W1, SimpleNamespace(world=W0, parents=PARENTS), chains, plants,
+                          plant, SECS, float(v.max()), float(a.max()), 0.01)
+    return out, n, plant
+
+
+def test_a_foot_still_sliding_is_held_in_place_by_its_leg():
+    """A slide below the broken one (2 cm: keep_plants keeps it) is held by the leg IK
+    after the guard: the ankle and toe stay put within the plant, the knee bends its own
+    way, the correction fades in and out over the swing without a pop, and frames before
+    it keep the result bit for bit. A slide within the bound is left as it is."""
+    from usdlattice.solve.measure import plant_slide
+    W0 = _world(_knee())
+    W1 = _sliding(W0, 2.0)                 # the hips carried 2 cm sideways over the plant
+    out, n, plant = _lock(W0, W1, np.arange(60, 101))
+    before = plant_slide(W1[:, :, 3, :3] - W0[:, :, 3, :3], plant).max()
+    after = plant_slide(out[:, :, 3, :3] - W0[:, :, 3, :3], plant).max()
+    assert n == 1 and before > 0.019
+    assert after < 1e-4, after
+    m = _measure(W0, out)
+    assert m["hinge_reversal_frames"] == 0
+    assert m["peak_acceleration_ratio"] <= K.PEAK_ACCEL_RATIO_MAX, m["peak_acceleration_ratio"]
+    changed = np.flatnonzero(np.any(out != W1, axis=(1, 2, 3)))
+    assert changed.min() >= 40 and changed.max() <= 120, (changed.min(), changed.max())
+    # only the leg turns: the body above it keeps the result's, the hip joint its place
+    rest = [NAMES.index(n) for n in ("pelvis", "spine", "hip_r")]
+    assert np.array_equal(out[:, rest], W1[:, rest])
+    assert np.array_equal(out[:, 1, 3], W1[:, 1, 3])
+    W2 = _sliding(W0, 0.8)
+    out2, n2, _ = _lock(W0, W2, np.arange(60, 101))
+    assert out2 is W2 and n2 == 0

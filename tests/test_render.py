@@ -163,6 +163,12 @@ def test_key_frames(qa):
     assert int(np.argmax(qa.pen_before)) in frames
     assert frames == sorted(frames)
     assert any("idle" in lab for _, lab in picks)
+    # a sphere the body is in on every frame: no frame is called idle
+    from dataclasses import replace
+    big = replace(qa, radii=np.full_like(qa.radii, 5.0))
+    labels = [lab for _, lab in key_frames(big)]
+    assert not any("idle" in lab for lab in labels), labels
+    assert any(lab.startswith("least contact") for lab in labels), labels
 
 
 def test_view_faces_travel(qa):

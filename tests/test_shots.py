@@ -166,7 +166,8 @@ def test_sphere_beside_the_hips_of_a_zero_length_hip_layout(tmp_path):
 
 def test_sphere_beside_a_planted_foot_moves_the_plant_not_the_foot(tmp_path):
     """A ball beside the walk's left foot (16 cm deep in the source): the plant
-    moves out of it as a whole (4.4 cm measured) and the foot does not slide."""
+    moves out of it as a whole (4.4 cm measured) and the foot does not slide; the notes
+    say which plants moved over frames far from it."""
     stage = _beside(tmp_path, "bandai_walk.usda", "Foot_L", 0.04, radius=0.12)
     sk = _apply(stage, tmp_path / "out")["skeletons"][0]
     m = sk["metrics"]
@@ -174,7 +175,11 @@ def test_sphere_beside_a_planted_foot_moves_the_plant_not_the_foot(tmp_path):
     assert sk["penetration_m"]["after"]["max"] <= 0.01
     assert m["foot_slip_m"]["max"] <= 0.005
     assert m["plant_shift_m"]["max"] > 0.02
-    assert not sk["notes"]
+    # the one thing said: plants moved as a whole over frames far from the ball (by no
+    # more than the report's plant shift)
+    assert sk["notes"] and all(" plant from time " in n for n in sk["notes"]), sk["notes"]
+    moves = [float(n.split(" moves by ")[1].split(" cm")[0]) for n in sk["notes"]]
+    assert max(moves) <= 100 * m["plant_shift_m"]["max"] + 0.1
 
 
 def test_body_follows_a_plant_its_hip_cannot_reach(tmp_path):

@@ -64,6 +64,7 @@ def _case(tmp_path, motion, name, seed=14):
     found = [c for c in stress.cases([str(DATA / motion)], seed=seed) if c[2] == name]
     assert found, f"stress.py no longer generates {name}"
     mp, info, _, spheres = found[0]
+    tmp_path.mkdir(parents=True, exist_ok=True)
     stage = write_spheres_shot(tmp_path / "case.usda", mp, info, spheres)
     sk = stress.run(stage, tmp_path)
     assert sk is not None
@@ -217,9 +218,11 @@ def test_swing_feet_are_not_flung_beyond_a_detour(tmp_path, monkeypatch):
 def test_a_detour_plant_goes_where_the_hip_is_least_out_of_reach(tmp_path, monkeypatch):
     """With PLANT_MINIMAX off, a plant of the Blender walk's detour that no place lets the
     hip reach on every frame stays where the source put it, and the foot slides over 2 cm
-    (2.9 cm) at the heel strike the hip cannot reach."""
+    (2.9 cm) at the heel strike the hip cannot reach (the plant lock after the guard,
+    LOCK_PLANTS, off too: it holds that plant, to 0.4 cm)."""
     from usdlattice.methods import default as D
     monkeypatch.setattr(D, "PLANT_MINIMAX", False)
+    monkeypatch.setattr(D, "LOCK_PLANTS", False)
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["slip_cm"] > 2.0, row["slip_cm"]
@@ -285,6 +288,7 @@ def test_held_hips_keep_a_stance_foot_planted(tmp_path, monkeypatch):
     # back toward the source there instead, leaving the elbow in the sphere) the foot slides;
     # on the deformation as it stands (since PLANT_MINIMAX, unheld, the path detour wins)
     monkeypatch.setattr(D, "KEEP_PLANTS", False)
+    monkeypatch.setattr(D, "LOCK_PLANTS", False)     # nor the lock, which holds it (0.9 cm)
     monkeypatch.setattr(D, "PATH_DETOUR", False)
     sk, row = _case(tmp_path / "free", "motions/bandai_walk.usda", "bandai_walk_elbow@121_d5_still")
     assert not sk["hips_held"]
@@ -370,6 +374,7 @@ def test_a_foot_that_would_slide_takes_the_pose_back_instead(tmp_path, monkeypat
     assert any(n.startswith("plausibility before clearance") and "slide a planted foot" in n
                for n in sk["notes"])
     monkeypatch.setattr(D, "KEEP_PLANTS", False)
+    monkeypatch.setattr(D, "LOCK_PLANTS", False)     # the lock after it holds part (4.0 cm)
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert row["slip_cm"] > 4.0, row["slip_cm"]     # 5.8 cm today (56 cm before PLANTED_ROOT)
@@ -407,6 +412,10 @@ def test_a_ball_at_the_knees_on_the_path_is_stepped_around(tmp_path, monkeypatch
     assert not failed, failed
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     monkeypatch.setattr(path, "LEG_DETOUR", False)
+    # (and no plant lock: with it, the run as it stands with the hips freed keeps no
+    # slide and is kept, 4.0 cm left)
+    from usdlattice.methods import default as D
+    monkeypatch.setattr(D, "LOCK_PLANTS", False)
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert row["pen_after_cm"] > 10.0, row["pen_after_cm"]
@@ -436,6 +445,7 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     assert row["slip_cm"] <= 1.0, row["slip_cm"]
     monkeypatch.setattr(D, "BIG_SLIDE_FAULTS", False)
     monkeypatch.setattr(D, "DETOUR_CLEARS", False)
+    monkeypatch.setattr(D, "LOCK_PLANTS", False)     # which holds that slide (0.5 cm)
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert any(n.startswith("the path bends around") for n in sk["notes"])
@@ -539,6 +549,44 @@ def test_a_big_slide_does_not_win_on_one_fault_fewer(tmp_path, monkeypatch):
     _, row = _case(tmp_path, *case, seed=7)
     assert row["slip_cm"] < 2.0 and row["pen_after_cm"] <= 1.0, row
     monkeypatch.setattr(D, "BIG_SLIDE_FAULTS", False)
+    monkeypatch.setattr(D, "LOCK_PLANTS", False)     # which holds the freed run's (0.7 cm)
     (tmp_path / "off").mkdir()
     _, off = _case(tmp_path / "off", *case, seed=7)
     assert off["slip_cm"] > 4.0, off["slip_cm"]
+
+
+def test_a_foot_the_guard_left_sliding_is_held_and_the_case_meets_every_bound(tmp_path,
+                                                                             monkeypatch):
+    """Seed 21's Bandai walk with a still sphere at its head: the body bends away from it
+    and the hips are held within the planted legs' reach, but the left foot's heel strike
+    was left 1.2 cm off its plant (below keep_plants' broken slide, over the bound). The
+    plant lock (methods/default.py LOCK_PLANTS) holds it; without it the case misses its
+    slide bound."""
+    from usdlattice.methods import default as D
+
+    name = "bandai_walk_head@83_d10_still"
+    sk, row = _case(tmp_path / "on", "motions/bandai_walk.usda", name, seed=21)
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    assert sk["guard"].get("plants_locked", 0) >= 1
+    monkeypatch.setattr(D, "LOCK_PLANTS", False)
+    _, off = _case(tmp_path / "off", "motions/bandai_walk.usda", name, seed=21)
+    assert off["slip_cm"] > 1.0, off["slip_cm"]
+    assert row["slip_cm"] < 0.5 * off["slip_cm"], (row["slip_cm"], off["slip_cm"])
+
+
+def test_a_plant_moved_whole_over_frames_far_from_the_obstacles_is_said(tmp_path):
+    """Seed 42's punch with a sphere sweeping past its planted right foot: the foot's
+    plant, the whole clip, moves out of the sphere's way as a whole (no slide), and the
+    frames long after the sphere has gone move with it. The notes say so, with the move
+    the report's plant shift measures (there was no note before)."""
+    sk, row = _case(tmp_path, "motions/bandai_punch_left.usda",
+                    "bandai_punch_left_foot@123_d6_sweep", seed=42)
+    assert row["pen_after_cm"] <= 1.0 and row["slip_cm"] <= 1.0, row
+    notes = [n for n in sk["notes"] if " plant from time " in n]
+    assert notes, sk["notes"]
+    moves = [float(n.split(" moves by ")[1].split(" cm")[0]) for n in notes]
+    shift = 100 * sk["metrics"]["plant_shift_m"]["max"]
+    assert 20.0 < max(moves) <= shift + 0.1, (moves, shift)
+    far = [int(n.split(": ")[1].split(" frames")[0]) for n in notes]
+    assert max(far) <= sk["metrics"]["idle_displacement_m"]["frames"]

@@ -179,6 +179,12 @@ GUARD_ROUNDS = 8
 #: motion: the pose is scaled back toward the source there until it slides no more than
 #: GOOD_SLIDE, in up to KEEP_PLANT_ROUNDS rounds (solve/guard.py keep_plants).
 GUARD_SLIDE = 0.03
+#: A plant held in place after the guard (methods/default.py LOCK_PLANTS) may leave the
+#: deepest penetration deeper by no more than this (m, scaled).
+LOCK_PEN_SLACK = 0.001
+#: A foot plant moved as a whole by more than this (m, scaled) over frames far from the
+#: obstacles is said in the report's notes.
+PLANT_MOVE_NOTE = 0.02
 KEEP_PLANT_ROUNDS = 4
 #: ... whose fades are doubled up to this many times where they would pop.
 KEEP_PLANT_FADE_GROWTH = 3

@@ -197,6 +197,11 @@ REGUARD = True
 #: DETOUR_SLIDE_FACTOR times that (going back toward the source takes back the path).
 KEEP_PLANTS = True
 DETOUR_SLIDE_FACTOR = 2.0
+#: Then, a plant that still slides beyond GOOD_SLIDE is held in place by the leg IK
+#: (_lock_plants), guarded, and kept where that slides less without clearing less.
+LOCK_PLANTS = True
+LOCK_PASSES = 3
+LOCK_STRAIGHT = 0.01
 #: The deformation lowers the hips no more than HIPS_CAP_FRAC of the height.
 HIPS_CAP = True
 #: An obstacle a detour applies to (at the trunk, or with path.LEG_DETOUR in the legs'
@@ -1140,6 +1145,29 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             held_by.slide = int(slid.sum())
             cur = world[:, :, 3, :3]
         tm["guard"] = tm.get("guard", 0.0) + time.perf_counter() - t0
+    plants_locked = 0
+    if LOCK_PLANTS and iterations and chains and turn is None:
+        # a planted foot that still drifts beyond its bound: held in place by the leg IK,
+        # guarded as the re-plants are; kept where it slides less and clears as much
+        t0 = time.perf_counter()
+        locked, n_locked = _lock_plants(world, motion, chains, plants, plant, secs, v_max,
+                                        a_max, K.GOOD_SLIDE * scale)
+        if n_locked:
+            locked, held3 = guard(motion.world, locked, secs, motion.parents,
+                                  motion.skel_world, limits, in_body, speed=v_max,
+                                  accel=a_max, a_floor=K.ACCEL_FLOOR * scale, base=world,
+                                  plants=(chains, plants))
+            L = locked[:, :, 3, :3]
+            before_s, after_s = plant_slide(cur - P, plant), plant_slide(L - P, plant)
+            pen0, pen1 = penetration(world, cur), penetration(locked, L)
+            if after_s.max() < before_s.max() and \
+                    (pen1.max() if pen1.size else 0.0) <= (pen0.max() if pen0.size else 0.0) \
+                    + K.LOCK_PEN_SLACK * scale and \
+                    not _paced_worse(P[:, in_body], cur[:, in_body], L[:, in_body], secs,
+                                     K.ACCEL_FLOOR * scale):
+                world, cur = locked, locked[:, :, 3, :3]
+                plants_locked = n_locked
+        tm["guard"] = tm.get("guard", 0.0) + time.perf_counter() - t0
     if edit_note is not None and np.any(follow) and iterations:
         # the note says what the result does: a dodge or a detour that the guard or
         # keep_plants took back (most of it) is said as such, with what is left of it
@@ -1153,6 +1181,10 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                 f"motion plausible took most of it back: the body moves "
                                 f"aside by at most {left * 100:.1f} cm in the result")
     pen_after = penetration(world, cur)
+    if chains and iterations:
+        notes += _moved_plant_notes(cur - P, follow, chains, plants, motion,
+                                    idle_frames(P, bones, obstacles, settings.body_radius,
+                                                scale), K.PLANT_MOVE_NOTE * scale)
     if skin is not None:
         tm["skin"] = skin.seconds
     guard_rep = {}
@@ -1163,6 +1195,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                      "joints": {motion.joints[j].split("/")[-1]: n
                                 for j, n in sorted(held_by.joints.items())},
                      "left": dict(held_by.left)}
+    if plants_locked:
+        guard_rep["plants_locked"] = plants_locked
     deep = pen_after.max(axis=1) > mg if pen_after.size else np.zeros(F, bool)
     if held_by is not None and np.any(deep & held_by.frames):
         f = int(np.argmax(np.where(held_by.frames, pen_after.max(axis=1), -1.0)))
@@ -1218,6 +1252,44 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                        jobs=pool.jobs, body=skin, window_iterations=[int(w.iterations) for w in windows],
                        low_rank_updates=updates, guard=guard_rep, stance=stance_info,
                        detour=detour_info, hold=hold_rep if hold else {})
+
+
+def _moved_plant_notes(dvec, follow, chains, plants, motion, idle, least):
+    """One note per foot plant that the result moves as a whole, by more than ``least``
+    (m) beyond the body's own move in the ground plane (``follow``: a dodge's or a
+    detour's, which their notes say), over frames far from every obstacle (``idle``):
+    a foot that stands elsewhere for the whole plant, frames the obstacles do not reach
+    moved with it.
+
+    Parameters
+    ----------
+    dvec : (F,J,3) float
+        The result's joint displacements from the source.
+    follow : (F,3) float
+    chains : list of (hip, knee, ankle)
+    plants : (F,C) bool
+    motion : Motion
+    idle : (F,) bool
+    least : float
+
+    Returns
+    -------
+    list of str
+    """
+    notes = []
+    for c, (_, _, a) in enumerate(chains):
+        for run in _runs(plants[:, c]):
+            far = run[idle[run]]
+            if far.size == 0:
+                continue
+            move = float(np.linalg.norm(dvec[far, a] - follow[far], axis=-1).mean())
+            if move > least:
+                t = motion.times
+                notes.append(f"the {motion.joints[a].split('/')[-1]} plant from time "
+                             f"{t[run[0]]:g} to {t[run[-1]]:g} moves by {move * 100:.1f} cm as "
+                             f"a whole, out of the obstacles' way: {far.size} frames far from "
+                             "them move with it")
+    return notes
 
 
 def window_notes(pen_after, windows, times, margin, iterations):
@@ -1346,6 +1418,132 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None):
             carry[fr, c] = b[:, None] * err[edge]
     return foot_ik(world, motion.world, motion.parents, chains, full.astype(float), offs,
                    carry=carry, turn=beta2, spin=spin)
+
+
+def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound):
+    """Plants that still slide (a joint of the foot drifts more than ``bound`` within
+    it), held at one place: the ankle at the middle of its drift's extent, the foot in
+    its source orientation (so the toes stay put too), by the leg IK
+    (:func:`usdlattice.solve.ik.foot_ik`, as every plant is placed). A frame whose leg
+    cannot reach that place (a straight leg at heel strike) stays short of it, and the
+    place is taken again as the middle of where the ankles went, ``LOCK_PASSES`` times:
+    the plant moves toward what its legs reach. Each correction fades in before the
+    plant and out after over the swing, as long as it needs at the performer's pace
+    (:func:`usdlattice.solve.timing.ramp_seconds`, at least ``PLANT_BLEND_S``; no longer
+    than the swing to the foot's next plant).
+
+    Parameters
+    ----------
+    world : (F,J,4,4) float
+    motion : Motion
+    chains : list of (hip, knee, ankle)
+    plants : (F,C) bool
+        Each chain's planted frames.
+    plant : (F,J) bool
+        The planted joints (:func:`usdlattice.solve.measure.foot_plants`): a plant is
+        held where one of its foot's joints drifts more than ``bound`` (m).
+    secs : (F,) float
+    speed, accel : float
+        The source's fastest joint (m/s) and largest acceleration (m/s^2).
+    bound : float
+
+    Returns
+    -------
+    world : (F,J,4,4) float
+        ``world`` itself where no plant drifts beyond ``bound``.
+    locked : int
+        Plants held.
+    """
+    F, C = plants.shape
+    P0 = motion.world[:, :, 3, :3]
+    runs = [(c, run) for c in range(C) for run in _runs(plants[:, c])]
+
+    def drift(W, c, run):
+        d = W[run, chains[c][2], 3, :3] - P0[run, chains[c][2]]
+        return d, float(np.linalg.norm(d[:, None] - d[None], axis=-1).max())
+
+    def slides(c, run):     # any planted joint of the foot, as plant_slide measures it
+        for j in feet[c]:
+            for r in _runs(plant[run, j]):
+                d = world[run[r], j, 3, :3] - P0[run[r], j]
+                if float(np.linalg.norm(d[:, None] - d[None], axis=-1).max()) > bound:
+                    return True
+        return False
+
+    feet = [[j for j in subtree(motion.parents, a) if plant[:, j].any()] for (_, _, a) in chains]
+    held = [(c, run) for c, run in runs if slides(c, run)]
+    held_set = {(c, run[0]) for c, run in held}
+    out = world
+    for _ in range(LOCK_PASSES if held else 0):
+        beta = np.zeros((F, C))
+        offs = np.zeros((F, C, 3))
+        carry = np.zeros((F, C, 3))
+        turn = np.zeros((F, C))
+        for c, (h, k, a) in enumerate(chains):
+            crs = [run for cc, run in runs if cc == c]
+            err = []        # the ankle's correction at each plant's first and last frame
+            for run in crs:
+                d, spread = drift(out, c, run)
+                if (c, run[0]) not in held_set or spread <= 1e-6 * bound:
+                    err.append((np.zeros(3), np.zeros(3)))
+                    continue
+                mid = 0.5 * (d.min(axis=0) + d.max(axis=0))
+                beta[run, c] = turn[run, c] = 1.0
+                offs[run, c] = mid
+                err.append((mid - d[0], mid - d[-1]))
+            # the swing carries the corrections at both its ends, and blends the foot's
+            # orientation between them (a smoothstep across it)
+            for i in range(len(crs) - 1):
+                e0, e1 = err[i][1], err[i + 1][0]
+                t0, t1 = turn[crs[i][-1], c], turn[crs[i + 1][0], c]
+                if not (t0 or t1):
+                    continue
+                s0, s1 = crs[i][-1], crs[i + 1][0]
+                fr = np.arange(s0 + 1, s1)
+                u = _smoothstep((secs[fr] - secs[s0]) / max(secs[s1] - secs[s0], 1e-12))
+                carry[fr, c] = (1 - u)[:, None] * e0 + u[:, None] * e1
+                turn[fr, c] = (1 - u) * t0 + u * t1
+            # before the first plant and after the last, over the ramp the pace needs
+            for edge, step, e in ((crs[0][0], -1, err[0][0]), (crs[-1][-1], 1, err[-1][1])) \
+                    if crs else ():
+                if turn[edge, c]:
+                    fr, b = _ramp(secs, edge, step, fade_seconds(float(np.linalg.norm(e)),
+                                                                 speed, accel, PLANT_BLEND_S))
+                    carry[fr, c] = b[:, None] * e
+                    turn[fr, c] = b
+        if not beta.any():
+            break
+        # where the ankles go; no leg is stretched nearer straight than LOCK_STRAIGHT of
+        # its length unless it already was (near straight, the knee of a two-bone IK
+        # swings far for a small move of the ankle: a pop)
+        for c, (h, k, a) in enumerate(chains):
+            A = out[:, a, 3, :3]
+            H = out[:, h, 3, :3]
+            T = np.where(beta[:, c, None] > 0, P0[:, a] + offs[:, c], A + carry[:, c])
+            L = np.linalg.norm(P0[:, k] - P0[:, h], axis=-1) + \
+                np.linalg.norm(P0[:, a] - P0[:, k], axis=-1)
+            reach = np.maximum(np.linalg.norm(A - H, axis=-1), (1.0 - LOCK_STRAIGHT) * L)
+            dT = np.linalg.norm(T - H, axis=-1)
+            T = H + (T - H) * np.minimum(1.0, reach / np.maximum(dT, 1e-12))[:, None]
+            carry[:, c] = np.where((turn[:, c] > 0)[:, None], T - A, 0.0)
+        out = foot_ik(out, motion.world, motion.parents, chains, np.zeros((F, C)), None,
+                      carry=carry, turn=turn)
+    return out, len(held)
+
+
+def _paced_worse(P, R0, R1, secs, floor) -> bool:
+    """Whether ``R1`` (F,J,3) misses a bound of the pace (the mean acceleration, the
+    fastest joint, the largest one-frame acceleration, over the source ``P``'s) that
+    ``R0`` meets, or misses it by more."""
+    vs, as_ = peak_kinematics(P, secs)
+    bounds = (K.ACCEL_RATIO_MAX, K.PEAK_SPEED_RATIO_MAX, K.PEAK_ACCEL_RATIO_MAX)
+
+    def ratios(R):
+        v, a = peak_kinematics(R, secs)
+        return (acceleration_ratio(P, R, secs, floor), v / max(vs, 1e-12),
+                a / max(as_, floor))
+
+    return any(r1 > max(r0, b) for r0, r1, b in zip(ratios(R0), ratios(R1), bounds))
 
 
 def _turn_points(X, turn, pivot):

@@ -98,7 +98,8 @@ def key_frames(qa) -> list:
     source penetration exceeds :data:`~usdlattice.constants.PEN_FRAME_EPS`. When the
     source never penetrates, the closest approach takes the place of the deepest
     frame. The idle frame is the one with the largest clearance to every sphere
-    (ties: the farthest in time from the deepest frame).
+    (ties: the farthest in time from the deepest frame); where the body meets a sphere
+    on every frame it is labelled the least contact instead.
 
     Parameters
     ----------
@@ -132,7 +133,10 @@ def key_frames(qa) -> list:
         picks.append((deep, "middle"))
     finite = np.where(np.isfinite(clr), clr, 1e30)
     order = np.lexsort((-np.abs(np.arange(F) - deep), -finite))
-    picks.append((int(order[0]), "idle (far from obstacles)"))
+    # where the body meets an obstacle on every frame, no frame is idle: the one farthest
+    # from them is the least contact
+    picks.append((int(order[0]), "idle (far from obstacles)" if finite[order[0]] > 0 else
+                  "least contact (in an obstacle on every frame)"))
     for f, lab in ((0, "first frame"), (F - 1, "last frame"), (F // 2, "middle")):
         if len({p[0] for p in picks}) >= min(3, F):
             break
@@ -140,7 +144,7 @@ def key_frames(qa) -> list:
     merged = {}
     for f, lab in picks:
         if f in merged:
-            if lab not in merged[f] and not lab.startswith("idle"):
+            if lab not in merged[f] and not lab.startswith(("idle", "least contact")):
                 merged[f] = merged[f] + " / " + lab
         else:
             merged[f] = lab
