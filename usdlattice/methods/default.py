@@ -96,7 +96,7 @@ from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, neare
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.limits import Limits, spread_in_time
 from usdlattice.solve.measure import (acceleration_ratio, foot_plants, idle_frames, plant_slide,
-                                      whole_body_shift)
+                                      spread, whole_body_shift)
 from usdlattice.solve.feet import body_height, length_scale
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
@@ -1460,15 +1460,11 @@ def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound
 
     def drift(W, c, run):
         d = W[run, chains[c][2], 3, :3] - P0[run, chains[c][2]]
-        return d, float(np.linalg.norm(d[:, None] - d[None], axis=-1).max())
+        return d, spread(d)
 
     def slides(c, run):     # any planted joint of the foot, as plant_slide measures it
-        for j in feet[c]:
-            for r in _runs(plant[run, j]):
-                d = world[run[r], j, 3, :3] - P0[run[r], j]
-                if float(np.linalg.norm(d[:, None] - d[None], axis=-1).max()) > bound:
-                    return True
-        return False
+        return any(spread(world[run[r], j, 3, :3] - P0[run[r], j]) > bound
+                   for j in feet[c] for r in _runs(plant[run, j]))
 
     feet = [[j for j in subtree(motion.parents, a) if plant[:, j].any()] for (_, _, a) in chains]
     held = [(c, run) for c, run in runs if slides(c, run)]
@@ -1483,8 +1479,8 @@ def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound
             crs = [run for cc, run in runs if cc == c]
             err = []        # the ankle's correction at each plant's first and last frame
             for run in crs:
-                d, spread = drift(out, c, run)
-                if (c, run[0]) not in held_set or spread <= 1e-6 * bound:
+                d, sp = drift(out, c, run)
+                if (c, run[0]) not in held_set or sp <= 1e-6 * bound:
                     err.append((np.zeros(3), np.zeros(3)))
                     continue
                 mid = 0.5 * (d.min(axis=0) + d.max(axis=0))

@@ -105,7 +105,7 @@ def plant_slide(dvec: np.ndarray, plant: np.ndarray, src: np.ndarray | None = No
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def _spread(d: np.ndarray) -> float:
+def spread(d: np.ndarray) -> float:
     """Largest distance between two rows of ``d`` (n,3), ``SPREAD_ROWS`` rows at a time."""
     if len(d) < 2:
         return 0.0
@@ -114,7 +114,7 @@ def _spread(d: np.ndarray) -> float:
 
 
 def _turned_spread(S: np.ndarray, d: np.ndarray, up: int) -> float:
-    """:func:`_spread` of a run's displacements ``d`` (n,3) from its source ``S`` (n,3)
+    """:func:`spread` of a run's displacements ``d`` (n,3) from its source ``S`` (n,3)
     turned about ``up`` by the rotation (within ``DETOUR_TURN_MAX_DEG``) that best fits
     the result ``S + d`` in the ground plane (least squares)."""
     i, k = (up + 1) % 3, (up + 2) % 3
@@ -124,7 +124,7 @@ def _turned_spread(S: np.ndarray, d: np.ndarray, up: int) -> float:
     th = float(np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b)))
     lim = np.radians(K.DETOUR_TURN_MAX_DEG)
     th = float(np.clip(th, -lim, lim))
-    return _spread(R - S @ turn_matrices(th, up).T)
+    return spread(R - S @ turn_matrices(th, up).T)
 
 
 def plant_spreads(dvec: np.ndarray, plant: np.ndarray, src: np.ndarray | None = None,
@@ -140,10 +140,10 @@ def plant_spreads(dvec: np.ndarray, plant: np.ndarray, src: np.ndarray | None = 
         for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
             # all pairs, SPREAD_ROWS rows at a time (a standing foot's plant can span the
             # whole take: its n x n distances at once would grow with the take squared)
-            spread = _spread(dvec[run, j])
-            if src is not None and up is not None and spread > 0.0 and len(run) > 2:
-                spread = min(spread, _turned_spread(src[run, j], dvec[run, j], up))
-            out.append((run, spread))
+            s = spread(dvec[run, j])
+            if src is not None and up is not None and s > 0.0 and len(run) > 2:
+                s = min(s, _turned_spread(src[run, j], dvec[run, j], up))
+            out.append((run, s))
     return out
 
 
