@@ -590,3 +590,19 @@ def test_a_plant_moved_whole_over_frames_far_from_the_obstacles_is_said(tmp_path
     assert 20.0 < max(moves) <= shift + 0.1, (moves, shift)
     far = [int(n.split(": ")[1].split(" frames")[0]) for n in notes]
     assert max(far) <= sk["metrics"]["idle_displacement_m"]["frames"]
+
+
+def test_a_result_busier_than_its_performer_says_so(tmp_path):
+    """Seed 42's spinning kick with a sphere sweeping past its chest near the end: cleared,
+    every bound met but the mean acceleration (1.26x the source's, over 1.25x), which no
+    note had said. The notes now give the ratio the report measures and where the pose
+    moves; the cases that meet every bound (above) say nothing of it."""
+    sk, row = _case(tmp_path, "motions/bandai_kick_spin.usda",
+                    "bandai_kick_spin_chest@276_d9_sweep", seed=42)
+    assert row["accel"] > 1.25 and row["pen_after_cm"] <= 1.0, row
+    notes = [n for n in sk["notes"] if n.startswith("the motion is busier")]
+    assert len(notes) == 1, sk["notes"]
+    said = float(notes[0].split("acceleration is ")[1].split("x")[0])
+    assert abs(said - row["accel"]) <= 0.005, (said, row["accel"])
+    t0, t1 = (float(x) for x in notes[0].split(" from time ")[1].split(" to "))
+    assert t0 < 276 <= t1

@@ -95,8 +95,8 @@ from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, neare
                                  plant_offsets, subtree, swing_offsets)
 from usdlattice.solve.lattice import build, deform_points
 from usdlattice.solve.limits import Limits, spread_in_time
-from usdlattice.solve.measure import (acceleration_ratio, foot_plants, idle_frames, plant_slide,
-                                      spread, whole_body_shift)
+from usdlattice.solve.measure import (acceleration_ratio, foot_plants, idle_frames,
+                                      idle_pose_change, plant_slide, spread, whole_body_shift)
 from usdlattice.solve.feet import body_height, length_scale
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import refit
@@ -545,7 +545,31 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
                          "the body ducks under the obstacles there (no edit tried, a moved "
                          "stance or a path detour where one applies, kept the hips up with "
                          "fewer faults)")
+    note = _pace_note(motion, res)
+    if note:
+        res.notes.append(note)
     return res
+
+
+def _pace_note(motion: Motion, res: Deformation) -> str | None:
+    """The note of a result busier than its performer: its body joints' mean acceleration
+    over ``ACCEL_RATIO_MAX`` times the source's, with how far and over which times the
+    pose moves (its change less each frame's whole-body move in the ground plane,
+    :func:`usdlattice.solve.measure.idle_pose_change`, over ``GOOD_SLIDE``); ``None``
+    within the bound."""
+    P, R = motion.positions, res.world[:, :, 3, :3]
+    body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
+    secs = motion.times / float(motion.tcps)
+    scale = length_scale(P[:, body], motion.up, res.ground)
+    ratio = acceleration_ratio(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
+    if ratio <= K.ACCEL_RATIO_MAX:
+        return None
+    pose = idle_pose_change(R - P, body, motion.up).max(axis=1)
+    fr = np.flatnonzero(pose > K.GOOD_SLIDE * scale)
+    where = (f": the pose moves by up to {pose.max() * 100:.1f} cm from time "
+             f"{motion.times[fr[0]]:g} to {motion.times[fr[-1]]:g}") if fr.size else ""
+    return (f"the motion is busier than the performer's: its mean joint acceleration is "
+            f"{ratio:.2f}x the source's (over {K.ACCEL_RATIO_MAX:g}x){where}")
 
 
 def _hips_drop(motion: Motion, res: Deformation):
