@@ -200,7 +200,11 @@ DETOUR_SLIDE_FACTOR = 2.0
 #: Then, a plant that still slides beyond GOOD_SLIDE is held in place by the leg IK
 #: (_lock_plants), guarded, and kept where that slides less without clearing less.
 LOCK_PLANTS = True
+#: ... its place taken again as the middle of where the ankles went, this many times
+#: (a frame whose leg cannot reach stays short: the plant moves toward what they reach).
 LOCK_PASSES = 3
+#: ... and no leg stretched nearer straight than this fraction of its length unless it
+#: already was (near straight, a small move of the ankle swings the knee far: a pop).
 LOCK_STRAIGHT = 0.01
 #: The deformation lowers the hips no more than HIPS_CAP_FRAC of the height.
 HIPS_CAP = True
@@ -1180,10 +1184,10 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         locked, n_locked = _lock_plants(world, motion, chains, plants, plant, secs, v_max,
                                         a_max, K.GOOD_SLIDE * scale)
         if n_locked:
-            locked, held3 = guard(motion.world, locked, secs, motion.parents,
-                                  motion.skel_world, limits, in_body, speed=v_max,
-                                  accel=a_max, a_floor=K.ACCEL_FLOOR * scale, base=world,
-                                  plants=(chains, plants))
+            locked, _ = guard(motion.world, locked, secs, motion.parents,
+                              motion.skel_world, limits, in_body, speed=v_max,
+                              accel=a_max, a_floor=K.ACCEL_FLOOR * scale, base=world,
+                              plants=(chains, plants))
             L = locked[:, :, 3, :3]
             before_s, after_s = plant_slide(cur - P, plant), plant_slide(L - P, plant)
             pen0, pen1 = penetration(world, cur), penetration(locked, L)
@@ -1454,10 +1458,13 @@ def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound
     (:func:`usdlattice.solve.ik.foot_ik`, as every plant is placed). A frame whose leg
     cannot reach that place (a straight leg at heel strike) stays short of it, and the
     place is taken again as the middle of where the ankles went, ``LOCK_PASSES`` times:
-    the plant moves toward what its legs reach. Each correction fades in before the
-    plant and out after over the swing, as long as it needs at the performer's pace
-    (:func:`usdlattice.solve.timing.ramp_seconds`, at least ``PLANT_BLEND_S``; no longer
-    than the swing to the foot's next plant).
+    the plant moves toward what its legs reach. The swing between two plants carries
+    the corrections at its two ends, and blends the foot's orientation between them (a
+    smoothstep across the swing); before a foot's first plant and after its last, the
+    correction fades over as long as it needs at the performer's pace
+    (:func:`usdlattice.solve.timing.ramp_seconds`, at least ``PLANT_BLEND_S``). No leg
+    is stretched nearer straight than ``LOCK_STRAIGHT`` of its length unless it already
+    was.
 
     Parameters
     ----------
