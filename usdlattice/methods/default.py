@@ -214,6 +214,11 @@ HIPS_CAP = True
 TRUNK_PEN_FAULTS = 2
 #: ... and weighs that many times in how far the bounds are missed (_pick's tie-break).
 TRUNK_PEN_WEIGHT = False
+#: ... and counts once more where the result leaves more than this share of the source's
+#: deepest penetration: it does not avoid at all (a 3 m boulder on a walk's path, walked
+#: through with 2.85 m left, had one fault fewer than walking round it once its slide was
+#: held).
+UNAVOIDED_FRAC = 0.5
 #: A path detour that leaves deeper penetration (beyond its bound) than the best run so
 #: far is not kept.
 DETOUR_CLEARS = True
@@ -692,7 +697,8 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     missed, of each measure over its bound (a 13 cm penetration weighs more than a 2 cm
     slide). The measures are the report's (:mod:`usdlattice.solve.measure`). With
     ``trunk`` (an obstacle a path detour applies to), penetration over its
-    bound counts ``TRUNK_PEN_FAULTS`` times; with ``BIG_SLIDE_FAULTS``, a slide over
+    bound counts ``TRUNK_PEN_FAULTS`` times, and once more where it is over
+    ``UNAVOIDED_FRAC`` of the source's deepest (the result does not avoid at all); with ``BIG_SLIDE_FAULTS``, a slide over
     ``BIG_SLIDE_RATIO`` times its bound counts twice."""
     P, R = motion.positions, res.world[:, :, 3, :3]
     up = motion.up
@@ -726,6 +732,8 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     faults = len(missed) + int(hips > 1.0) * (HIPS_FAULTS - 1) + \
         int(BIG_SLIDE_FAULTS and ratios[1] > K.BIG_SLIDE_RATIO) + \
         int(trunk and ratios[0] > 1.0) * (TRUNK_PEN_FAULTS - 1) + \
+        int(trunk and ratios[0] > 1.0 and res.pen_before.size > 0 and
+            pen > UNAVOIDED_FRAC * float(res.pen_before.max())) + \
         int(res.guard.get("frames", 0) > 0)
     depth = float(sum(missed))
     if TRUNK_PEN_WEIGHT and trunk and ratios[0] > 1.0:
