@@ -527,8 +527,8 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     fewer faults is kept (the one as it stands when even; among as many faults, the one
     that misses its bounds by less). Where the kept result held its hips within reach of
     planted feet (:func:`usdlattice.solve.ik.hip_hold`), the same edit runs once more with
-    the hips free, and is kept if it has fewer faults and leaves no deeper penetration
-    (beyond its bound).
+    the hips free, and is kept if it has fewer faults and, where the held run clears,
+    clears too.
 
     Parameters
     ----------
@@ -629,13 +629,12 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
                 "stance_moved" if "stance" in kw else "path_detour" if "detour" in kw
                 else "as_it_stands") + ("_hips_free" if "hold" in kw else "")
         faults[name] = int(f[0])
-        if "hold" in kw and _deepest(alt) > max(_deepest(best), K.GOOD_PENETRATION * scale):
-            # the hips are freed to clear what their hold kept in the obstacles: a freed
-            # run that leaves deeper penetration has no reason to win (the Blender walk's
-            # ball: freed, a slide took the detour back and it walked 22.9 cm into the
-            # ball; seed 11's three-sphere CMU walk: its slides held by the plant lock,
-            # the freed run went back to the source nearly all the way, 28.6 cm left
-            # against the held run's 8.1)
+        if "hold" in kw and _deepest(best) <= K.GOOD_PENETRATION * scale < _deepest(alt):
+            # the hips are freed to clear what their hold kept in the obstacles: where the
+            # held run clears, a freed one that does not has no reason to win (the
+            # Blender walk's ball: freed, a slide took the detour back and it walked
+            # 22.9 cm into the ball). Where neither clears, the faults decide (a freed
+            # run that avoids nothing counts one more: UNAVOIDED_FRAC)
             continue
         if DETOUR_CLEARS and "detour" in kw and \
                 _deepest(alt) > max(_deepest(best), K.GOOD_PENETRATION * scale):
