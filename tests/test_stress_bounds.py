@@ -412,8 +412,8 @@ def test_a_ball_at_the_knees_on_the_path_is_stepped_around(tmp_path, monkeypatch
     assert not failed, failed
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     monkeypatch.setattr(path, "LEG_DETOUR", False)
-    # (and no plant lock: with it, the run as it stands with the hips freed keeps no
-    # slide and is kept, 4.0 cm left)
+    # (and no plant lock: with it, the run as it stands has its slide held and is kept,
+    # 4.0 cm left)
     from usdlattice.methods import default as D
     monkeypatch.setattr(D, "LOCK_PLANTS", False)
     (tmp_path / "off").mkdir()
