@@ -567,7 +567,7 @@ def _pace_note(motion: Motion, res: Deformation) -> str | None:
     :func:`usdlattice.solve.measure.idle_pose_change`, over ``GOOD_SLIDE``); ``None``
     within the bound."""
     P, R = motion.positions, res.world[:, :, 3, :3]
-    body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
+    body = _body(res)
     secs = motion.times / float(motion.tcps)
     scale = length_scale(P[:, body], motion.up, res.ground)
     ratio = acceleration_ratio(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
@@ -584,7 +584,7 @@ def _pace_note(motion: Motion, res: Deformation) -> str | None:
 def _hips_drop(motion: Motion, res: Deformation):
     """How far (m) the result's hips come below the source's at most, and the height."""
     P, R = motion.positions, res.world[:, :, 3, :3]
-    body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
+    body = _body(res)
     _, drop = hips_drop(P, R, motion.parents, body, motion.up)
     return drop, body_height(P[:, body], motion.up, res.ground)
 
@@ -612,7 +612,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     best_f = plausibility_faults(motion, res, obstacles, settings, trunk=trunk)
     faults = {"as_it_stands": int(best_f[0])}
     P = motion.positions
-    body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
+    body = _body(res)
     scale = length_scale(P[:, body], motion.up, res.ground)
     for kw in tries + [None]:
         if best_f[0] == 0:
@@ -679,6 +679,20 @@ def _window_profile(contact, secs, amount, speed, accel):
     return w
 
 
+def _body(res: Deformation) -> np.ndarray:
+    """``(J,)`` bool: the result's body joints, or every joint where it has none."""
+    return res.in_body if np.any(res.in_body) else np.ones(len(res.in_body), bool)
+
+
+def _pace_ratios(P, R, secs, floor) -> tuple:
+    """The pace of ``R`` (F,J,3) against its source ``P``: its mean joint acceleration,
+    fastest joint and largest one-frame acceleration, each over the source's (the
+    accelerations' floored at ``floor``, m/s^2)."""
+    vs, as_ = peak_kinematics(P, secs)
+    vr, ar = peak_kinematics(R, secs)
+    return acceleration_ratio(P, R, secs, floor), vr / max(vs, 1e-9), ar / max(as_, floor)
+
+
 def _deepest(res: Deformation) -> float:
     """The deepest penetration (m) a result leaves."""
     return float(res.pen_after.max()) if res.pen_after.size else 0.0
@@ -701,7 +715,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     ``BIG_SLIDE_RATIO`` times its bound counts twice."""
     P, R = motion.positions, res.world[:, :, 3, :3]
     up = motion.up
-    body = res.in_body if np.any(res.in_body) else np.ones(P.shape[1], bool)
+    body = _body(res)
     scale = length_scale(P[:, body], up, res.ground)
     secs = motion.times / float(motion.tcps)
     _, plant = foot_plants(P, up, res.ground, secs, res.in_body)
@@ -710,7 +724,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     slide = plant_slide(R - P, plant, P if turned else None, up if turned else None)
     idle = idle_frames(P, res.bones, obstacles, settings.body_radius, scale)
     disp = np.linalg.norm(R - P, axis=-1)[idle][:, body]
-    accel = acceleration_ratio(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
+    accel, speed, peak = _pace_ratios(P[:, body], R[:, body], secs, K.ACCEL_FLOOR * scale)
     pen = _deepest(res)
     drop, height = _hips_drop(motion, res)
     ratios = [pen / (K.GOOD_PENETRATION * scale),
@@ -719,10 +733,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
               accel / K.ACCEL_RATIO_MAX]
     if SPEED_FAULTS:
         # the fastest joint and the largest one-frame acceleration, over the source's
-        vs, as_ = peak_kinematics(P[:, body], secs)
-        vr, ar = peak_kinematics(R[:, body], secs)
-        ratios += [vr / max(vs, 1e-9) / K.PEAK_SPEED_RATIO_MAX,
-                   ar / max(as_, K.ACCEL_FLOOR * scale) / K.PEAK_ACCEL_RATIO_MAX]
+        ratios += [speed / K.PEAK_SPEED_RATIO_MAX, peak / K.PEAK_ACCEL_RATIO_MAX]
     hips = drop / max(K.HIPS_DROP_FRAC * height, 1e-12)
     ratios.append(hips)
     missed = [r for r in ratios if r > 1.0]
@@ -1184,6 +1195,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             cur = world[:, :, 3, :3]
         tm["guard"] = tm.get("guard", 0.0) + time.perf_counter() - t0
     plants_locked = 0
+    pen_after = None            # measured by the lock where it runs
     if LOCK_PLANTS and iterations and chains and turn is None:
         # a planted foot that still drifts beyond its bound: held in place by the leg IK,
         # guarded as the re-plants are; kept where it slides less and clears as much
@@ -1197,13 +1209,13 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                               plants=(chains, plants))
             L = locked[:, :, 3, :3]
             before_s, after_s = plant_slide(cur - P, plant), plant_slide(L - P, plant)
-            pen0, pen1 = penetration(world, cur), penetration(locked, L)
+            pen_after, pen1 = penetration(world, cur), penetration(locked, L)
             if after_s.max() < before_s.max() and \
-                    (pen1.max() if pen1.size else 0.0) <= (pen0.max() if pen0.size else 0.0) \
-                    + K.LOCK_PEN_SLACK * scale and \
-                    not _paced_worse(P[:, in_body], cur[:, in_body], L[:, in_body], secs,
-                                     K.ACCEL_FLOOR * scale):
-                world, cur = locked, locked[:, :, 3, :3]
+                    (pen1.max() if pen1.size else 0.0) <= \
+                    (pen_after.max() if pen_after.size else 0.0) + K.LOCK_PEN_SLACK * scale \
+                    and not _paced_worse(P[:, in_body], cur[:, in_body], L[:, in_body], secs,
+                                         K.ACCEL_FLOOR * scale):
+                world, cur, pen_after = locked, L, pen1
                 plants_locked = n_locked
         tm["guard"] = tm.get("guard", 0.0) + time.perf_counter() - t0
     if edit_note is not None and np.any(follow) and iterations:
@@ -1218,7 +1230,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             notes[edit_note] = (f"{what} by up to {planned * 100:.1f} cm, but keeping the "
                                 f"motion plausible took most of it back: the body moves "
                                 f"aside by at most {left * 100:.1f} cm in the result")
-    pen_after = penetration(world, cur)
+    if pen_after is None:
+        pen_after = penetration(world, cur)
     if chains and iterations:
         notes += _moved_plant_notes(cur - P, follow, chains, plants, motion,
                                     idle_frames(P, bones, obstacles, settings.body_radius,
@@ -1497,19 +1510,14 @@ def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound
     """
     F, C = plants.shape
     P0 = motion.world[:, :, 3, :3]
-    runs = [(c, run) for c in range(C) for run in _runs(plants[:, c])]
-
-    def drift(W, c, run):
-        d = W[run, chains[c][2], 3, :3] - P0[run, chains[c][2]]
-        return d, spread(d)
+    runs = [_runs(plants[:, c]) for c in range(C)]
+    feet = [[j for j in subtree(motion.parents, a) if plant[:, j].any()] for (_, _, a) in chains]
 
     def slides(c, run):     # any planted joint of the foot, as plant_slide measures it
         return any(spread(world[run[r], j, 3, :3] - P0[run[r], j]) > bound
                    for j in feet[c] for r in _runs(plant[run, j]))
 
-    feet = [[j for j in subtree(motion.parents, a) if plant[:, j].any()] for (_, _, a) in chains]
-    held = [(c, run) for c, run in runs if slides(c, run)]
-    held_set = {(c, run[0]) for c, run in held}
+    held = {(c, run[0]) for c in range(C) for run in runs[c] if slides(c, run)}
     out = world
     for _ in range(LOCK_PASSES if held else 0):
         beta = np.zeros((F, C))
@@ -1517,11 +1525,11 @@ def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound
         carry = np.zeros((F, C, 3))
         turn = np.zeros((F, C))
         for c, (h, k, a) in enumerate(chains):
-            crs = [run for cc, run in runs if cc == c]
+            crs = runs[c]
             err = []        # the ankle's correction at each plant's first and last frame
             for run in crs:
-                d, sp = drift(out, c, run)
-                if (c, run[0]) not in held_set or sp <= 1e-6 * bound:
+                d = out[run, a, 3, :3] - P0[run, a]
+                if (c, run[0]) not in held or spread(d) <= 1e-6 * bound:
                     err.append((np.zeros(3), np.zeros(3)))
                     continue
                 mid = 0.5 * (d.min(axis=0) + d.max(axis=0))
@@ -1572,15 +1580,9 @@ def _paced_worse(P, R0, R1, secs, floor) -> bool:
     """Whether ``R1`` (F,J,3) misses a bound of the pace (the mean acceleration, the
     fastest joint, the largest one-frame acceleration, over the source ``P``'s) that
     ``R0`` meets, or misses it by more."""
-    vs, as_ = peak_kinematics(P, secs)
     bounds = (K.ACCEL_RATIO_MAX, K.PEAK_SPEED_RATIO_MAX, K.PEAK_ACCEL_RATIO_MAX)
-
-    def ratios(R):
-        v, a = peak_kinematics(R, secs)
-        return (acceleration_ratio(P, R, secs, floor), v / max(vs, 1e-12),
-                a / max(as_, floor))
-
-    return any(r1 > max(r0, b) for r0, r1, b in zip(ratios(R0), ratios(R1), bounds))
+    return any(r1 > max(r0, b) for r0, r1, b in zip(_pace_ratios(P, R0, secs, floor),
+                                                    _pace_ratios(P, R1, secs, floor), bounds))
 
 
 def _turn_points(X, turn, pivot):
