@@ -1035,6 +1035,9 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                 wj = w[fr][:, None] * near[fr][:, body_pts]
                 disp[fr[:, None], body_pts[None, :]] = wj[:, :, None] * (D - P[fr][:, body_pts])
             Q = P + smooth_in_time(disp, secs)
+            # the frames whose pose the deformation bends; elsewhere Q is the source turned
+            # and moved as a whole, whose local rotations the limits leave as they are
+            bent = np.any(Q != P, axis=(1, 2))
             if turn is not None:
                 Q[:, body_pts] = _turn_points(Q[:, body_pts], turn, pivot)
             if np.any(follow):
@@ -1046,10 +1049,11 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                 if np.any(over):
                     over = smooth_in_time(over[:, None, None] * np.eye(3)[up], secs)
                     Q[:, hips_j] += np.maximum(over[:, 0], 0.0)
+                    bent |= np.any(over[:, 0] > 0.0, axis=1)
             world = refit(motion.world, Q, motion.parents, chained, animated)
             refit_world = world
             if LIMITS:
-                world = _limit(limits, world, Q != P, secs)
+                world = _limit(limits, world, bent, secs)
             # how far the limits hold each frame's body back from the refit pose (m)
             held = np.linalg.norm(world[:, body_pts, 3, :3] - refit_world[:, body_pts, 3, :3],
                                   axis=-1).max(axis=1) if body_pts.size else np.zeros(F)
