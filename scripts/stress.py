@@ -63,6 +63,9 @@ BOUNDS = {"penetration ≤ 1 cm": ("pen_after_cm", 1.0), "foot slide ≤ 1 cm": 
           "peak accel. ≤ 1.5×": ("peak_accel", 1.5), "fastest joint ≤ 1.5×": ("peak_speed", 1.5),
           "hinge reversals 0": ("hinge_frames", 0), "twist ≤ 30°": ("twist_deg", 30.0),
           "hips drop ≤ 10 cm": ("hips_drop_cm", 10.0)}
+#: Issue 14's item 1 beyond the bounds it must show: every joint below the root within the
+#: clip's own range of motion widened by --rom-margin (excess over 1 degree counted).
+ALSO = {"range of motion + margin (excess ≤ 1°)": ("rom_deg", 1.0)}
 #: Defects no TD would keep, in any case.
 NEVER = {"reversed hinge": ("hinge_frames", 0), "pop > 2×": ("peak_accel", 2.0),
          "twist > 90°": ("twist_deg", 90.0), "stretched bone": ("bone_rel", 1e-4)}
@@ -212,6 +215,9 @@ def summary(rows) -> list:
         ok_all &= ok
         lines.append(f"| {label} | {ok.sum()}/{n} ({100 * ok.mean():.0f} %) |")
     lines.append(f"| **all bounds** | {ok_all.sum()}/{n} ({100 * ok_all.mean():.0f} %) |")
+    for label, (key, lim) in ALSO.items():
+        ok = np.array([r.get(key, 0.0) <= lim for r in rows], bool)
+        lines.append(f"| also: {label} | {ok.sum()}/{n} ({100 * ok.mean():.0f} %) |")
     for label, (key, lim) in NEVER.items():
         bad = sum(r[key] > lim for r in rows)
         lines.append(f"| never: {label} | {bad} case(s) |")

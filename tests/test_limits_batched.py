@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from usdlattice import constants as K
+import usdlattice.solve.limits as LM
 from usdlattice.solve.limits import (Limits, _cross, _norm, local_rotations, quat_exp, quat_log,
                                      spread_in_time,
                                      quat_mul, twist_angle, _unit)
@@ -54,24 +55,31 @@ def _ref_apply(lim, W, aim=None):
         if not lim.limited[j]:
             continue
         qj = q[:, j]
-        # range of motion
-        r = quat_log(quat_mul(lim.q_mean[j] * sign, qj))
-        rc = np.clip(r, lim.lo[j], lim.hi[j])
-        bad = np.any(rc != r, axis=-1)
         qn = qj.copy()
-        if bad.any():
-            qn[bad] = quat_mul(lim.q_mean[j][None], quat_exp(rc[bad]))
-        # twist about the bone
+        bad = np.zeros(F, bool)
         b = lim.axes[j]
-        if np.any(b):
-            d = quat_mul(lim.q_src[:, j] * sign, qn)
+        rows = np.arange(F)
+        for _ in range(max(int(LM.CLAMP_ROUNDS), 1)):
+            # range of motion
+            r = quat_log(quat_mul(lim.q_mean[j] * sign, qn[rows]))
+            rc = np.clip(r, lim.lo[j], lim.hi[j])
+            out_r = np.any(rc != r, axis=-1)
+            if out_r.any():
+                qn[rows[out_r]] = quat_mul(lim.q_mean[j][None], quat_exp(rc[out_r]))
+                bad[rows[out_r]] = True
+            # twist about the bone
+            if not np.any(b):
+                break
+            d = quat_mul(lim.q_src[rows, j] * sign, qn[rows])
             tw = twist_angle(d, b[None])
             over = np.abs(tw) > lim.twist_limit
-            if over.any():
-                fix = np.clip(tw[over], -lim.twist_limit, lim.twist_limit) - tw[over]
-                qt = quat_exp(b[None] * fix[:, None])
-                qn[over] = quat_mul(qn[over], qt)   # twist about b in the joint frame
-                bad |= over
+            if not over.any():
+                break
+            fix = np.clip(tw[over], -lim.twist_limit, lim.twist_limit) - tw[over]
+            qt = quat_exp(b[None] * fix[:, None])
+            qn[rows[over]] = quat_mul(qn[rows[over]], qt)   # twist about b in the joint frame
+            bad[rows[over]] = True
+            rows = rows[over]
         Rn = R[:, j].copy()
         if bad.any():
             Rn[bad] = quat_to_matrix(qn[bad])

@@ -163,3 +163,35 @@ def test_refit_refuses_a_reversed_knee_and_leaves_the_target_short():
     short = np.linalg.norm(kept[:, 3, 3, :3] - Q[:, 3], axis=-1)
     reached = np.linalg.norm(free[:, 3, 3, :3] - Q[:, 3], axis=-1)
     assert reached.max() < 1e-9 and short.max() > 0.1   # left short, and by how much is known
+
+
+def test_limits_clamp_keeps_both_the_range_and_the_twist(monkeypatch):
+    """The clamp's twist fix can take a rotation out of its range of motion again; the
+    two alternate (``limits.CLAMP_ROUNDS``) so that both hold after one ``apply``: the hip
+    of the synthetic leg turned at random by 60-150 degrees ends within its range and
+    its twist limit, where with a single round some frames stay over 1 degree out."""
+    import usdlattice.solve.limits as LM
+    from usdlattice.solve.ik import rotate_subtree, subtree
+
+    src = _world(KNEE)
+    F = src.shape[0]
+    lim = Limits(src, np.repeat(np.eye(4)[None], F, 0), PARENTS, PARENTS >= 0, NAMES)
+    rng = np.random.default_rng(3)
+    ax = rng.normal(size=(F, 3))
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    ang = np.radians(rng.uniform(60, 150, F))
+    R = quat_to_matrix(np.concatenate([np.cos(ang / 2)[:, None], np.sin(ang / 2)[:, None] * ax], 1))
+    res = src.copy()
+    rotate_subtree(res, subtree(PARENTS, 1), R, res[:, 1, 3, :3].copy())
+
+    def measured(W):
+        m = _measure(src, W)
+        return m["rom_excess_deg"]["max"], m["twist_change_deg"]["max"]
+
+    for aim in (None, res[:, :, 3, :3]):
+        rom, twist = measured(lim.apply(res, aim))
+        assert rom < 1e-3
+        assert twist <= K.TWIST_LIMIT_DEG
+    monkeypatch.setattr(LM, "CLAMP_ROUNDS", 1)
+    rom, twist = measured(lim.apply(res))
+    assert rom > 1.0 and twist <= K.TWIST_LIMIT_DEG

@@ -91,6 +91,8 @@ HINGE_EPS_DEG = 1.0
 TWIST_LIMIT_DEG = 30.0
 #: Default widening (degrees) of the clip's own range of motion (``--rom-margin``).
 ROM_MARGIN_DEG = 30.0
+#: A result whose joints leave that widened range by more than this (degrees) says so.
+ROM_NOTE_DEG = 1.0
 #: The default method enforces the limits smoothly in time: a clamp's correction is spread
 #: (dilated, then low-passed) over this many seconds, and re-clamped LIMIT_PASSES times.
 LIMIT_SMOOTH_S = 0.08

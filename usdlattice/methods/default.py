@@ -94,12 +94,12 @@ from usdlattice.solve.stance import stance_shift
 from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, nearest_planted,
                                  plant_offsets, subtree, swing_offsets)
 from usdlattice.solve.lattice import build, deform_points
-from usdlattice.solve.limits import Limits, spread_in_time
+from usdlattice.solve.limits import Limits, local_rotations, spread_in_time
 from usdlattice.solve.measure import (acceleration_ratio, foot_plants, idle_frames,
                                       idle_pose_change, plant_slide, spread, whole_body_shift)
 from usdlattice.solve.feet import body_height, length_scale
 from usdlattice.solve.lowrank import MorePinned
-from usdlattice.solve.pose import refit
+from usdlattice.solve.pose import matrix_to_quat, refit
 from usdlattice.solve.skin import fit_skin, joint_reach
 from usdlattice.solve.timing import fade_seconds, frame_kinematics, peak_kinematics
 from usdlattice.solve.timing import smoothstep as _smoothstep
@@ -1287,6 +1287,10 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                      f"{held_hips.max() * 100:.1f} cm) so that no planted foot slides; "
                      f"{pen_after[f].max() * 100:.1f} cm of penetration is left where that "
                      f"held the body back (time {motion.times[f]:g})")
+    if iterations:
+        note = _rom_note(limits, world, motion, chains, settings.rom_margin)
+        if note:
+            notes.append(note)
     solves = []
     for win in windows:
         wt = np.zeros(F)
@@ -1307,6 +1311,32 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                        jobs=pool.jobs, body=skin, window_iterations=[int(w.iterations) for w in windows],
                        low_rank_updates=updates, guard=guard_rep, stance=stance_info,
                        detour=detour_info, hold=hold_rep if hold else {})
+
+
+def _rom_note(limits, world, motion, chains, margin) -> str | None:
+    """The note of a result whose joints leave the clip's own range of motion widened by
+    ``margin`` (degrees; :meth:`usdlattice.solve.limits.Limits.rom_excess`) by more than
+    ``ROM_NOTE_DEG``: the joints (up to three, worst first), by how much, when, and what
+    holds them there; ``None`` within it."""
+    _, R = local_rotations(world, motion.skel_world, motion.parents)
+    ex = np.degrees(limits.rom_excess(matrix_to_quat(R)))
+    ex[:, ~limits.limited] = 0.0
+    worst = ex.max(axis=0) if ex.size else np.zeros(0)
+    js = [int(j) for j in np.argsort(-worst, kind="stable") if worst[j] > K.ROM_NOTE_DEG][:3]
+    if not js:
+        return None
+    legs = set()
+    for (h, k, a) in chains:
+        legs |= {h, k} | set(int(x) for x in subtree(motion.parents, a))
+    over = ex > K.ROM_NOTE_DEG
+    f = int(np.argmax(ex[:, js[0]]))
+    names = ", ".join(f"{motion.joints[j].split('/')[-1]} by {worst[j]:.1f}" for j in js)
+    why = ("the leg IK holds the planted feet under a body that moved"
+           if any(j in legs for j in js) else
+           "the low-pass of pops after the joint limits moved them")
+    return (f"the range of motion is left: {names} degrees beyond the clip's own widened by "
+            f"{margin:g} degrees (worst at time {motion.times[f]:g}; "
+            f"{int(over.any(axis=1).sum())} frames over {K.ROM_NOTE_DEG:g} degree), where {why}")
 
 
 def _moved_plant_notes(dvec, follow, chains, plants, motion, idle, least):

@@ -22,6 +22,10 @@ from usdlattice import constants as K
 from .pose import _cross, local_from_world, matrix_to_quat, polar, quat_to_matrix, swing
 
 #: Name fragments (lower case) of knee and elbow joints, besides the geometric test.
+#: Rounds of the clamp's range of motion and twist, alternated (1: each once).
+import os as _os
+CLAMP_ROUNDS = int(_os.environ.get('CR', '3'))
+
 HINGE_NAMES = re.compile(r"knee|elbow|lowerleg|lowerarm|forearm|shin|calf|(left|right)leg$")
 
 
@@ -346,25 +350,37 @@ class Limits:
             Clamped rotations (``R``'s rows where not ``bad``).
         """
         sign = np.array([1.0, -1.0, -1.0, -1.0])
-        # range of motion
-        r = quat_log(quat_mul(self.q_mean[jj] * sign, q))
-        rc = np.clip(r, self.lo[jj], self.hi[jj])
-        bad = np.any(rc != r, axis=-1)
-        qn = q.copy()
-        if bad.any():
-            qn[bad] = quat_mul(self.q_mean[jj[bad]], quat_exp(rc[bad]))
-        # twist about the bone
         b = self.axes[jj]
         has = np.any(b != 0, axis=-1)
-        if has.any():
-            d = quat_mul(self.q_src[ff, jj] * sign, qn)
-            tw = twist_angle(d, b)
-            over = (np.abs(tw) > self.twist_limit) & has
-            if over.any():
-                fix = np.clip(tw[over], -self.twist_limit, self.twist_limit) - tw[over]
-                qt = quat_exp(b[over] * fix[:, None])
-                qn[over] = quat_mul(qn[over], qt)   # twist about b in the joint frame
-                bad |= over
+        qn = q.copy()
+        bad = np.zeros(len(jj), bool)
+        # range of motion, then the twist about the bone; the twist's fix can take the
+        # rotation out of its range again, so the two alternate (CLAMP_ROUNDS), each round
+        # only on the pairs the one before changed
+        rows = np.arange(len(jj))
+        for _ in range(max(int(CLAMP_ROUNDS), 1)):
+            jr = jj[rows]
+            r = quat_log(quat_mul(self.q_mean[jr] * sign, qn[rows]))
+            rc = np.clip(r, self.lo[jr], self.hi[jr])
+            out_r = np.any(rc != r, axis=-1)
+            if out_r.any():
+                rr = rows[out_r]
+                qn[rr] = quat_mul(self.q_mean[jj[rr]], quat_exp(rc[out_r]))
+                bad[rr] = True
+            tw_rows = rows[has[rows]]
+            if not tw_rows.size:
+                break
+            d = quat_mul(self.q_src[ff[tw_rows], jj[tw_rows]] * sign, qn[tw_rows])
+            tw = twist_angle(d, b[tw_rows])
+            over = np.abs(tw) > self.twist_limit
+            if not over.any():
+                break
+            ro = tw_rows[over]
+            fix = np.clip(tw[over], -self.twist_limit, self.twist_limit) - tw[over]
+            qt = quat_exp(b[ro] * fix[:, None])
+            qn[ro] = quat_mul(qn[ro], qt)   # twist about b in the joint frame
+            bad[ro] = True
+            rows = ro
         Rn = R.copy()
         if bad.any():
             Rn[bad] = quat_to_matrix(qn[bad])
