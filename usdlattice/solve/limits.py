@@ -23,8 +23,7 @@ from .pose import _cross, local_from_world, matrix_to_quat, polar, quat_to_matri
 
 #: Name fragments (lower case) of knee and elbow joints, besides the geometric test.
 #: Rounds of the clamp's range of motion and twist, alternated (1: each once).
-import os as _os
-CLAMP_ROUNDS = int(_os.environ.get('CR', '3'))
+CLAMP_ROUNDS = 3
 
 HINGE_NAMES = re.compile(r"knee|elbow|lowerleg|lowerarm|forearm|shin|calf|(left|right)leg$")
 
