@@ -82,3 +82,34 @@ def test_blender_reads_source_and_result_as_pxr_composes_them(tmp_path, capsys):
         assert r["moved_pxr_m"] > 0.05
         assert r["moved_blender_m"] == pytest.approx(r["moved_pxr_m"], abs=1e-4)
     assert "| walk_still_sphere |" in out and "| cesiumman_arm_sphere |" in out
+
+
+@pytest.mark.skipif(not CLIENT_PYTHON.exists(),
+                    reason=".venv-client (the bpy wheel) is absent; make client-check creates it")
+@sb.need_shared("usdskel", "CesiumMan.usdz")
+def test_a_blender_export_with_a_skinned_mesh_is_deformed_with_its_skin(tmp_path):
+    """``scripts/blender_export.py``: CesiumMan as Blender 5 writes it, Y-up in centimetres
+    with matrix xform ops. Its skinned mesh is the body, and three stress spheres around
+    it are cleared to 1 cm of the skin with no defect never allowed."""
+    import subprocess
+
+    import stress
+    from samplegen import write_spheres_shot
+
+    dst = tmp_path / "cesium_yup_cm.usda"
+    r = subprocess.run([str(CLIENT_PYTHON), str(ROOT / "scripts" / "blender_export.py"),
+                        str(sb.shared("usdskel", "CesiumMan.usdz")), str(dst),
+                        "convert_orientation=True", "convert_scene_units=CENTIMETERS",
+                        "xform_op_mode=MAT"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    text = dst.read_text()
+    assert "metersPerUnit = 0.01" in text and 'upAxis = "Y"' in text and "def SkelRoot" in text
+    (mp, info, name, spheres), = [c for c in stress.cases([str(dst)], 4, 14)
+                                  if c[2].endswith("three_spheres")]
+    stage = write_spheres_shot(tmp_path / "case.usda", mp, info, spheres)
+    sk = stress.run(stage, tmp_path)
+    row = stress.row_of(name, sk)
+    assert sk["body"]["kind"] == "skin" and "skin_penetration_m" in sk["metrics"]
+    assert row["pen_before_cm"] > 10.0 and row["pen_after_cm"] <= 1.0, row
+    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    assert not never, never
