@@ -551,12 +551,15 @@ def test_a_big_slide_does_not_win_on_one_fault_fewer(tmp_path, monkeypatch):
     stepped around. With its hips held its plants slide 1.5 cm and the guard takes back
     some frames; with the hips freed a plant slides 5.4 cm and nothing is taken back, one
     fault fewer. A slide over three times its bound counts twice (``BIG_SLIDE_FAULTS``): the
-    held run is kept, its slide under 2 cm, where with the rule off the 5 cm slide wins."""
+    held run is kept, its slide under 2 cm, where with the rule off the 5 cm slide wins.
+    (With the limits once more after the low-pass of pops, DEPOP_LIMIT, the freed run
+    slides 1.6 cm with the rule off: the rule is shown on the poses as they were.)"""
     from usdlattice.methods import default as D
 
     case = ("motions/bandai_walk.usda", "bandai_walk_hand_r@65_d7_sweep")
     _, row = _case(tmp_path, *case, seed=7)
     assert row["slip_cm"] < 2.0 and row["pen_after_cm"] <= 1.0, row
+    monkeypatch.setattr(D, "DEPOP_LIMIT", False)
     monkeypatch.setattr(D, "BIG_SLIDE_FAULTS", False)
     monkeypatch.setattr(D, "LOCK_PLANTS", False)     # which holds the freed run's (0.7 cm)
     (tmp_path / "off").mkdir()
@@ -570,9 +573,12 @@ def test_a_foot_the_guard_left_sliding_is_held_and_the_case_meets_every_bound(tm
     and the hips are held within the planted legs' reach, but the left foot's heel strike
     was left 1.2 cm off its plant (below keep_plants' broken slide, over the bound). The
     plant lock (methods/default.py LOCK_PLANTS) holds it; without it the case misses its
-    slide bound."""
+    slide bound. (With the limits once more after the low-pass of pops, DEPOP_LIMIT, the
+    same case takes its path detour and has no slide to hold, idle 8.5 mm: the lock is
+    shown on the pose as it was, DEPOP_LIMIT off.)"""
     from usdlattice.methods import default as D
 
+    monkeypatch.setattr(D, "DEPOP_LIMIT", False)
     name = "bandai_walk_head@83_d10_still"
     sk, row = _case(tmp_path / "on", "motions/bandai_walk.usda", name, seed=21)
     failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
@@ -634,3 +640,22 @@ def test_a_result_busier_than_its_performer_says_so(tmp_path):
     assert abs(said - row["accel"]) <= 0.005, (said, row["accel"])
     t0, t1 = (float(x) for x in notes[0].split(" from time ")[1].split(" to "))
     assert t0 < 36 <= t1
+
+
+def test_the_low_pass_of_pops_leaves_no_joint_out_of_range(tmp_path, monkeypatch):
+    """Seed 3's punch with a sphere sweeping past its left elbow: the low-pass of pops
+    blended the upper arm's rotations, each within the limits, into one 12.4 degrees out
+    of the clip's range of motion (+30). The limits once more after it (DEPOP_LIMIT)
+    keep it within 1 degree, and every bound is still met."""
+    from usdlattice.methods import default as D
+
+    name = "bandai_punch_left_elbow@197_d5_sweep"
+    (tmp_path / "on").mkdir()
+    (tmp_path / "off").mkdir()
+    sk, row = _case(tmp_path / "on", "motions/bandai_punch_left.usda", name, seed=3)
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    assert row["rom_deg"] <= K.ROM_NOTE_DEG, row["rom_deg"]
+    monkeypatch.setattr(D, "DEPOP_LIMIT", False)
+    _, off = _case(tmp_path / "off", "motions/bandai_punch_left.usda", name, seed=3)
+    assert off["rom_deg"] > 5.0, off["rom_deg"]

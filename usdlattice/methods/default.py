@@ -200,6 +200,9 @@ DETOUR_SLIDE_FACTOR = 2.0
 #: Then, a plant that still slides beyond GOOD_SLIDE is held in place by the leg IK
 #: (_lock_plants), guarded, and kept where that slides less without clearing less.
 LOCK_PLANTS = True
+#: The joint limits once more, smoothly, after the last low-pass of pops (which blends
+#: rotations that were each within them into ones that need not be).
+DEPOP_LIMIT = True
 #: ... its place taken again as the middle of where the ankles went, this many times
 #: (a frame whose leg cannot reach stays short: the plant moves toward what they reach).
 LOCK_PASSES = 3
@@ -1148,7 +1151,14 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         t0 = time.perf_counter()
         world, depopped = smooth_pops(motion.world, world, secs, motion.parents,
                                       motion.skel_world, in_body, a_floor=K.ACCEL_FLOOR * scale)
-        if depopped and chains and last_ik is not None:
+        relimit = False
+        if LIMITS and DEPOP_LIMIT:
+            # the low-passes of pops blend rotations that were each within the limits into
+            # ones that need not be: the limits once more, smoothly, where the pose moved
+            lim_w = _limit(limits, world, np.any(world != motion.world, axis=(2, 3)), secs)
+            relimit = not np.array_equal(lim_w, world)
+            world = lim_w
+        if (depopped or relimit) and chains and last_ik is not None:
             # the plants go back where the IK put them (the low-pass must not slide them),
             # blended in and out over as long as what the low-pass moved them needs
             world = _replant(world, motion, chains, last_ik, secs, v_max, a_max, spin)
@@ -1333,7 +1343,8 @@ def _rom_note(limits, world, motion, chains, margin) -> str | None:
     names = ", ".join(f"{motion.joints[j].split('/')[-1]} by {worst[j]:.1f}" for j in js)
     why = ("the leg IK holds the planted feet under a body that moved"
            if any(j in legs for j in js) else
-           "the low-pass of pops after the joint limits moved them")
+           "the stages after the joint limits (the feet put back on their plants, the "
+           "guard) moved them")
     return (f"the range of motion is left: {names} degrees beyond the clip's own widened by "
             f"{margin:g} degrees (worst at time {motion.times[f]:g}; "
             f"{int(over.any(axis=1).sum())} frames over {K.ROM_NOTE_DEG:g} degree), where {why}")
