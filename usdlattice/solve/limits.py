@@ -21,10 +21,10 @@ import numpy as np
 from usdlattice import constants as K
 from .pose import _cross, local_from_world, matrix_to_quat, polar, quat_to_matrix, swing
 
-#: Name fragments (lower case) of knee and elbow joints, besides the geometric test.
 #: Rounds of the clamp's range of motion and twist, alternated (1: each once).
 CLAMP_ROUNDS = 3
 
+#: Name fragments (lower case) of knee and elbow joints, besides the geometric test.
 HINGE_NAMES = re.compile(r"knee|elbow|lowerleg|lowerarm|forearm|shin|calf|(left|right)leg$")
 
 
