@@ -25,6 +25,15 @@ import pytest
 from helpers import SHOTS, requires_shared, run_cli, sha256, temp_leftovers
 from pxr import Usd, UsdGeom, UsdSkel
 
+
+def _sigint_default():
+    """``preexec_fn`` of a batch that a test interrupts: SIGINT at its default, as in a
+    foreground process a terminal's Ctrl-C reaches. A process started with SIGINT
+    ignored (a background job of a non-interactive shell: ``make test &``) keeps it
+    ignored across ``exec``, and Python honours that, so the batch would not stop."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "samples"
 KINDS = ("lattice", "anim", "deformed")
@@ -391,7 +400,8 @@ def test_ctrl_c_stops_cleanly_and_keeps_finished_shots(reference, tmp_path):
     p = subprocess.Popen(batch_cmd(*src, "--out", out, "--jobs", "1", "--report", rep_path,
                                    *OPTS),
                          env=hook_env(hook, "punch_moving_sphere=600"), stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=_sigint_default)
     try:
         worker = wait_for(lambda: started(hook, "punch_moving_sphere"), proc=p,
                           what="the second shot to start")[0]
@@ -604,7 +614,8 @@ def test_dask_ctrl_c_cancels_and_keeps_finished_shots(cluster, tmp_path, capsys)
     with open(err_file, "w") as fh:
         p = subprocess.Popen(batch_cmd(*shots, "--out", out, "--scheduler", cluster.address,
                                        "--report", rep_path, *OPTS),
-                             stdout=subprocess.DEVNULL, stderr=fh, text=True)
+                             stdout=subprocess.DEVNULL, stderr=fh, text=True,
+                             preexec_fn=_sigint_default)
     try:
         wait_for(lambda: started(cluster.hook, "slow"), proc=p, what="the slow shot to start")
         # the quick shot's result is in (not only its layers on disk)
