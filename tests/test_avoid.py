@@ -357,3 +357,50 @@ def test_joint_a_body_bone_starts_on_through_zero_length_bones_is_body():
     chained, in_body = joint_classes(P, parents)
     assert chained.tolist() == [False, True, True, True, False]
     assert in_body.tolist() == [True, True, True, True, False]
+
+
+# --------------------------------------------------------------------------- stretchy bones
+def _stretchy_figure(tmp_path, amp):
+    """The stick figure with its arm (shoulder -> hand) stretching by up to ``amp`` of its
+    length along its own offset, as a squash-and-stretch rig does, and a sphere at the
+    hand's path: its stage and source motion."""
+    from helpers import default_sphere, stick_figure, write_stage
+    from usdlattice.usd import read
+
+    ch = stick_figure(times=np.arange(24, dtype=float))
+    ch.translations[:, 4] *= (1.0 + amp * np.sin(ch.times / 3.0))[:, None]
+    path = write_stage(tmp_path / "stretch.usda", ch, spheres=[default_sphere(ch)])
+    st = read.open_stage(str(path))
+    (sk, an), = read.select_skeletons(st, str(path))
+    return path, read.read_skeleton(st, read.stage_info(st, str(path)), sk, an).motion
+
+
+def test_a_bone_that_only_stretches_is_body(tmp_path):
+    """A bone whose length varies (3 % here) along an offset that keeps its direction in
+    its parent's frame is a capsule of its length at each frame; one whose offset turns in
+    its parent's frame moves freely and is left out, as before. A stretchy arm used to be
+    left out of the body: the run said no obstacle touched it."""
+    from usdlattice.solve.body import joint_classes, rigid_bones
+
+    path, m = _stretchy_figure(tmp_path, 0.03)
+    P, W = m.positions, m.world
+    assert (3, 4) in map(tuple, rigid_bones(P, m.parents, W)[0])
+    assert (3, 4) not in map(tuple, rigid_bones(P, m.parents)[0])   # by length alone
+    assert joint_classes(P, m.parents, W)[0][4]
+    # the knee's offset from the hips turned by 10 degrees over the clip, same length
+    th = np.radians(10.0) * np.linspace(0, 1, len(P))[:, None]
+    off = P[:, 5] - P[:, 0]
+    turned = P.copy()
+    turned[:, 5] = P[:, 0] + np.stack([off[:, 0], off[:, 1] * np.cos(th[:, 0]) -
+                                       off[:, 2] * np.sin(th[:, 0]),
+                                       off[:, 1] * np.sin(th[:, 0]) + off[:, 2] * np.cos(th[:, 0])],
+                                      axis=-1) * (1.0 + 0.02 * np.linspace(0, 1, len(P)))[:, None]
+    Wt = W.copy()
+    Wt[:, 5, 3, :3] = turned[:, 5]
+    assert (0, 5) not in map(tuple, rigid_bones(turned, m.parents, Wt)[0])
+    # end to end: the stretching arm is pushed out of the sphere
+    rep = tmp_path / "r.json"
+    assert main(["apply", str(path), "--out", str(tmp_path / "out"), "--report", str(rep),
+                 "--quiet"]) == 0
+    pen = json.loads(rep.read_text())["skeletons"][0]["penetration_m"]
+    assert pen["before"]["max"] > 0.05 and pen["after"]["max"] <= 0.01, pen

@@ -808,3 +808,96 @@ def test_interrupt_after_the_layers_are_written_says_so(tmp_path, monkeypatch, c
     assert sorted(p.name for p in out.iterdir()) == [
         "walk_still_sphere.anim.usda", "walk_still_sphere.deformed.usda",
         "walk_still_sphere.lattice.usda"]
+
+
+def _clip_shot(d: Path, clip_names) -> Path:
+    """``d/shot.usda``: the stick figure with a sphere, its SkelAnimation's samples moved
+    into value clips ``clip_names`` (the first half of the frames, then the rest) next
+    to it, with a manifest."""
+    from pxr import Sdf, Usd
+
+    ch = stick_figure()
+    shot = write_stage(d / "shot.usda", ch, spheres=[default_sphere(ch)])
+    stage = Usd.Stage.Open(str(shot))
+    anim = stage.GetPrimAtPath("/Character/Skel/Anim")
+    names = ("translations", "rotations", "scales")
+    times = anim.GetAttribute("translations").GetTimeSamples()
+    half = times[len(times) // 2]
+    for k, name in enumerate(clip_names):
+        clip = Sdf.Layer.CreateNew(str(d / name))
+        Sdf.CreatePrimInLayer(clip, "/Clip")
+        Sdf.CopySpec(stage.GetRootLayer(), anim.GetPath(), clip, "/Clip/Anim")
+        for n in names:
+            spec = clip.GetAttributeAtPath(f"/Clip/Anim.{n}")
+            for t in list(clip.ListTimeSamplesForPath(spec.path)):
+                if (t >= half) != bool(k):
+                    clip.EraseTimeSample(spec.path, t)
+        clip.Save()
+    for n in names:
+        for t in anim.GetAttribute(n).GetTimeSamples():
+            anim.GetAttribute(n).ClearAtTime(t)
+    api = Usd.ClipsAPI(anim)
+    api.SetClipAssetPaths(Sdf.AssetPathArray([f"./{n}" for n in clip_names]))
+    api.SetClipPrimPath("/Clip/Anim")
+    api.SetClipActive([(times[0], 0), (half, 1)])
+    api.SetClipTimes([(times[0], times[0]), (times[-1], times[-1])])
+    api.GenerateClipManifest().Export(str(d / "manifest.usda"))
+    api.SetClipManifestAssetPath(Sdf.AssetPath("./manifest.usda"))
+    stage.GetRootLayer().Save()
+    return shot
+
+
+def test_out_would_overwrite_a_value_clip(capfd, tmp_path):
+    """A value clip named as an output (``shot.anim.usda`` next to ``shot.usda``): USD opens
+    clip layers only when their values are asked for, so a check of the layers used at
+    opening alone let ``--force`` replace the clip with the override."""
+    d = tmp_path / "shot"
+    d.mkdir()
+    shot = _clip_shot(d, ["clip0.usda", "shot.anim.usda"])
+    import gc
+    gc.collect()    # no clip layer left open in this process (apply must find them itself)
+    _fails(capfd, ["apply", str(shot), "--force", *FAST],
+           r"shot\.anim\.usda: would overwrite a source layer; choose another --out", d)
+    from pxr import Usd
+    st = Usd.Stage.Open(str(shot))
+    assert len(st.GetPrimAtPath("/Character/Skel/Anim").GetAttribute(
+        "translations").GetTimeSamples()) == 6, "the clips give the samples"
+    del st
+    # elsewhere it runs, and its provenance records the clips and the manifest
+    out = tmp_path / "out"
+    res = run_cli(capfd, _apply(shot, out))
+    assert res.code == 0, res.err
+    from pxr import Sdf
+    rec = json.loads(Sdf.Layer.OpenAsAnonymous(str(out / "shot.anim.usda"))
+                     .customLayerData["usdlattice"]["layers"])
+    assert sorted(Path(k).name for k in rec) == ["clip0.usda", "manifest.usda",
+                                                 "shot.anim.usda", "shot.usda"]
+
+
+@pytest.mark.parametrize("layout", ["one joint", "all roots"])
+def test_a_skeleton_with_no_bone(capfd, tmp_path, layout):
+    """No bone to build a body from: a one-joint skeleton, or joints that are all roots (an
+    export with skeleton-space locals): one line for apply and for evaluate, where both
+    stopped on an internal error."""
+    from helpers import Character
+
+    ch = stick_figure()
+    if layout == "one joint":
+        ch = Character(joints=["j0"], parents=np.array([-1]), rest=ch.rest[:1],
+                       times=ch.times, translations=ch.translations[:, :1],
+                       rotations=ch.rotations[:, :1], scales=ch.scales[:, :1])
+    else:
+        from helpers import world_positions
+        P = world_positions(ch)
+        J = len(ch.joints)
+        ch = Character(joints=[f"j{j}" for j in range(J)], parents=np.full(J, -1),
+                       rest=P[0], times=ch.times, translations=P.copy(),
+                       rotations=np.tile([1.0, 0.0, 0.0, 0.0], P.shape[:2] + (1,)),
+                       scales=ch.scales)
+    d = tmp_path / "src"
+    d.mkdir()
+    shot = write_stage(d / "char.usda", ch, spheres=[default_sphere(stick_figure())])
+    out = tmp_path / "out"
+    _fails(capfd, _apply(shot, out), r"/Character/Skel: no bone to build the body from", d)
+    assert not out.exists()
+    _fails(capfd, ["evaluate", str(shot), str(shot)], r"no bone to build the body from", d)

@@ -147,7 +147,7 @@ def _settings_for(sd, opts: Options, warn) -> tuple:
     sources = eff.get("sources", {})
     from usdlattice.solve.size import default_scale
 
-    s.default_scale = default_scale(sd.motion.positions, sd.motion.parents)
+    s.default_scale = default_scale(sd.motion.positions, sd.motion.parents, sd.motion.world)
     if s.default_scale != 1.0:
         # a toy or a giant: the defaults neither given nor authored follow its size
         if sources.get("cell_size", "default") == "default":
@@ -319,7 +319,7 @@ def _open_and_check(opts: Options, say: _Say) -> _Job:
     info = read.stage_info(stage, stage_path)
     out_dir = os.path.abspath(opts.out) if opts.out else os.path.dirname(stage_path)
     paths = write.output_paths(stage_path, out_dir)
-    sources = [lyr.realPath for lyr in stage.GetUsedLayers() if lyr.realPath]
+    sources = read.source_files(stage)   # value clips' layers too
     for p in paths.all():
         rp = os.path.realpath(p)
         if any(rp == os.path.realpath(s) for s in sources):
@@ -388,6 +388,9 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
     cb = None if progress is None else (lambda d, n=None: progress("read", d, None))
     sd = read.read_skeleton(job.stage, job.info, skel_prim, anim_prim, cb, warn=say.warn)
     ts["read"] = time.perf_counter() - t0
+    from usdlattice.solve.body import require_body
+
+    require_body(sd.motion)
     settings, eff, enabled = _settings_for(sd, opts, say.warn)
     _warn_coarse_lattice(sd.motion, settings, say.warn)
     t0 = time.perf_counter()
@@ -544,6 +547,10 @@ def _write(job: _Job, done: list, opts: Options, progress):
     digests = {d.sd.motion.skeleton: d.digest for d in done}
     skeletons = [d.sd for d in done]
     results = [d.result for d in done]
+    # the files read since opening (a value clip USD opened only for its values, say)
+    from usdlattice.usd.read import source_files
+    job.sources = job.sources + [f for f in source_files(job.stage)
+                                 if f not in job.sources]
     custom = {"usdlattice": {"version": __version__,
                              "settings": json.dumps(effective, sort_keys=True),
                              "sources": json.dumps(sorted(_rel_ids(job.info.layer_ids, job.out_dir))),
@@ -570,7 +577,7 @@ def _warn_coarse_lattice(motion, settings, warn):
     P = motion.positions
     if P.size == 0:
         return
-    ext = body_extent(P, motion.parents)  # largest per-frame extent, per axis
+    ext = body_extent(P, motion.parents, motion.world)  # largest per-frame extent, per axis
     if not np.all(np.isfinite(ext)):
         return
     a = int(np.argmax(ext))  # the body's height for a standing character
@@ -651,7 +658,7 @@ def _undriven_moved(sd, res) -> list:
     from usdlattice.solve.feet import length_scale
 
     P = sd.motion.positions
-    _, in_body = joint_classes(P, sd.motion.parents)
+    _, in_body = joint_classes(P, sd.motion.parents, sd.motion.world)
     tol = 1e-6 * length_scale(P[:, in_body] if in_body.any() else P, sd.motion.up, res.ground)
     gap = np.abs(np.asarray(res.Q) - res.world[:, :, 3, :3]).max(axis=(0, 2))
     return [int(j) for j in np.flatnonzero(~driven & (gap > tol))]

@@ -33,6 +33,14 @@ MAX_VERTICES = 400_000
 RIGID_REL_TOL = 1e-3
 #: ...or below this absolute length (m).
 RIGID_ABS_TOL = 1e-4
+#: A bone whose length varies more, by up to STRETCH_LEN_REL of its mean, but whose offset
+#: keeps its direction in its parent's frame to STRETCH_DIR_DEG degrees, only stretches
+#: (a squash-and-stretch rig, a capture with translation channels on every joint): it is
+#: a body capsule of its length at each frame, and hangs from its parent with that
+#: frame's offset. A joint whose offset turns in its parent's frame moves freely (a root
+#: bone to hips that travel) and is left out of the body.
+STRETCH_LEN_REL = 0.5
+STRETCH_DIR_DEG = 1.0
 #: Bones shorter than this (m) are zero-length: no capsule, no aim constraint.
 ZERO_BONE = 1e-4
 #: Capsule depths are computed pair by pair (frame, sphere) where no more than this share of
@@ -93,6 +101,9 @@ TWIST_LIMIT_DEG = 30.0
 ROM_MARGIN_DEG = 30.0
 #: A result whose joints leave that widened range by more than this (degrees) says so.
 ROM_NOTE_DEG = 1.0
+#: ... and one whose joint leaves it by more than this (degrees) keeps a broken pose: the
+#: guard takes that joint back toward the source (solve/guard.py ROM_GUARD).
+ROM_GUARD_DEG = 10.0
 #: The default method enforces the limits smoothly in time: a clamp's correction is spread
 #: (dilated, then low-passed) over this many seconds, and re-clamped LIMIT_PASSES times.
 LIMIT_SMOOTH_S = 0.08

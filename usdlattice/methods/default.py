@@ -776,8 +776,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     F = motion.n_frames
     up = motion.up
     rb, mg = settings.body_radius, settings.margin
-    bones, nonrigid = rigid_bones(P, motion.parents)
-    chained, in_body = joint_classes(P, motion.parents)
+    bones, nonrigid = rigid_bones(P, motion.parents, motion.world)
+    chained, in_body = joint_classes(P, motion.parents, motion.world)
     ground = ground_height(P, in_body, up, settings)
     # every fixed length of the method is given for a REFERENCE_HEIGHT character: gaps are
     # compared in those units (divided by scale), thresholds multiplied by it
@@ -1181,6 +1181,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                  accel=a_max, a_floor=K.ACCEL_FLOOR * scale,
                                  base=world, plants=(chains, plants))
             held_by.frames |= held2.frames
+            held_by.rom = max(held_by.rom, held2.rom)   # the IK's own, taken back
             for j, n in held2.joints.items():
                 held_by.joints[j] = max(held_by.joints.get(j, 0), n)
             held_by.left = held2.left if held2.left else held_by.left
@@ -1256,6 +1257,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     if held_by is not None:
         guard_rep = {"frames": int(held_by.frames.sum()), "hinge_frames": held_by.hinge,
                      "twist_frames": held_by.twist, "pop_frames": held_by.pop,
+                     "rom_frames": held_by.rom,
                      "slide_frames": held_by.slide,
                      "joints": {motion.joints[j].split("/")[-1]: n
                                 for j, n in sorted(held_by.joints.items())},
@@ -1269,6 +1271,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                               (f"twist a joint by more than {K.TWIST_LIMIT_DEG:g} degrees",
                                held_by.twist),
                               ("pop (move a joint faster than the performer)", held_by.pop),
+                              (f"take a joint beyond the clip's range of motion (+"
+                               f"{settings.rom_margin:g} degrees)", held_by.rom),
                               ("slide a planted foot", held_by.slide)) if n]
         notes.append(f"plausibility before clearance: {pen_after.max() * 100:.1f} cm of "
                      f"penetration remains (deepest where the motion was kept plausible: "

@@ -41,8 +41,8 @@ def deform_paper(motion: Motion, obstacles: Obstacles, settings: Settings,
     t0 = time.perf_counter()
     P = motion.positions
     up = motion.up
-    bones, nonrigid = rigid_bones(P, motion.parents)
-    chained, in_body = joint_classes(P, motion.parents)
+    bones, nonrigid = rigid_bones(P, motion.parents, motion.world)
+    chained, in_body = joint_classes(P, motion.parents, motion.world)
     ground = ground_height(P, in_body, up, settings)
     pen_before = frame_penetration(P, bones, obstacles, settings.body_radius)
     body_P = body_points(P, in_body)

@@ -11,7 +11,7 @@ import os
 
 import numpy as np
 
-from usdlattice.solve.body import body_points, joint_classes, rigid_bones
+from usdlattice.solve.body import body_points, joint_classes, require_body, rigid_bones
 from usdlattice.errors import SkeletonError
 from usdlattice.constants import BODY_RADIUS, ROM_MARGIN_DEG
 from .metrics import evaluate
@@ -52,6 +52,7 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
            "warnings": []}
     for skel_prim, anim_prim in s_sel:
         sd = read.read_skeleton(s_stage, s_info, skel_prim, anim_prim)
+        require_body(sd.motion)
         path = sd.motion.skeleton
         r_skel = r_stage.GetPrimAtPath(path)
         r_anim = r_stage.GetPrimAtPath(sd.anim.path)
@@ -79,12 +80,12 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
                                                       sd.motion.up)
         if enclosed.size:
             out["warnings"].append(f"{path}: {broadphase.enclosure_note(sset, enclosed)}")
-        bones, _ = rigid_bones(P, sd.motion.parents)
-        _, in_body = joint_classes(P, sd.motion.parents)
+        bones, _ = rigid_bones(P, sd.motion.parents, sd.motion.world)
+        _, in_body = joint_classes(P, sd.motion.parents, sd.motion.world)
         ground = float(body_points(P, in_body)[..., sd.motion.up].min())
         m = evaluate(P, res_P, bones, obst, radius, sd.motion.up, ground, sd.motion.times,
                      s_info.tcps, in_body)
-        chained, _ = joint_classes(P, sd.motion.parents)
+        chained, _ = joint_classes(P, sd.motion.parents, sd.motion.world)
         m["plausibility"] = plausibility(sd.motion.world, res_W, sd.motion.skel_world,
                                          sd.motion.parents, chained, in_body,
                                          sd.motion.times / float(s_info.tcps), sd.motion.up,
@@ -189,7 +190,7 @@ def _radius_for(motion, body_radius, rec=None):
         return r
     from usdlattice.solve.size import default_scale
 
-    return BODY_RADIUS * default_scale(motion.positions, motion.parents)
+    return BODY_RADIUS * default_scale(motion.positions, motion.parents, motion.world)
 
 
 def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: float | None = None):
@@ -203,6 +204,7 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     stage, info, sel = _load(path, [skeleton] if skeleton else None)
     skel_prim, anim_prim = sel[0]
     sd = read.read_skeleton(stage, info, skel_prim, anim_prim)
+    require_body(sd.motion)
     source_P = sd.motion.positions
     source_W = sd.motion.world
     body_radius = _radius_for(sd.motion, body_radius,
@@ -223,8 +225,8 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     reach = broadphase.reach_for(source_P, sd.motion.up, body_radius, 0.0)
     obst = broadphase.near_obstacles(sset, [source_P, sd.motion.positions], reach,
                                      body_radius, sd.motion.up)[0]
-    bones, _ = rigid_bones(source_P, sd.motion.parents)
-    _, in_body = joint_classes(source_P, sd.motion.parents)
+    bones, _ = rigid_bones(source_P, sd.motion.parents, source_W)
+    _, in_body = joint_classes(source_P, sd.motion.parents, source_W)
     from usdlattice.solve.body import frame_penetration
 
     skin = _skin_of(skel_prim, sd, info.meters_per_unit)

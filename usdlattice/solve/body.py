@@ -3,17 +3,42 @@ from __future__ import annotations
 
 import numpy as np
 
-from usdlattice.constants import CULL_DENSE, RIGID_ABS_TOL, RIGID_REL_TOL, ZERO_BONE
+from usdlattice.constants import (CULL_DENSE, RIGID_ABS_TOL, RIGID_REL_TOL, STRETCH_DIR_DEG,
+                                  STRETCH_LEN_REL, ZERO_BONE)
 
 
-def rigid_bones(P: np.ndarray, parents: np.ndarray):
-    """Bones whose length stays constant over the clip.
+def _held(L, W, j, p) -> bool:
+    """Bone ``p -> j`` (lengths ``L`` (F,) over the clip) hangs from its parent: its length
+    is constant (``RIGID_REL_TOL``), or, with world matrices ``W`` (F,J,4,4), it only
+    stretches (``STRETCH_LEN_REL``) along an offset whose direction in the parent's frame
+    stays within ``STRETCH_DIR_DEG``."""
+    mean = float(L.mean())
+    spread = float(L.max() - L.min())
+    if spread <= max(RIGID_REL_TOL * mean, RIGID_ABS_TOL):
+        return True
+    if W is None or spread > STRETCH_LEN_REL * mean:
+        return False
+    t = np.einsum("fi,fij->fj", W[:, j, 3, :3] - W[:, p, 3, :3], np.linalg.inv(W[:, p, :3, :3]))
+    n = np.linalg.norm(t, axis=-1)
+    if np.any(n <= ZERO_BONE):
+        return False
+    u = t / n[:, None]
+    m = u.mean(axis=0)
+    m /= max(float(np.linalg.norm(m)), 1e-12)
+    return float(np.min(u @ m)) >= np.cos(np.radians(STRETCH_DIR_DEG))
+
+
+def rigid_bones(P: np.ndarray, parents: np.ndarray, world: np.ndarray | None = None):
+    """Bones whose length stays constant over the clip (with ``world``: or that only
+    stretch along their offset, ``STRETCH_LEN_REL``).
 
     Parameters
     ----------
     P : (F,J,3) float
         Joint positions (meters).
     parents : (J,) int
+    world : (F,J,4,4) float, optional
+        World matrices (``P`` their translations).
 
     Returns
     -------
@@ -30,16 +55,15 @@ def rigid_bones(P: np.ndarray, parents: np.ndarray):
         mean = float(L.mean())
         if mean <= ZERO_BONE:
             continue
-        spread = float(L.max() - L.min())
-        if spread <= max(RIGID_REL_TOL * mean, RIGID_ABS_TOL):
+        if _held(L, world, j, p):
             bones.append((int(p), int(j)))
         else:
             nonrigid.append((int(p), int(j), float(L.min()), float(L.max())))
     return np.array(bones, dtype=np.int64).reshape(-1, 2), nonrigid
 
 
-def joint_classes(P: np.ndarray, parents: np.ndarray):
-    """Classify joints for the pose refit.
+def joint_classes(P: np.ndarray, parents: np.ndarray, world: np.ndarray | None = None):
+    """Classify joints for the pose refit (``world``: as :func:`rigid_bones`).
 
     Returns
     -------
@@ -58,8 +82,7 @@ def joint_classes(P: np.ndarray, parents: np.ndarray):
             continue
         L = np.linalg.norm(P[:, j] - P[:, p], axis=-1)
         mean = float(L.mean())
-        spread = float(L.max() - L.min())
-        if mean <= ZERO_BONE or spread <= max(RIGID_REL_TOL * mean, RIGID_ABS_TOL):
+        if mean <= ZERO_BONE or _held(L, world, j, p):
             chained[j] = True
             zero[j] = mean <= ZERO_BONE
             if mean > ZERO_BONE:
@@ -78,12 +101,35 @@ def joint_classes(P: np.ndarray, parents: np.ndarray):
     return chained, in_body
 
 
+def require_body(motion) -> None:
+    """Refuse a skeleton with no bone to build the body from (one joint, or joints that are
+    all roots, or whose offsets all turn in their parents' frames): nothing can be deformed.
+
+    Parameters
+    ----------
+    motion : usdlattice.types.Motion
+
+    Raises
+    ------
+    usdlattice.errors.SkeletonError
+    """
+    from usdlattice.errors import SkeletonError
+
+    _, in_body = joint_classes(motion.positions, motion.parents, motion.world)
+    if not in_body.any():
+        n = len(motion.parents)
+        raise SkeletonError(
+            f"{motion.skeleton}: no bone to build the body from ({n} joint{'s' * (n != 1)}; "
+            "a bone is a joint at a distance from its parent, in a direction it keeps in "
+            "the parent's frame); nothing to deform")
+
+
 def body_points(P: np.ndarray, in_body: np.ndarray) -> np.ndarray:
     """Positions of the body joints, ``(F,k,3)`` (all joints when none is body)."""
     return P[:, in_body] if np.any(in_body) else P
 
 
-def body_extent(P: np.ndarray, parents: np.ndarray) -> np.ndarray:
+def body_extent(P: np.ndarray, parents: np.ndarray, world: np.ndarray | None = None) -> np.ndarray:
     """The body's largest extent at one frame along each axis, ``(3,)`` (m): its height
     standing, its length lying down. Body joints only (:func:`joint_classes`), all
     joints where fewer than two are; zeros for an empty clip.
@@ -92,10 +138,12 @@ def body_extent(P: np.ndarray, parents: np.ndarray) -> np.ndarray:
     ----------
     P : (F,J,3) float
     parents : (J,) int
+    world : (F,J,4,4) float, optional
+        As :func:`joint_classes`'s.
     """
     if P.size == 0:
         return np.zeros(3)
-    _, in_body = joint_classes(P, parents)
+    _, in_body = joint_classes(P, parents, world)
     sel = P[:, in_body] if np.count_nonzero(in_body) >= 2 else P
     return (sel.max(axis=1) - sel.min(axis=1)).max(axis=0)
 

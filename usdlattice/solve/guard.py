@@ -45,8 +45,9 @@ class Held:
     ----------
     frames : (F,) bool
         Frames whose pose was scaled back toward the source.
-    hinge, twist, pop : int
-        Frames that had each defect before the guard.
+    hinge, twist, pop, rom : int
+        Frames that had each defect before the guard (``rom``: a joint beyond the
+        widened range of motion, ``ROM_GUARD``).
     slide : int
         Frames scaled back so that a planted foot does not slide (:func:`keep_plants`).
     joints : dict
@@ -60,21 +61,36 @@ class Held:
     hinge: int = 0
     twist: int = 0
     pop: int = 0
+    rom: int = 0
     slide: int = 0
     joints: dict = field(default_factory=dict)
     left: dict = field(default_factory=dict)
 
 
+#: A limited joint whose local rotation leaves the clip's range of motion widened by the
+#: margin (:meth:`usdlattice.solve.limits.Limits.rom_excess`) by more than
+#: ``ROM_GUARD_DEG`` is a joint defect too: the leg IK, holding a planted foot under a body
+#: that moved, can take a hip or an ankle there after the limits' last clamp (up to that,
+#: the result keeps it, and its notes say so beyond ``ROM_NOTE_DEG``).
+ROM_GUARD = False
+
+
 def _joint_defects(W, lim, skel_world, parents, twist_limit):
-    """Per frame and joint: a reversed hinge or a twist beyond the limit, and the reversed
-    hinges alone, both ``(F,J)`` bool."""
+    """Per frame and joint: a reversed hinge, a twist beyond the limit or (``ROM_GUARD``)
+    a rotation beyond the widened range of motion; the reversed hinges alone; the
+    rotations beyond the range alone; each ``(F,J)`` bool."""
     L, R = local_rotations(W, skel_world, parents)
-    bad = lim.twist_change(matrix_to_quat(R)) > twist_limit
+    q = matrix_to_quat(R)
+    bad = lim.twist_change(q) > twist_limit
+    rom = np.zeros_like(bad)
+    if ROM_GUARD:
+        rom = (lim.rom_excess(q) > np.radians(K.ROM_GUARD_DEG)) & lim.limited[None]
+        bad |= rom
     rev = np.zeros_like(bad)
     if lim.hinges.size:
         rev[:, lim.hinges] = lim.reversed_hinges(L, R)
         bad |= rev
-    return bad, rev
+    return bad, rev, rom
 
 
 def _accel(P, secs):
@@ -246,16 +262,17 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     v_ref = float(_speed(Pb, secs).max()) if SPEED_GUARD else 0.0
 
     def defects(X):
-        jd, rev = _joint_defects(X, limits, skel_world, parents, tl)
+        jd, rev, rom = _joint_defects(X, limits, skel_world, parents, tl)
         pop = _accel(X[:, body, 3, :3], secs) > pop_ratio * a_ref   # (F,Jb)
         if v_ref > 0:
             # a joint faster than speed_ratio of the performer's fastest: as a pop
             pop |= _speed(X[:, body, 3, :3], secs) > speed_ratio * v_ref
-        return jd, pop, rev
+        return jd, pop, rev, rom
 
-    jd, pop, hin = defects(W)
+    jd, pop, hin, rom = defects(W)
     held.hinge = int(hin.any(axis=1).sum())
-    held.twist = int((jd & ~hin).any(axis=1).sum())
+    held.twist = int((jd & ~hin & ~rom).any(axis=1).sum())
+    held.rom = int(rom.any(axis=1).sum())
     held.pop = int(pop.any(axis=1).sum())
     if not jd.any() and not pop.any():
         return W, held
@@ -335,7 +352,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
             rot[:, j] *= (1.0 - R[:, j])[:, None]
             trans[:, j] *= (1.0 - R[:, j])[:, None]
         out = apply_offsets(B, rot, trans, parents, skel_world)
-        jd, pop, _ = defects(out)
+        jd, pop, _, _ = defects(out)
     moved = np.any(rot != rot0, axis=-1) | np.any(trans != trans0, axis=-1)
     held.frames = moved.any(axis=1)
     held.joints = {int(j): int(moved[:, j].sum()) for j in range(J) if moved[:, j].any()}

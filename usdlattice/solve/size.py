@@ -15,7 +15,7 @@ from usdlattice import constants as K
 from .body import body_extent
 
 
-def default_scale(P: np.ndarray, parents: np.ndarray) -> float:
+def default_scale(P: np.ndarray, parents: np.ndarray, world: np.ndarray | None = None) -> float:
     """The factor on the default cell size, body radius and margin for a character.
 
     The character's size is the largest extent of its body joints along any axis at any
@@ -29,6 +29,9 @@ def default_scale(P: np.ndarray, parents: np.ndarray) -> float:
     P : (F,J,3) float
         Joint positions (m).
     parents : (J,) int
+    world : (F,J,4,4) float, optional
+        World matrices: bones that only stretch count as body
+        (:func:`usdlattice.solve.body.joint_classes`).
 
     Returns
     -------
@@ -38,7 +41,7 @@ def default_scale(P: np.ndarray, parents: np.ndarray) -> float:
     P = np.asarray(P, float)
     if P.ndim != 3 or P.shape[0] == 0 or P.shape[1] == 0:
         return 1.0
-    ext = float(body_extent(P, np.asarray(parents)).max())
+    ext = float(body_extent(P, np.asarray(parents), world).max())
     if not (np.isfinite(ext) and ext > 0):
         return 1.0
     return _band_factor(ext / K.REFERENCE_HEIGHT)

@@ -136,6 +136,38 @@ def preload() -> None:
     from pxr import Gf, Sdf, Tf, Usd, UsdGeom, UsdSkel, Vt  # noqa: F401
 
 
+def source_files(stage) -> list:
+    """Every file the stage reads, as real paths: its used layers, and the layers of any
+    value clips (and their manifests), which USD opens only when a value is asked for, so
+    ``GetUsedLayers`` right after opening leaves them out.
+
+    Parameters
+    ----------
+    stage : Usd.Stage
+
+    Returns
+    -------
+    list of str
+        In a stable order, without duplicates.
+    """
+    from pxr import Usd
+
+    out = [lyr.realPath for lyr in stage.GetUsedLayers() if lyr.realPath]
+    it = Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate))
+    for prim in it:
+        if not (prim.HasAuthoredMetadata("clips") or prim.HasAuthoredMetadata("clipSets")):
+            continue
+        api = Usd.ClipsAPI(prim)
+        for name, info in api.GetClips().items():
+            paths = list(api.ComputeClipAssetPaths(name))
+            man = info.get("manifestAssetPath")
+            if man is not None:
+                paths.append(man)
+            out += [a.resolvedPath for a in paths if getattr(a, "resolvedPath", "")]
+    seen = set()
+    return [x for x in out if not (x in seen or seen.add(x))]
+
+
 def open_stage(path: str, diagnostics: list | None = None):
     """Open a stage read-only, turning USD failures into :class:`StageError`.
 

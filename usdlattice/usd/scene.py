@@ -675,7 +675,7 @@ def read_capsule_obstacles(stage, info: StageInfo, times: np.ndarray, skel_paths
         W = _sample_world(stage, info, prim, times)
         P = W[:, :, 3, :3]
         parents = _parents(prim)
-        bones, _ = rigid_bones(P, parents)
+        bones, _ = rigid_bones(P, parents, W)
         for a, b in bones:
             segs.append(np.stack([P[:, a], P[:, b]], axis=1))
             names.append(f"{sp}:{a}-{b}")
