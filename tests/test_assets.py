@@ -58,8 +58,11 @@ def test_every_shared_asset_reads_as_usdskel_composes_it(name):
     assert warnings == []  # within the precision of the values' types
     assert sd.anim.type_names == {"translations": "float3[]", "rotations": "quatf[]",
                                   "scales": "half3[]"}
-    W, times = sb.usd_joint_world(str(path), sd.motion.skeleton)
-    np.testing.assert_array_equal(sd.motion.times, times)
+    keys = sb.usd_joint_world(str(path), sd.motion.skeleton)[1]
+    # the keys, and the frames between keys farther apart than a frame (RiggedFigure's two)
+    np.testing.assert_array_equal(sd.motion.times, read.frame_times(keys, info.tcps / info.fps))
+    assert np.isin(keys, sd.motion.times).all()
+    W, times = sb.usd_joint_world(str(path), sd.motion.skeleton, sd.motion.times)
     np.testing.assert_allclose(sd.motion.world[..., 3, :3], W[..., 3, :3] * info.meters_per_unit,
                                rtol=0, atol=1e-9)
 

@@ -240,16 +240,24 @@ def test_uneven_non_integer_times_and_37_tcps(tmp_path):
     path = sb.save(stage)
     sd, info = _read(path)
     assert info.tcps == 37.0 and info.fps == 24.0
-    np.testing.assert_array_equal(sd.motion.times, times)
-    np.testing.assert_allclose(sd.motion.positions, clip.positions_m(), atol=1e-6)
+    # the keys, and the two frames (37/24 time codes each) the 4.65-wide gap holds
+    step = 37.0 / 24.0
+    np.testing.assert_allclose(sd.motion.times, [0.0, 0.5, 1.25, 3.0, 3.1, 3.1 + step,
+                                                 3.1 + 2 * step, 7.75])
+    keys = np.isin(sd.motion.times, times)
+    assert keys.sum() == len(times)
+    np.testing.assert_allclose(sd.motion.positions[keys], clip.positions_m(), atol=1e-6)
+    W, _ = sb.usd_joint_world(str(path), sd.motion.skeleton, sd.motion.times)
+    np.testing.assert_allclose(sd.motion.world, W, atol=1e-9)
 
 
 @sb.need_shared(*RIGGED)
 def test_rigged_figure_two_keyframes():
     path = sb.shared(*RIGGED)
     sd, _ = _read(path)
-    np.testing.assert_array_equal(sd.motion.times, [0.0, 30.0])
-    W, _ = sb.usd_joint_world(str(path), sd.motion.skeleton)
+    # two keys, and the 29 frames between them that UsdSkel interpolates
+    np.testing.assert_array_equal(sd.motion.times, np.arange(31.0))
+    W, _ = sb.usd_joint_world(str(path), sd.motion.skeleton, sd.motion.times)
     np.testing.assert_allclose(sd.motion.world, W, atol=1e-9)
 
 
@@ -269,8 +277,11 @@ def test_referenced_animation_with_layer_offset_reads_stage_time(tmp_path):
     sb.bind(stage, "/Character/Skel", "/Character/Anim")
     path = sb.save(stage)
     sd, _ = _read(path)
-    np.testing.assert_allclose(sd.motion.times, 10.0 + 2.0 * clip.times)
-    np.testing.assert_allclose(sd.motion.positions, clip.positions_m(), atol=1e-6)
+    # the keys at stage time, and the frames between them (one time code each)
+    np.testing.assert_allclose(sd.motion.times, np.arange(10.0, 19.0))
+    keys = np.isin(sd.motion.times, 10.0 + 2.0 * clip.times)
+    assert keys.sum() == len(clip.times)
+    np.testing.assert_allclose(sd.motion.positions[keys], clip.positions_m(), atol=1e-6)
 
 
 # --------------------------------------------------------------------------- units and axes

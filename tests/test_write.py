@@ -68,8 +68,9 @@ def round_trip(rep, captured, source):
         np.testing.assert_array_equal(td, motion.times)
         Pd = Wd[:, :, 3, :3] * mpu
         err = float(np.abs(Pd - res.world[:, :, 3, :3]).max())
-        Ws, ts = sb.usd_joint_world(str(source), motion.skeleton)
-        np.testing.assert_array_equal(ts, motion.times)
+        # the source as UsdSkel draws it at the motion's times (its keys, and the frames
+        # between keys farther apart than a frame)
+        Ws, ts = sb.usd_joint_world(str(source), motion.skeleton, motion.times)
         u = _untouched(motion, res)
         err_u = float(np.abs(Pd - Ws[:, :, 3, :3] * mpu)[u].max()) if u.any() else 0.0
         out[motion.skeleton] = (err, err_u, 1.0 - float(u.mean()))
@@ -169,7 +170,8 @@ def test_referenced_animation_with_offset_and_scale_lands_at_the_same_stage_time
     sb.add_sphere(stage, "/Obstacles/S0", center=center, radius=0.15)
     src = sb.save(stage, "/Character")
     rep, cap = run(monkeypatch, src, tmp_path / "out")
-    stage_times = list(10.0 + 2.0 * clip.times)
+    # the keys land 2 time codes apart: the frame between each two is read and written too
+    stage_times = list(np.arange(10.0, 10.0 + 2.0 * clip.times[-1] + 1.0))
     np.testing.assert_array_equal(cap[0][0].times, stage_times)
     # the override sits in a sublayer of the new root without offset: its times ARE stage times
     samples = sb.anim_samples(rep["outputs"]["anim"], "/Character/Anim")
@@ -179,7 +181,7 @@ def test_referenced_animation_with_offset_and_scale_lands_at_the_same_stage_time
     assert list(q.GetJointTransformTimeSamples()) == stage_times
     s = Usd.Stage.Open(str(src))
     qs = UsdSkel.Cache().GetAnimQuery(UsdSkel.Animation(s.GetPrimAtPath("/Character/Anim")))
-    assert list(qs.GetJointTransformTimeSamples()) == stage_times
+    assert list(qs.GetJointTransformTimeSamples()) == list(10.0 + 2.0 * clip.times)   # keys
     # between samples the override interpolates like the source (same sample times)
     errs = round_trip(rep, cap, src)
     assert errs["/Character/Skel"][2] > 0  # something was deformed
@@ -259,7 +261,8 @@ def test_sublayer_with_other_time_codes_per_second(tmp_path, monkeypatch):
     sb.add_sphere(stage, "/Obstacles/S0", center=W[6, 4, 3, :3], radius=0.1)
     src = sb.save(stage, "/Character")
     rep, cap = run(monkeypatch, src, tmp_path / "out")
-    stage_times = list(clip.times * 37.0 / 24.0)
+    # the keys land 2 x 37/24 time codes apart at 24 frames per second: one frame between
+    stage_times = list(np.arange(2 * len(clip.times) - 1) * 37.0 / 24.0)
     np.testing.assert_allclose(cap[0][0].times, stage_times)
     samples = sb.anim_samples(rep["outputs"]["anim"], "/Character/Skel/Anim")
     np.testing.assert_allclose(list(samples["rotations"]), stage_times)
@@ -660,7 +663,8 @@ def test_refusals_are_one_clear_line(tmp_path, capsys, case):
 
 @sb.need_shared(*("usdskel", "RiggedFigure.usdz"))
 def test_rigged_figure_two_keyframes_round_trip(tmp_path, monkeypatch):
-    """Only two keyframes (t = 0, 30): the override holds exactly those two samples."""
+    """Only two keyframes (t = 0, 30): the override holds those two and the 29 frames
+    between them that UsdSkel interpolates (and a renderer draws)."""
     from pxr import Usd
 
     pkg = tmp_path / "RiggedFigure.usdz"
@@ -677,7 +681,8 @@ def test_rigged_figure_two_keyframes_round_trip(tmp_path, monkeypatch):
     rep, cap = run(monkeypatch, shot, tmp_path / "out")
     assert rep["skeletons"][0]["penetration_m"]["before"]["max"] > 0.05
     samples = sb.anim_samples(rep["outputs"]["anim"], "/RiggedFigure/Animations/skelAnim_0")
-    assert {k: list(v) for k, v in samples.items()} == {n: [0.0, 30.0] for n in samples}
+    assert {k: list(v) for k, v in samples.items()} == {n: list(np.arange(31.0))
+                                                        for n in samples}
     errs = round_trip(rep, cap, shot)
     assert list(errs.values())[0][2] > 0
     d = Usd.Stage.Open(rep["outputs"]["root"])
@@ -704,3 +709,39 @@ def test_non_uniform_sphere_warns_once_for_several_skeletons(tmp_path, monkeypat
     rep, cap = run(monkeypatch, src, tmp_path / "out", warnings)
     assert len(cap) == 2
     assert len([w for w in warnings if "non-uniform" in w]) == 1, warnings
+
+
+def test_sparse_keys_are_deformed_on_every_frame_between(tmp_path, monkeypatch):
+    """Keys eight frames apart, a sphere beside the swinging hand's path between two keys:
+    the frames between keys (which UsdSkel interpolates and a renderer draws) are read,
+    deformed and written, so the drawn motion clears there too. Before, only the keys
+    were, and the hand went 5 cm into the sphere between them with the keys clear."""
+    from usdlattice.solve.body import frame_penetration, rigid_bones
+
+    clip = sb.figure(times=np.arange(0.0, 25.0, 8.0))
+    stage = sb.new_stage(tmp_path / "shot.usda", start=0, end=24)
+    sb.character(stage, clip)
+    W = sb.usd_joint_world(stage, "/Character/Skel", [4.0])[0]
+    center = W[0, 4, 3, :3] + np.array([0.09, 0, 0])
+    sb.add_sphere(stage, "/Obstacles/S0", center=center, radius=0.06)
+    src = sb.save(stage, "/Character")
+    rep, cap = run(monkeypatch, src, tmp_path / "out", method="default")
+    motion = cap[0][0]
+    np.testing.assert_array_equal(motion.times, np.arange(25.0))
+    samples = sb.anim_samples(rep["outputs"]["anim"], "/Character/Skel/Anim")
+    assert sorted(samples) == ["rotations", "scales", "translations"]
+    assert all(list(v) == list(np.arange(25.0)) for v in samples.values())
+    round_trip(rep, cap, src)      # the written frames are the solver's, and UsdSkel draws them
+    # the capsules of the drawn motion at every frame, source and result, against the sphere
+    from usdlattice.types import Obstacles
+
+    obst = Obstacles(names=["S0"], centers=np.tile(center, (25, 1, 1)),
+                     radii=np.full((25, 1), 0.06))
+    r = rep["skeletons"][0]["settings"]["body_radius_m"]
+    keys = np.isin(motion.times, clip.times)
+    bones, _ = rigid_bones(motion.positions, motion.parents, motion.world)
+    before = frame_penetration(motion.positions, bones, obst, r).max(axis=1)
+    Wd = sb.usd_joint_world(rep["outputs"]["root"], "/Character/Skel", motion.times)[0]
+    after = frame_penetration(Wd[:, :, 3, :3], bones, obst, r).max(axis=1)
+    assert before[~keys].max() > 0.03 and before[keys].max() <= 0.0, before
+    assert after.max() <= 0.01, after

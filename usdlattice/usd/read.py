@@ -469,6 +469,40 @@ def _check_finite(name, arr, where):
         raise AnimationError(f"{where}: {name} contains NaN or inf; fix the animation data")
 
 
+def frame_times(keys: np.ndarray, step: float) -> np.ndarray:
+    """The times a renderer draws between sparse keys: the keys, and in every gap wider
+    than one frame (``step`` time codes, ``timeCodesPerSecond / framesPerSecond``) the
+    frames on the grid of the gap's first key, up to half a frame before its last.
+
+    Parameters
+    ----------
+    keys : (K,) float
+        Sorted, distinct time codes.
+    step : float
+        Time codes per frame.
+
+    Returns
+    -------
+    (F,) float
+        ``keys`` itself where no gap is wider than a frame.
+    """
+    keys = np.asarray(keys, dtype=np.float64)
+    if keys.size < 2 or not (np.isfinite(step) and step > 0):
+        return keys
+    gaps = np.diff(keys)
+    eps = 1e-6 * step
+    if not np.any(gaps > step + eps):
+        return keys
+    out = [keys[:1]]
+    for a, g, b in zip(keys[:-1], gaps, keys[1:]):
+        # the frames inside the gap at least half a frame before its last key
+        n = int(np.floor((g - 0.5 * step) / step + 1e-9)) if g > step + eps else 0
+        if n > 0:
+            out.append(a + step * np.arange(1, n + 1))
+        out.append(np.array([b]))
+    return np.concatenate(out)
+
+
 def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None,
                   warn=None) -> SkeletonData:
     """World-space motion of one skeleton at every sample time of its animation.
@@ -531,7 +565,11 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None,
     times = [float(t) for t in anim_query.GetJointTransformTimeSamples()]
     if not times:
         raise AnimationError(f"{apath}: the SkelAnimation has no time samples; nothing to deform")
-    times = np.array(sorted(set(times)), dtype=np.float64)
+    keys = np.array(sorted(set(times)), dtype=np.float64)
+    fps = info.fps if np.isfinite(info.fps) and info.fps > 0 else info.tcps
+    # keys farther apart than a frame: the frames between them are drawn (UsdSkel
+    # interpolates), so they are read, deformed and written too
+    times = frame_times(keys, info.tcps / fps)
     F, A = len(times), len(anim_joints)
 
     mpu = info.meters_per_unit
