@@ -275,3 +275,29 @@ def test_a_dome_is_left_out_said_once_and_the_motion_untouched(tmp_path, capsys)
     assert "hold the whole body" not in capsys.readouterr().err
     P2, _, _ = read_world(tmp_path / "out2" / "boulder.deformed.usda")
     assert np.abs(P2 - P0).max() > 0.05
+
+
+def test_a_sphere_hidden_at_every_time_is_named(tmp_path, capsys):
+    """Visibility is an obstacle's on/off: the walk sample's ball made invisible leaves the
+    motion as it is, and one warning names it (a hidden collision proxy used to be dropped
+    with no word, and the run said only that no obstacle touched the body)."""
+    import shutil
+
+    from helpers import run_cli
+    from pxr import Usd, UsdGeom
+
+    src = tmp_path / "walk.usda"
+    shutil.copyfile(Path(__file__).resolve().parents[1] / "samples" / "walk_still_sphere.usda",
+                    src)
+    st = Usd.Stage.Open(str(src))
+    balls = [p for p in st.Traverse() if p.IsA(UsdGeom.Sphere)]
+    assert len(balls) == 1
+    UsdGeom.Imageable(balls[0]).MakeInvisible()
+    st.GetRootLayer().Save()
+    r = run_cli(capsys, ["apply", src, "--out", tmp_path / "out", "--method", "paper"])
+    assert r.code == 0, r.err
+    warn = [ln for ln in r.err.splitlines() if "invisible" in ln]
+    assert warn == [f"usdlattice: warning: 1 sphere(s) invisible (or of radius 0) at every "
+                    f"time are not obstacles, the first {balls[0].GetPath()}; make them visible "
+                    "to avoid them"], r.err
+    assert "no obstacle touches the body" in r.err

@@ -186,8 +186,10 @@ def test_float_robot_loads_quietly_and_deforms(tmp_path, capsys, norm_error, lo,
 def test_loose_quaternions_warn_once_and_run(tmp_path, capsys):
     """Quaternions unit only to 2e-3 (beyond the types' precision, still data precision):
     one warning line that says how far and why, and the shot runs. UsdSkel composes
-    such quaternions into bones whose length changes 0.3-1 % from frame to frame, so
-    those bones are left out of the body, each with its own warning (measured)."""
+    such quaternions into bones whose length changes 0.3-1 % from frame to frame along
+    offsets that keep their direction in the parent's frame: they only stretch, and stay
+    in the body (``constants.STRETCH_LEN_REL``), where they used to be left out, each
+    with its own warning."""
     clip = robot(norm_error=2e-3)
     path = robot_stage(tmp_path / "robot.usda", clip)
     _, mis_rel = usdskel_mismatch(path)
@@ -200,7 +202,7 @@ def test_loose_quaternions_warn_once_and_run(tmp_path, capsys):
     assert r.code == 0, r.err
     warned = [ln for ln in r.err_lines if "differ from UsdSkel" in ln]
     assert len(warned) == 1 and warned[0].startswith("usdlattice: warning: /Character/Skel/Anim:")
-    assert any("changes length" in ln and "left out of the body" in ln for ln in r.err_lines)
+    assert not any("left out of the body" in ln for ln in r.err_lines), r.err
     assert all(ln.startswith("usdlattice: ") for ln in r.err_lines)
     assert (tmp_path / "out" / "robot.deformed.usda").exists()
 

@@ -745,3 +745,22 @@ def test_sparse_keys_are_deformed_on_every_frame_between(tmp_path, monkeypatch):
     after = frame_penetration(Wd[:, :, 3, :3], bones, obst, r).max(axis=1)
     assert before[~keys].max() > 0.03 and before[keys].max() <= 0.0, before
     assert after.max() <= 0.01, after
+
+
+def test_an_undriven_leaf_is_not_warned_about(tmp_path, monkeypatch):
+    """The hand the sphere pushes is left out of the animation: a leaf (a DCC's end joint)
+    hangs from its turning parent, so no warning names it; the hips left out still are."""
+    clip = sb.figure(times=np.arange(12.0))
+    hand = 4
+    assert hand not in clip.parents
+    order = [j for j in range(clip.n_joints) if j != hand]
+    stage = sb.new_stage(tmp_path / "shot.usda")
+    sb.character(stage, clip, order=order)
+    sb.add_sphere(stage, "/Obstacles/S0", center=sb.hand_sphere_center(clip), radius=0.2)
+    src = sb.save(stage)
+    warnings = []
+    rep, cap = run(monkeypatch, src, tmp_path / "out", warnings)
+    motion, _, res = cap[0]
+    assert np.abs(res.Q[:, hand] - res.world[:, hand, 3, :3]).max() > 1e-3   # asked, not held
+    assert not any("not in the animation" in w for w in warnings), warnings
+    round_trip(rep, cap, src)

@@ -351,6 +351,11 @@ def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options,
     times = sd.motion.times
     P = sd.motion.positions
     sset = scene.read_sphere_set(job.stage, job.info, times, opts.obstacles, say.once)
+    hidden = [sset.names[i] for i in np.flatnonzero(sset.never_there())]
+    if hidden:
+        # a hidden proxy is no obstacle (visibility is the obstacle's on/off): say so once
+        say.once(f"{len(hidden)} sphere(s) invisible (or of radius 0) at every time are not "
+                 f"obstacles, the first {hidden[0]}; make them visible to avoid them")
     reach = broadphase.reach_for(P, sd.motion.up, settings.body_radius, settings.margin)
     # a sphere with the whole body inside it on every frame is a dome or a set's
     # enclosure: no edit a TD keeps takes a character out of it
@@ -643,7 +648,9 @@ def _undriven_moved(sd, res) -> list:
     Such joints take the Skeleton's rest transforms (UsdSkel.AnimMapper), so the pose
     refit and the leg IK keep their source local transforms (:class:`RefitPlan`,
     :func:`usdlattice.solve.ik.leg_chains`); this only finds the ones whose moved position
-    (``res.Q``) the written pose could not follow, for the warning.
+    (``res.Q``) the written pose could not follow, for the warning. A leaf (a DCC's end
+    joint) is left out: it hangs from its parent as the parent turns, and has nothing below
+    it to bend.
 
     Returns
     -------
@@ -652,6 +659,8 @@ def _undriven_moved(sd, res) -> list:
     a2s = sd.anim.anim_to_skel
     driven = np.zeros(sd.motion.n_joints, bool)
     driven[a2s[a2s >= 0]] = True
+    par = np.asarray(sd.motion.parents)
+    driven[np.setdiff1d(np.arange(len(par)), par[par >= 0])] = True   # leaves
     if driven.all():
         return []
     from usdlattice.solve.body import joint_classes

@@ -58,6 +58,13 @@ class SphereSet:
     moving_centers: np.ndarray
     moving_radii: np.ndarray
 
+    def never_there(self) -> np.ndarray:
+        """Spheres of radius 0 (invisible) at every frame, ``(S,)`` bool."""
+        out = self.still & ~(self.still_radii > 0)
+        if self.moving_index.size:
+            out[self.moving_index] = ~np.any(self.moving_radii > 0, axis=0)
+        return out
+
     @property
     def n_spheres(self) -> int:
         return len(self.names)

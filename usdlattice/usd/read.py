@@ -692,6 +692,10 @@ def _check_pose(world, skel_world, joints, spath, t, mpu):
 
 
 _IDENT = {3: np.zeros(3), 4: np.array([1.0, 0, 0, 0])}
+#: The USD value type of a Vt array class (for the messages).
+_VT_TYPES = {"Vec3fArray": "float3[]", "Vec3dArray": "double3[]", "Vec3hArray": "half3[]",
+             "QuatfArray": "quatf[]", "QuatdArray": "quatd[]", "QuathArray": "quath[]",
+             "NoneType": "no value"}
 
 
 def _check_anim_values(anim_query, tc, t, q, s, apath, time, type_names=None):
@@ -707,9 +711,20 @@ def _check_anim_values(anim_query, tc, t, q, s, apath, time, type_names=None):
 
     L = _matrices(anim_query.ComputeJointLocalTransforms(tc))
     if L.shape[0] != t.shape[0]:
+        # the values' own types (an attribute's declared type is the schema's, whatever
+        # was authored)
+        prim = anim_query.GetPrim()
+        want = {"translations": "float3[]", "rotations": "quatf[]", "scales": "half3[]"}
+        bad = []
+        for n, w in want.items():
+            v = prim.GetAttribute(n).Get(tc)
+            got = _VT_TYPES.get(type(v).__name__, type(v).__name__)
+            if got != w:
+                bad.append(f"{n} {got}")
         raise AnimationError(f"{apath}: UsdSkel cannot compute the animation at time {time:g} "
-                             "(translations float3[], rotations quatf[], scales half3[] "
-                             "expected); fix the attribute types")
+                             f"({', '.join(bad) or 'its values'} where UsdSkel reads "
+                             "translations float3[], rotations quatf[], scales half3[]); fix "
+                             "the attribute types")
     worst = anim_mismatch(compose(t, q, s), L, t, s, type_names)
     if worst.within_precision:
         return None
