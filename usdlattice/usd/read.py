@@ -564,7 +564,9 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None,
     anim_query = cache.GetAnimQuery(anim)
     times = [float(t) for t in anim_query.GetJointTransformTimeSamples()]
     if not times:
-        raise AnimationError(f"{apath}: the SkelAnimation has no time samples; nothing to deform")
+        raise AnimationError(f"{apath}: the SkelAnimation has no time samples (a static pose: "
+                             "its values are defaults); key it over the shot's frames to "
+                             "deform it")
     keys = np.array(sorted(set(times)), dtype=np.float64)
     fps = info.fps if np.isfinite(info.fps) and info.fps > 0 else info.tcps
     # keys farther apart than a frame: the frames between them are drawn (UsdSkel
