@@ -27,7 +27,6 @@ CASES = [
     ("motions/bandai_kick_spin.usda", "bandai_kick_spin_chest@226_d4_sweep"),
     ("motions/bandai_kick_spin.usda", "bandai_kick_spin_hand_r@280_d8_still"),
     ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@197_d8_still"),
-    ("motions/bandai_punch_left.usda", "bandai_punch_left_knee@138_d9_sweep"),
     ("motions/bandai_walk.usda", "bandai_walk_head@119_d6_sweep"),
     ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@174_d9_still"),
     ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@300_d10_sweep"),
@@ -608,14 +607,17 @@ def test_a_plant_moved_whole_over_frames_far_from_the_obstacles_is_said(tmp_path
 
 
 def test_a_joint_out_of_its_range_of_motion_is_said(tmp_path):
-    """Seed 14's punch with a sphere sweeping past its left knee meets every bound, but the
-    leg IK leaves its planted right foot turned beyond the clip's range of motion (+30
-    degrees) under a turned pelvis: the note names the joint with the report's excess
-    (within 0.05 degree) and the leg IK."""
-    sk, row = _case(tmp_path, "motions/bandai_punch_left.usda",
-                    "bandai_punch_left_knee@138_d9_sweep")
+    """Seed 3's Bandai walk with a sphere sweeping past its hand meets every bound, but the
+    leg IK, holding the planted feet under a pelvis that turned, leaves a hip beyond the
+    clip's range of motion (+30 degrees) by more than 5 degrees, under the guard's
+    ``ROM_GUARD_DEG`` (10): the note names the joint with the report's excess (within
+    0.05 degree) and the leg IK."""
+    sk, row = _case(tmp_path, "motions/bandai_walk.usda", "bandai_walk_hand@143_d7_sweep",
+                    seed=3)
     by = sk["metrics"]["plausibility"]["rom_excess_deg"]["by_joint"]
-    assert row["rom_deg"] > 5.0, row
+    assert 5.0 < row["rom_deg"] <= K.ROM_GUARD_DEG, row
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
     notes = [n for n in sk["notes"] if n.startswith("the range of motion is left")]
     assert len(notes) == 1, sk["notes"]
     named = notes[0].split("is left: ")[1].split(" degrees beyond")[0].split(", ")
@@ -623,6 +625,28 @@ def test_a_joint_out_of_its_range_of_motion_is_said(tmp_path):
     worst = max(by, key=by.get)
     assert worst in said and abs(said[worst] - by[worst]) <= 0.05, (said, by)
     assert "leg IK" in notes[0]
+
+
+def test_a_joint_far_out_of_its_range_of_motion_is_taken_back(tmp_path, monkeypatch):
+    """Seed 14's punch with a sphere sweeping past its left knee: the leg IK holds the
+    planted right foot under a knee pushed 23 cm aside, and the foot leaves the clip's
+    range of motion (+30 degrees) by over 40 degrees (42.5), with every bound met. Beyond
+    ``ROM_GUARD_DEG`` that is a broken pose: the guard takes the joint back toward the
+    source (``guard.ROM_GUARD``), and the result is cleared with every joint within
+    ``ROM_GUARD_DEG`` of that range and none of the defects never allowed (the case then
+    steps aside, its idle displacement over 5 mm)."""
+    import usdlattice.solve.guard as G
+
+    name = "bandai_punch_left_knee@138_d9_sweep"
+    sk, row = _case(tmp_path / "on", "motions/bandai_punch_left.usda", name)
+    assert row["rom_deg"] <= K.ROM_GUARD_DEG and row["pen_after_cm"] <= 1.0, row
+    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    assert not never, never
+    monkeypatch.setattr(G, "ROM_GUARD", False)
+    sk0, row0 = _case(tmp_path / "off", "motions/bandai_punch_left.usda", name)
+    assert row0["rom_deg"] > 40.0, row0
+    by = sk0["metrics"]["plausibility"]["rom_excess_deg"]["by_joint"]
+    assert max(by, key=by.get) == "Foot_R", by
 
 
 def test_a_result_busier_than_its_performer_says_so(tmp_path):

@@ -229,17 +229,25 @@ def test_round_trip_generated(tmp_path, monkeypatch, case):
     np.testing.assert_allclose(bl1, bl0, atol=1e-6)
 
 
-def test_undriven_root_joint_keeps_its_rest_transform(tmp_path, monkeypatch):
-    """A joint the animation does not hold cannot be moved by an override: the refit keeps
-    it at rest (no post-pass), so the solver's result is the file's."""
+def _run_without(tmp_path, monkeypatch, joint):
+    """The figure with ``joint`` left out of its animation and a sphere at its hand's
+    path, through ``run``: (rep, cap, src, warnings)."""
     clip = sb.figure(times=np.arange(12.0))
-    order = list(range(1, clip.n_joints))  # no hips: the root takes its rest transform
+    order = [j for j in range(clip.n_joints) if j != joint]
     stage = sb.new_stage(tmp_path / "shot.usda")
     sb.character(stage, clip, order=order)
     sb.add_sphere(stage, "/Obstacles/S0", center=sb.hand_sphere_center(clip), radius=0.2)
     src = sb.save(stage)
     warnings = []
     rep, cap = run(monkeypatch, src, tmp_path / "out", warnings)
+    return rep, cap, src, warnings
+
+
+def test_undriven_root_joint_keeps_its_rest_transform(tmp_path, monkeypatch):
+    """A joint the animation does not hold cannot be moved by an override: the refit keeps
+    it at rest (no post-pass), so the solver's result is the file's."""
+    # no hips: the root takes its rest transform
+    rep, cap, src, warnings = _run_without(tmp_path, monkeypatch, 0)
     motion, _, res = cap[0]
     np.testing.assert_allclose(res.world[:, 0], motion.world[:, 0], atol=1e-12)
     assert any("hips" in w and "not in the animation" in w for w in warnings), warnings
@@ -750,16 +758,9 @@ def test_sparse_keys_are_deformed_on_every_frame_between(tmp_path, monkeypatch):
 def test_an_undriven_leaf_is_not_warned_about(tmp_path, monkeypatch):
     """The hand the sphere pushes is left out of the animation: a leaf (a DCC's end joint)
     hangs from its turning parent, so no warning names it; the hips left out still are."""
-    clip = sb.figure(times=np.arange(12.0))
     hand = 4
-    assert hand not in clip.parents
-    order = [j for j in range(clip.n_joints) if j != hand]
-    stage = sb.new_stage(tmp_path / "shot.usda")
-    sb.character(stage, clip, order=order)
-    sb.add_sphere(stage, "/Obstacles/S0", center=sb.hand_sphere_center(clip), radius=0.2)
-    src = sb.save(stage)
-    warnings = []
-    rep, cap = run(monkeypatch, src, tmp_path / "out", warnings)
+    assert hand not in sb.figure().parents
+    rep, cap, src, warnings = _run_without(tmp_path, monkeypatch, hand)
     motion, _, res = cap[0]
     assert np.abs(res.Q[:, hand] - res.world[:, hand, 3, :3]).max() > 1e-3   # asked, not held
     assert not any("not in the animation" in w for w in warnings), warnings

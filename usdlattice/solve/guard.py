@@ -3,12 +3,13 @@
 The last stage of the default method. Where the result still bends a knee or elbow the
 other way than its source (:meth:`usdlattice.solve.limits.Limits.reversed_hinges`),
 turns a joint about its own bone by more than ``TWIST_LIMIT_DEG`` from the source
-(:meth:`~usdlattice.solve.limits.Limits.twist_change`), or pops (a one-frame joint
+(:meth:`~usdlattice.solve.limits.Limits.twist_change`), leaves the clip's widened range
+of motion by more than ``ROM_GUARD_DEG`` (``ROM_GUARD``), or pops (a one-frame joint
 acceleration above ``GUARD_POP_RATIO`` times the source's largest), its change from the
 source is scaled back toward the source:
 
-- joint by joint for hinges and twist: a joint's own bend and twist depend on its own
-  local rotation only, so scaling that joint's local offset
+- joint by joint for hinges, twist and range: a joint's own bend, twist and range depend
+  on its own local rotation only, so scaling that joint's local offset
   (:mod:`usdlattice.solve.offsets`) removes them without touching the rest;
 - the whole pose for a pop.
 
@@ -72,16 +73,17 @@ class Held:
 #: ``ROM_GUARD_DEG`` is a joint defect too: the leg IK, holding a planted foot under a body
 #: that moved, can take a hip or an ankle there after the limits' last clamp (up to that,
 #: the result keeps it, and its notes say so beyond ``ROM_NOTE_DEG``).
-ROM_GUARD = False
+ROM_GUARD = True
 
 
 def _joint_defects(W, lim, skel_world, parents, twist_limit):
     """Per frame and joint: a reversed hinge, a twist beyond the limit or (``ROM_GUARD``)
-    a rotation beyond the widened range of motion; the reversed hinges alone; the
-    rotations beyond the range alone; each ``(F,J)`` bool."""
+    a rotation beyond the widened range of motion; and each of the three alone (reversed
+    hinges, twists, rotations beyond the range); each ``(F,J)`` bool."""
     L, R = local_rotations(W, skel_world, parents)
     q = matrix_to_quat(R)
-    bad = lim.twist_change(q) > twist_limit
+    tw = lim.twist_change(q) > twist_limit
+    bad = tw.copy()
     rom = np.zeros_like(bad)
     if ROM_GUARD:
         rom = (lim.rom_excess(q) > np.radians(K.ROM_GUARD_DEG)) & lim.limited[None]
@@ -90,7 +92,7 @@ def _joint_defects(W, lim, skel_world, parents, twist_limit):
     if lim.hinges.size:
         rev[:, lim.hinges] = lim.reversed_hinges(L, R)
         bad |= rev
-    return bad, rev, rom
+    return bad, rev, tw, rom
 
 
 def _accel(P, secs):
@@ -262,16 +264,16 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     v_ref = float(_speed(Pb, secs).max()) if SPEED_GUARD else 0.0
 
     def defects(X):
-        jd, rev, rom = _joint_defects(X, limits, skel_world, parents, tl)
+        jd, rev, tw, rom = _joint_defects(X, limits, skel_world, parents, tl)
         pop = _accel(X[:, body, 3, :3], secs) > pop_ratio * a_ref   # (F,Jb)
         if v_ref > 0:
             # a joint faster than speed_ratio of the performer's fastest: as a pop
             pop |= _speed(X[:, body, 3, :3], secs) > speed_ratio * v_ref
-        return jd, pop, rev, rom
+        return jd, pop, rev, tw, rom
 
-    jd, pop, hin, rom = defects(W)
+    jd, pop, hin, tw, rom = defects(W)
     held.hinge = int(hin.any(axis=1).sum())
-    held.twist = int((jd & ~hin & ~rom).any(axis=1).sum())
+    held.twist = int((tw & ~hin).any(axis=1).sum())
     held.rom = int(rom.any(axis=1).sum())
     held.pop = int(pop.any(axis=1).sum())
     if not jd.any() and not pop.any():
@@ -352,7 +354,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
             rot[:, j] *= (1.0 - R[:, j])[:, None]
             trans[:, j] *= (1.0 - R[:, j])[:, None]
         out = apply_offsets(B, rot, trans, parents, skel_world)
-        jd, pop, _, _ = defects(out)
+        jd, pop, _, _, _ = defects(out)
     moved = np.any(rot != rot0, axis=-1) | np.any(trans != trans0, axis=-1)
     held.frames = moved.any(axis=1)
     held.joints = {int(j): int(moved[:, j].sum()) for j in range(J) if moved[:, j].any()}
