@@ -402,6 +402,10 @@ def test_the_hips_stay_up_and_the_body_bends_above_them(tmp_path, monkeypatch):
     monkeypatch.setattr(D, "HIPS_CAP", False)
     # on the deformation as it stands (since PLANT_MINIMAX, uncapped, the path detour wins)
     monkeypatch.setattr(D, "PATH_DETOUR", False)
+    # (and the guard's range of motion off: the folded legs' hips go beyond it, and it
+    # takes them back part of the way, 10.7 cm)
+    import usdlattice.solve.guard as G
+    monkeypatch.setattr(G, "ROM_GUARD", False)
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert row["hips_drop_cm"] > 12.0, row["hips_drop_cm"]
@@ -454,6 +458,8 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     monkeypatch.setattr(D, "BIG_SLIDE_FAULTS", False)
     monkeypatch.setattr(D, "DETOUR_CLEARS", False)
     monkeypatch.setattr(D, "LOCK_PLANTS", False)     # which holds that slide (0.5 cm)
+    import usdlattice.solve.guard as G
+    monkeypatch.setattr(G, "ROM_GUARD", False)       # which takes back the hips it moves
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert any(n.startswith("the path bends around") for n in sk["notes"])
@@ -574,10 +580,12 @@ def test_a_foot_the_guard_left_sliding_is_held_and_the_case_meets_every_bound(tm
     plant lock (methods/default.py LOCK_PLANTS) holds it; without it the case misses its
     slide bound. (With the limits once more after the low-pass of pops, DEPOP_LIMIT, the
     same case takes its path detour and has no slide to hold, idle 8.5 mm: the lock is
-    shown on the pose as it was, DEPOP_LIMIT off.)"""
+    shown on the pose as it was, DEPOP_LIMIT and guard.ROM_GUARD off.)"""
     from usdlattice.methods import default as D
+    import usdlattice.solve.guard as G
 
     monkeypatch.setattr(D, "DEPOP_LIMIT", False)
+    monkeypatch.setattr(G, "ROM_GUARD", False)     # the pose as it was, too
     name = "bandai_walk_head@83_d10_still"
     sk, row = _case(tmp_path / "on", "motions/bandai_walk.usda", name, seed=21)
     failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
@@ -681,5 +689,7 @@ def test_the_low_pass_of_pops_leaves_no_joint_out_of_range(tmp_path, monkeypatch
     assert not failed, failed
     assert row["rom_deg"] <= K.ROM_NOTE_DEG, row["rom_deg"]
     monkeypatch.setattr(D, "DEPOP_LIMIT", False)
+    import usdlattice.solve.guard as G
+    monkeypatch.setattr(G, "ROM_GUARD", False)     # which takes back what is over 10 degrees
     _, off = _case(tmp_path / "off", "motions/bandai_punch_left.usda", name, seed=3)
     assert off["rom_deg"] > 5.0, off["rom_deg"]
