@@ -665,3 +665,21 @@ def test_every_apply_option_is_a_batch_option_or_named_as_not_one():
     assert set(REQUEST_FIELDS) | {"render", "quiet", "debug", "out", "jobs", "report",
                                   "force"} <= batch_dests
     assert "movie" not in batch_dests
+
+
+@requires_shared()
+def test_the_batch_line_gives_the_skin_where_meshes_are_bound(tmp_path, capsys):
+    """CesiumMan's body is its skinned mesh: the batch's line gives the skin's depth, as
+    apply's does (it gave the capsules', 7.9 -> 2.9 cm, where the skin was cleared)."""
+    shot = SHOTS / "cesiumman_arm_sphere.usda"
+    r = run_cli(capsys, ["batch", shot, "--out", tmp_path / "out", "--jobs", "1",
+                         "--report", tmp_path / "r.json"])
+    assert r.code == 0, r.err
+    sk = json.loads((tmp_path / "r.json").read_text())["shots"][0]["report"]["skeletons"][0]
+    assert sk["body"]["kind"] == "skin"
+    skin = sk["metrics"]["skin_penetration_m"]
+    assert skin["before"]["max"] != sk["penetration_m"]["before"]["max"]
+    line = [ln for ln in r.err_lines if ln.startswith("usdlattice: ok ")]
+    assert len(line) == 1, r.err
+    assert (f"penetration max {skin['before']['max'] * 100:.1f} -> "
+            f"{skin['after']['max'] * 100:.1f} cm") in line[0], line[0]

@@ -901,3 +901,36 @@ def test_a_skeleton_with_no_bone(capfd, tmp_path, layout):
     _fails(capfd, _apply(shot, out), r"/Character/Skel: no bone to build the body from", d)
     assert not out.exists()
     _fails(capfd, ["evaluate", str(shot), str(shot)], r"no bone to build the body from", d)
+
+
+def test_evaluate_a_result_of_another_skeleton(capfd, tmp_path):
+    """``evaluate`` of a stage whose skeleton has the source's path but other joints (the
+    walk sample's 21 against the stick figure's 7): one line, where it stopped on an
+    internal error (an index or a broadcast out of bounds)."""
+    d = tmp_path / "src"
+    d.mkdir()
+    fig = write_stage(d / "char.usda", stick_figure(), spheres=[default_sphere(stick_figure())])
+    walk = REPO / "samples" / "walk_still_sphere.usda"
+    for a, b in ((fig, walk), (walk, fig)):
+        _fails(capfd, ["evaluate", str(a), str(b)],
+               r"/Character/Skel has other joints than the source's \(\d+ against \d+\)", d)
+
+
+def test_render_and_movie_names_are_checked_before_anything_is_written(capfd, tmp_path):
+    """``render --out`` a folder or a .jpg, a ``--frame`` outside the clip, ``apply
+    --movie m.avi``: one line each and nothing written. (``render`` wrote FOLDER.png and
+    said it wrote FOLDER, a .jpg stopped on an internal error, an outside frame drew the
+    nearest, and apply refused the movie only after its three layers were written.)"""
+    d = tmp_path / "src"
+    d.mkdir()
+    ch = stick_figure()
+    shot = write_stage(d / "char.usda", ch, spheres=[default_sphere(ch)])
+    out = tmp_path / "out"
+    out.mkdir()
+    _fails(capfd, ["render", str(shot), "--out", str(out)], r"is a folder", d, out)
+    _fails(capfd, ["render", str(shot), "--out", str(out / "s.jpg")], r"is a PNG", d, out)
+    _fails(capfd, ["render", str(shot), "--out", str(out / "s.png"), "--frame", "9999"],
+           r"--frame 9999: outside the clip's times 0-5", d, out)
+    _fails(capfd, _apply(shot, out, "--movie", str(out / "m.avi")),
+           r"cannot write a movie as m\.avi: use \.gif or \.mp4", d, out)
+    assert list(out.iterdir()) == []

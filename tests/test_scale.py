@@ -203,3 +203,27 @@ def test_default_scale_band():
         assert default_scale(P, parents) == 1.0, shot
     P, parents, _ = read_world(SHOTS / "walk_still_sphere.usda")
     assert default_scale(0.07 * P, parents) == pytest.approx(0.07 * 1.357 / 1.5, rel=0.01)
+
+
+def test_a_toy_cesiumman_counts_its_skin_frames_as_at_full_size(tmp_path, capsys):
+    """The skin's frames over the depth that counts follow the character's size, as the
+    capsules' do: CesiumMan at x0.07 (its skin the body) counts as many as at full size
+    (it counted none: a fixed 5 mm is a third of a toy's body radius)."""
+    from usdlattice.cli import main
+
+    shot = "cesiumman_arm_sphere.usda"
+    d = tmp_path / "ref"
+    d.mkdir()
+    rep = d / "report.json"
+    assert main(["apply", str(SHOTS / shot), "--out", str(d), "--report", str(rep),
+                 "--quiet"]) == 0
+    ref = json.loads(rep.read_text())["skeletons"][0]["metrics"]["skin_penetration_m"]
+    stage, _ = _mpu_stage(tmp_path, shot, 0.07)
+    (tmp_path / "toy").mkdir()
+    trep = tmp_path / "toy" / "report.json"
+    assert main(["apply", str(stage), "--out", str(tmp_path / "toy"), "--report", str(trep),
+                 "--quiet"]) == 0
+    toy = json.loads(trep.read_text())["skeletons"][0]["metrics"]["skin_penetration_m"]
+    assert ref["before"]["frames"] >= 10
+    assert toy["before"]["frames"] == ref["before"]["frames"], (toy, ref)
+    assert toy["before"]["max"] / 0.07 == pytest.approx(ref["before"]["max"], rel=1e-3)

@@ -232,3 +232,55 @@ def test_mesh_faces_read_as_triangles():
     assert sk.faces.min() >= 0 and sk.faces.max() == sk.n_points - 1
     # no degenerate triangle
     assert all(len(set(f)) == 3 for f in sk.faces.tolist())
+
+
+@requires_shared()
+@pytest.mark.parametrize("what", ["blend shapes", "animated points"])
+def test_what_the_skin_leaves_out_is_said(tmp_path, what):
+    """CesiumMan's mesh swollen by 6 cm, by a blend shape at weight 1 or by time samples of
+    its points: the skin (skinned from the points at the first time, without blend shapes)
+    is measured clear where UsdSkel draws it up to 4 cm deep. The report's notes and
+    ``evaluate``'s warnings say what is left out and by how much (6.0 cm); before, only a
+    read warning named the blend shapes and nothing the animated points."""
+    import json
+
+    from pxr import Usd, UsdGeom, UsdSkel, Vt
+    from usdlattice.cli import main
+    from usdlattice.qa.evaluate import evaluate_stages
+
+    root = "/CesiumMan/Geom/Z_UP/Armature/Skeleton_torso_joint_1_3"
+    mesh_path, anim_path = root + "/Cesium_Man_2", "/CesiumMan/Animations/skelAnim_0"
+    shot = tmp_path / "swollen.usda"
+    st = Usd.Stage.CreateNew(str(shot))
+    st.GetRootLayer().subLayerPaths.append(str(SHOTS / "cesiumman_arm_sphere.usda"))
+    UsdGeom.SetStageMetersPerUnit(st, 1.0)       # the shot's own metadata
+    UsdGeom.SetStageUpAxis(st, UsdGeom.Tokens.y)
+    st.SetTimeCodesPerSecond(24.0)
+    st.SetStartTimeCode(1.0)
+    st.SetEndTimeCode(48.0)
+    mesh = UsdGeom.Mesh(st.GetPrimAtPath(mesh_path))
+    pts = np.array(mesh.GetPointsAttr().Get(), dtype=np.float64)
+    out_dir = pts - pts.mean(axis=0)
+    out_dir /= np.linalg.norm(out_dir, axis=1, keepdims=True)
+    if what == "blend shapes":
+        bs = UsdSkel.BlendShape.Define(st, mesh_path + "/Fat")
+        bs.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy((0.06 * out_dir).astype(np.float32)))
+        bs.CreatePointIndicesAttr(Vt.IntArray(list(range(len(pts)))))
+        b = UsdSkel.BindingAPI(mesh.GetPrim())
+        b.CreateBlendShapesAttr(Vt.TokenArray(["fat"]))
+        b.CreateBlendShapeTargetsRel().SetTargets([bs.GetPath()])
+        an = UsdSkel.Animation(st.GetPrimAtPath(anim_path))
+        an.CreateBlendShapesAttr(Vt.TokenArray(["fat"]))
+        an.CreateBlendShapeWeightsAttr(Vt.FloatArray([1.0]))
+    else:
+        for t in range(1, 49):
+            mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(
+                (pts + 0.06 * (t - 1) / 47 * out_dir).astype(np.float32)), Usd.TimeCode(t))
+    st.GetRootLayer().Save()
+    out, rep = tmp_path / "out", tmp_path / "r.json"
+    assert main(["apply", str(shot), "--out", str(out), "--report", str(rep), "--quiet"]) == 0
+    notes = [n for n in json.loads(rep.read_text())["skeletons"][0]["notes"]
+             if n.startswith(mesh_path) and what in n]
+    assert len(notes) == 1 and "up to 6.0 cm" in notes[0], notes
+    ev = evaluate_stages(str(shot), str(out / "swollen.deformed.usda"))
+    assert [w for w in ev["warnings"] if what in w and "up to 6.0 cm" in w], ev["warnings"]

@@ -332,6 +332,10 @@ def _open_and_check(opts: Options, say: _Say) -> _Job:
     write.check_overwrite(paths.all(), opts.force)
     if opts.report:
         _check_report_path(opts.report, sources)
+    if opts.movie and os.path.splitext(opts.movie)[1].lower() not in (".gif", ".mp4"):
+        # (render.movie refuses it too, but only after the layers are written)
+        raise OutputError(f"cannot write a movie as {os.path.basename(opts.movie)}: use .gif "
+                          "or .mp4")
     selected = read.select_skeletons(stage, stage_path, opts.skeletons,
                                      exclude=opts.obstacle_skeletons or ())
     return _Job(stage=stage, info=info, path=stage_path, out_dir=out_dir, paths=paths,
@@ -439,6 +443,10 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
             say.warn(f"{sd.motion.skeleton}: bone {sd.motion.joints[p].split('/')[-1]} -> "
                      f"{sd.motion.joints[c].split('/')[-1]} changes length "
                      f"({lo:.3f}-{hi:.3f} m); left out of the body")
+    if skin is not None:
+        from usdlattice.usd.skin import unmodeled_notes
+
+        res.notes = list(res.notes) + unmodeled_notes(skin, settings.margin)
     for note in res.notes:
         say.warn(f"{sd.motion.skeleton}: {note}")
     ts.update(res.timings)
@@ -454,9 +462,12 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
 
         t0 = time.perf_counter()
         fitted = res.body if res.body is not None else fit_skin(skin, sd.motion.world, res.bones)
+        from usdlattice.qa.metrics import frame_eps
+
         metrics["skin_penetration_m"] = skin_penetration(   # the method measured the source
             fitted, sd.motion.world, res.world, obst,
-            before=res.pen_before if res.body is not None else None)
+            before=res.pen_before if res.body is not None else None,
+            eps=frame_eps(sd.motion.positions, res.in_body, sd.motion.up, res.ground))
         ts["skin_metrics"] = time.perf_counter() - t0
         if res.body is not None:
             body_rep = res.body.report(sd.motion.joints)
@@ -628,6 +639,13 @@ def _check_report_path(path, sources):
     if not os.access(parent, os.W_OK | os.X_OK):
         raise OutputError(f"--report {path}: the folder {parent} is not writable; choose another "
                           "path")
+    if os.path.isfile(path):
+        try:    # opened for appending, not written: an immutable or read-only file fails
+            with open(path, "a"):
+                pass
+        except OSError as exc:
+            raise OutputError(f"--report {path}: cannot write it ({exc.strerror}); choose "
+                              "another path") from None
 
 
 def _enclosing_package(folder):

@@ -279,8 +279,13 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_render(args) -> int:
+    from usdlattice.errors import OutputError
     from usdlattice.qa.evaluate import render_stage
 
+    if os.path.isdir(args.out):
+        raise OutputError(f"--out {args.out}: is a folder; give a file name such as sheet.png")
+    if os.path.splitext(args.out)[1].lower() != ".png":
+        raise OutputError(f"--out {args.out}: the contact sheet is a PNG; name it FILE.png")
     render_stage(args.stage, args.out, args.frames, args.skeleton, args.body_radius)
     sys.stdout.write(f"wrote {args.out}\n")
     return 0

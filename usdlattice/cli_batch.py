@@ -111,7 +111,11 @@ def _detail(e) -> str:
     parts = []
     rep = e.get("report") or {}
     for sk in rep.get("skeletons", []):
-        b, a = sk["penetration_m"]["before"], sk["penetration_m"]["after"]
+        # the body's own measure, as apply's line gives it: the skin where meshes are bound
+        pen = sk["penetration_m"]
+        if (sk.get("body") or {}).get("kind") == "skin":
+            pen = sk.get("metrics", {}).get("skin_penetration_m", pen)
+        b, a = pen["before"], pen["after"]
         parts.append(f"{sk['skeleton']}: penetration max {b['max'] * 100:.1f} -> "
                      f"{a['max'] * 100:.1f} cm")
     where = f"{e['wall_s']:.2f} s on {e['worker']}" if e.get("wall_s") is not None else ""

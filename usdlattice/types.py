@@ -217,6 +217,9 @@ class Skin:
     faces : (T,3) int
         Triangles of the meshes (their faces fanned), indexing ``points``; only for
         drawing (points of prims without faces are in no triangle).
+    unmodeled : list of (str, str, float)
+        What the skin leaves out that moves its points as UsdSkel draws them: (mesh,
+        ``"blend shapes"`` or ``"animated points"``, the largest move of a point, m).
     """
 
     points: np.ndarray
@@ -227,6 +230,7 @@ class Skin:
     counts: np.ndarray
     methods: list
     faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    unmodeled: list = field(default_factory=list)
 
     @property
     def n_points(self) -> int:

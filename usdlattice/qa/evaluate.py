@@ -13,8 +13,8 @@ import numpy as np
 
 from usdlattice.solve.body import body_points, joint_classes, require_body, rigid_bones
 from usdlattice.errors import SkeletonError
-from usdlattice.constants import BODY_RADIUS, ROM_MARGIN_DEG
-from .metrics import evaluate
+from usdlattice.constants import BODY_RADIUS, MARGIN, ROM_MARGIN_DEG
+from .metrics import evaluate, frame_eps
 from .plausibility import plausibility
 
 
@@ -62,6 +62,12 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         from usdlattice.solve import broadphase
 
         rd = read.read_skeleton(r_stage, r_info, r_skel, r_anim).motion
+        if list(rd.joints) != list(sd.motion.joints):
+            order = ", in another order" if sorted(rd.joints) == sorted(sd.motion.joints) else ""
+            raise SkeletonError(
+                f"{result}: its {path} has other joints than the source's ({rd.n_joints} "
+                f"against {sd.motion.n_joints}{order}); evaluate a result against the stage "
+                "it was made from")
         rec = applied_settings(r_stage, path)   # what apply recorded, where it made the result
         radius = _radius_for(sd.motion, body_radius, rec)
         if out["body_radius_m"] is None:
@@ -92,7 +98,11 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
                                          ground, sd.motion.joints,
                                          _recorded(rec, "rom_margin_deg", rom_margin,
                                                    ROM_MARGIN_DEG))
-        _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit)
+        # (what the skin leaves out that moves its points more than apply's default margin)
+        for note in _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit,
+                                  frame_eps(P, in_body, sd.motion.up, ground),
+                                  radius * (MARGIN / BODY_RADIUS)):
+            out["warnings"].append(f"{path}: {note}")
         m.update({"skeleton": path, "frames": sd.motion.n_frames, "body_radius_m": radius})
         out["skeletons"].append(m)
     if out["body_radius_m"] is None:
@@ -100,16 +110,22 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
     return out
 
 
-def _measure_skin(m, skel_prim, sd, res_W, bones, obst, meters_per_unit):
+def _measure_skin(m, skel_prim, sd, res_W, bones, obst, meters_per_unit, eps, margin):
     """``m["skin_penetration_m"]``: the result's bound meshes (skinned with the source's and
-    the result's joints) against the obstacles, when meshes are bound."""
+    the result's joints) against the obstacles, when meshes are bound; returns the lines
+    of what the skin leaves out that moves its points more than ``margin`` (m)."""
     from usdlattice.solve.skin import fit_skin, skin_penetration
     from usdlattice.usd.skin import read_skin
 
     skin = read_skin(skel_prim, sd.motion.joints, meters_per_unit)
     if skin is not None:
+        from usdlattice.usd.skin import unmodeled_notes
+
+        notes = unmodeled_notes(skin, margin)
         body = fit_skin(skin, sd.motion.world, bones)
-        m["skin_penetration_m"] = skin_penetration(body, sd.motion.world, res_W, obst)
+        m["skin_penetration_m"] = skin_penetration(body, sd.motion.world, res_W, obst, eps=eps)
+        return notes
+    return []
 
 
 def _skin_of(skel_prim, sd, meters_per_unit):

@@ -152,9 +152,17 @@ def key_frames(qa) -> list:
 
 
 def frames_from_times(qa, frames) -> list:
+    """The frames nearest the time codes ``frames``; a time outside the clip (by more
+    than one frame) is refused (:class:`usdlattice.errors.SettingsError`)."""
+    from usdlattice.errors import SettingsError
+
     times = np.asarray(qa.times, dtype=float)
+    step = float(np.median(np.diff(times))) if times.size > 1 else 1.0
     out = []
     for t in frames:
+        if not (times[0] - step <= float(t) <= times[-1] + step):
+            raise SettingsError(f"--frame {float(t):g}: outside the clip's times "
+                                f"{times[0]:g}-{times[-1]:g}")
         f = int(np.argmin(np.abs(times - float(t))))
         if f not in [o[0] for o in out]:
             out.append((f, ""))

@@ -14,6 +14,21 @@ from usdlattice.solve.measure import (acceleration_ratio, distance_to_obstacles,
                                       mean_acceleration, plant_slide)
 
 
+def _size_scale(src_P, in_body, up, ground) -> float:
+    """:func:`usdlattice.solve.feet.length_scale` of the body joints ``src_P[:, in_body]``
+    (``(F,J,3)``) above ``ground`` (a height or a ground mesh); 1 for an empty clip."""
+    if not src_P.shape[0]:
+        return 1.0
+    base = float(ground.height(src_P.reshape(-1, 3)).min()) if hasattr(ground, "height") else ground
+    return length_scale(src_P[:, np.asarray(in_body, bool)], up, base)
+
+
+def frame_eps(src_P, in_body, up, ground) -> float:
+    """The depth (m) beyond which a frame counts as penetrating: ``PEN_FRAME_EPS`` for the
+    character's size (as :func:`evaluate` counts the capsules' frames)."""
+    return K.PEN_FRAME_EPS * _size_scale(src_P, in_body, up, ground)
+
+
 def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcps,
              in_body=None) -> dict:
     """All metrics of a result against its source.
@@ -44,8 +59,7 @@ def evaluate(src_P, res_P, bones, obstacles, body_radius, up, ground, times, tcp
     """
     F, J = src_P.shape[:2]
     in_body = np.ones(J, bool) if in_body is None else in_body
-    base = float(ground.height(src_P.reshape(-1, 3)).min()) if hasattr(ground, "height") else ground
-    scale = length_scale(src_P[:, in_body], up, base) if F else 1.0
+    scale = _size_scale(src_P, in_body, up, ground)
     before = frame_penetration(src_P, bones, obstacles, body_radius)
     after = frame_penetration(res_P, bones, obstacles, body_radius)
     out = {"penetration_m": {"before": summarize(before, K.PEN_FRAME_EPS * scale),

@@ -463,7 +463,8 @@ def joint_reach(body: SkinBody, n_joints: int) -> np.ndarray:
 
 
 def skin_penetration(body: SkinBody, world_before: np.ndarray, world_after: np.ndarray,
-                     obstacles, before: np.ndarray | None = None) -> dict:
+                     obstacles, before: np.ndarray | None = None,
+                     eps: float = K.PEN_FRAME_EPS) -> dict:
     """The skinned mesh's penetration before and after, as in the report.
 
     Parameters
@@ -474,18 +475,21 @@ def skin_penetration(body: SkinBody, world_before: np.ndarray, world_after: np.n
     before : (F,S+C) float, optional
         ``body.frame_penetration(world_before, obstacles)`` when already known (the
         method measured it), so that it is not skinned again.
+    eps : float
+        The depth (m) beyond which a frame counts (``PEN_FRAME_EPS`` for the character's
+        size: :func:`usdlattice.qa.metrics.frame_eps`, as the capsules' count).
 
     Returns
     -------
     dict
         ``{"before": {"sum", "max", "frames"}, "after": {...}, "vertices": V}``: per frame and
         obstacle the deepest skinned point (m), summed; the deepest; frames deeper than
-        ``PEN_FRAME_EPS``.
+        ``eps``.
     """
     from .body import summarize
 
     if before is None:
         before = body.frame_penetration(world_before, obstacles)
-    return {"before": summarize(before, K.PEN_FRAME_EPS),
-            "after": summarize(body.frame_penetration(world_after, obstacles), K.PEN_FRAME_EPS),
+    return {"before": summarize(before, eps),
+            "after": summarize(body.frame_penetration(world_after, obstacles), eps),
             "vertices": body.skin.n_points}

@@ -55,6 +55,50 @@ def _rest_points(prim):
     return np.asarray(pts, dtype=np.float64).reshape(-1, 3)
 
 
+#: Samples of a mesh's animated points read to bound how far they move (evenly spaced).
+POINT_SAMPLES = 64
+
+
+def _points_motion(prim, rest) -> float:
+    """How far (stage units) a point of ``prim`` moves from ``rest`` (its points at the
+    first time) over its time samples of ``points``, at up to ``POINT_SAMPLES`` of them;
+    0 when they are not animated."""
+    from pxr import Usd, UsdGeom
+
+    attr = UsdGeom.PointBased(prim).GetPointsAttr()
+    times = attr.GetTimeSamples()
+    if len(times) < 2:
+        return 0.0
+    pick = np.unique(np.linspace(0, len(times) - 1, min(len(times), POINT_SAMPLES)).astype(int))
+    most = 0.0
+    for i in pick:
+        v = attr.Get(Usd.TimeCode(times[i]))
+        if v is None or len(v) != len(rest):
+            continue
+        d = np.asarray(v, dtype=np.float64).reshape(-1, 3) - rest
+        most = max(most, float(np.sqrt((d * d).sum(axis=1)).max()))
+    return most
+
+
+def _blend_shape_reach(prim) -> float:
+    """The largest offset (stage units) of any point in any of ``prim``'s blend shapes
+    (and their inbetweens), at weight 1."""
+    from pxr import UsdSkel
+
+    most = 0.0
+    for path in UsdSkel.BindingAPI(prim).GetBlendShapeTargetsRel().GetTargets():
+        shape = UsdSkel.BlendShape(prim.GetStage().GetPrimAtPath(path))
+        if not shape:
+            continue
+        arrays = [shape.GetOffsetsAttr().Get()]
+        arrays += [ib.GetOffsetsAttr().Get() for ib in shape.GetInbetweens()]
+        for off in arrays:
+            if off is not None and len(off):
+                o = np.asarray(off, dtype=np.float64).reshape(-1, 3)
+                most = max(most, float(np.sqrt((o * o).sum(axis=1)).max()))
+    return most
+
+
 def _triangles(prim, n_points: int) -> np.ndarray:
     """A Mesh prim's faces as triangles (each face fanned from its first vertex),
     ``(T,3) int``; none for other prims or faces that index beyond the points."""
@@ -109,6 +153,7 @@ def read_skin(skel_prim, joints: list, meters_per_unit: float, warn=None) -> Ski
     inv_bind = np.linalg.inv(bind)
     index = {str(j): i for i, j in enumerate(joints)}
     pts_all, idx_all, w_all, names, counts, methods, tris = [], [], [], [], [], [], []
+    unmodeled = []
     offset = 0
     kmax = max(int(q.GetNumInfluencesPerComponent()) for q in queries)
     for q in queries:
@@ -146,8 +191,14 @@ def read_skin(skel_prim, joints: list, meters_per_unit: float, warn=None) -> Ski
         if method != "classicLinear":
             warn(f"{prim.GetPath()}: skinning method {method} is approximated by linear blend "
                  "skinning")
+        scale = float(np.abs(np.linalg.det(gbt[:3, :3]))) ** (1.0 / 3.0) * meters_per_unit
+        # what the skin leaves out (the caller says what it may cost: unmodeled_note)
         if q.HasBlendShapes():
-            warn(f"{prim.GetPath()}: blend shapes are left out of the skin")
+            unmodeled.append((str(prim.GetPath()), "blend shapes",
+                              _blend_shape_reach(prim) * scale))
+        moves = _points_motion(prim, pts) * scale
+        if moves > 0:
+            unmodeled.append((str(prim.GetPath()), "animated points", moves))
         if k < kmax:
             ji = np.pad(ji, ((0, 0), (0, kmax - k)))
             jw = np.pad(jw, ((0, 0), (0, kmax - k)))
@@ -164,7 +215,22 @@ def read_skin(skel_prim, joints: list, meters_per_unit: float, warn=None) -> Ski
     return Skin(points=np.concatenate(pts_all), joints=np.concatenate(idx_all),
                 weights=np.concatenate(w_all), inv_bind=inv_bind, meshes=names,
                 counts=np.array(counts, dtype=np.int64), methods=methods,
-                faces=np.concatenate(tris).astype(np.int64))
+                faces=np.concatenate(tris).astype(np.int64), unmodeled=unmodeled)
+
+
+def unmodeled_notes(skin, least: float) -> list:
+    """One line per mesh whose blend shapes or animated points (left out of ``skin``:
+    it is skinned from its points at the first time) move a point by more than ``least``
+    (m): the skin UsdSkel draws may be that much deeper in the obstacles than measured."""
+    out = []
+    for mesh, what, most in (skin.unmodeled if skin is not None else []):
+        if most > least:
+            how = ("are left out of the skin" if what == "blend shapes" else
+                   "are skinned as at the first time")
+            out.append(f"{mesh}: its {what} {how} and move its points by up to "
+                       f"{most * 100:.1f} cm: the skin drawn may be that much deeper in the "
+                       "obstacles than measured")
+    return out
 
 
 def usdskel_skinned_points(stage, skel_prim, times, meters_per_unit: float) -> np.ndarray:
