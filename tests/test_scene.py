@@ -390,3 +390,53 @@ def test_the_report_holds_every_warning(tmp_path, capsys):
                if ln.startswith("usdlattice: warning: ")]
     warnings = json.loads(rep.read_text())["warnings"]
     assert warnings == printed and any("are not obstacles" in w for w in warnings), (warnings, r.err)
+
+
+def _held_ball_stage(path, enabled=True):
+    """The stick figure (``helpers.stick_figure``, 24 frames) holding a 10 cm ball rigidly
+    bound to its hand (constant joint influence, the hand's bind transform as the
+    ball's geomBindTransform), ``usdlattice:enabled`` authored when ``enabled``."""
+    from helpers import stick_figure, world_positions, write_stage
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+
+    ch = stick_figure(times=np.arange(24.0))
+    write_stage(path, ch)
+    st = Usd.Stage.Open(str(path))
+    ball = UsdGeom.Sphere.Define(st, "/Character/Ball")
+    ball.CreateRadiusAttr(0.1)
+    b = UsdSkel.BindingAPI.Apply(ball.GetPrim())
+    b.CreateSkeletonRel().SetTargets([Sdf.Path("/Character/Skel")])
+    b.CreateJointIndicesPrimvar(True, 1).Set(Vt.IntArray([4]))
+    b.CreateJointWeightsPrimvar(True, 1).Set(Vt.FloatArray([1.0]))
+    bind = UsdSkel.Skeleton(st.GetPrimAtPath("/Character/Skel")).GetBindTransformsAttr().Get()
+    b.CreateGeomBindTransformAttr(Gf.Matrix4d(bind[4]))
+    if enabled:
+        ball.GetPrim().CreateAttribute("usdlattice:enabled", Sdf.ValueTypeNames.Bool).Set(True)
+    st.GetRootLayer().Save()
+    return world_positions(ch)[:, 4]
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_a_prop_held_by_another_character_moves_with_its_hand(tmp_path, enabled):
+    """A ball rigidly skinned to a hand: for a character that is not the one holding it,
+    and asked for (``usdlattice:enabled``), it is an obstacle that moves as UsdSkel skins
+    it, with the hand; for the character holding it, or not asked for, it is part of that
+    character and not an obstacle (said in one warning). A prop another character held was
+    never an obstacle, even asked for by name."""
+    path = tmp_path / "held.usda"
+    hand = _held_ball_stage(path, enabled)
+    st = read.open_stage(str(path))
+    info = read.stage_info(st, str(path))
+    times = np.arange(24.0)
+    said = []
+    other = scene.read_sphere_set(st, info, times, warn=said.append, own=["/Other/Skel"])
+    own = scene.read_sphere_set(st, info, times, own=["/Character/Skel"])
+    assert own.n_spheres == 0
+    if not enabled:
+        assert other.n_spheres == 0 and len(said) == 1 and "usdlattice:enabled" in said[0]
+        return
+    assert other.names == ["/Character/Ball"] and not other.still[0]
+    c = other.moving_centers[:, 0]
+    assert np.abs(c - hand).max() < 1e-6, np.abs(c - hand).max()   # meters (mpu 1)
+    assert np.ptp(c, axis=0).max() > 0.1                            # and it does move
+    np.testing.assert_allclose(other.moving_radii[:, 0], 0.1, rtol=1e-6)

@@ -354,7 +354,8 @@ def _read_obstacles(job: _Job, sd, settings: Settings, eff: dict, opts: Options,
 
     times = sd.motion.times
     P = sd.motion.positions
-    sset = scene.read_sphere_set(job.stage, job.info, times, opts.obstacles, say.once)
+    sset = scene.read_sphere_set(job.stage, job.info, times, opts.obstacles, say.once,
+                                 own=[str(p.GetPath()) for p, _ in job.selected])
     hidden = [sset.names[i] for i in np.flatnonzero(sset.never_there())]
     if hidden:
         # a hidden proxy is no obstacle (visibility is the obstacle's on/off): say so once

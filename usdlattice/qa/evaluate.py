@@ -79,7 +79,8 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         res_P = res_W[:, :, 3, :3]
         P = sd.motion.positions
         # the broad phase: only spheres near the source or the result can count
-        sset = scene.read_sphere_set(s_stage, s_info, sd.motion.times, obstacles)
+        sset = scene.read_sphere_set(s_stage, s_info, sd.motion.times, obstacles,
+                                     own=[sd.motion.skeleton])
         reach = broadphase.reach_for(P, sd.motion.up, radius, 0.0)
         # (a sphere holding the whole source body on every frame is no obstacle: apply's rule)
         obst, _, enclosed = broadphase.near_obstacles(sset, [P, res_P], reach, radius,
@@ -237,7 +238,7 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     from usdlattice.solve import broadphase
 
     # the broad phase: the sheet shows the spheres near the source or the result
-    sset = scene.read_sphere_set(stage, info, sd.motion.times)
+    sset = scene.read_sphere_set(stage, info, sd.motion.times, own=[sd.motion.skeleton])
     reach = broadphase.reach_for(source_P, sd.motion.up, body_radius, 0.0)
     obst = broadphase.near_obstacles(sset, [source_P, sd.motion.positions], reach,
                                      body_radius, sd.motion.up)[0]

@@ -23,7 +23,7 @@ def read_obstacles(stage, info: StageInfo, times: np.ndarray, roots=None, warn=N
 
 
 def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=None,
-                    skip_prims=()) -> SphereSet:
+                    skip_prims=(), own=()) -> SphereSet:
     """Sphere obstacles sampled at ``times``, still ones read and stored once.
 
     Parameters
@@ -36,6 +36,11 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
         Receives one-line warnings.
     skip_prims : iterable of str
         Paths to leave out (e.g. the character's own geometry).
+    own : iterable of str
+        The Skeletons being deformed: a sphere skinned by one is part of that body, never
+        an obstacle. A sphere skinned by another Skeleton (a prop another character holds)
+        is one when asked for (under ``roots``, or ``usdlattice:enabled`` authored true),
+        and moves as UsdSkel skins it (``SkinningQuery.ComputeSkinnedTransform``).
 
     Returns
     -------
@@ -64,7 +69,7 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
                 raise ObstacleError(f"--obstacles {r}: no such prim on the stage")
     times = np.asarray(times, dtype=np.float64).reshape(-1)
     F = len(times)
-    found = _find_spheres(stage, roots, skip_prims, warn)
+    found = _find_spheres(stage, roots, skip_prims, warn, own)
     found = _expand_shapes(found, float(times[0]) if F else 0.0, mpu, warn)
     S = len(found)
     names = [sp.path for sp in found]
@@ -94,6 +99,7 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
     Vm = np.repeat(V0[mi][None], F, axis=0)
     jx, jr, jv = (np.flatnonzero(a[mi]) for a in (x_vary, r_vary, v_vary))
     xs = [found[s].prim for s in mi[jx].tolist()]
+    skins = [getattr(found[s], "skin", None) for s in mi[jx].tolist()]
     rs = [found[s].radius for s in mi[jr].tolist()]
     vs = [UsdGeom.Imageable(found[s].prim) for s in mi[jv].tolist()]
     mats, raw_r, vis = [], [], []
@@ -110,7 +116,13 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
                     mats.append(nan)
                     continue
                 try:
-                    mats.append(xc_t.GetLocalToWorldTransform(prim))
+                    sk = skins[k]
+                    if sk is not None:  # skinned: in skeleton space, then the Skeleton's world
+                        q, skel_q, skel_prim = sk
+                        m = q.ComputeSkinnedTransform(skel_q.ComputeSkinningTransforms(tc), tc)
+                        mats.append(m * xc_t.GetLocalToWorldTransform(skel_prim))
+                    else:
+                        mats.append(xc_t.GetLocalToWorldTransform(prim))
                 except Exception as exc:  # noqa: BLE001 - Tf.ErrorException
                     errs[(int(mi[jx[k]]), t)] = ("transform", exc)
                     dead[k] = True
@@ -174,7 +186,7 @@ class _Sphere:
     xformOps or visibility, or an ancestor's transform or visibility) and its padding."""
 
     __slots__ = ("prim", "path", "parent", "authored", "radius", "padding", "r_vary",
-                 "x_vary", "v_vary", "shape", "pre")
+                 "x_vary", "v_vary", "shape", "pre", "skin")
 
     def copy(self):
         c = _Sphere()
@@ -199,8 +211,9 @@ class _Parent:
         self.invisible = None  # at the first time, filled by _visible_once
 
 
-def _find_spheres(stage, roots, skip_prims, warn) -> list:
-    """Enabled, unskinned sphere prims in traversal order (:class:`_Sphere`).
+def _find_spheres(stage, roots, skip_prims, warn, own=()) -> list:
+    """Enabled sphere prims in traversal order (:class:`_Sphere`): not skinned, or skinned
+    by a Skeleton not in ``own`` and asked for (see :func:`read_sphere_set`).
 
     One ``Usd.PrimRange`` over the stage; subtrees outside every root (and not above
     one) and subtrees of ``skip_prims`` are pruned. What spheres share with their
@@ -248,10 +261,18 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
                 continue
         path = str(prim.GetPath())
         parent = _parent_of(prim, parents, vary_memo, vis_memo)
+        skin = None
         if parent.skel_root is not None and _is_skinned(prim, skin_caches, parent.skel_root):
-            if shape is None:   # (a character's boxes and cylinders are its parts: not said)
-                warn(f"{path}: skinned by a skeleton (part of a character), not an obstacle")
-            continue
+            skin = _skinned_by(prim, skin_caches, parent.skel_root)
+            asked = bool(roots) or (OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames()
+                                    and obstacle_settings(prim)[0])
+            if skin is None or str(skin[2].GetPath()) in own or not asked:
+                if shape is None and (skin is None or str(skin[2].GetPath()) not in own):
+                    # (a character's boxes and cylinders are its parts: not said)
+                    warn(f"{path}: skinned by a skeleton (part of a character), not an "
+                         "obstacle; author usdlattice:enabled = true on it (or name it "
+                         "under --obstacles) for one that moves with its skeleton")
+                continue
         authored = prim.GetAuthoredPropertyNames()
         if OBSTACLE_ENABLED in authored or OBSTACLE_PADDING in authored:
             enabled, padding = obstacle_settings(prim)
@@ -268,7 +289,9 @@ def _find_spheres(stage, roots, skip_prims, warn) -> list:
                                       Xformable(prim).TransformMightBeTimeVarying())
         sp.v_vary = parent.v_vary or ("visibility" in authored and
                                       prim.GetAttribute("visibility").ValueMightBeTimeVarying())
-        sp.shape, sp.pre = shape, None
+        sp.shape, sp.pre, sp.skin = shape, None, skin
+        if skin is not None:
+            sp.x_vary = True        # it moves with its skeleton
         if shape is not None:
             sp.radius, sp.r_vary = None, False     # its spheres' radii are in ``pre``
         out.append(sp)
@@ -607,6 +630,19 @@ def _is_skinned(prim, caches: dict, root=None) -> bool:
         caches[key] = cache
     q = caches[key].GetSkinningQuery(prim)
     return bool(q) and bool(q.HasJointInfluences())
+
+
+def _skinned_by(prim, caches: dict, root):
+    """``(SkinningQuery, SkelQuery, Skeleton prim)`` of a rigidly skinned ``prim`` (a prop
+    bound to joints, moving with them), else None."""
+    from pxr import UsdSkel
+
+    q = caches[str(root.GetPrim().GetPath())].GetSkinningQuery(prim)
+    skel = UsdSkel.BindingAPI(prim).GetInheritedSkeleton()
+    if not q or not q.IsRigidlyDeformed() or not skel:
+        return None
+    skel_q = caches[str(root.GetPrim().GetPath())].GetSkelQuery(skel)
+    return (q, skel_q, skel.GetPrim()) if skel_q else None
 
 
 def _xform_might_vary(prim, memo=None) -> bool:
