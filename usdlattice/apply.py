@@ -565,9 +565,8 @@ def _write(job: _Job, done: list, opts: Options, progress):
     skeletons = [d.sd for d in done]
     results = [d.result for d in done]
     # the files read since opening (a value clip USD opened only for its values, say)
-    from usdlattice.usd.read import source_files
-    job.sources = job.sources + [f for f in source_files(job.stage)
-                                 if f not in job.sources]
+    job.sources = job.sources + [lyr.realPath for lyr in job.stage.GetUsedLayers()
+                                 if lyr.realPath and lyr.realPath not in job.sources]
     custom = {"usdlattice": {"version": __version__,
                              "settings": json.dumps(effective, sort_keys=True),
                              "sources": json.dumps(sorted(_rel_ids(job.info.layer_ids, job.out_dir))),
