@@ -240,10 +240,9 @@ def test_uneven_non_integer_times_and_37_tcps(tmp_path):
     path = sb.save(stage)
     sd, info = _read(path)
     assert info.tcps == 37.0 and info.fps == 24.0
-    # the keys, and the two frames (37/24 time codes each) the 4.65-wide gap holds
-    step = 37.0 / 24.0
-    np.testing.assert_allclose(sd.motion.times, [0.0, 0.5, 1.25, 3.0, 3.1, 3.1 + step,
-                                                 3.1 + 2 * step, 7.75])
+    # the keys, and the 4.65-wide gap (three frames of 37/24 time codes) cut in three
+    np.testing.assert_allclose(sd.motion.times, [0.0, 0.5, 1.25, 3.0, 3.1, 3.1 + 4.65 / 3,
+                                                 3.1 + 2 * 4.65 / 3, 7.75])
     keys = np.isin(sd.motion.times, times)
     assert keys.sum() == len(times)
     np.testing.assert_allclose(sd.motion.positions[keys], clip.positions_m(), atol=1e-6)
@@ -587,3 +586,17 @@ def test_obstacle_skeleton_capsules(tmp_path):
         np.testing.assert_allclose(caps[:, c, 1], P[:, b], atol=1e-9)
     with pytest.raises(SkeletonError, match="/A/Skel"):
         scene.read_capsule_obstacles(stage, info, times, ["/Nope"], 0.08)
+
+
+def test_frame_times_cut_each_gap_evenly():
+    """The frames between keys: a gap of at least one and a half frames is cut into as many
+    equal parts as it holds frames (rounded), so keys on twos at 30 time codes a second,
+    with framesPerSecond left at USD's 24 (a frame is 1.25 time codes), get the odd time
+    codes between them, not a 1.25 grid; dense or sub-frame keys are left as they are."""
+    ft = read.frame_times
+    np.testing.assert_allclose(ft(np.arange(0.0, 10.0, 2.0), 30.0 / 24.0), np.arange(9.0))
+    np.testing.assert_allclose(ft(np.array([0.0, 30.0]), 1.0), np.arange(31.0))
+    for dense in (np.arange(0.0, 3.0, 0.5), np.arange(10.0), np.array([0.0, 1.4, 2.8])):
+        np.testing.assert_array_equal(ft(dense, 1.0), dense)
+    t = ft(np.array([0.0, 1.0, 9.0]), 1.0)
+    np.testing.assert_allclose(t, np.arange(10.0))

@@ -470,9 +470,11 @@ def _check_finite(name, arr, where):
 
 
 def frame_times(keys: np.ndarray, step: float) -> np.ndarray:
-    """The times a renderer draws between sparse keys: the keys, and in every gap wider
-    than one frame (``step`` time codes, ``timeCodesPerSecond / framesPerSecond``) the
-    frames on the grid of the gap's first key, up to half a frame before its last.
+    """The times a renderer draws between sparse keys: the keys, and every gap of at least
+    one and a half frames (``step`` time codes, ``timeCodesPerSecond / framesPerSecond``)
+    cut evenly into as many parts as it holds frames (rounded): keys on twos at 30 time
+    codes a second with framesPerSecond left at USD's 24 get the frame between them at
+    the odd time code, not at 1.25.
 
     Parameters
     ----------
@@ -491,14 +493,13 @@ def frame_times(keys: np.ndarray, step: float) -> np.ndarray:
         return keys
     gaps = np.diff(keys)
     eps = 1e-6 * step
-    if not np.any(gaps > step + eps):
+    if not np.any(gaps >= 1.5 * step - eps):
         return keys
     out = [keys[:1]]
     for a, g, b in zip(keys[:-1], gaps, keys[1:]):
-        # the frames inside the gap at least half a frame before its last key
-        n = int(np.floor((g - 0.5 * step) / step + 1e-9)) if g > step + eps else 0
-        if n > 0:
-            out.append(a + step * np.arange(1, n + 1))
+        n = int(np.floor(g / step + 0.5)) if g >= 1.5 * step - eps else 1   # parts
+        if n > 1:
+            out.append(a + g * np.arange(1, n) / n)
         out.append(np.array([b]))
     return np.concatenate(out)
 
