@@ -398,6 +398,11 @@ def test_a_bone_that_only_stretches_is_body(tmp_path):
     Wt = W.copy()
     Wt[:, 5, 3, :3] = turned[:, 5]
     assert (0, 5) not in map(tuple, rigid_bones(turned, m.parents, Wt)[0])
+    # a shoulder scaled to nothing at one frame (an animator's hide) has no frame to judge
+    # its child's offset in: the stretching arm is left out then, and nothing fails
+    Wz = W.copy()
+    Wz[3, 3, :3, :3] = 0.0
+    assert (3, 4) not in map(tuple, rigid_bones(P, m.parents, Wz)[0])
     # end to end: the stretching arm is pushed out of the sphere
     rep = tmp_path / "r.json"
     assert main(["apply", str(path), "--out", str(tmp_path / "out"), "--report", str(rep),

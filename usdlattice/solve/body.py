@@ -18,7 +18,10 @@ def _held(L, W, j, p) -> bool:
         return True
     if W is None or spread > STRETCH_LEN_REL * mean:
         return False
-    t = np.einsum("fi,fij->fj", W[:, j, 3, :3] - W[:, p, 3, :3], np.linalg.inv(W[:, p, :3, :3]))
+    R = W[:, p, :3, :3]
+    if not np.all(np.abs(np.linalg.det(R)) > 1e-12 * np.abs(R).max(axis=(1, 2)) ** 3):
+        return False        # a parent scaled to nothing at some frame: no frame to judge in
+    t = np.einsum("fi,fij->fj", W[:, j, 3, :3] - W[:, p, 3, :3], np.linalg.inv(R))
     n = np.linalg.norm(t, axis=-1)
     if np.any(n <= ZERO_BONE):
         return False
