@@ -265,6 +265,14 @@ def test_with_render_a_shot_is_up_to_date_only_with_its_pictures(tmp_path, capsy
     opts = Options(stage=str(shot), out=str(out), cell_size=0.25)
     assert batch.up_to_date(opts) is None
     assert batch.up_to_date(opts, render=True) == "no up-to-date walk_still_sphere.qa.png"
+    # an output cut short since (its record still readable) is out of date
+    anim = layers(out, shot.stem)["anim"]
+    whole = anim.read_bytes()
+    anim.write_bytes(whole[:4000])
+    assert batch.up_to_date(opts) == ("walk_still_sphere.anim.usda cannot be read whole "
+                                      "(damaged since it was written)")
+    anim.write_bytes(whole)
+    assert batch.up_to_date(opts) is None
     newest = max(p.stat().st_mtime for p in layers(out, shot.stem).values())
     for name in ("qa", "penetration"):
         pic = out / f"{shot.stem}.{name}.png"
@@ -339,9 +347,11 @@ def test_globs_and_lists(tmp_path, capsys, monkeypatch):
     assert [e["shot"] for e in rep["shots"]] == ["seq/sh010/walk_still_sphere.usda",
                                                  "seq/sh020/punch_moving_sphere.usda"]
     assert [e["status"] for e in rep["shots"]] == ["skipped", "skipped"]
-    # @list: paths relative to the list's folder, comments and blank lines ignored
+    # @list: paths relative to the list's folder, comments and blank lines ignored (and a
+    # byte-order mark, as a Windows editor saves it: it made the first line a shot of its own)
     lst = tmp_path / "seq" / "shots.txt"
-    lst.write_text("# the sequence\nsh020/punch_moving_sphere.usda\n\nsh010/*.usda  # glob\n")
+    lst.write_text("\ufeff# the sequence\nsh020/punch_moving_sphere.usda\n\nsh010/*.usda  # glob\n",
+                   encoding="utf-8")
     r = run_cli(capsys, ["batch", "@seq/shots.txt", "--report", tmp_path / "r.json", *OPTS])
     assert r.code == 0, r.err
     rep = json.loads((tmp_path / "r.json").read_text())

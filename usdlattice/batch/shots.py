@@ -126,7 +126,7 @@ def expand_shots(specs, cwd: str | None = None) -> list:
         if spec.startswith("@"):
             lst = os.path.abspath(os.path.join(cwd, spec[1:]))
             try:
-                with open(lst, encoding="utf-8") as fh:
+                with open(lst, encoding="utf-8-sig") as fh:
                     lines = fh.read().splitlines()
             except (OSError, UnicodeDecodeError) as exc:
                 raise UsdLatticeError(f"{spec}: cannot read the list of shots "
@@ -176,10 +176,11 @@ def up_to_date(opts, render: bool = False, cache: dict | None = None) -> str | N
     written by this version, for the same options (``apply.request_record``), and every
     source layer they record still has the recorded content (``apply.layer_hashes``),
     the shot's own file among them. With ``render`` the QA pictures must exist too and
-    be newer than the layers. Nothing is read but the layers' metadata and the source
-    files' bytes; ``cache`` (path → (size, mtime, hash)) saves hashing a file twice.
+    be newer than the layers. The layers are parsed (one cut short since it was written
+    is out of date) and the source files' bytes hashed; ``cache`` (path → (size, mtime,
+    hash)) saves hashing a file twice.
     """
-    from usdlattice.usd.write import read_record
+    from usdlattice.usd.write import layer_parses, read_record
 
     stage = os.path.abspath(opts.stage)
     out_dir = os.path.abspath(opts.out) if opts.out else os.path.dirname(stage)
@@ -214,6 +215,9 @@ def up_to_date(opts, render: bool = False, cache: dict | None = None) -> str | N
             return f"{rel} changed"
     if not own:
         return "the outputs are of another stage"
+    for p in paths.values():    # the whole layer, not only its record (an output cut short)
+        if not layer_parses(p):
+            return f"{os.path.basename(p)} cannot be read whole (damaged since it was written)"
     if render:
         stem = os.path.basename(paths["root"])[: -len(".deformed.usda")]
         newest = max(os.path.getmtime(p) for p in paths.values())

@@ -491,6 +491,21 @@ def read_record(path: str):
     return dict(mine) if mine else None
 
 
+def layer_parses(path: str) -> bool:
+    """Whether the whole layer at ``path`` parses (not only its metadata): an output cut
+    short or damaged since it was written does not. USD's own messages are kept quiet."""
+    from pxr import Sdf
+
+    from .read import captured_diagnostics
+
+    diags = []
+    try:
+        with captured_diagnostics(diags):
+            return Sdf.Layer.OpenAsAnonymous(path) is not None
+    except Exception:  # noqa: BLE001 - USD raises its own error types
+        return False
+
+
 def check_overwrite(paths, force: bool = False):
     """Refuse to replace existing files at the output paths that usdlattice did not write.
 
