@@ -681,11 +681,10 @@ def _undriven_moved(sd, res) -> list:
     driven[np.setdiff1d(np.arange(len(par)), par[par >= 0])] = True   # leaves
     if driven.all():
         return []
-    from usdlattice.solve.body import joint_classes
     from usdlattice.solve.feet import length_scale
 
     P = sd.motion.positions
-    _, in_body = joint_classes(P, sd.motion.parents, sd.motion.world)
+    in_body = res.in_body        # the method's body joints (as joint_classes gives them)
     tol = 1e-6 * length_scale(P[:, in_body] if in_body.any() else P, sd.motion.up, res.ground)
     gap = np.abs(np.asarray(res.Q) - res.world[:, :, 3, :3]).max(axis=(0, 2))
     return [int(j) for j in np.flatnonzero(~driven & (gap > tol))]

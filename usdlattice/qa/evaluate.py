@@ -88,11 +88,10 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
         if enclosed.size:
             out["warnings"].append(f"{path}: {broadphase.enclosure_note(sset, enclosed)}")
         bones, _ = rigid_bones(P, sd.motion.parents, sd.motion.world)
-        _, in_body = joint_classes(P, sd.motion.parents, sd.motion.world)
+        chained, in_body = joint_classes(P, sd.motion.parents, sd.motion.world)
         ground = float(body_points(P, in_body)[..., sd.motion.up].min())
         m = evaluate(P, res_P, bones, obst, radius, sd.motion.up, ground, sd.motion.times,
                      s_info.tcps, in_body)
-        chained, _ = joint_classes(P, sd.motion.parents, sd.motion.world)
         m["plausibility"] = plausibility(sd.motion.world, res_W, sd.motion.skel_world,
                                          sd.motion.parents, chained, in_body,
                                          sd.motion.times / float(s_info.tcps), sd.motion.up,

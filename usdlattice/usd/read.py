@@ -570,7 +570,7 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None,
                              "deform it")
     keys = np.array(sorted(set(times)), dtype=np.float64)
     fps = info.fps if np.isfinite(info.fps) and info.fps > 0 else info.tcps
-    # keys farther apart than a frame: the frames between them are drawn (UsdSkel
+    # keys a frame and a half apart or more: the frames between them are drawn (UsdSkel
     # interpolates), so they are read, deformed and written too
     times = frame_times(keys, info.tcps / fps)
     F, A = len(times), len(anim_joints)

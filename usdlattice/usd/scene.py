@@ -266,8 +266,9 @@ def _find_spheres(stage, roots, skip_prims, warn, own=()) -> list:
             skin = _skinned_by(prim, skin_caches, parent.skel_root)
             asked = bool(roots) or (OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames()
                                     and obstacle_settings(prim)[0])
-            if skin is None or str(skin[2].GetPath()) in own or not asked:
-                if shape is None and (skin is None or str(skin[2].GetPath()) not in own):
+            mine = skin is not None and str(skin[2].GetPath()) in own
+            if skin is None or mine or not asked:
+                if shape is None and not mine:
                     # (a character's boxes and cylinders are its parts: not said)
                     warn(f"{path}: skinned by a skeleton (part of a character), not an "
                          "obstacle; author usdlattice:enabled = true on it (or name it "
@@ -637,11 +638,12 @@ def _skinned_by(prim, caches: dict, root):
     bound to joints, moving with them), else None."""
     from pxr import UsdSkel
 
-    q = caches[str(root.GetPrim().GetPath())].GetSkinningQuery(prim)
+    cache = caches[str(root.GetPrim().GetPath())]      # filled by _is_skinned
+    q = cache.GetSkinningQuery(prim)
     skel = UsdSkel.BindingAPI(prim).GetInheritedSkeleton()
     if not q or not q.IsRigidlyDeformed() or not skel:
         return None
-    skel_q = caches[str(root.GetPrim().GetPath())].GetSkelQuery(skel)
+    skel_q = cache.GetSkelQuery(skel)
     return (q, skel_q, skel.GetPrim()) if skel_q else None
 
 
