@@ -592,11 +592,20 @@ def test_frame_times_cut_each_gap_evenly():
     """The frames between keys: a gap of at least one and a half frames is cut into as many
     equal parts as it holds frames (rounded), so keys on twos at 30 time codes a second,
     with framesPerSecond left at USD's 24 (a frame is 1.25 time codes), get the odd time
-    codes between them, not a 1.25 grid; dense or sub-frame keys are left as they are."""
+    codes between them, not a 1.25 grid; keys denser than whole time codes are left as they
+    are. Keys off whole time codes and no denser (retimed 24 -> 30 fps: 1.25 apart; a
+    half-frame offset) give the whole time codes between the first and the last key, with
+    those two, leaving to them a whole time code within a quarter of them."""
     ft = read.frame_times
     np.testing.assert_allclose(ft(np.arange(0.0, 10.0, 2.0), 30.0 / 24.0), np.arange(9.0))
     np.testing.assert_allclose(ft(np.array([0.0, 30.0]), 1.0), np.arange(31.0))
-    for dense in (np.arange(0.0, 3.0, 0.5), np.arange(10.0), np.array([0.0, 1.4, 2.8])):
+    for dense in (np.arange(0.0, 3.0, 0.5), np.arange(10.0), np.arange(0.0, 8.0, 0.8),
+                  np.arange(0.0, 3.0, 0.25) + 0.1):
         np.testing.assert_array_equal(ft(dense, 1.0), dense)
+    np.testing.assert_array_equal(ft(np.array([0.0, 1.4, 2.8]), 1.0), [0.0, 1.0, 2.0, 2.8])
+    np.testing.assert_array_equal(ft(1001.0 + 1.25 * np.arange(9), 1.0),
+                                  np.arange(1001.0, 1012.0))        # the last key is 1011
+    np.testing.assert_array_equal(ft(np.arange(6.0) + 0.5, 1.0), [0.5, 1, 2, 3, 4, 5, 5.5])
+    np.testing.assert_array_equal(ft(np.array([0.1, 1.2, 2.4, 3.9]), 1.0), [0.1, 1, 2, 3, 3.9])
     t = ft(np.array([0.0, 1.0, 9.0]), 1.0)
     np.testing.assert_allclose(t, np.arange(10.0))

@@ -199,3 +199,82 @@ def test_body_follows_a_plant_its_hip_cannot_reach(tmp_path):
     assert m["plant_shift_m"]["max"] > 0.1
     assert m["acceleration_ratio"] <= 1.5
     assert m["bone_length_change"]["max_relative"] < 1e-4
+
+
+def _drawn_depth(stage_path, times, radius=0.08):
+    """Deepest capsule penetration (m; negative: clearance) at each time, straight from
+    UsdSkel and UsdGeom:
+    a capsule of ``radius`` on every bone whose parent is not the root, every sphere."""
+    from pxr import Usd, UsdGeom, UsdSkel
+
+    stage = Usd.Stage.Open(str(stage_path))
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)
+    prim = stage.GetPrimAtPath("/Character/Skel")
+    cache = UsdSkel.Cache()
+    cache.Populate(UsdSkel.Root.Find(prim), Usd.PrimDefaultPredicate)
+    q = cache.GetSkelQuery(UsdSkel.Skeleton(prim))
+    topo = q.GetTopology()
+    par = np.array([topo.GetParent(i) for i in range(len(q.GetJointOrder()))])
+    spheres = [p for p in stage.Traverse() if p.IsA(UsdGeom.Sphere)]
+    bones = [(int(p), j) for j, p in enumerate(par) if p >= 0 and par[p] >= 0]
+    a_i, b_i = np.array(bones).T
+    out = np.full(len(times), -np.inf)   # negative: the clearance
+    for f, t in enumerate(times):
+        tc = Usd.TimeCode(float(t))
+        xf = UsdGeom.XformCache(tc)
+        P = np.array(q.ComputeJointWorldTransforms(xf)).reshape(-1, 4, 4)[:, 3, :3] * mpu
+        A, B = P[a_i], P[b_i]
+        for sp in spheres:
+            M = np.array(xf.GetLocalToWorldTransform(sp))
+            c = M[3, :3] * mpu
+            r = UsdGeom.Sphere(sp).GetRadiusAttr().Get(tc) * np.linalg.norm(M[0, :3]) * mpu
+            ab = B - A
+            u = np.clip(np.einsum("bi,bi->b", c - A, ab) / np.maximum(np.einsum("bi,bi->b", ab, ab),
+                                                                    1e-12), 0.0, 1.0)
+            d = np.linalg.norm(A + u[:, None] * ab - c, axis=1)
+            out[f] = max(out[f], float((r + radius - d).max()))
+    return out
+
+
+def test_a_retimed_layer_clears_on_every_frame_drawn(tmp_path):
+    """The kick retimed from 30 to 24 fps (its shot sublayered with a 1.25 time scale):
+    keys 1.25 time codes apart, so most whole time codes, the frames a renderer draws, lie
+    between keys. Those frames are deformed and measured (448, not the 358 keys), every one
+    clears to 1 cm as UsdSkel poses the result there (at 63250c0 the keys alone were
+    deformed, and one frame between them kept 1.2 cm). The override's samples are those
+    frames, and on the frames left alone they hold the source's values there."""
+    from pxr import Sdf, Usd, UsdSkel
+
+    shot = tmp_path / "retimed.usda"
+    layer = Sdf.Layer.CreateNew(str(shot))
+    src = Sdf.Layer.FindOrOpen(str(SHARED / "shots" / "kick_two_spheres.usda"))
+    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond", "defaultPrim"):
+        layer.pseudoRoot.SetInfo(key, src.pseudoRoot.GetInfo(key))
+    layer.startTimeCode, layer.endTimeCode = 0.0, 357 * 1.25
+    layer.subLayerPaths.append(str(SHARED / "shots" / "kick_two_spheres.usda"))
+    layer.subLayerOffsets[0] = Sdf.LayerOffset(0.0, 1.25)
+    layer.Save()
+    rep = _apply(shot, tmp_path / "out")
+    sk = rep["skeletons"][0]
+    whole = np.arange(0.0, 446.0 + 1)
+    assert sk["frames"] == len(whole) + 1             # and the last key, 446.25
+    assert sk["penetration_m"]["before"]["max"] > 0.1
+    deformed = tmp_path / "out" / "retimed.deformed.usda"
+    before = _drawn_depth(shot, whole)
+    after = _drawn_depth(deformed, whole)
+    assert before.max() > 0.1, before.max()
+    assert after.max() <= 0.01, (after.max(), whole[int(np.argmax(after))])
+    # the frames are the override's samples, each with the source's values as USD
+    # interpolates them there wherever the deformation left the frame alone (most frames
+    # here): a frame written at another time would differ
+    res_stage = Usd.Stage.Open(str(deformed))
+    res_anim = UsdSkel.Animation(res_stage.GetPrimAtPath("/Character/Skel/Anim"))
+    got = np.array(res_anim.GetRotationsAttr().GetTimeSamples())
+    np.testing.assert_array_equal(got, np.r_[whole, 446.25])
+    src_stage = Usd.Stage.Open(str(shot))
+    src_anim = UsdSkel.Animation(src_stage.GetPrimAtPath("/Character/Skel/Anim"))
+    same = [all(np.array_equal(np.array(getattr(res_anim, name)().Get(t)),
+                               np.array(getattr(src_anim, name)().Get(t)))
+                for name in ("GetRotationsAttr", "GetTranslationsAttr", "GetScalesAttr"))
+            for t in whole]
+    assert sum(same) > len(whole) // 2, sum(same)

@@ -469,12 +469,37 @@ def _check_finite(name, arr, where):
         raise AnimationError(f"{where}: {name} contains NaN or inf; fix the animation data")
 
 
+#: A key within this many time codes of a whole time code is on it.
+GRID_TOL = 1e-4
+#: Whole time codes nearer than this to a key are left to the key (time codes).
+GRID_END_GAP = 0.25
+#: A frame of at most this many time codes is drawn at whole time codes.
+WHOLE_STEP_MAX = 1.5
+
+
 def frame_times(keys: np.ndarray, step: float) -> np.ndarray:
-    """The times a renderer draws between sparse keys: the keys, and every gap of at least
-    one and a half frames (``step`` time codes, ``timeCodesPerSecond / framesPerSecond``)
-    cut evenly into as many parts as it holds frames (rounded): keys on twos at 30 time
-    codes a second with framesPerSecond left at USD's 24 get the frame between them at
-    the odd time code, not at 1.25.
+    """The times a renderer draws over the keys (UsdSkel interpolates between them), from
+    the first key to the last.
+
+    Where a frame (``step`` time codes, ``timeCodesPerSecond / framesPerSecond``) is about
+    one time code (under ``WHOLE_STEP_MAX``), the frames drawn are whole time codes, as
+    DCCs and usdview step through them:
+
+    * keys off whole time codes and no denser than them (those between the first and the
+      last key at least a time code from their nearest neighbours, in the median: a 24
+      fps layer in a 30 fps shot puts them 1.25 time codes apart, a half-frame layer
+      offset one) give the whole time codes from the first key to the last, with those two
+      keys. Between those samples USD interpolates the deformed frames; the source's keys
+      between frames are not samples of the result;
+    * keys on whole time codes, or denser than them (sub-frame samples for motion blur, a
+      30 fps layer in a 24 fps shot, one sub-frame key), are kept, and each gap of at
+      least one and a half frames gets the whole time codes inside it (a quarter of a
+      time code or more from its keys): keys on twos at 30 time codes a second with
+      framesPerSecond left at USD's 24 (1.25) get the odd time codes.
+
+    Where a frame spans more time codes, every gap of at least one and a half frames is
+    cut evenly into as many parts as it holds frames (rounded). A result's own samples
+    give the same frames again.
 
     Parameters
     ----------
@@ -486,14 +511,35 @@ def frame_times(keys: np.ndarray, step: float) -> np.ndarray:
     Returns
     -------
     (F,) float
-        ``keys`` itself where no gap is wider than a frame.
+        ``keys`` itself where they are whole time codes and no gap is wider than a frame.
     """
     keys = np.asarray(keys, dtype=np.float64)
     if keys.size < 2 or not (np.isfinite(step) and step > 0):
         return keys
     gaps = np.diff(keys)
     eps = 1e-6 * step
-    if not np.any(gaps >= 1.5 * step - eps):
+    big = gaps >= 1.5 * step - eps
+    if step < WHOLE_STEP_MAX:
+        off = np.abs(keys - np.round(keys)) > GRID_TOL
+        # the keys off whole time codes between the first and the last: how near their
+        # neighbours are says how dense the keys are (the whole time codes added below
+        # only bring neighbours nearer, so a result reads as its source did)
+        o = np.flatnonzero(off[1:-1]) + 1
+        near = np.minimum(keys[o] - keys[o - 1], keys[o + 1] - keys[o])
+        sparse = o.size == 0 or float(np.median(near)) >= 1.0 - GRID_TOL
+        if off.any() and sparse:
+            whole = np.arange(np.ceil(keys[0] + GRID_END_GAP),
+                              np.floor(keys[-1] - GRID_END_GAP) + 1)
+            return np.concatenate([keys[:1], whole, keys[-1:]])
+        if not big.any():
+            return keys
+        out = [keys[:1]]
+        for a, b, cut in zip(keys[:-1], keys[1:], big):
+            if cut:
+                out.append(np.arange(np.ceil(a + GRID_END_GAP), np.floor(b - GRID_END_GAP) + 1))
+            out.append(np.array([b]))
+        return np.concatenate(out)
+    if not big.any():
         return keys
     out = [keys[:1]]
     for a, g, b in zip(keys[:-1], gaps, keys[1:]):
@@ -570,8 +616,8 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None,
                              "deform it")
     keys = np.array(sorted(set(times)), dtype=np.float64)
     fps = info.fps if np.isfinite(info.fps) and info.fps > 0 else info.tcps
-    # keys a frame and a half apart or more: the frames between them are drawn (UsdSkel
-    # interpolates), so they are read, deformed and written too
+    # the frames a renderer draws over the keys (UsdSkel interpolates between keys) are
+    # read, deformed and written
     times = frame_times(keys, info.tcps / fps)
     F, A = len(times), len(anim_joints)
 
