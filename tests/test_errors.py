@@ -426,6 +426,25 @@ def test_unknown_obstacles_root(capfd, src):
            r"--obstacles /Nothing: no such prim", src)
 
 
+def test_obstacles_root_inactive_or_only_an_over(capfd, src):
+    """An --obstacles prim that is deactivated, or only an over, holds nothing on the
+    stage: one line naming why (before, the run went on and said no obstacle touched the
+    body)."""
+    from pxr import Sdf
+
+    stage = _stage(src)
+    layer = Sdf.Layer.FindOrOpen(str(stage))
+    off = Sdf.CreatePrimInLayer(layer, "/Off")
+    off.specifier = Sdf.SpecifierDef
+    off.active = False
+    Sdf.CreatePrimInLayer(layer, "/Ghost").specifier = Sdf.SpecifierOver
+    layer.Save()
+    _fails(capfd, _apply(stage, src / "out", "--obstacles", "/Off"),
+           r"--obstacles /Off: the prim is inactive \(active = false\)", src)
+    _fails(capfd, _apply(stage, src / "out", "--obstacles", "/Ghost"),
+           r"--obstacles /Ghost: the prim is only an over", src)
+
+
 # --------------------------------------------------------------------------- --out
 def test_out_under_a_regular_file(capfd, src, tmp_path):
     stage = _stage(src)

@@ -284,3 +284,54 @@ def test_what_the_skin_leaves_out_is_said(tmp_path, what):
     assert len(notes) == 1 and "up to 6.0 cm" in notes[0], notes
     ev = evaluate_stages(str(shot), str(out / "swollen.deformed.usda"))
     assert [w for w in ev["warnings"] if what in w and "up to 6.0 cm" in w], ev["warnings"]
+
+
+@requires_shared()
+def test_weights_that_do_not_sum_to_one_are_skinned_as_usdskel_does(tmp_path):
+    """CesiumMan with the jointWeights of every other point scaled by 1.3 (an over in a
+    stronger layer): UsdSkel skins them as authored, not normalised, and so does the skin
+    here (to 1e-5 of the size, where normalising puts points centimetres off); one warning
+    names the mesh and the sums."""
+    import dataclasses
+
+    from pxr import Sdf, Usd, UsdSkel, Vt
+    from usdlattice.solve.skin import skin_points
+    from usdlattice.usd.skin import usdskel_skinned_points
+
+    src = SHARED / "shots" / "cesiumman_arm_sphere.usda"
+    shot = tmp_path / "heavy.usda"
+    layer = Sdf.Layer.CreateNew(str(shot))
+    src_layer = Sdf.Layer.FindOrOpen(str(src))
+    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond",
+                "startTimeCode", "endTimeCode", "defaultPrim"):
+        if src_layer.pseudoRoot.HasInfo(key):
+            layer.pseudoRoot.SetInfo(key, src_layer.pseudoRoot.GetInfo(key))
+    layer.subLayerPaths.append(str(src))
+    layer.Save()
+    stage = Usd.Stage.Open(str(shot))
+    stage.SetEditTarget(stage.GetRootLayer())
+    mesh = next(p for p in stage.Traverse() if p.GetTypeName() == "Mesh"
+                and p.HasAPI(UsdSkel.BindingAPI))
+    pv = UsdSkel.BindingAPI(mesh).GetJointWeightsPrimvar()
+    k = pv.GetElementSize()
+    w = np.array(pv.Get(), dtype=np.float32).reshape(-1, k)
+    w[::2] *= 1.3
+    pv.Set(Vt.FloatArray.FromNumpy(w.ravel()))
+    stage.GetRootLayer().Save()
+    from usdlattice.usd import read, skin
+
+    st = read.open_stage(str(shot), [])
+    info = read.stage_info(st, str(shot))
+    (sp, ap), = read.select_skeletons(st, str(shot))[:1]
+    sd = read.read_skeleton(st, info, sp, ap)
+    said = []
+    sk = skin.read_skin(sp, sd.motion.joints, info.meters_per_unit, warn=said.append)
+    X = skin_points(sk, sd.motion.world)
+    G = usdskel_skinned_points(st, sp, sd.motion.times, info.meters_per_unit)
+    size = float(np.ptp(G.reshape(-1, 3), axis=0).max())
+    assert np.abs(X - G).max() <= 1e-5 * size
+    # normalised weights would be far off what UsdSkel draws
+    normed = dataclasses.replace(sk, weights=sk.weights / sk.weights.sum(axis=1, keepdims=True))
+    assert np.abs(skin_points(normed, sd.motion.world) - G).max() > 0.01
+    assert len(said) == 1 and "jointWeights sum to 1.3-1.3" in said[0], said
+    assert str(mesh.GetPath()) in said[0] and f"on {len(w[::2])} of {len(w)} points" in said[0]

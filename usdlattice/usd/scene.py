@@ -67,6 +67,14 @@ def read_sphere_set(stage, info: StageInfo, times: np.ndarray, roots=None, warn=
             p = stage.GetPrimAtPath(r) if Sdf.Path.IsValidPathString(r) else None
             if not p or not p.IsValid():
                 raise ObstacleError(f"--obstacles {r}: no such prim on the stage")
+            if not p.IsActive():
+                raise ObstacleError(f"--obstacles {r}: the prim is inactive (active = false), "
+                                    "so nothing under it is on the stage; activate it or name "
+                                    "another")
+            if not p.IsDefined():
+                raise ObstacleError(f"--obstacles {r}: the prim is only an over (nothing defines "
+                                    "it), so nothing under it is on the stage; name a defined "
+                                    "prim")
     times = np.asarray(times, dtype=np.float64).reshape(-1)
     F = len(times)
     found = _find_spheres(stage, roots, skip_prims, warn, own)

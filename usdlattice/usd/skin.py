@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from usdlattice import constants as K
+
 from usdlattice.types import Skin
 
 
@@ -183,8 +185,16 @@ def read_skin(skel_prim, joints: list, meters_per_unit: float, warn=None) -> Ski
         bad = (ji < 0) | (ji >= len(joints))
         jw = np.where(bad, 0.0, jw)
         ji = np.where(bad, 0, ji)
-        s = jw.sum(axis=1, keepdims=True)
-        jw = np.where(s > 0, jw / np.where(s > 0, s, 1.0), 0.0)  # UsdSkel normalises too
+        # the weights as authored: UsdSkel's skinning does not normalise them, so neither
+        # does this (the mesh a renderer draws is the one measured); say where they do
+        # not sum to 1
+        s = jw.sum(axis=1)
+        off = np.abs(s - 1.0) > K.SKIN_WEIGHT_SUM_TOL
+        if off.any():
+            warn(f"{prim.GetPath()}: jointWeights sum to {s[off].min():.3g}-{s[off].max():.3g}, "
+                 f"not 1, on {int(off.sum())} of {len(s)} points; UsdSkel skins them as "
+                 "authored (those points are drawn away from where the joints take them), and "
+                 "so is the skin measured here; normalise the weights (UsdSkel.NormalizeWeights)")
         gbt = np.array(q.GetGeomBindTransform(), dtype=np.float64)
         p = pts @ gbt[:3, :3] + gbt[3, :3]
         method = str(q.GetSkinningMethod())
