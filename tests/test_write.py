@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import stagebuilder as sb
+from helpers import SHARED, requires_shared
 from usdlattice import apply as apply_mod
 from usdlattice.apply import Options
 from usdlattice.errors import SkeletonError
@@ -765,3 +766,49 @@ def test_an_undriven_leaf_is_not_warned_about(tmp_path, monkeypatch):
     assert np.abs(res.Q[:, hand] - res.world[:, hand, 3, :3]).max() > 1e-3   # asked, not held
     assert not any("not in the animation" in w for w in warnings), warnings
     round_trip(rep, cap, src)
+
+
+@requires_shared()
+@pytest.mark.parametrize("scale", [(1.0, 1.3, 1.0), (1.3, 1.3, 1.3)])
+def test_bone_lengths_changed_under_a_non_uniform_scale_are_explained(tmp_path, monkeypatch,
+                                                                      scale):
+    """The shared walk with its left upper arm scaled non-uniformly (an over): the forearm
+    below is sheared, so its length depends on its direction, and the refit turns it out
+    of the sphere without keeping that length. One note (and warning) gives the change, the
+    bone and the joint with the scale; the same arm scaled uniformly keeps every length and
+    says nothing."""
+    from pxr import Gf, Sdf, Usd, UsdSkel, Vt
+
+    shot = SHARED / "shots" / "walk_still_sphere.usda"
+    path = tmp_path / "scaled.usda"
+    layer = Sdf.Layer.CreateNew(str(path))
+    src_layer = Sdf.Layer.FindOrOpen(str(shot))
+    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond",
+                "startTimeCode", "endTimeCode", "defaultPrim"):
+        if src_layer.pseudoRoot.HasInfo(key):
+            layer.pseudoRoot.SetInfo(key, src_layer.pseudoRoot.GetInfo(key))
+    layer.subLayerPaths.append(str(shot))
+    layer.Save()
+    stage = Usd.Stage.Open(str(path))
+    anim = UsdSkel.Animation(stage.GetPrimAtPath("/Character/Skel/Anim"))
+    joints = [str(j) for j in anim.GetJointsAttr().Get()]
+    sc = list(anim.GetScalesAttr().Get())
+    sc[next(i for i, j in enumerate(joints) if j.endswith("/UpperArm_L"))] = Gf.Vec3h(*scale)
+    anim.GetScalesAttr().Set(Vt.Vec3hArray(sc))
+    stage.GetRootLayer().Save()
+    said = []
+    rep, cap = run(monkeypatch, path, tmp_path / "out", warnings=said, method="default",
+                   solver="ours")
+    sk = rep["skeletons"][0]
+    assert sk["penetration_m"]["after"]["max"] <= 0.01
+    change = sk["metrics"]["bone_length_change"]["max_relative"]
+    notes = [n for n in sk["notes"] if n.startswith("bone lengths change")]
+    if len(set(scale)) == 1:
+        assert change < 1e-4 and not notes, (change, notes)
+        return
+    assert change > 1e-2
+    assert len(notes) == 1, sk["notes"]
+    assert f"by up to {change * 100:.2g} %" in notes[0]
+    assert "LowerArm_L -> Hand_L" in notes[0] and "UpperArm_L above it has a non-uniform" \
+        in notes[0]
+    assert sum(notes[0] in w for w in said) == 1

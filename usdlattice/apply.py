@@ -456,6 +456,10 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
                        settings.body_radius, sd.motion.up, res.ground, sd.motion.times,
                        job.info.tcps, res.in_body)
     metrics["plausibility"] = _plausibility(sd.motion, res.world, res, settings, job.info.tcps)
+    shear = _shear_note(sd.motion, res.world, res.bones, metrics["bone_length_change"])
+    if shear:
+        res.notes = list(res.notes) + [shear]
+        say.warn(f"{sd.motion.skeleton}: {shear}")
     ts["metrics"] = time.perf_counter() - t0
     body_rep = {"kind": "capsules", "radius_m": settings.body_radius}
     if skin is not None:
@@ -484,6 +488,40 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
                dict(metrics, penetration_m=metrics["skin_penetration_m"]), say)
     return _Done(sd=sd, settings=settings, obstacles=obst, result=res, report=rep,
                  settings_out=eff_out, digest=_digest(sd, obst))
+
+
+def _shear_note(motion, world, bones, change) -> str:
+    """Why bone lengths changed, where they did beyond ``BONE_CHANGE_NOTE``: a joint
+    above the worst bone with a non-uniform scale shears the frames below it, so a
+    bone there changes length as it turns (in the source too), and the refit, which
+    turns bones, does not keep those lengths. Empty where the lengths are kept."""
+    from usdlattice import constants as K
+    from usdlattice.solve.pose import local_from_world
+
+    if not len(bones) or change["max_relative"] <= K.BONE_CHANGE_NOTE:
+        return ""
+    P0, P1 = motion.world[:, :, 3, :3], world[:, :, 3, :3]
+    Ls = np.linalg.norm(P0[:, bones[:, 1]] - P0[:, bones[:, 0]], axis=-1)
+    Lr = np.linalg.norm(P1[:, bones[:, 1]] - P1[:, bones[:, 0]], axis=-1)
+    rel = np.abs(Lr - Ls) / np.maximum(Ls, 1e-9)
+    f, b = np.unravel_index(int(np.argmax(rel)), rel.shape)
+    name = [j.split("/")[-1] for j in motion.joints]
+    a, c = int(bones[b, 0]), int(bones[b, 1])
+    L = local_from_world(motion.world, motion.skel_world, motion.parents)
+    n = np.linalg.norm(L[:, :, :3, :3], axis=-1)                 # (F,J,3) axis scales
+    uneven = (n.max(axis=-1) / np.maximum(n.min(axis=-1), 1e-300) - 1.0).max(axis=0)
+    above, j = [], int(motion.parents[a])     # the bone's own joint's scale keeps its length
+    while j >= 0:
+        if uneven[j] > K.BONE_CHANGE_NOTE:
+            above.append(name[j])
+        j = int(motion.parents[j])
+    why = (f"{', '.join(above[::-1])} above it {'has' if len(above) == 1 else 'have'} a "
+           "non-uniform scale, under which a bone's length depends on its direction, and the "
+           "pose refit turns bones without keeping those lengths") if above else \
+        "no joint above it has a non-uniform scale"
+    return (f"bone lengths change by up to {change['max_relative'] * 100:.2g} % "
+            f"({name[a]} -> {name[c]} at time {float(motion.times[f]):g}, "
+            f"{float(np.abs(Lr - Ls)[f, b]) * 100:.2g} cm): {why}")
 
 
 def _plausibility(motion, world, res, settings, tcps) -> dict:

@@ -134,6 +134,9 @@ HIPS_CAP_FRAC = 0.05
 SKIN_CHUNK_BYTES = 64 * 2**20
 #: Fitted capsule radius of a bone: this percentile of its skin points' distances to it.
 SKIN_RADIUS_PERCENTILE = 98.0
+#: Bone lengths changed by more than this (relative) are explained in a note (a rigid
+#: rig keeps them to float precision, 1e-7).
+BONE_CHANGE_NOTE = 1e-3
 #: A skin point whose jointWeights sum farther than this from 1 is named (float weights
 #: normalised by a DCC sum to 1 within 1e-6; half weights within 1e-3).
 SKIN_WEIGHT_SUM_TOL = 2e-3
