@@ -160,6 +160,8 @@ def test_cesiumman_skin_clears_the_sphere(tmp_path):
     sp = sk["metrics"]["skin_penetration_m"]
     assert d["before"] > 0.02 and sp["before"]["max"] == pytest.approx(d["before"], abs=1e-4)
     assert d["after"] <= 0.01 and sp["after"]["max"] <= 0.01
+    # the body's measure is the skin's, where the capsules' stays above 1 cm
+    assert sk["body_penetration_m"] == sp and sk["penetration_m"]["after"]["max"] > 0.01
     _plausible(sk)
     # `usdlattice evaluate` measures the skinned mesh the same way
     from usdlattice.qa.evaluate import evaluate_stages
@@ -205,6 +207,7 @@ def test_bulky_sample_torso_capsules_fail_the_skin_clears(tmp_path):
     shot = bulky_sample_shot(tmp_path / "bulky_sample.usda")
     cap, d_cap = _skin_after(shot, tmp_path / "capsules", "--body", "capsules")
     assert cap["body"]["kind"] == "capsules"
+    assert cap["body_penetration_m"] == cap["penetration_m"]
     assert d_cap["before"] > 0.05
     assert d_cap["after"] > 0.01           # capsules leave the mesh in the sphere
     sk, d = _skin_after(shot, tmp_path / "skin")

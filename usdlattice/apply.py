@@ -484,6 +484,10 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
         eff_out["default_scale"] = settings.default_scale
     rep = _skeleton_report(sd, settings, enabled, res, metrics, eff_out, ts)
     rep["body"] = body_rep
+    # the body's own measure, next to the capsules': what the method cleared and the
+    # summary line gives (the skin where meshes are bound and the skin is the body)
+    rep["body_penetration_m"] = metrics["skin_penetration_m"] if body_rep["kind"] == "skin" \
+        else metrics["penetration_m"]
     _summarize(sd, metrics if body_rep["kind"] != "skin" else
                dict(metrics, penetration_m=metrics["skin_penetration_m"]), say)
     return _Done(sd=sd, settings=settings, obstacles=obst, result=res, report=rep,

@@ -112,9 +112,7 @@ def _detail(e) -> str:
     rep = e.get("report") or {}
     for sk in rep.get("skeletons", []):
         # the body's own measure, as apply's line gives it: the skin where meshes are bound
-        pen = sk["penetration_m"]
-        if (sk.get("body") or {}).get("kind") == "skin":
-            pen = sk.get("metrics", {}).get("skin_penetration_m", pen)
+        pen = sk.get("body_penetration_m", sk["penetration_m"])
         b, a = pen["before"], pen["after"]
         parts.append(f"{sk['skeleton']}: penetration max {b['max'] * 100:.1f} -> "
                      f"{a['max'] * 100:.1f} cm")
