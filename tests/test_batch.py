@@ -693,3 +693,18 @@ def test_the_batch_line_gives_the_skin_where_meshes_are_bound(tmp_path, capsys):
     assert len(line) == 1, r.err
     assert (f"penetration max {skin['before']['max'] * 100:.1f} -> "
             f"{skin['after']['max'] * 100:.1f} cm") in line[0], line[0]
+
+
+def test_a_malformed_scheduler_address_is_one_line(tmp_path):
+    """``--scheduler 'not a url'`` or a port that is not a number: one line, exit 1, and
+    no traceback after it (a Client half made on such an address printed one from its
+    clean-up, 20 s later)."""
+    pytest.importorskip("distributed")
+    shots = make_shots(tmp_path / "shots", ["walk_still_sphere"])
+    for address in ("not a url", "tcp://127.0.0.1:notaport"):
+        r = subprocess.run([sys.executable, "-m", "usdlattice", "batch", *map(str, shots),
+                            "--scheduler", address, *OPTS], capture_output=True, text=True,
+                           timeout=TIMEOUT)
+        assert r.returncode == 1, r.stderr
+        assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+        assert f"--scheduler {address}: not a scheduler address" in r.stderr

@@ -953,3 +953,31 @@ def test_render_and_movie_names_are_checked_before_anything_is_written(capfd, tm
     _fails(capfd, _apply(shot, out, "--movie", str(out / "m.avi")),
            r"cannot write a movie as m\.avi: use \.gif or \.mp4", d, out)
     assert list(out.iterdir()) == []
+
+
+def test_outputs_the_run_would_clobber_or_lose_are_refused_first(capfd, tmp_path):
+    """A --report naming one of the layers the run writes (it replaced that layer with
+    JSON, and USD then skipped the sublayer), a --movie into a folder that does not exist
+    (refused only after the three layers had replaced the earlier ones), a --cell-size a
+    million times the body (an internal error), --obstacle-skeleton naming the one
+    skeleton to deform (said that no Skeleton had an animation) and --max-iterations 0
+    (ran one): each refused before anything is written, earlier outputs kept."""
+    d = tmp_path / "src"
+    d.mkdir()
+    ch = stick_figure()
+    shot = write_stage(d / "char.usda", ch, spheres=[default_sphere(ch)])
+    out = tmp_path / "out"
+    res = run_cli(capfd, _apply(shot, out))
+    assert res.code == 0, res.err
+    anim = out / "char.anim.usda"
+    _fails(capfd, _apply(shot, out, "--report", str(anim), "--force"),
+           r"--report .*char\.anim\.usda: is one of the layers this run writes", d, out)
+    _fails(capfd, _apply(shot, out, "--movie", str(tmp_path / "nowhere" / "m.gif"), "--force"),
+           r"--movie .*m\.gif: the folder .*nowhere does not exist", d, out)
+    _fails(capfd, _apply(shot, out, "--cell-size", "1e100", "--force", "--method", "default"),
+           r"--cell-size 1e\+100 m is .* times the body height .*use --cell-size", d, out)
+    _fails(capfd, _apply(shot, out, "--obstacle-skeleton", "/Character/Skel", "--force"),
+           r"every animated Skeleton \(/Character/Skel\) is named by --obstacle-skeleton", d,
+           out)
+    res = run_cli(capfd, _apply(shot, out, "--max-iterations", "0", "--force"))
+    assert res.code == 2 and "--max-iterations: must be at least 1" in res.err, res.err

@@ -331,11 +331,13 @@ def _open_and_check(opts: Options, say: _Say) -> _Job:
     write.precheck_out_dir(out_dir)
     write.check_overwrite(paths.all(), opts.force)
     if opts.report:
-        _check_report_path(opts.report, sources)
+        _check_report_path(opts.report, sources, paths.all())
     if opts.movie and os.path.splitext(opts.movie)[1].lower() not in (".gif", ".mp4"):
         # (render.movie refuses it too, but only after the layers are written)
         raise OutputError(f"cannot write a movie as {os.path.basename(opts.movie)}: use .gif "
                           "or .mp4")
+    if opts.movie:
+        _check_movie_path(opts.movie, sources, paths.all())
     selected = read.select_skeletons(stage, stage_path, opts.skeletons,
                                      exclude=opts.obstacle_skeletons or ())
     return _Job(stage=stage, info=info, path=stage_path, out_dir=out_dir, paths=paths,
@@ -645,6 +647,14 @@ def _warn_coarse_lattice(motion, settings, warn):
         return
     length = float(ext[a])
     what = "height" if a == motion.up else f"length along {'xyz'[a]}"
+    if cells < K.CELLS_MIN_REFUSE:
+        # a cell a million times the body: the lattice's arithmetic loses the body entirely
+        from usdlattice.errors import SettingsError
+
+        raise SettingsError(f"--cell-size {h:g} m is {h / max(length, 1e-300):.3g} times the body {what} "
+                            f"({length:.3g} m): nothing of the body bends in a lattice that "
+                            f"coarse; use --cell-size {_round_down(length / 15.0):g} (about "
+                            f"1/15 of it) or leave it out")
     msg = (f"{motion.skeleton}: the body spans only {cells:.1f} lattice cells along "
            f"{'xyz'[a]} (body {what} {length:.3g} m, --cell-size {h:g} m), too coarse to bend "
            "around obstacles")
@@ -665,11 +675,32 @@ def _round_down(x: float) -> float:
     return float(np.floor(x / e * (1 + 1e-12)) * e)
 
 
-def _check_report_path(path, sources):
-    """``--report`` must be a writable file path that is not a source layer."""
+def _check_movie_path(path, sources, outputs=()):
+    """``--movie`` must go into an existing, writable folder and not over a layer (it is
+    written after the layers, so it is checked before them)."""
+    rp = os.path.realpath(path)
+    if any(rp == os.path.realpath(s) for s in list(sources) + list(outputs)):
+        raise OutputError(f"--movie {path}: would overwrite a layer; choose another path")
+    if os.path.isdir(path):
+        raise OutputError(f"--movie {path}: is a folder; give a file name such as qa.gif")
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise OutputError(f"--movie {path}: the folder {parent} does not exist; create it or "
+                          "choose another path")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"--movie {path}: the folder {parent} is not writable; choose another "
+                          "path")
+
+
+def _check_report_path(path, sources, outputs=()):
+    """``--report`` must be a writable file path that is not a source layer or one of the
+    layers this run writes."""
     rp = os.path.realpath(path)
     if any(rp == os.path.realpath(s) for s in sources):
         raise OutputError(f"--report {path}: would overwrite a source layer; choose another path")
+    if any(rp == os.path.realpath(o) for o in outputs):
+        raise OutputError(f"--report {path}: is one of the layers this run writes; choose "
+                          "another path")
     if os.path.isdir(path):
         raise OutputError(f"--report {path}: is a folder; give a file name such as report.json")
     from usdlattice.usd.write import nearest_existing

@@ -66,8 +66,10 @@ def _positive_count(text: str) -> int:
 
 APPLY_HELP = """\
 Deform every Skeleton with a bound SkelAnimation (or those named by --skeleton) so
-that its body - capsules of --body-radius around the rigid bones - clears every
-UsdGeom.Sphere on the stage (or those under --obstacles). Writes, in --out
+that its body - the meshes bound to it as UsdSkel skins them, or, without any (or with
+--body capsules), capsules of --body-radius around the rigid bones - clears every
+UsdGeom.Sphere on the stage, and every Cube, Cylinder or Capsule with
+usdlattice:enabled = true (or only those under --obstacles). Writes, in --out
 (default: the stage's folder), STEM.lattice.usda (the lattice, as guide meshes),
 STEM.anim.usda (over specs for each SkelAnimation) and STEM.deformed.usda (a root
 layer that sublayers both over the untouched source). The source is never written.
@@ -98,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--skeleton", metavar="PRIM_PATH", nargs="+", action="extend", dest="skeletons",
                    help="Skeleton prims to deform (default: every Skeleton with a bound animation)")
     a.add_argument("--obstacles", metavar="PRIM_PATH", nargs="+", action="extend",
-                   help="only spheres under these prims are obstacles (default: every Sphere)")
+                   help="only obstacles under these prims count (default: every Sphere, "
+                        "and shapes with usdlattice:enabled = true)")
     a.add_argument("--obstacle-skeleton", metavar="PRIM_PATH", nargs="+", action="extend",
                    dest="obstacle_skeletons",
                    help="other skeletons whose bones are moving capsule obstacles")
@@ -116,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--method", choices=["default", "paper"],
                    help="'paper': the single pass of Oshita 2017; 'default' (default): windowed, "
                         "iterated until clear, feet kept")
-    a.add_argument("--max-iterations", metavar="N", type=_count,
+    a.add_argument("--max-iterations", metavar="N", type=_positive_count,
                    help=f"avoidance iterations of the default method (default {K.MAX_ITERATIONS})")
     a.add_argument("--rom-margin", metavar="DEG", type=_rom_margin,
                    help="widening of the clip's own range of motion, degrees (default "

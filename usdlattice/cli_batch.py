@@ -136,7 +136,7 @@ def cmd_batch(args) -> int:
         lines.close()
     t = rep["totals"]
     where = f"on {args.scheduler}" if args.scheduler else \
-        f"on {rep['local_workers']} local worker(s)"
+        f"on {rep['local_workers']} local worker(s)" if rep["local_workers"] else "(nothing to run)"
     sys.stdout.write(f"usdlattice batch: {t['shots']} shot(s): {t['ok']} ok, {t['failed']} "
                      f"failed, {t['skipped']} skipped, in {t['wall_s']:.2f} s {where}\n")
     return 1 if t["failed"] else 0

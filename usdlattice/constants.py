@@ -134,6 +134,9 @@ HIPS_CAP_FRAC = 0.05
 SKIN_CHUNK_BYTES = 64 * 2**20
 #: Fitted capsule radius of a bone: this percentile of its skin points' distances to it.
 SKIN_RADIUS_PERCENTILE = 98.0
+#: A --cell-size giving under this many cells along the body is refused (the lattice's
+#: float arithmetic then fails; 1e-6: a cell a million times the body).
+CELLS_MIN_REFUSE = 1e-6
 #: Bone lengths changed by more than this (relative) are explained in a note (a rigid
 #: rig keeps them to float precision, 1e-7).
 BONE_CHANGE_NOTE = 1e-3

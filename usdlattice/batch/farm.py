@@ -58,6 +58,17 @@ def run(address: str, jobs, on_result, run_shot, retries: int = TASK_RETRIES,
     connect_timeout = CONNECT_TIMEOUT_S if connect_timeout is None else connect_timeout
     worker_timeout = WORKER_TIMEOUT_S if worker_timeout is None else worker_timeout
     try:
+        # a malformed address is refused here: a Client that fails on it leaves a
+        # half-made object whose clean-up prints a traceback 20 s later
+        from distributed.comm.addressing import parse_address, parse_host_port
+
+        scheme, loc = parse_address(address)
+        if scheme in ("tcp", "tls", "ws", "wss"):
+            parse_host_port(loc)
+    except (ValueError, TypeError) as exc:
+        raise SettingsError(f"--scheduler {address}: not a scheduler address ({exc}); give "
+                            "the tcp://HOST:PORT that `dask scheduler` prints") from None
+    try:
         client = distributed.Client(address, timeout=connect_timeout, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
         raise SettingsError(f"--scheduler {address}: cannot connect ({exc}); start one with "

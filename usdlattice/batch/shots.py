@@ -526,7 +526,8 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
     on_event = on_event or (lambda kind, entry: None)
     t_start = time.perf_counter()
     if report:
-        _apply._check_report_path(report, [s.path for s in shots])
+        _apply._check_report_path(report, [s.path for s in shots],
+                                  [o for s in shots for o in s.outputs.values()])
     entries = [None] * len(shots)
     todo = []
     cache = {}
@@ -580,7 +581,7 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
         elif todo:
             LocalPool(n_local).run(todo, collect, on_lost)
     except KeyboardInterrupt as exc:
-        rep = _report(shots, entries, scheduler, n_local, options, force,
+        rep = _report(shots, entries, scheduler, min(n_local, len(todo)), options, force,
                       time.perf_counter() - t_start)
         if report:
             _apply._write_report(report, rep)
@@ -591,7 +592,7 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
                     f"and kept; the other {t['interrupted']} each wrote its three layers whole "
                     "or left its earlier ones as they were (a rerun skips those up to date)",)
         raise
-    rep = _report(shots, entries, scheduler, n_local, options, force,
+    rep = _report(shots, entries, scheduler, min(n_local, len(todo)), options, force,
                   time.perf_counter() - t_start)
     if report:
         _apply._write_report(report, rep)

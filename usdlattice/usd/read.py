@@ -436,6 +436,12 @@ def select_skeletons(stage, path: str, wanted=None, exclude=()):
     else:
         sel = [(p, a) for p, a in found if a is not None and str(p.GetPath()) not in exclude]
         if not sel:
+            animated = [str(p.GetPath()) for p, a in found if a is not None]
+            if animated:   # every animated skeleton was named an obstacle
+                raise SkeletonError(
+                    f"{path}: every animated Skeleton ({', '.join(animated)}) is named by "
+                    "--obstacle-skeleton, so none is left to deform; name the other "
+                    "characters there, not the one to deform")
             raise SkeletonError(f"{path}: no Skeleton has a bound SkelAnimation "
                                 f"(skel:animationSource) to deform; skeletons found: {names}")
     # an override of a shared animation would move every skeleton bound to it, so check
