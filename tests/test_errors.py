@@ -981,3 +981,19 @@ def test_outputs_the_run_would_clobber_or_lose_are_refused_first(capfd, tmp_path
            out)
     res = run_cli(capfd, _apply(shot, out, "--max-iterations", "0", "--force"))
     assert res.code == 2 and "--max-iterations: must be at least 1" in res.err, res.err
+
+
+def test_evaluate_says_when_the_result_was_made_from_another_stage(capfd, tmp_path):
+    """``evaluate SOURCE RESULT`` where RESULT's provenance names another stage: one
+    warning saying which (it measured a twist's result against a punch with no word)."""
+    samples = Path(__file__).resolve().parents[1] / "samples"
+    out = tmp_path / "out"
+    res = run_cli(capfd, ["apply", str(samples / "twist_two_spheres.usda"), "--out", str(out),
+                          *FAST])
+    assert res.code == 0, res.err
+    result = out / "twist_two_spheres.deformed.usda"
+    res = run_cli(capfd, ["evaluate", str(samples / "punch_moving_sphere.usda"), str(result)])
+    said = [ln for ln in res.err_lines if "usdlattice wrote it from" in ln]
+    assert len(said) == 1 and "twist_two_spheres.usda, not from" in said[0], res.err
+    res = run_cli(capfd, ["evaluate", str(samples / "twist_two_spheres.usda"), str(result)])
+    assert res.code == 0 and "usdlattice wrote it from" not in res.err, res.err

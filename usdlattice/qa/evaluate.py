@@ -27,6 +27,34 @@ def _load(path, skeletons=None):
     return stage, info, read.select_skeletons(stage, path, skeletons)
 
 
+def _made_from_another(source: str, r_stage) -> str:
+    """The stage a usdlattice result was written from, where its provenance names one and
+    ``source`` is not among the layers it lists; else ''."""
+    import json
+    import os
+
+    from usdlattice.usd.write import read_record
+
+    for layer in r_stage.GetLayerStack(includeSessionLayers=False):
+        if not layer.realPath:
+            continue
+        rec = read_record(layer.realPath)
+        if not rec or "sources" not in rec:
+            continue
+        try:
+            ids = json.loads(rec["sources"])
+        except (TypeError, ValueError):
+            return ""
+        base = os.path.dirname(layer.realPath)
+        listed = {os.path.realpath(i if os.path.isabs(i) else os.path.join(base, i))
+                  for i in ids}
+        if not listed or os.path.realpath(source) in listed:
+            return ""
+        return sorted(listed)[0] if len(listed) == 1 else \
+            ", ".join(sorted(os.path.basename(x) for x in listed))
+    return ""
+
+
 def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
                     body_radius: float | None = None, rom_margin: float | None = None) -> dict:
     """Metrics of ``result`` against ``source``.
@@ -50,6 +78,10 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
     r_stage, r_info, _ = _load(result, None)
     out = {"source": source, "result": result, "body_radius_m": body_radius, "skeletons": [],
            "warnings": []}
+    other = _made_from_another(source, r_stage)
+    if other:
+        out["warnings"].append(f"{result}: usdlattice wrote it from {other}, not from {source}; "
+                               "its measures against this source may mean nothing")
     for skel_prim, anim_prim in s_sel:
         sd = read.read_skeleton(s_stage, s_info, skel_prim, anim_prim)
         require_body(sd.motion)
