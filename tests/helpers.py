@@ -388,3 +388,25 @@ def assert_shared_shot_bounds(sk: dict):
     assert m["idle_displacement_m"]["mean"] <= 0.005
     assert m["acceleration_ratio"] <= 1.25
     assert m["bone_length_change"]["max_relative"] < 1e-4
+
+
+def sublayered_shot(path, base, offset=None, start_end=None):
+    """A new root layer at ``path`` that sublayers ``base`` (with ``Sdf.LayerOffset``
+    ``offset``, if given) and repeats its stage metadata (``start_end`` replaces its start
+    and end time codes); an over authored on it is stronger than ``base``. Returns
+    ``path``."""
+    from pxr import Sdf
+
+    layer = Sdf.Layer.CreateNew(str(path))
+    src = Sdf.Layer.FindOrOpen(str(base))
+    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond",
+                "startTimeCode", "endTimeCode", "defaultPrim"):
+        if src.pseudoRoot.HasInfo(key):
+            layer.pseudoRoot.SetInfo(key, src.pseudoRoot.GetInfo(key))
+    if start_end is not None:
+        layer.startTimeCode, layer.endTimeCode = map(float, start_end)
+    layer.subLayerPaths.append(str(base))
+    if offset is not None:
+        layer.subLayerOffsets[0] = offset
+    layer.Save()
+    return path

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import assert_shared_shot_bounds
+from helpers import assert_shared_shot_bounds, sublayered_shot
 from usdlattice.cli import main
 
 import os
@@ -245,15 +245,8 @@ def test_a_retimed_layer_clears_on_every_frame_drawn(tmp_path):
     frames, and on the frames left alone they hold the source's values there."""
     from pxr import Sdf, Usd, UsdSkel
 
-    shot = tmp_path / "retimed.usda"
-    layer = Sdf.Layer.CreateNew(str(shot))
-    src = Sdf.Layer.FindOrOpen(str(SHARED / "shots" / "kick_two_spheres.usda"))
-    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond", "defaultPrim"):
-        layer.pseudoRoot.SetInfo(key, src.pseudoRoot.GetInfo(key))
-    layer.startTimeCode, layer.endTimeCode = 0.0, 357 * 1.25
-    layer.subLayerPaths.append(str(SHARED / "shots" / "kick_two_spheres.usda"))
-    layer.subLayerOffsets[0] = Sdf.LayerOffset(0.0, 1.25)
-    layer.Save()
+    shot = sublayered_shot(tmp_path / "retimed.usda", SHARED / "shots" / "kick_two_spheres.usda",
+                           Sdf.LayerOffset(0.0, 1.25), (0.0, 357 * 1.25))
     rep = _apply(shot, tmp_path / "out")
     sk = rep["skeletons"][0]
     whole = np.arange(0.0, 446.0 + 1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from helpers import SHARED, SHOTS, requires_shared
+from helpers import SHARED, SHOTS, requires_shared, sublayered_shot
 
 USDSKEL = SHARED / "usdskel"
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
@@ -297,20 +297,11 @@ def test_weights_that_do_not_sum_to_one_are_skinned_as_usdskel_does(tmp_path):
     names the mesh and the sums."""
     import dataclasses
 
-    from pxr import Sdf, Usd, UsdSkel, Vt
+    from pxr import Usd, UsdSkel, Vt
     from usdlattice.solve.skin import skin_points
     from usdlattice.usd.skin import usdskel_skinned_points
 
-    src = SHARED / "shots" / "cesiumman_arm_sphere.usda"
-    shot = tmp_path / "heavy.usda"
-    layer = Sdf.Layer.CreateNew(str(shot))
-    src_layer = Sdf.Layer.FindOrOpen(str(src))
-    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond",
-                "startTimeCode", "endTimeCode", "defaultPrim"):
-        if src_layer.pseudoRoot.HasInfo(key):
-            layer.pseudoRoot.SetInfo(key, src_layer.pseudoRoot.GetInfo(key))
-    layer.subLayerPaths.append(str(src))
-    layer.Save()
+    shot = sublayered_shot(tmp_path / "heavy.usda", SHARED / "shots" / "cesiumman_arm_sphere.usda")
     stage = Usd.Stage.Open(str(shot))
     stage.SetEditTarget(stage.GetRootLayer())
     mesh = next(p for p in stage.Traverse() if p.GetTypeName() == "Mesh"

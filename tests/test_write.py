@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import stagebuilder as sb
-from helpers import SHARED, requires_shared
+from helpers import SHARED, requires_shared, sublayered_shot
 from usdlattice import apply as apply_mod
 from usdlattice.apply import Options
 from usdlattice.errors import SkeletonError
@@ -777,18 +777,9 @@ def test_bone_lengths_changed_under_a_non_uniform_scale_are_explained(tmp_path, 
     of the sphere without keeping that length. One note (and warning) gives the change, the
     bone and the joint with the scale; the same arm scaled uniformly keeps every length and
     says nothing."""
-    from pxr import Gf, Sdf, Usd, UsdSkel, Vt
+    from pxr import Gf, Usd, UsdSkel, Vt
 
-    shot = SHARED / "shots" / "walk_still_sphere.usda"
-    path = tmp_path / "scaled.usda"
-    layer = Sdf.Layer.CreateNew(str(path))
-    src_layer = Sdf.Layer.FindOrOpen(str(shot))
-    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond",
-                "startTimeCode", "endTimeCode", "defaultPrim"):
-        if src_layer.pseudoRoot.HasInfo(key):
-            layer.pseudoRoot.SetInfo(key, src_layer.pseudoRoot.GetInfo(key))
-    layer.subLayerPaths.append(str(shot))
-    layer.Save()
+    path = sublayered_shot(tmp_path / "scaled.usda", SHARED / "shots" / "walk_still_sphere.usda")
     stage = Usd.Stage.Open(str(path))
     anim = UsdSkel.Animation(stage.GetPrimAtPath("/Character/Skel/Anim"))
     joints = [str(j) for j in anim.GetJointsAttr().Get()]

@@ -675,43 +675,44 @@ def _round_down(x: float) -> float:
     return float(np.floor(x / e * (1 + 1e-12)) * e)
 
 
-def _check_movie_path(path, sources, outputs=()):
-    """``--movie`` must go into an existing, writable folder and not over a layer (it is
-    written after the layers, so it is checked before them)."""
+def _check_file_target(flag, path, sources, outputs, example, create=False):
+    """A file ``path`` given by ``flag``: not a source layer, not one of the layers this run
+    writes, not a folder, in a writable folder (one that exists, or, with ``create``,
+    whose nearest existing ancestor is a folder)."""
     rp = os.path.realpath(path)
-    if any(rp == os.path.realpath(s) for s in list(sources) + list(outputs)):
-        raise OutputError(f"--movie {path}: would overwrite a layer; choose another path")
+    if any(rp == os.path.realpath(s) for s in sources):
+        raise OutputError(f"{flag} {path}: would overwrite a source layer; choose another path")
+    if any(rp == os.path.realpath(o) for o in outputs):
+        raise OutputError(f"{flag} {path}: is one of the layers this run writes; choose "
+                          "another path")
     if os.path.isdir(path):
-        raise OutputError(f"--movie {path}: is a folder; give a file name such as qa.gif")
+        raise OutputError(f"{flag} {path}: is a folder; give a file name such as {example}")
     parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(parent):
-        raise OutputError(f"--movie {path}: the folder {parent} does not exist; create it or "
+    if create:
+        from usdlattice.usd.write import nearest_existing
+
+        parent = nearest_existing(parent)
+        if not os.path.isdir(parent):
+            raise OutputError(f"{flag} {path}: cannot create its folder ({parent} is a file, "
+                              "not a folder); choose another path")
+    elif not os.path.isdir(parent):
+        raise OutputError(f"{flag} {path}: the folder {parent} does not exist; create it or "
                           "choose another path")
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError(f"--movie {path}: the folder {parent} is not writable; choose another "
+        raise OutputError(f"{flag} {path}: the folder {parent} is not writable; choose another "
                           "path")
+
+
+def _check_movie_path(path, sources, outputs=()):
+    """``--movie`` (written after the layers, so checked before them): a file in an
+    existing, writable folder, not over a layer."""
+    _check_file_target("--movie", path, sources, outputs, "qa.gif")
 
 
 def _check_report_path(path, sources, outputs=()):
     """``--report`` must be a writable file path that is not a source layer or one of the
-    layers this run writes."""
-    rp = os.path.realpath(path)
-    if any(rp == os.path.realpath(s) for s in sources):
-        raise OutputError(f"--report {path}: would overwrite a source layer; choose another path")
-    if any(rp == os.path.realpath(o) for o in outputs):
-        raise OutputError(f"--report {path}: is one of the layers this run writes; choose "
-                          "another path")
-    if os.path.isdir(path):
-        raise OutputError(f"--report {path}: is a folder; give a file name such as report.json")
-    from usdlattice.usd.write import nearest_existing
-
-    parent = nearest_existing(os.path.dirname(os.path.abspath(path)))
-    if not os.path.isdir(parent):
-        raise OutputError(f"--report {path}: cannot create its folder ({parent} is a file, not a "
-                          "folder); choose another path")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError(f"--report {path}: the folder {parent} is not writable; choose another "
-                          "path")
+    layers this run writes (its folders are made)."""
+    _check_file_target("--report", path, sources, outputs, "report.json", create=True)
     if os.path.isfile(path):
         try:    # opened for appending, not written: an immutable or read-only file fails
             with open(path, "a"):
