@@ -997,3 +997,20 @@ def test_evaluate_says_when_the_result_was_made_from_another_stage(capfd, tmp_pa
     assert len(said) == 1 and "twist_two_spheres.usda, not from" in said[0], res.err
     res = run_cli(capfd, ["evaluate", str(samples / "twist_two_spheres.usda"), str(result)])
     assert res.code == 0 and "usdlattice wrote it from" not in res.err, res.err
+
+
+def test_a_radius_or_margin_many_times_the_body_is_one_line(capfd, tmp_path):
+    """``--margin 1e6`` left the motion as it was with no word (nothing was deeper than
+    such a margin); ``--body-radius 1e6`` blamed the stage's units. Over ten times the
+    body's height, each is refused naming itself; a large but sane value still runs."""
+    d = tmp_path / "src"
+    d.mkdir()
+    ch = stick_figure()
+    shot = write_stage(d / "char.usda", ch, spheres=[default_sphere(ch)])
+    out = tmp_path / "out"
+    _fails(capfd, _apply(shot, out, "--margin", "1e6"),
+           r"--margin 1e\+06 m is .* times the body height", d)
+    _fails(capfd, _apply(shot, out, "--body-radius", "1e6"),
+           r"--body-radius 1e\+06 m is .* times the body height", d)
+    res = run_cli(capfd, _apply(shot, out, "--margin", "0.3"))
+    assert res.code == 0, res.err

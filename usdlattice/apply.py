@@ -641,12 +641,20 @@ def _warn_coarse_lattice(motion, settings, warn):
     if not np.all(np.isfinite(ext)):
         return
     a = int(np.argmax(ext))  # the body's height for a standing character
+    length = float(ext[a])
+    what = "height" if a == motion.up else f"length along {'xyz'[a]}"
+    for flag, v in (("--body-radius", settings.body_radius), ("--margin", settings.margin)):
+        if length > 0 and v > K.SIZE_MAX_BODIES * length:
+            # a capsule or a clearance many times the character: nothing it can clear
+            from usdlattice.errors import SettingsError
+
+            raise SettingsError(f"{flag} {v:g} m is {v / length:.3g} times the body {what} "
+                                f"({length:.3g} m); give it in meters for this character, or "
+                                "leave it out for its default")
     h = settings.cell_size
     cells = (ext[a] + 2.0 * settings.body_radius) / h
     if cells >= 3:
         return
-    length = float(ext[a])
-    what = "height" if a == motion.up else f"length along {'xyz'[a]}"
     if cells < K.CELLS_MIN_REFUSE:
         # a cell a million times the body: the lattice's arithmetic loses the body entirely
         from usdlattice.errors import SettingsError

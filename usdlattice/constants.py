@@ -134,6 +134,9 @@ HIPS_CAP_FRAC = 0.05
 SKIN_CHUNK_BYTES = 64 * 2**20
 #: Fitted capsule radius of a bone: this percentile of its skin points' distances to it.
 SKIN_RADIUS_PERCENTILE = 98.0
+#: A --body-radius or --margin over this many times the body's length is refused (a
+#: capsule or a clearance ten times the character clears nothing it could mean).
+SIZE_MAX_BODIES = 10.0
 #: A --cell-size giving under this many cells along the body is refused (the lattice's
 #: float arithmetic then fails; 1e-6: a cell a million times the body).
 CELLS_MIN_REFUSE = 1e-6
