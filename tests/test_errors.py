@@ -354,14 +354,41 @@ def test_unanticipated_usd_exception(capfd, src, monkeypatch):
 
 
 # --------------------------------------------------------------------------- the obstacles
-@pytest.mark.parametrize("radius", [0.0, -0.3, float("nan"), float("inf")])
+@pytest.mark.parametrize("radius", [-0.3, float("nan"), float("inf")])
 def test_bad_sphere_radius(capfd, src, radius):
     ch = stick_figure()
     sp = default_sphere(ch)
     sp["radius"] = radius
     stage = _stage(src, ch=ch, spheres=[sp])
     _fails(capfd, _apply(stage, src / "out"), r"/Obstacles/S0: sphere radius \S+ at time 0 must be "
-           r"a positive finite number; .*--obstacles", src)
+           r"zero \(not there\) or a positive finite number; .*--obstacles", src)
+
+
+def test_a_sphere_of_radius_zero_is_not_there(capfd, src):
+    """Radius 0 is valid USD: a sphere of radius 0 throughout is no obstacle (one warning
+    names it), and one growing in from radius 0 is avoided once it is there. (Both
+    stopped the shot with an error.)"""
+    from pxr import Sdf, Usd
+
+    ch = stick_figure()
+    sp = default_sphere(ch)
+    sp["radius"] = 0.0
+    stage = _stage(src, ch=ch, spheres=[sp])
+    res = run_cli(capfd, _apply(stage, src / "out"))
+    assert res.code == 0, res.err
+    assert any("invisible (or of radius 0) at every time" in ln for ln in res.err_lines), res.err
+    st = Usd.Stage.Open(str(stage))
+    attr = st.GetPrimAtPath("/Obstacles/S0").GetAttribute("radius")
+    r = float(default_sphere(ch)["radius"])
+    for t in (0.0, 1.0, 2.0, 3.0):
+        attr.Set(r * min(t / 2.0, 1.0), Usd.TimeCode(t))
+    st.GetRootLayer().Save()
+    out = src / "out2"
+    res = run_cli(capfd, _apply(stage, out, "--method", "default", "--report", str(out / "r.json")))
+    assert res.code == 0, res.err
+    rep = json.loads((out / "r.json").read_text())
+    pen = rep["skeletons"][0]["penetration_m"]
+    assert pen["before"]["max"] > 0.02 and pen["after"]["max"] <= 0.01, pen
 
 
 @pytest.mark.parametrize("field,value", [("center", (float("nan"), 1.0, 0.0)),

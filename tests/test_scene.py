@@ -75,10 +75,10 @@ def _reference_read(stage, info, times, roots=None, warn=None, skip_prims=()):
                 raise ObstacleError(f"{path}: sphere radius {r!r} at time {t:g} is not a number; "
                                     "fix the radius or leave the sphere out with --obstacles") \
                     from None
-            if not math.isfinite(r) or r <= 0:
-                raise ObstacleError(f"{path}: sphere radius {r:g} at time {t:g} must be a positive "
-                                    "finite number; fix the radius or leave the sphere out with "
-                                    "--obstacles")
+            if not math.isfinite(r) or r < 0:   # (radius 0: not there at that time)
+                raise ObstacleError(f"{path}: sphere radius {r:g} at time {t:g} must be zero "
+                                    "(not there) or a positive finite number; fix the radius or "
+                                    "leave the sphere out with --obstacles")
             try:
                 M = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc), float)
             except Exception as exc:  # noqa: BLE001
@@ -97,7 +97,7 @@ def _reference_read(stage, info, times, roots=None, warn=None, skip_prims=()):
                 warned = True
             visible = UsdGeom.Imageable(prim).ComputeVisibility(tc) != UsdGeom.Tokens.invisible
             c = M[3, :3] * mpu
-            rad = (r * smax * mpu + padding) if visible else 0.0
+            rad = (r * smax * mpu + padding) if visible and r > 0 else 0.0
             centers[f], radii[f] = c, rad
             cmax = max(abs(v) for v in c.tolist())
             if not (math.isfinite(cmax) and math.isfinite(rad)) or cmax > _FAR or rad > _FAR:
@@ -267,7 +267,7 @@ def test_errors_match_the_per_frame_reader(tmp_path, case):
         elif case == "far":
             b.GetAttribute("xformOp:translate").Set((0, 0, 1e12), 2.0)
         elif case == "order":  # D fails at time 4, C (read earlier) at time 0: C's error
-            c.GetAttribute("radius").Set(0.0)
+            c.GetAttribute("radius").Set(-0.5)
             stage.GetPrimAtPath("/Obstacles/D").GetAttribute("radius").Set(-2.0, 4.0)
 
     clip = sb.figure(times=np.arange(5.0))

@@ -529,7 +529,9 @@ def _check_samples(idx, gt, M, R, V, pad, mpu, errs) -> dict:
             j, f = col.get(s), row.get(t)
             if j is not None and f is not None:
                 (rtype if what == "radius" else txe)[f, j] = True
-    rv = ~rtype & (~np.isfinite(R) | ~(R > 0))
+    # radius 0 is a sphere not there at that time (one growing in, say); below 0, NaN or
+    # inf is an error
+    rv = ~rtype & (~np.isfinite(R) | (R < 0))
     kind = np.zeros((n, k), np.int8)
     kind[txe] = _TX_ERROR
     kind[rv] = _R_VALUE
@@ -545,7 +547,7 @@ def _check_samples(idx, gt, M, R, V, pad, mpu, errs) -> dict:
     nonuni = fill & ((smax - smin) > 1e-6 * smax)
     with np.errstate(over="ignore", invalid="ignore"):
         C = M[..., 3, :3] * mpu
-        rad = np.where(V, R * smax * mpu + pad, 0.0)
+        rad = np.where(V & (R > 0), R * smax * mpu + pad, 0.0)
         cmax = np.abs(C).max(axis=-1)
     far = fill & (~(np.isfinite(cmax) & np.isfinite(rad)) | (cmax > _FAR) | (rad > _FAR))
     kind[far] = _FAR_OUT
@@ -562,9 +564,9 @@ def _sample_error(path, t, kind, r, c, rad, mpu, err) -> ObstacleError:
         return ObstacleError(f"{path}: sphere radius {err[1]!r} at time {t:g} is not a number; "
                              "fix the radius or leave the sphere out with --obstacles")
     if kind == _R_VALUE:
-        return ObstacleError(f"{path}: sphere radius {r:g} at time {t:g} must be a positive "
-                             "finite number; fix the radius or leave the sphere out with "
-                             "--obstacles")
+        return ObstacleError(f"{path}: sphere radius {r:g} at time {t:g} must be zero (not "
+                             "there) or a positive finite number; fix the radius or leave the "
+                             "sphere out with --obstacles")
     if kind == _TX_ERROR:
         return ObstacleError(f"{path}: USD cannot compute the sphere's transform at time "
                              f"{t:g} ({_squash(_tf_detail(err[1]))}); fix its xformOps or "
