@@ -912,12 +912,20 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     turn = pivot = None         # the detour's turn of the body (F,3,3) about the pelvis
     if stance == "window":
         aside = float(np.linalg.norm(window_shift))
-        follow = _window_profile(contact_w, secs, aside, v_max, a_max)[:, None] * window_shift
+        prof = _window_profile(contact_w, secs, aside, v_max, a_max)
+        follow = prof[:, None] * window_shift
+        # the step's course within the clip: aside already at its start, or still at its end
+        early, late = bool(prof[0] > 1e-3), bool(prof[-1] > 1e-3)
+        when = ("while the moving obstacles pass, and back" if not (early or late) else
+                "while the moving obstacles are at it, and stays aside to the end of the clip"
+                if late and not early else
+                "from the start of the clip until the moving obstacles have passed"
+                if early and not late else "for as long as the moving obstacles are at it")
         detour = "apply"    # from here on carried as a detour is (plants, keep_plants)
         detour_info = {"eligible": True, "shift_m": aside, "window": True}
         edit_note = len(notes)
         notes.append(f"the whole stance steps aside by {aside * 100:.1f}"
-                     f" cm while the moving obstacles pass, and back: the body is in them on "
+                     f" cm {when}: the body is in them on "
                      f"{stance_info['contact_frac'] * 100:.0f} % of the frames and does not "
                      "travel, and this gave a more plausible result than deforming the body "
                      "or moving the stance for the whole clip (the step fades in before they "
@@ -1387,8 +1395,9 @@ def _moved_plant_notes(dvec, follow, chains, plants, motion, idle, least):
                 t = motion.times
                 notes.append(f"the {motion.joints[a].split('/')[-1]} plant from time "
                              f"{t[run[0]]:g} to {t[run[-1]]:g} moves by {move * 100:.1f} cm as "
-                             f"a whole, out of the obstacles' way: {far.size} frames far from "
-                             "them move with it")
+                             f"a whole, out of the obstacles' way: {far.size} "
+                             f"frame{'s' if far.size != 1 else ''} far from them "
+                             f"move{'s' if far.size == 1 else ''} with it")
     return notes
 
 
