@@ -332,10 +332,6 @@ def _open_and_check(opts: Options, say: _Say) -> _Job:
     write.check_overwrite(paths.all(), opts.force)
     if opts.report:
         _check_report_path(opts.report, sources, paths.all())
-    if opts.movie and os.path.splitext(opts.movie)[1].lower() not in (".gif", ".mp4"):
-        # (render.movie refuses it too, but only after the layers are written)
-        raise OutputError(f"cannot write a movie as {os.path.basename(opts.movie)}: use .gif "
-                          "or .mp4")
     if opts.movie:
         _check_movie_path(opts.movie, sources, paths.all())
     selected = read.select_skeletons(stage, stage_path, opts.skeletons,
@@ -404,7 +400,7 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
 
     require_body(sd.motion)
     settings, eff, enabled = _settings_for(sd, opts, say.warn)
-    _warn_coarse_lattice(sd.motion, settings, say.warn)
+    _check_body_sizes(sd.motion, settings, say.warn)
     t0 = time.perf_counter()
     skin = _read_body(sd, opts, settings, say)
     ts["read_skin"] = time.perf_counter() - t0
@@ -629,9 +625,12 @@ def _write(job: _Job, done: list, opts: Options, progress):
     opts.extra["committed"] = True  # an interruption from here on leaves the new layers
 
 
-def _warn_coarse_lattice(motion, settings, warn):
-    """Warn when the body spans fewer than 3 lattice cells along its longest axis, i.e. the
-    character is tiny for the cell size (and suggest a cell size from the body height)."""
+def _check_body_sizes(motion, settings, warn):
+    """The lengths against the body's size: refuse a ``--body-radius`` or ``--margin``
+    over ``SIZE_MAX_BODIES`` body lengths and a cell giving under ``CELLS_MIN_REFUSE``
+    cells along it; warn when the body spans fewer than 3 lattice cells along its longest
+    axis, i.e. the character is tiny for the cell size (and suggest a cell size from the
+    body height)."""
     from usdlattice.solve.body import body_extent
 
     P = motion.positions
@@ -646,8 +645,6 @@ def _warn_coarse_lattice(motion, settings, warn):
     for flag, v in (("--body-radius", settings.body_radius), ("--margin", settings.margin)):
         if length > 0 and v > K.SIZE_MAX_BODIES * length:
             # a capsule or a clearance many times the character: nothing it can clear
-            from usdlattice.errors import SettingsError
-
             raise SettingsError(f"{flag} {v:g} m is {v / length:.3g} times the body {what} "
                                 f"({length:.3g} m); give it in meters for this character, or "
                                 "leave it out for its default")
@@ -657,8 +654,6 @@ def _warn_coarse_lattice(motion, settings, warn):
         return
     if cells < K.CELLS_MIN_REFUSE:
         # a cell a million times the body: the lattice's arithmetic loses the body entirely
-        from usdlattice.errors import SettingsError
-
         raise SettingsError(f"--cell-size {h:g} m is {h / max(length, 1e-300):.3g} times the body {what} "
                             f"({length:.3g} m): nothing of the body bends in a lattice that "
                             f"coarse; use --cell-size {_round_down(length / 15.0):g} (about "
@@ -712,8 +707,11 @@ def _check_file_target(flag, path, sources, outputs, example, create=False):
 
 
 def _check_movie_path(path, sources, outputs=()):
-    """``--movie`` (written after the layers, so checked before them): a file in an
-    existing, writable folder, not over a layer."""
+    """``--movie`` (written after the layers, so checked before them; ``render.movie``
+    refuses a bad name too, but only then): ``.gif`` or ``.mp4``, a file in an existing,
+    writable folder, not over a layer."""
+    if os.path.splitext(path)[1].lower() not in (".gif", ".mp4"):
+        raise OutputError(f"cannot write a movie as {os.path.basename(path)}: use .gif or .mp4")
     _check_file_target("--movie", path, sources, outputs, "qa.gif")
 
 

@@ -548,7 +548,8 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
 
     # a shot solves its time windows on its worker's share of the cores (the layers do
     # not depend on it); on Dask a worker is one core
-    busy = min(n_local, len(todo)) or 1
+    started = min(n_local, len(todo))   # the local workers that will run (LocalPool's)
+    busy = started or 1
     for job in todo:
         job["options"]["jobs"] = 1 if scheduler else max(1, available_cores() // busy)
     lost = {}
@@ -581,7 +582,7 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
         elif todo:
             LocalPool(n_local).run(todo, collect, on_lost)
     except KeyboardInterrupt as exc:
-        rep = _report(shots, entries, scheduler, min(n_local, len(todo)), options, force,
+        rep = _report(shots, entries, scheduler, started, options, force,
                       time.perf_counter() - t_start)
         if report:
             _apply._write_report(report, rep)
@@ -592,7 +593,7 @@ def run_batch(shots, options: dict, *, scheduler: str | None = None, jobs: int =
                     f"and kept; the other {t['interrupted']} each wrote its three layers whole "
                     "or left its earlier ones as they were (a rerun skips those up to date)",)
         raise
-    rep = _report(shots, entries, scheduler, min(n_local, len(todo)), options, force,
+    rep = _report(shots, entries, scheduler, started, options, force,
                   time.perf_counter() - t_start)
     if report:
         _apply._write_report(report, rep)

@@ -523,35 +523,28 @@ def frame_times(keys: np.ndarray, step: float) -> np.ndarray:
     if keys.size < 2 or not (np.isfinite(step) and step > 0):
         return keys
     gaps = np.diff(keys)
-    eps = 1e-6 * step
-    big = gaps >= 1.5 * step - eps
-    if step < WHOLE_STEP_MAX:
+    big = gaps >= 1.5 * step - 1e-6 * step
+    whole = step < WHOLE_STEP_MAX
+
+    def inside(a, b):   # the whole time codes between a and b, GRID_END_GAP or more away
+        return np.arange(np.ceil(a + GRID_END_GAP), np.floor(b - GRID_END_GAP) + 1)
+
+    if whole:
         off = np.abs(keys - np.round(keys)) > GRID_TOL
         # the keys off whole time codes between the first and the last: how near their
         # neighbours are says how dense the keys are (the whole time codes added below
         # only bring neighbours nearer, so a result reads as its source did)
         o = np.flatnonzero(off[1:-1]) + 1
         near = np.minimum(keys[o] - keys[o - 1], keys[o + 1] - keys[o])
-        sparse = o.size == 0 or float(np.median(near)) >= 1.0 - GRID_TOL
-        if off.any() and sparse:
-            whole = np.arange(np.ceil(keys[0] + GRID_END_GAP),
-                              np.floor(keys[-1] - GRID_END_GAP) + 1)
-            return np.concatenate([keys[:1], whole, keys[-1:]])
-        if not big.any():
-            return keys
-        out = [keys[:1]]
-        for a, b, cut in zip(keys[:-1], keys[1:], big):
-            if cut:
-                out.append(np.arange(np.ceil(a + GRID_END_GAP), np.floor(b - GRID_END_GAP) + 1))
-            out.append(np.array([b]))
-        return np.concatenate(out)
+        if off.any() and (o.size == 0 or float(np.median(near)) >= 1.0 - GRID_TOL):
+            return np.concatenate([keys[:1], inside(keys[0], keys[-1]), keys[-1:]])
     if not big.any():
         return keys
     out = [keys[:1]]
-    for a, g, b in zip(keys[:-1], gaps, keys[1:]):
-        n = int(np.floor(g / step + 0.5)) if g >= 1.5 * step - eps else 1   # parts
-        if n > 1:
-            out.append(a + g * np.arange(1, n) / n)
+    for a, g, b, cut in zip(keys[:-1], gaps, keys[1:], big):
+        if cut:   # the whole time codes inside, or as many even parts as frames (rounded)
+            n = int(np.floor(g / step + 0.5))
+            out.append(inside(a, b) if whole else a + g * np.arange(1, max(n, 1)) / max(n, 1))
         out.append(np.array([b]))
     return np.concatenate(out)
 

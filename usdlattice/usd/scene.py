@@ -270,8 +270,10 @@ def _find_spheres(stage, roots, skip_prims, warn, own=()) -> list:
         path = str(prim.GetPath())
         parent = _parent_of(prim, parents, vary_memo, vis_memo)
         skin = None
-        if parent.skel_root is not None and _is_skinned(prim, skin_caches, parent.skel_root):
-            skin = _skinned_by(prim, skin_caches, parent.skel_root)
+        q, cache = _skinning(prim, skin_caches, parent.skel_root) \
+            if parent.skel_root is not None else (None, None)
+        if q is not None:
+            skin = _skinned_by(prim, q, cache)
             asked = bool(roots) or (OBSTACLE_ENABLED in prim.GetAuthoredPropertyNames()
                                     and obstacle_settings(prim)[0])
             mine = skin is not None and str(skin[2].GetPath()) in own
@@ -626,32 +628,36 @@ def _scale_range(A: np.ndarray):
     return float(sv.min()), float(sv.max())
 
 
-def _is_skinned(prim, caches: dict, root=None) -> bool:
-    """A gprim UsdSkel skins (moves with a skeleton), as UsdSkel's own skinning query says
-    (``root``: the prim's SkelRoot when already known)."""
+def _skinning(prim, caches: dict, root=None):
+    """``(SkinningQuery, UsdSkel.Cache)`` of a gprim UsdSkel skins (moves with a skeleton),
+    as UsdSkel's own skinning query says, else ``(None, None)`` (``root``: the prim's
+    SkelRoot when already known; ``caches``: SkelRoot path -> its populated cache)."""
     from pxr import UsdSkel
 
     root = root or UsdSkel.Root.Find(prim)
     if not root:
-        return False
+        return None, None
     key = str(root.GetPrim().GetPath())
     if key not in caches:
         cache = UsdSkel.Cache()
         cache.Populate(root, _predicate())
         caches[key] = cache
     q = caches[key].GetSkinningQuery(prim)
-    return bool(q) and bool(q.HasJointInfluences())
+    return (q, caches[key]) if q and q.HasJointInfluences() else (None, None)
 
 
-def _skinned_by(prim, caches: dict, root):
+def _is_skinned(prim, caches: dict, root=None) -> bool:
+    """A gprim UsdSkel skins (:func:`_skinning`)."""
+    return _skinning(prim, caches, root)[0] is not None
+
+
+def _skinned_by(prim, q, cache):
     """``(SkinningQuery, SkelQuery, Skeleton prim)`` of a rigidly skinned ``prim`` (a prop
-    bound to joints, moving with them), else None."""
+    bound to joints, moving with them; ``q, cache``: its :func:`_skinning`), else None."""
     from pxr import UsdSkel
 
-    cache = caches[str(root.GetPrim().GetPath())]      # filled by _is_skinned
-    q = cache.GetSkinningQuery(prim)
     skel = UsdSkel.BindingAPI(prim).GetInheritedSkeleton()
-    if not q or not q.IsRigidlyDeformed() or not skel:
+    if not q.IsRigidlyDeformed() or not skel:
         return None
     skel_q = cache.GetSkelQuery(skel)
     return (q, skel_q, skel.GetPrim()) if skel_q else None
