@@ -33,12 +33,12 @@ def _made_from_another(source: str, r_stage) -> str:
     import json
     import os
 
-    from usdlattice.usd.write import read_record
+    from usdlattice.usd.write import MARKER
 
     for layer in r_stage.GetLayerStack(includeSessionLayers=False):
         if not layer.realPath:
             continue
-        rec = read_record(layer.realPath)
+        rec = (layer.customLayerData or {}).get(MARKER)   # the open layer's own record
         if not rec or "sources" not in rec:
             continue
         try:
