@@ -171,6 +171,63 @@ def test_key_frames(qa):
     assert any(lab.startswith("least contact") for lab in labels), labels
 
 
+def test_key_frames_name_the_contact_and_the_result_worst(qa):
+    """With two contacts, the sheet says the one shown is the deepest; one from the first
+    frame says so; a best effort's deepest result frame is shown even where the source is
+    shallow (both had gone unseen: probe19e, 50 spheres on a walk, 10.4 cm left at a frame
+    no panel showed)."""
+    from dataclasses import replace
+
+    from usdlattice.qa.layout import contacts, key_frames
+
+    F = len(qa.times)
+    pen = np.zeros(F)
+    pen[2:5] = [0.02, 0.03, 0.02]           # a shallow first contact
+    pen[11:15] = [0.04, 0.09, 0.06, 0.02]   # the deepest, the second
+    after = np.zeros(F)
+    after[3] = 0.04                         # left in the shallow one
+    two = replace(qa, pen_before=pen, pen_after=after)
+    picks = dict(key_frames(two))
+    assert contacts(two) == 2
+    assert picks[11] == "deepest contact's start" and picks[14] == "deepest contact's end"
+    assert picks[12] == "deepest penetration"
+    assert picks[3] == "deepest left in the result"
+    assert len(picks) <= 5
+    # one contact, from the first frame: said so; none left: no result column
+    first = np.zeros(F)
+    first[0:4] = [0.05, 0.04, 0.02, 0.01]
+    one = replace(qa, pen_before=first, pen_after=np.zeros(F))
+    labels = dict(key_frames(one))
+    assert labels[0].startswith("in contact from the first frame"), labels
+    assert not any("result" in lab for lab in labels.values())
+    assert contacts(one) == 1 and labels[3] == "contact end"
+
+
+def test_many_spheres_name_only_the_nearest(qa):
+    """Fifty spheres: a panel names at most LABELS_MAX obstacles, the nearest the body at
+    that frame (their names had covered the panels)."""
+    from dataclasses import replace
+
+    from usdlattice.qa.layout import labelled_obstacles
+    from usdlattice.qa.style import LABELS_MAX
+    from usdlattice.solve.body import sphere_gaps
+
+    F = len(qa.times)
+    rng = np.random.default_rng(3)
+    C = np.repeat(rng.uniform([-1, 0.2, -2], [3, 2, 2], (1, 50, 3)), F, axis=0)
+    R = np.full((F, 50), 0.1)
+    many = replace(qa, centers=C, radii=R, groups=None)
+    f = F // 2
+    named = labelled_obstacles(many, f)
+    assert len(named) == LABELS_MAX
+    gap = np.minimum(*[sphere_gaps(P[f:f + 1], qa.bones, C[f:f + 1], R[f:f + 1],
+                                   qa.body_radius)[0].min(axis=0)
+                       for P in (qa.source, qa.result)])
+    assert sorted(named) == sorted(np.argsort(gap)[:LABELS_MAX].tolist())
+    # a few spheres: every one is named
+    assert labelled_obstacles(qa, f) == [0]
+
+
 def test_view_faces_travel(qa):
     from usdlattice.qa.layout import view_basis
 

@@ -11,7 +11,7 @@ import numpy as np
 from usdlattice.constants import PEN_FRAME_EPS
 from usdlattice.solve.body import sphere_gaps
 
-from .style import ELEVATION_DEG
+from .style import ELEVATION_DEG, LABELS_MAX
 
 def segment_distance(P, A, B):
     """Distance from points to segments, broadcasting, ``(...) float``
@@ -65,6 +65,29 @@ def clearance(qa) -> np.ndarray:
     return gap.min(axis=(1, 2))
 
 
+def labelled_obstacles(qa, f) -> list:
+    """The obstacles (:meth:`QAData.obstacle_groups`) a panel of frame ``f`` names, in the
+    order they are placed: all of them up to :data:`~usdlattice.qa.style.LABELS_MAX`, by
+    number; beyond, the ones nearest the source or the result body at ``f``, nearest
+    first (50 spheres' names had covered the panels)."""
+    groups = qa.obstacle_groups()
+    if not groups.size or len(np.unique(groups)) <= LABELS_MAX:
+        return sorted(set(int(g) for g in groups))
+    gaps = [sphere_gaps(np.asarray(P[f:f + 1], float), qa.bones, qa.centers[f:f + 1],
+                        qa.radii[f:f + 1], qa.body_radius)[0] for P in (qa.source, qa.result)]
+    gap = np.min([g.min(axis=0) if g.shape[0] else np.full(g.shape[1], np.inf)
+                  for g in gaps], axis=0)                       # (S,) per sphere
+    gap = np.where(np.asarray(qa.radii[f]) > 0, gap, np.inf)
+    near = {}
+    for s in np.argsort(gap, kind="stable"):
+        if not np.isfinite(gap[s]):
+            break
+        near.setdefault(int(groups[s]), float(gap[s]))
+        if len(near) == LABELS_MAX:
+            break
+    return list(near)
+
+
 def deepest_contact(qa):
     """Point of the source body nearest the sphere it penetrates most deeply.
 
@@ -91,15 +114,36 @@ def deepest_contact(qa):
     return A + t * AB
 
 
-def key_frames(qa) -> list:
-    """Frames worth showing: contact start, deepest penetration, contact end, idle.
+def _runs(mask) -> list:
+    """``(first, last)`` frame of each run of True in ``mask``, in time order."""
+    idx = np.flatnonzero(np.asarray(mask, bool))
+    if not idx.size:
+        return []
+    cut = np.flatnonzero(np.diff(idx) > 1)
+    return [(int(r[0]), int(r[-1])) for r in np.split(idx, cut + 1)]
 
-    The penetration interval is the run of frames around the deepest one whose
-    source penetration exceeds :data:`~usdlattice.constants.PEN_FRAME_EPS`. When the
-    source never penetrates, the closest approach takes the place of the deepest
-    frame. The idle frame is the one with the largest clearance to every sphere
-    (ties: the farthest in time from the deepest frame); where the body meets a sphere
-    on every frame it is labelled the least contact instead.
+
+def contacts(qa) -> int:
+    """How many contacts the source has: runs of frames deeper than
+    :data:`~usdlattice.constants.PEN_FRAME_EPS`."""
+    return len(_runs(np.asarray(qa.pen_before, float) > PEN_FRAME_EPS))
+
+
+def key_frames(qa) -> list:
+    """Frames worth showing: contact start, deepest penetration, contact end, the result's
+    deepest frame, idle.
+
+    A contact is a run of frames whose source penetration exceeds
+    :data:`~usdlattice.constants.PEN_FRAME_EPS`; the one shown is the run holding the
+    deepest frame, its start and end labelled "deepest contact's" where the source has
+    more than one (:func:`contacts` counts them; one from the first frame, or to the
+    last, says so). When the source never penetrates,
+    the closest approach takes the place of the deepest frame. Where the result still
+    penetrates and its deepest frame is not shown yet, that frame is shown too ("deepest
+    left in the result": a best effort's worst frame). The idle frame is the one with
+    the largest clearance to every sphere (ties: the farthest in time from the deepest
+    frame); where the body meets a sphere on every frame it is labelled the least contact
+    instead.
 
     Parameters
     ----------
@@ -108,7 +152,7 @@ def key_frames(qa) -> list:
     Returns
     -------
     frames : list of (int, str)
-        Frame indices in time order with a short label, 1 to 4 entries.
+        Frame indices in time order with a short label, 1 to 5 entries.
     """
     pen = np.asarray(qa.pen_before, dtype=float)
     F = len(pen)
@@ -118,19 +162,23 @@ def key_frames(qa) -> list:
     picks = []
     deep = int(np.argmax(pen))
     if pen[deep] > PEN_FRAME_EPS:
-        f0 = deep
-        while f0 > 0 and pen[f0 - 1] > PEN_FRAME_EPS:
-            f0 -= 1
-        f1 = deep
-        while f1 < F - 1 and pen[f1 + 1] > PEN_FRAME_EPS:
-            f1 += 1
-        picks += [(f0, "contact start"), (deep, "deepest penetration"), (f1, "contact end")]
+        runs = _runs(pen > PEN_FRAME_EPS)
+        f0, f1 = next((a, b) for a, b in runs if a <= deep <= b)
+        of = "deepest contact's " if len(runs) > 1 else "contact "
+        start = "in contact from the first frame" if f0 == 0 else of + "start"
+        end = "in contact to the last frame" if f1 == F - 1 else of + "end"
+        picks += [(f0, start), (deep, "deepest penetration"), (f1, end)]
     elif np.isfinite(clr).any():
         deep = int(np.argmin(clr))
         picks.append((deep, "closest approach"))
     else:
         deep = F // 2
         picks.append((deep, "middle"))
+    after = np.asarray(qa.pen_after, dtype=float)
+    if after.size == F and F:
+        worst = int(np.argmax(after))
+        if after[worst] > PEN_FRAME_EPS and worst not in {p[0] for p in picks}:
+            picks.append((worst, "deepest left in the result"))
     finite = np.where(np.isfinite(clr), clr, 1e30)
     order = np.lexsort((-np.abs(np.arange(F) - deep), -finite))
     # where the body meets an obstacle on every frame, no frame is idle: the one farthest
@@ -148,7 +196,7 @@ def key_frames(qa) -> list:
                 merged[f] = merged[f] + " / " + lab
         else:
             merged[f] = lab
-    return sorted(merged.items())[:4]
+    return sorted(merged.items())[:5]
 
 
 def frames_from_times(qa, frames) -> list:

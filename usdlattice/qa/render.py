@@ -35,7 +35,8 @@ from usdlattice.errors import OutputError
 
 from .draw import (BodyActors, LatticeSlice, add_ground, ground_plane, in_layer, lattice_actors,
                    load_pyvista, new_plotter, segment_lines)
-from .layout import Camera, deepest_contact, frames_from_times, key_frames, motion_box
+from .layout import (Camera, contacts, deepest_contact, frames_from_times, key_frames,
+                     labelled_obstacles, motion_box)
 from .style import (CONSTRAINT_COLOR, DEPTH_MAX, LINK_COLOR, PINNED_COLOR, REST_COLOR, depth_cmap,
                     displacement_cmap, scale_max, seconds)
 
@@ -101,6 +102,11 @@ def _writable(path):
 
 
 # --------------------------------------------------------------------------- sheet
+#: A sphere's name on a panel, in pixels: its height, and its width per character (10 pt
+#: DejaVu Sans Bold at 100 dpi).
+_LABEL_H, _LABEL_W = 13.0, 9.0
+
+
 def _fmt_cm(x):
     return f"{100.0 * float(x):.1f} cm"
 
@@ -113,16 +119,25 @@ def _fit(pt, text, width_px, em=0.56):
     return float(min(pt, 0.95 * width_px / (em * len(text) * 100.0 / 72.0)))
 
 
+def _contacts(qa):
+    """`` (N contacts)`` where the source has more than one (:func:`contacts`)."""
+    n = contacts(qa)
+    return f" ({n} contacts)" if n > 1 else ""
+
+
 def _frame_caption(qa, f, sec):
     return f"frame {f}  ·  t = {float(qa.times[f]):g}  ·  {sec[f]:.2f} s"
 
 
 def _label_spheres(ax, qa, f, cam, w, h):
-    """Write ``S<i>`` beside every obstacle visible at frame ``f`` on an image Axes: once
-    per obstacle, by its sphere farthest up and right on the image (a box's covering
-    spheres are one obstacle, :meth:`QAData.obstacle_groups`)."""
+    """Write ``S<i>`` beside every obstacle visible at frame ``f`` on an image Axes (with
+    many, the ones nearest the body: :func:`labelled_obstacles`): once per obstacle, by its
+    sphere farthest up and right on the image (a box's covering spheres are one obstacle,
+    :meth:`QAData.obstacle_groups`); a name that would overlap one already written goes a
+    line or two below or above it, else is left out."""
     S = qa.radii.shape[1] if np.ndim(qa.radii) == 2 else 0
     groups = qa.obstacle_groups()
+    named = labelled_obstacles(qa, f) if S else []
     corner = cam.right + cam.up
     best = {}
     for s in range(S):
@@ -135,11 +150,25 @@ def _label_spheres(ax, qa, f, cam, w, h):
         g = int(groups[s])
         if g not in best or key > best[g][0]:
             best[g] = (key, p)
-    for g, (_, p) in sorted(best.items()):
-        x, y = cam.project(p, w, h)[0]
-        if 0 <= x < w - 20 and 12 <= y < h:
-            ax.text(x + 2, y - 2, f"S{g}", ha="left", va="bottom", fontsize=10,
-                    weight="bold", color="#1d4e89")
+    placed = []     # (x0, y0, x1, y1) of the names written, pixels
+    for g in named:
+        if g not in best:
+            continue
+        x, y0 = cam.project(best[g][1], w, h)[0]
+        text = f"S{g}"
+        if not (0 <= x < w - 20 and 12 <= y0 < h):
+            continue
+        for k in (0, 1, -1, 2, -2):     # where another name is, one line below or above
+            y = y0 + k * _LABEL_H
+            box = (x + 2, y - 2 - _LABEL_H, x + 2 + _LABEL_W * len(text), y - 2)
+            if not any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3]
+                       for b in placed):
+                break
+        else:
+            continue
+        placed.append(box)
+        ax.text(x + 2, y - 2, text, ha="left", va="bottom", fontsize=10,
+                weight="bold", color="#1d4e89")
 
 
 def contact_sheet(qa, path, frames=None, size=(1800, 1000)) -> list:
@@ -270,7 +299,7 @@ def contact_sheet(qa, path, frames=None, size=(1800, 1000)) -> list:
         sub = (f"{len(qa.times)} frames, t = {float(qa.times[0]):g} to {float(qa.times[-1]):g} "
                f"at {float(qa.tcps):g} time codes/s  ·  {_body_caption(qa)}  ·  "
                f"{obs}  ·  deepest penetration "
-               f"{_fmt_cm(np.max(qa.pen_before))} in the source, "
+               f"{_fmt_cm(np.max(qa.pen_before))} in the source{_contacts(qa)}, "
                f"{_fmt_cm(np.max(qa.pen_after))} in the result")
         fig.text(pad / W, 1 - 44 / H, sub, ha="left", va="top",
                  fontsize=_fit(12, sub, W - 2 * pad), color="#333333")

@@ -21,6 +21,10 @@ DEPTH_NONE = 0.001
 ELEVATION_DEG = 12.0
 
 
+#: Most obstacles a panel names (``S<i>``); with more, the ones nearest the body.
+LABELS_MAX = 4
+
+
 BACKGROUND = "#ffffff"
 
 
