@@ -572,6 +572,20 @@ def test_out_already_deformed(capfd, src, tmp_path):
            r"--force", src, out)
 
 
+def test_a_shot_referencing_a_result_is_already_deformed(capfd, src, tmp_path):
+    """A shot that brings an earlier result in by a reference (not a sublayer) holds
+    usdlattice output too: refused the same way (it had been deformed again, silently)."""
+    stage = _stage(src)
+    out = tmp_path / "out"
+    _first_run(capfd, stage, out)
+    shot = tmp_path / "shot.usda"
+    shot.write_text('#usda 1.0\n(\n    defaultPrim = "Shot"\n)\n\ndef Xform "Shot" (\n'
+                    f'    references = @{(out / "char.deformed.usda").as_posix()}@\n)\n{{\n}}\n')
+    line = _fails(capfd, _apply(shot, tmp_path / "again"), r"already contains usdlattice "
+                  r"output \(.*char\.(anim|deformed|lattice)\.usda.*--force", src, out)
+    assert not (tmp_path / "again").exists(), line
+
+
 def test_out_foreign_file(capfd, src, tmp_path):
     stage = _stage(src)
     out = tmp_path / "out"

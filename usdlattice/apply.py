@@ -113,10 +113,12 @@ def _digest(sd, obstacles) -> str:
 
 
 def _own_layers(stage):
+    """The layers of ``stage`` that usdlattice wrote: in its layer stack, or brought in by a
+    reference, a payload or a value clip (a shot that references an earlier result)."""
     from usdlattice.usd.write import MARKER
 
     mine = []
-    for layer in stage.GetLayerStack(includeSessionLayers=False):
+    for layer in sorted(stage.GetUsedLayers(), key=lambda lay: lay.identifier):
         data = layer.customLayerData or {}
         if MARKER in data:
             mine.append(layer.identifier)
