@@ -212,6 +212,35 @@ def test_a_small_detour_fades_over_a_shorter_time(monkeypatch):
     assert np.abs(big_on).max() > K.DETOUR_MIN_SHIFT and np.array_equal(big_on, big_off)
 
 
+def test_a_brisk_detour_starts_later_and_ends_sooner_at_the_bounds_pace():
+    """The brisk detour (the default method's last try, ``BRISK_DETOUR``) clears the same
+    ball with the same largest shift, over fewer frames (it moves fewer far frames), and
+    adds no more than ``BRISK_SPEED_FRAC`` of the fastest joint's speed and
+    ``BRISK_ACCEL_FRAC`` of the largest acceleration (here 3 m/s and 60 m/s^2)."""
+    from usdlattice import constants as K
+    from usdlattice.solve.timing import joint_kinematics
+    P = _walk()
+    f = 45
+    C = np.repeat((P[f, 2] + [0.03, 0, 0])[None, None], F, 0)
+    R = np.full((F, 1), 0.2)
+    body = np.ones(len(PARENTS), bool)
+    gentle, _ = trunk_detour(P, PARENTS, body, 1, C, R, 0.08, 0.01, SECS, 1.0, 3.0, 60.0)
+    brisk, _ = trunk_detour(P, PARENTS, body, 1, C, R, 0.08, 0.01, SECS, 1.0, 3.0, 60.0,
+                            brisk=True)
+    upper = [0, 1, 2, 3, 10, 11]
+    for shift in (gentle, brisk):
+        gap = np.linalg.norm(P[:, upper] + shift[:, None] - C, axis=-1) - R - 0.08
+        assert gap.min() > -1e-6
+    assert np.abs(brisk).max() == pytest.approx(np.abs(gentle).max(), rel=1e-9)
+    n_g, n_b = int(np.count_nonzero(gentle[:, 0])), int(np.count_nonzero(brisk[:, 0]))
+    assert n_b < 0.8 * n_g, (n_b, n_g)
+    v, a = joint_kinematics(brisk[:, None, :], SECS)
+    assert v.max() <= K.BRISK_SPEED_FRAC * 3.0 * 1.02
+    assert a.max() <= K.BRISK_ACCEL_FRAC * 60.0 * 1.1
+    vg, _ = joint_kinematics(gentle[:, None, :], SECS)
+    assert vg.max() < v.max()               # the default one is gentler
+
+
 def test_a_detour_taken_back_is_said_as_taken_back(tmp_path, monkeypatch):
     """The note says what the result does. The walk sample under a 1.2 m ball bends its
     path by about 1.2 m and says so; where keeping the motion plausible takes the edit

@@ -79,11 +79,15 @@ def test_stress_case_meets_every_bound(tmp_path, motion, name):
     never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
     assert not never, never
     # nothing left to say but, for a character standing in an obstacle, that it stepped away,
+    # for one walking into it, that its path bent around it and which plants moved with it,
     # and (issue 14's item 1, not one of its bounds) where joints leave the range of motion
     rom = [n for n in sk["notes"] if n.startswith("the range of motion is left")]
     assert bool(rom) == (row["rom_deg"] > K.ROM_NOTE_DEG), (row["rom_deg"], sk["notes"])
-    assert not [n for n in sk["notes"] if n not in rom and
-                not n.startswith(("the whole stance moved", "the whole stance steps aside"))]
+    moved = [n for n in sk["notes"] if " plant from time " in n and " as a whole, out of the "
+             "obstacles' way" in n]
+    assert not [n for n in sk["notes"] if n not in rom and n not in moved and
+                not n.startswith(("the whole stance moved", "the whole stance steps aside",
+                                  "the path bends around the obstacles on it"))]
 
 
 @pytest.mark.parametrize("motion,name", HARD, ids=[c[1] for c in HARD])
@@ -213,6 +217,7 @@ def test_swing_feet_are_not_flung_beyond_a_detour(tmp_path, monkeypatch):
     cm; 22 cm before PLANT_MINIMAX; 2.3 cm short of them with it on)."""
     from usdlattice.methods import default as D
     monkeypatch.setattr(D, "CARRY_EXCESS", False)
+    monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the rule on the gentle detour
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     with pytest.raises(AssertionError, match="beyond the hips"):
@@ -227,6 +232,7 @@ def test_a_detour_plant_goes_where_the_hip_is_least_out_of_reach(tmp_path, monke
     from usdlattice.methods import default as D
     monkeypatch.setattr(D, "PLANT_MINIMAX", False)
     monkeypatch.setattr(D, "LOCK_PLANTS", False)
+    monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the rule on the gentle detour
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["slip_cm"] > 2.0, row["slip_cm"]
@@ -239,8 +245,10 @@ def test_a_turned_detour_turns_the_body_no_more_than_a_walk(tmp_path, monkeypatc
     (a plant turned as a whole is no slide), the feet with the hips."""
     from usdlattice import constants as K
     from usdlattice.solve import path
+    from usdlattice.methods import default as D
     monkeypatch.setattr(path, "DETOUR_TURN", True)
     monkeypatch.setattr(path, "DETOUR_HEADING_RAMP", True)
+    monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the turn on the gentle detour
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     note = [n for n in sk["notes"] if n.startswith("the path bends around")]
     assert note and row["pen_after_cm"] <= 1.0 and row["slip_cm"] <= 1.0, row
@@ -451,6 +459,7 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["pen_after_cm"] < 10.0 < row["pen_before_cm"], row["pen_after_cm"]
     monkeypatch.setattr(path, "DETOUR_ONE_SIDE", False)
+    monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the rule on the gentle detour
     (tmp_path / "was").mkdir()
     sk, row = _case(tmp_path / "was", *case, seed=7)
     assert not any(n.startswith("the path bends around") for n in sk["notes"])
@@ -536,9 +545,13 @@ def test_a_small_sidestep_fades_over_a_shorter_time(tmp_path, monkeypatch):
     """``stress.py --seed 7``: a still sphere beside the Blender walk's knee, stepped
     around by a few centimetres. Faded over half a second each way, the sidestep moved
     the frames 0.25 m from the sphere by 6.6 mm on average; faded over a share of that
-    in proportion to the shift (``path.DETOUR_MIN_SCALES``), the case meets every bound."""
+    in proportion to the shift (``path.DETOUR_MIN_SCALES``), the case meets every bound.
+    (Shown on the gentle detour: the brisk one, ``BRISK_DETOUR``, tried where the gentle
+    one misses a bound, fades faster still and meets it with the rule off too.)"""
+    from usdlattice.methods import default as D
     from usdlattice.solve import path
 
+    monkeypatch.setattr(D, "BRISK_DETOUR", False)
     case = ("usdskel/blender_walk.usda", "blender_walk_knee@173_d7_still")
     sk, row = _case(tmp_path, *case, seed=7)
     assert any(n.startswith("the path bends around") for n in sk["notes"])
@@ -567,6 +580,7 @@ def test_a_big_slide_does_not_win_on_one_fault_fewer(tmp_path, monkeypatch):
     monkeypatch.setattr(D, "DEPOP_LIMIT", False)
     monkeypatch.setattr(D, "BIG_SLIDE_FAULTS", False)
     monkeypatch.setattr(D, "LOCK_PLANTS", False)     # which holds the freed run's (0.7 cm)
+    monkeypatch.setattr(D, "BRISK_DETOUR", False)    # which steps around the slide
     (tmp_path / "off").mkdir()
     _, off = _case(tmp_path / "off", *case, seed=7)
     assert off["slip_cm"] > 4.0, off["slip_cm"]
@@ -586,6 +600,7 @@ def test_a_foot_the_guard_left_sliding_is_held_and_the_case_meets_every_bound(tm
 
     monkeypatch.setattr(D, "DEPOP_LIMIT", False)
     monkeypatch.setattr(G, "ROM_GUARD", False)     # the pose as it was, too
+    monkeypatch.setattr(D, "BRISK_DETOUR", False)  # and no brisk detour, which steps around
     name = "bandai_walk_head@83_d10_still"
     sk, row = _case(tmp_path / "on", "motions/bandai_walk.usda", name, seed=21)
     failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
@@ -693,3 +708,26 @@ def test_the_low_pass_of_pops_leaves_no_joint_out_of_range(tmp_path, monkeypatch
     monkeypatch.setattr(G, "ROM_GUARD", False)     # which takes back what is over 10 degrees
     _, off = _case(tmp_path / "off", "motions/bandai_punch_left.usda", name, seed=3)
     assert off["rom_deg"] > 5.0, off["rom_deg"]
+
+
+def test_a_brisk_detour_moves_fewer_far_frames(tmp_path, monkeypatch):
+    """``stress.py --seed 3``: a ball at chest height on the Blender walk's path. The
+    detour faded at a quarter of the performer's pace started well before the body came
+    near and moved the frames 0.25 m from the ball by 29 mm on average; the brisk detour
+    (``default.BRISK_DETOUR``, fades as fast as the speed and acceleration bounds allow)
+    is kept and the case meets every bound, with the pace bounds and no defect never
+    allowed."""
+    from usdlattice.methods import default
+
+    case = ("usdskel/blender_walk.usda", "blender_walk_ball_on_path@78")
+    sk, row = _case(tmp_path, *case, seed=3)
+    assert sk["edits"]["kept"].startswith("path_detour_brisk"), sk["edits"]
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    assert not never, never
+    monkeypatch.setattr(default, "BRISK_DETOUR", False)
+    (tmp_path / "off").mkdir()
+    sk_off, off = _case(tmp_path / "off", *case, seed=3)
+    assert sk_off["edits"]["kept"].startswith("path_detour"), sk_off["edits"]
+    assert off["idle_mm"] > 5.0 and off["idle_mm"] > 3 * row["idle_mm"], (off, row)

@@ -114,6 +114,13 @@ LIMIT_PASSES = 4
 RAMP_SPEED_FRAC = 0.25
 RAMP_ACCEL_FRAC = 0.25
 RAMP_MAX_S = 1.5
+#: A brisk path detour (the default method's last try, methods/default.py
+#: BRISK_DETOUR) fades as fast as the bounds allow: it adds at most what the fastest joint
+#: and the largest acceleration may still gain (PEAK_SPEED_RATIO_MAX - 1 and
+#: PEAK_ACCEL_RATIO_MAX - 1 of the source's), over at least BRISK_DETOUR_MIN_S.
+BRISK_SPEED_FRAC = 0.5
+BRISK_ACCEL_FRAC = 0.5
+BRISK_DETOUR_MIN_S = 0.25
 #: Limits are clamped this far (degrees) inside their bound (twist).
 LIMIT_SLACK_DEG = 1.0
 #: The leg IK turns a planted foot back to its source orientation, but its ankle's twist

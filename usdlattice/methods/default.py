@@ -229,6 +229,13 @@ DETOUR_CLEARS = True
 #: sideways (solve/path.py): tried after the deformation as it stands, kept when more
 #: plausible.
 PATH_DETOUR = True
+#: Where the detour still misses a bound, a brisk one is tried too (path.trunk_detour
+#: ``brisk``: fades as fast as the speed and acceleration bounds allow, over at least
+#: ``BRISK_DETOUR_MIN_S``), kept when it has fewer faults: its fades move fewer frames far
+#: from the obstacles (cases meeting every bound over the six stress seeds 110 -> 125,
+#: none fewer; fading every detour that fast also gave 125, but put three three-sphere
+#: walks' mean acceleration at 1.29-1.60x: docs/stress-history.md).
+BRISK_DETOUR = True
 #: Hips carried out of their planted legs' reach are held back (ik.hip_hold).
 HIP_HOLD = True
 #: The body's shift toward plants its legs cannot reach stays within the largest
@@ -531,7 +538,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     that misses its bounds by less). Where the kept result held its hips within reach of
     planted feet (:func:`usdlattice.solve.ik.hip_hold`), the same edit runs once more with
     the hips free, and is kept if it has fewer faults and, where the held run clears,
-    clears too.
+    clears too. Where a detour applies and the best still misses a bound, a brisk detour
+    (fading as fast as the speed and acceleration bounds allow: ``BRISK_DETOUR``) is tried
+    the same way, with its hips held and then free.
 
     Parameters
     ----------
@@ -595,8 +604,9 @@ def _hips_drop(motion: Motion, res: Deformation):
 def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     """The first result, or the one with the fewer faults among it and the edits its
     ``stance`` and ``detour`` checks allow; then, where the best of those held its hips
-    within reach of the plants, the same edit with the hips free (see
-    :func:`deform_default`)."""
+    within reach of the plants, the same edit with the hips free; then, where a detour
+    applies and the best still misses a bound, a brisk detour (``BRISK_DETOUR``), and it
+    with the hips free (see :func:`deform_default`)."""
     tries = []
     if res.stance.get("eligible"):
         if STANCE_WINDOW and res.stance.get("moving"):
@@ -617,37 +627,51 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     P = motion.positions
     body = _body(res)
     scale = length_scale(P[:, body], motion.up, res.ground)
-    for kw in tries + [None]:
-        if best_f[0] == 0:
-            break
-        if kw is None:      # the best so far, with the hips free to leave the plants
-            if not best.hold.get("frames"):
-                break
-            kw = dict(best_kw, hold=False)
+
+    def consider(kw, held=None):
+        """Run the edit ``kw`` and keep it when it beats the best so far; ``held``: the
+        run whose hips were held, for a run with them free (default: the best so far)."""
+        nonlocal best, best_f, best_kw, kept
         alt = _deform(motion, obstacles, settings, anim_to_skel, progress, **kw)
         if alt is None:     # the stance found no offset
-            continue
+            return None
         f = plausibility_faults(motion, alt, obstacles, settings, trunk=trunk)
         name = ("stance_window" if kw.get("stance") == "window" else
-                "stance_moved" if "stance" in kw else "path_detour" if "detour" in kw
+                "stance_moved" if "stance" in kw else "path_detour_brisk"
+                if kw.get("detour") == "brisk" else "path_detour" if "detour" in kw
                 else "as_it_stands") + ("_hips_free" if "hold" in kw else "")
         faults[name] = int(f[0])
-        if "hold" in kw and _deepest(best) <= K.GOOD_PENETRATION * scale < _deepest(alt):
+        ref = best if held is None else held
+        if "hold" in kw and _deepest(ref) <= K.GOOD_PENETRATION * scale < _deepest(alt):
             # the hips are freed to clear what their hold kept in the obstacles: where the
             # held run clears, a freed one that does not has no reason to win (the
             # Blender walk's ball: freed, a slide took the detour back and it walked
             # 22.9 cm into the ball). Where neither clears, the faults decide (a freed
             # run that avoids nothing counts one more: UNAVOIDED_FRAC)
-            continue
+            return alt
         if DETOUR_CLEARS and "detour" in kw and \
                 _deepest(alt) > max(_deepest(best), K.GOOD_PENETRATION * scale):
             # a detour is there to clear what is on the path: one that leaves deeper
             # penetration than the best so far (its slides taken back toward the source)
             # does not win on its other faults (seed 7's Bandai walk with a sphere
             # sweeping after it: 28.3 cm left and a 3.9 cm slide, against 14.7 cm)
-            continue
+            return alt
         if f < best_f:
             best, best_f, best_kw, kept = alt, f, kw, name
+        return alt
+
+    for kw in tries:
+        if best_f[0] == 0:
+            break
+        consider(kw)
+    if best_f[0] > 0 and best.hold.get("frames"):
+        # the best so far, with the hips free to leave the plants
+        consider(dict(best_kw, hold=False))
+    if BRISK_DETOUR and res.detour.get("eligible") and best_f[0] > 0:
+        # a detour that fades as fast as the bounds allow, and it with the hips free
+        brisk = consider({"detour": "brisk"})
+        if brisk is not None and best_f[0] > 0 and brisk.hold.get("frames"):
+            consider({"detour": "brisk", "hold": False}, held=brisk)
     best.timings["tries"] = time.perf_counter() - t0 - sum(best.timings.values())
     best.edits = {"kept": kept, "faults": faults}
     return best
@@ -934,7 +958,9 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         # an obstacle at the trunk or in the legs' way of a travelling character: step
         # around it (solve/path.py); "check" only records whether there is a detour to take
         follow, _ = trunk_detour(P, motion.parents, in_body, up, centers, radii, rj, mg, secs,
-                                 scale, v_max, a_max)
+                                 scale, v_max, a_max, brisk=detour == "brisk")
+        if detour == "brisk":
+            detour = "apply"    # from here on a detour like any other
         detour_info = {"eligible": bool(np.any(follow)),
                        "shift_m": float(np.linalg.norm(follow, axis=-1).max())}
         if detour != "apply":

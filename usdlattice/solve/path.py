@@ -123,7 +123,7 @@ def _heading(P, hips, up, secs) -> np.ndarray:
 
 
 def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, scale,
-                 speed, accel):
+                 speed, accel, brisk=False):
     """Sideways shift of the whole body, per frame, that takes the upper body (the
     pelvis and all above it) clear of the obstacles that meet the trunk of a travelling
     character, and with ``LEG_DETOUR`` the legs too, clear of those that meet the trunk
@@ -150,6 +150,10 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
         The source's fastest joint (m/s) and largest joint acceleration (m/s^2): the
         ramps add at most their share of these (``RAMP_SPEED_FRAC``, ``RAMP_ACCEL_FRAC``),
         and last at least ``DETOUR_MIN_S``.
+    brisk : bool
+        Fade as fast as the bounds allow instead: ``BRISK_SPEED_FRAC`` and
+        ``BRISK_ACCEL_FRAC`` of ``speed`` and ``accel``, at least ``BRISK_DETOUR_MIN_S``
+        (the detour starts later and ends sooner, moving fewer far frames).
 
     Returns
     -------
@@ -230,14 +234,16 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     v_travel = float(np.median(np.linalg.norm(head, axis=-1)))
     turn_rate = np.tan(np.radians(K.DETOUR_TURN_MAX_DEG)) * v_travel
 
+    fracs = (K.BRISK_SPEED_FRAC, K.BRISK_ACCEL_FRAC) if brisk else None
+
     def ramp(n):
-        shortest = K.DETOUR_MIN_S
+        shortest = K.BRISK_DETOUR_MIN_S if brisk else K.DETOUR_MIN_S
         if DETOUR_MIN_SCALES:
             shortest *= float(np.clip(float(n) / (K.DETOUR_MIN_SHIFT * scale),
                                       K.DETOUR_MIN_FRAC, 1.0))
         if DETOUR_HEADING_RAMP and turn_rate > 0:
             shortest = max(shortest, 1.5 * float(n) / turn_rate)
-        return fade_seconds(float(n), speed, accel, shortest)
+        return fade_seconds(float(n), speed, accel, shortest, fracs=fracs)
 
     def profile(sg):
         """The signed shift across the heading for these sides, ``(F,)``: each frame's

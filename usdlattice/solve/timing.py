@@ -112,7 +112,7 @@ def frame_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
     return speed, accel
 
 
-def ramp_seconds(displacement: float, speed: float, accel: float) -> float:
+def ramp_seconds(displacement: float, speed: float, accel: float, fracs=None) -> float:
     """Shortest smoothstep ramp (s) that carries ``displacement`` (m) adding no more than
     ``RAMP_SPEED_FRAC * speed`` (m/s) and ``RAMP_ACCEL_FRAC * accel`` (m/s^2).
 
@@ -123,18 +123,22 @@ def ramp_seconds(displacement: float, speed: float, accel: float) -> float:
     speed, accel : float
         The source's fastest joint (m/s) and largest acceleration (m/s^2); a
         non-positive one sets no bound.
+    fracs : (2,) float, optional
+        The shares of ``speed`` and ``accel`` instead of ``RAMP_SPEED_FRAC`` and
+        ``RAMP_ACCEL_FRAC``.
     """
+    fs, fa = (K.RAMP_SPEED_FRAC, K.RAMP_ACCEL_FRAC) if fracs is None else fracs
     d = max(float(displacement), 0.0)
     t = 0.0
     if d > 0 and speed > 0:
-        t = max(t, 1.5 * d / (K.RAMP_SPEED_FRAC * speed))
+        t = max(t, 1.5 * d / (fs * speed))
     if d > 0 and accel > 0:
-        t = max(t, float(np.sqrt(6.0 * d / (K.RAMP_ACCEL_FRAC * accel))))
+        t = max(t, float(np.sqrt(6.0 * d / (fa * accel))))
     return t
 
 
 def fade_seconds(displacement: float, speed: float, accel: float, shortest: float = 0.0,
-                 longest: float = K.RAMP_MAX_S) -> float:
+                 longest: float = K.RAMP_MAX_S, fracs=None) -> float:
     """How long a fade lasts that carries ``displacement`` (m) at the performer's pace:
     :func:`ramp_seconds`, at least ``shortest`` and at most ``longest`` (s). The one rule of
     the detour's and the dodge's fades, the plants' blends and the guard's take-backs.
@@ -147,8 +151,10 @@ def fade_seconds(displacement: float, speed: float, accel: float, shortest: floa
         The source's fastest joint (m/s) and largest acceleration (m/s^2).
     shortest, longest : float
         s.
+    fracs : (2,) float, optional
+        As :func:`ramp_seconds`.
     """
-    return min(max(ramp_seconds(displacement, speed, accel), shortest), longest)
+    return min(max(ramp_seconds(displacement, speed, accel, fracs), shortest), longest)
 
 
 __all__ = ["joint_kinematics", "peak_kinematics", "frame_kinematics", "ramp_seconds",
