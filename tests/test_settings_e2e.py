@@ -325,6 +325,26 @@ def test_invalid_authored_value_is_one_line_error(tmp_path, capsys, prim_path, n
     assert temp_leftovers(tmp_path) == []
 
 
+@pytest.mark.parametrize("prim_path,name,value", [
+    (SKEL, "usdlattice:margin", 1e6),
+    (ROOT, "usdlattice:bodyRadius", 1e6),
+    (SKEL, "usdlattice:cellSize", 1e30),   # (a float attribute: 1e100 is inf)
+])
+def test_an_authored_length_many_times_the_body_is_named_as_authored(tmp_path, capsys,
+                                                                       prim_path, name, value):
+    """A margin, body radius or cell size authored on the stage far beyond the body is
+    refused naming the attribute that holds it (it had said ``--margin``, an option the
+    TD never gave)."""
+    kind = {SKEL: "skel", ROOT: "root"}[prim_path]
+    stage = make_shot(tmp_path, **{kind: {name: value}})
+    r, _ = apply(capsys, tmp_path, stage, expect=1)
+    assert len(r.err_lines) == 1, r.err
+    line = r.err_lines[0]
+    assert line.startswith("usdlattice: error: ") and "times the body" in line, line
+    assert f"{prim_path}.{name}" in line and " --" not in line.split(" m is ")[0], line
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
 def test_invalid_value_on_skelroot_shadowed_by_skeleton_is_fine(tmp_path, capsys):
     """Only the winning value is validated (settings.authored_deformer_settings)."""
     stage = make_shot(tmp_path, skel={"usdlattice:cellSize": 0.2},

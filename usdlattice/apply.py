@@ -402,7 +402,7 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
 
     require_body(sd.motion)
     settings, eff, enabled = _settings_for(sd, opts, say.warn)
-    _check_body_sizes(sd.motion, settings, say.warn)
+    _check_body_sizes(sd.motion, settings, say.warn, _named_by(eff, sd.settings_prim))
     t0 = time.perf_counter()
     skin = _read_body(sd, opts, settings, say)
     ts["read_skin"] = time.perf_counter() - t0
@@ -627,13 +627,31 @@ def _write(job: _Job, done: list, opts: Options, progress):
     opts.extra["committed"] = True  # an interruption from here on leaves the new layers
 
 
-def _check_body_sizes(motion, settings, warn):
+def _named_by(eff, prim) -> dict:
+    """How a message names each length setting: its option where it was given on the
+    command line (or is the default), else the attribute authored on the Skeleton
+    ``prim`` or its SkelRoot (``/Char/Skel.usdlattice:margin``)."""
+    from usdlattice.usd.settings import setting_attribute
+
+    sources = (eff or {}).get("sources", {})
+    out = {}
+    for key in ("cell_size", "body_radius", "margin"):
+        attr = setting_attribute(prim, key) if (sources.get(key) == "authored" and
+                                                prim is not None) else None
+        out[key] = attr or "--" + key.replace("_", "-")
+    return out
+
+
+def _check_body_sizes(motion, settings, warn, named=None):
     """The lengths against the body's size: refuse a ``--body-radius`` or ``--margin``
     over ``SIZE_MAX_BODIES`` body lengths and a cell giving under ``CELLS_MIN_REFUSE``
     cells along it; warn when the body spans fewer than 3 lattice cells along its longest
     axis, i.e. the character is tiny for the cell size (and suggest a cell size from the
-    body height)."""
+    body height). ``named``: how the messages name each setting (:func:`_named_by`;
+    default, its option)."""
     from usdlattice.solve.body import body_extent
+
+    named = named or {}
 
     P = motion.positions
     if P.size == 0:
@@ -644,19 +662,22 @@ def _check_body_sizes(motion, settings, warn):
     a = int(np.argmax(ext))  # the body's height for a standing character
     length = float(ext[a])
     what = "height" if a == motion.up else f"length along {'xyz'[a]}"
-    for flag, v in (("--body-radius", settings.body_radius), ("--margin", settings.margin)):
+    for key, v in (("body_radius", settings.body_radius), ("margin", settings.margin)):
+        flag = named.get(key, "--" + key.replace("_", "-"))
         if length > 0 and v > K.SIZE_MAX_BODIES * length:
             # a capsule or a clearance many times the character: nothing it can clear
+            drop = "leave it out" if flag.startswith("--") else "remove it"
             raise SettingsError(f"{flag} {v:g} m is {v / length:.3g} times the body {what} "
                                 f"({length:.3g} m); give it in meters for this character, or "
-                                "leave it out for its default")
+                                f"{drop} for its default")
     h = settings.cell_size
     cells = (ext[a] + 2.0 * settings.body_radius) / h
     if cells >= 3:
         return
     if cells < K.CELLS_MIN_REFUSE:
         # a cell a million times the body: the lattice's arithmetic loses the body entirely
-        raise SettingsError(f"--cell-size {h:g} m is {h / max(length, 1e-300):.3g} times the body {what} "
+        raise SettingsError(f"{named.get('cell_size', '--cell-size')} {h:g} m is "
+                            f"{h / max(length, 1e-300):.3g} times the body {what} "
                             f"({length:.3g} m): nothing of the body bends in a lattice that "
                             f"coarse; use --cell-size {_round_down(length / 15.0):g} (about "
                             f"1/15 of it) or leave it out")

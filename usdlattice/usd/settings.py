@@ -157,6 +157,17 @@ def _settings_prims(skel_prim: Usd.Prim) -> list[Usd.Prim]:
     return prims
 
 
+def setting_attribute(skel_prim: Usd.Prim, key: str):
+    """The attribute's full path (``/Char/Skel.usdlattice:margin``) whose authored value
+    :func:`authored_deformer_settings` takes for ``key``: on the Skeleton, else on its
+    SkelRoot; ``None`` where neither authors one."""
+    name = DEFORMER_ATTRS[key]
+    for prim in _settings_prims(skel_prim):
+        if _authored_value(prim, name) is not None:
+            return f"{prim.GetPath()}.{name}"
+    return None
+
+
 def authored_deformer_settings(skel_prim: Usd.Prim) -> dict:
     """Deformer settings authored on a Skeleton and on its enclosing SkelRoot.
 
