@@ -609,3 +609,34 @@ def test_frame_times_cut_each_gap_evenly():
     np.testing.assert_array_equal(ft(np.array([0.1, 1.2, 2.4, 3.9]), 1.0), [0.1, 1, 2, 3, 3.9])
     t = ft(np.array([0.0, 1.0, 9.0]), 1.0)
     np.testing.assert_allclose(t, np.arange(10.0))
+
+
+def test_drawn_between_keys_denser_than_whole_time_codes():
+    """The whole time codes a renderer draws between frames: none where the frames are
+    whole time codes (or hold them all), those that are no frame where the keys are denser
+    than whole time codes and off them (a retime by 0.8), none where a frame spans two
+    time codes or more."""
+    from usdlattice.usd.read import drawn_between, frame_times
+
+    whole = np.arange(0.0, 20.0)
+    assert drawn_between(frame_times(whole, 1.0), 1.0).size == 0
+    retimed = frame_times(np.arange(16) * 1.25, 1.0)    # 24 fps keys in a 30 fps shot
+    assert drawn_between(retimed, 1.0).size == 0
+    dense = frame_times(np.arange(26) * 0.8, 1.0)       # kept as they are
+    np.testing.assert_array_equal(dense, np.arange(26) * 0.8)
+    got = drawn_between(dense, 1.0)
+    expect = [t for t in range(0, 21) if np.min(np.abs(dense - t)) > 1e-4]
+    np.testing.assert_array_equal(got, expect)
+    assert 4.0 not in got and 3.0 in got                # 4.0 is a key (5 x 0.8)
+    assert drawn_between(np.arange(10) * 0.8, 2.0).size == 0
+
+
+def test_between_keys_note_only_where_deeper_than_the_keys():
+    from usdlattice.qa.evaluate import between_keys_note
+
+    deep = {"times": 214, "after": {"frames": 3, "max": 0.019, "sum": 0.04}}
+    note = between_keys_note(deep, 0.0)
+    assert "3 of the 214 whole time codes" in note and "1.9 cm" in note and "0.0 cm" in note
+    assert between_keys_note(deep, 0.02) == ""           # no deeper than at the keys
+    shallow = {"times": 214, "after": {"frames": 0, "max": 0.0033, "sum": 0.0033}}
+    assert between_keys_note(shallow, 0.0) == ""         # under the depth that counts

@@ -236,6 +236,38 @@ def _drawn_depth(stage_path, times, radius=0.08):
     return out
 
 
+def test_whole_time_codes_between_dense_keys_are_measured(tmp_path):
+    """The kick retimed by 0.8 (keys 0.8 time codes apart, denser than whole time codes
+    and off them): apply deforms the keys as they are, and a renderer draws the whole
+    time codes between them, where the report had said nothing. The report's
+    ``between_keys_penetration_m`` measures the result there as UsdSkel poses it: the 214
+    whole time codes that are no key, its depth within 1 mm of this test's own UsdSkel
+    capsule check at them, over 10 cm before and under 1 cm after; ``evaluate`` gives
+    the same."""
+    from pxr import Sdf
+
+    shot = sublayered_shot(tmp_path / "fast.usda", SHARED / "shots" / "kick_two_spheres.usda",
+                           Sdf.LayerOffset(0.0, 0.8), (0.0, 357 * 0.8))
+    rep = _apply(shot, tmp_path / "out")
+    sk = rep["skeletons"][0]
+    assert sk["frames"] == 358                       # the keys, kept
+    between = sk["metrics"]["between_keys_penetration_m"]
+    keys = np.arange(358) * 0.8
+    whole = np.arange(0.0, np.floor(keys[-1]) + 1)
+    drawn = whole[np.min(np.abs(whole[:, None] - keys[None]), axis=1) > 1e-4]
+    assert between["times"] == len(drawn) == 214
+    deformed = tmp_path / "out" / "fast.deformed.usda"
+    after = np.maximum(_drawn_depth(deformed, drawn), 0.0)
+    before = np.maximum(_drawn_depth(shot, drawn), 0.0)
+    assert before.max() > 0.1 and between["before"]["max"] == pytest.approx(before.max(), abs=1e-3)
+    assert between["after"]["max"] == pytest.approx(after.max(), abs=1e-3)
+    assert between["after"]["max"] <= 0.01
+    from usdlattice.qa.evaluate import evaluate_stages
+    ev = evaluate_stages(str(shot), str(deformed))["skeletons"][0]
+    assert ev["between_keys_penetration_m"]["after"]["max"] == pytest.approx(
+        between["after"]["max"], abs=1e-6)
+
+
 def test_a_retimed_layer_clears_on_every_frame_drawn(tmp_path):
     """The kick retimed from 30 to 24 fps (its shot sublayered with a 1.25 time scale):
     keys 1.25 time codes apart, so most whole time codes, the frames a renderer draws, lie

@@ -285,6 +285,9 @@ def run(opts: Options, progress=None, warn=None, info_cb=None) -> dict:
     t0 = time.perf_counter()
     _write(job, done, opts, progress)
     timings["write"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if _between_keys(job, done, opts, say):
+        timings["between_keys"] = time.perf_counter() - t0
     report = {"usdlattice": __version__, "source": opts.stage,
               "outputs": {"lattice": job.paths.lattice, "anim": job.paths.anim,
                           "root": job.paths.root},
@@ -492,6 +495,41 @@ def _deform_skeleton(job: _Job, skel_prim, anim_prim, opts: Options, progress, s
                dict(metrics, penetration_m=metrics["skin_penetration_m"]), say)
     return _Done(sd=sd, settings=settings, obstacles=obst, result=res, report=rep,
                  settings_out=eff_out, digest=_digest(sd, obst))
+
+
+def _between_keys(job: _Job, done: list, opts: Options, say: _Say) -> bool:
+    """Where a skeleton's keys are denser than whole time codes and off them (deformed as
+    they are: :func:`usdlattice.usd.read.frame_times`), measure the written result at the
+    whole time codes a renderer draws between them, as UsdSkel poses it there
+    (:func:`usdlattice.qa.evaluate.between_keys_penetration`): the report's
+    ``metrics.between_keys_penetration_m``, and a note and a warning where it is deeper
+    there than at the keys. Returns whether any skeleton was measured."""
+    from usdlattice.usd import read
+
+    fps = job.info.fps if np.isfinite(job.info.fps) and job.info.fps > 0 else job.info.tcps
+    todo = [d for d in done
+            if read.drawn_between(d.sd.motion.times, job.info.tcps / fps).size]
+    if not todo:
+        return False
+    from usdlattice.qa.evaluate import between_keys_note, between_keys_penetration
+    from usdlattice.qa.metrics import frame_eps
+
+    r_stage = read.open_stage(job.paths.root)
+    r_info = read.stage_info(r_stage, job.paths.root)
+    for d in todo:
+        m, res = d.sd.motion, d.result
+        between = between_keys_penetration(
+            job.stage, job.info, job.stage.GetPrimAtPath(m.skeleton), r_stage, r_info,
+            r_stage.GetPrimAtPath(m.skeleton), m, opts.obstacles, res.bones,
+            d.settings.body_radius, frame_eps(m.positions, res.in_body, m.up, res.ground))
+        if between is None:
+            continue
+        d.report["metrics"]["between_keys_penetration_m"] = between
+        note = between_keys_note(between, d.report["penetration_m"]["after"]["max"])
+        if note:
+            d.report["notes"].append(note)
+            say.warn(f"{m.skeleton}: {note}")
+    return True
 
 
 def _shear_note(motion, world, bones, change) -> str:

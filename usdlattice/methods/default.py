@@ -1383,9 +1383,10 @@ def _rom_note(limits, world, motion, chains, margin) -> str | None:
            if any(j in legs for j in js) else
            "the stages after the joint limits (the feet put back on their plants, the "
            "guard) moved them")
+    n = int(over.any(axis=1).sum())
     return (f"the range of motion is left: {names} degrees beyond the clip's own widened by "
             f"{margin:g} degrees (worst at time {motion.times[f]:g}; "
-            f"{int(over.any(axis=1).sum())} frames over {K.ROM_NOTE_DEG:g} degree), where {why}")
+            f"{n} frame{'s' if n != 1 else ''} over {K.ROM_NOTE_DEG:g} degree), where {why}")
 
 
 def _moved_plant_notes(dvec, follow, chains, plants, motion, idle, least):

@@ -130,6 +130,15 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
                                          ground, sd.motion.joints,
                                          _recorded(rec, "rom_margin_deg", rom_margin,
                                                    ROM_MARGIN_DEG))
+        # the whole time codes a renderer draws between keys denser than them, off them
+        between = between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel,
+                                           sd.motion, obstacles, bones, radius,
+                                           frame_eps(P, in_body, sd.motion.up, ground))
+        if between is not None:
+            m["between_keys_penetration_m"] = between
+            note = between_keys_note(between, m["penetration_m"]["after"]["max"])
+            if note:
+                out["warnings"].append(f"{path}: {note}")
         # (what the skin leaves out that moves its points more than apply's default margin)
         for note in _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit,
                                   frame_eps(P, in_body, sd.motion.up, ground),
@@ -140,6 +149,50 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
     if out["body_radius_m"] is None:
         out["body_radius_m"] = BODY_RADIUS
     return out
+
+
+def between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel, motion,
+                             obstacles, bones, radius, eps):
+    """The capsules' penetration at the whole time codes a renderer draws between the
+    frames (:func:`usdlattice.usd.read.drawn_between`: keys denser than whole time codes
+    and off them, which ``apply`` deforms as they are), source and result sampled there by
+    UsdSkel; ``None`` where there are none.
+
+    Returns
+    -------
+    dict or None
+        ``{"times": W, "before": summary, "after": summary}``
+        (:func:`usdlattice.solve.body.summarize`).
+    """
+    from usdlattice.solve import broadphase
+    from usdlattice.solve.body import frame_penetration, summarize
+    from usdlattice.usd import read, scene
+
+    fps = s_info.fps if np.isfinite(s_info.fps) and s_info.fps > 0 else s_info.tcps
+    wt = read.drawn_between(motion.times, s_info.tcps / fps)
+    if not wt.size:
+        return None
+    P = _resample(s_stage, s_info, skel_prim, wt)[:, :, 3, :3]
+    R = _resample(r_stage, r_info, r_skel, wt)[:, :, 3, :3]
+    sset = scene.read_sphere_set(s_stage, s_info, wt, obstacles, own=[motion.skeleton])
+    reach = broadphase.reach_for(P, motion.up, radius, 0.0)
+    obst, _, _ = broadphase.near_obstacles(sset, [P, R], reach, radius, motion.up)
+    return {"times": int(wt.size),
+            "before": summarize(frame_penetration(P, bones, obst, radius), eps),
+            "after": summarize(frame_penetration(R, bones, obst, radius), eps)}
+
+
+def between_keys_note(between: dict, at_frames: float) -> str:
+    """A warning where the result is deeper than ``eps`` at the whole time codes between
+    its keys (:func:`between_keys_penetration`) and deeper there than at its frames
+    (``at_frames``, m); else an empty string."""
+    after = between["after"]
+    if after["frames"] == 0 or after["max"] <= at_frames:
+        return ""
+    return (f"at {after['frames']} of the {between['times']} whole time codes a renderer "
+            "draws between the keys (denser than whole time codes and off them; apply "
+            f"deforms the keys), the result goes up to {after['max'] * 100:.1f} cm into the "
+            f"obstacles, against {at_frames * 100:.1f} cm at its keys")
 
 
 def _measure_skin(m, skel_prim, sd, res_W, bones, obst, meters_per_unit, eps, margin):
@@ -193,6 +246,10 @@ def format_table(result: dict) -> str:
                 f"  {'skin deepest vertex (m)':<28}{sb['max']:>12.4f}{sa['max']:>12.4f}",
                 f"  {'skin frames > 5 mm':<28}{sb['frames']:>12d}{sa['frames']:>12d}",
             ]
+        if "between_keys_penetration_m" in s:
+            bk = s["between_keys_penetration_m"]
+            lines.append(f"  {'between keys max (m)':<28}{bk['before']['max']:>12.4f}"
+                         f"{bk['after']['max']:>12.4f}  ({bk['times']} whole time codes)")
         lines += [
             f"  {'foot slip max (m)':<28}{'':>12}{s['foot_slip_m']['max']:>12.4f}",
             f"  {'plant shift max (m)':<28}{'':>12}{s['plant_shift_m']['max']:>12.4f}",

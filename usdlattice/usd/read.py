@@ -549,6 +549,32 @@ def frame_times(keys: np.ndarray, step: float) -> np.ndarray:
     return np.concatenate(out)
 
 
+def drawn_between(times: np.ndarray, step: float) -> np.ndarray:
+    """The whole time codes a renderer draws between the frames :func:`frame_times` gave
+    (keys denser than whole time codes and off them, kept as they are): those from the
+    first frame to the last that are no frame (within ``GRID_TOL``); empty where a frame
+    spans ``WHOLE_STEP_MAX`` time codes or more, or every whole time code is a frame.
+
+    Parameters
+    ----------
+    times : (F,) float
+        Sorted frames.
+    step : float
+        Time codes per frame.
+
+    Returns
+    -------
+    (W,) float
+    """
+    times = np.asarray(times, dtype=np.float64)
+    if times.size < 2 or not (np.isfinite(step) and 0 < step < WHOLE_STEP_MAX):
+        return np.zeros(0)
+    whole = np.arange(np.ceil(times[0] - GRID_TOL), np.floor(times[-1] + GRID_TOL) + 1)
+    i = np.clip(np.searchsorted(times, whole), 1, times.size - 1)
+    near = np.minimum(np.abs(times[i] - whole), np.abs(times[i - 1] - whole))
+    return whole[near > GRID_TOL]
+
+
 def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None,
                   warn=None) -> SkeletonData:
     """World-space motion of one skeleton at every sample time of its animation.
