@@ -163,6 +163,9 @@ def test_cesiumman_skin_clears_the_sphere(tmp_path):
     # the body's measure is the skin's, where the capsules' stays above 1 cm
     assert sk["body_penetration_m"] == sp and sk["penetration_m"]["after"]["max"] > 0.01
     _plausible(sk)
+    # the runs not kept never take less than nothing (the skin's stage overlaps the
+    # others': taking their sum out of the whole had made it -0.07 s here)
+    assert sk["timings_s"]["tries"] >= 0.0, sk["timings_s"]
     # `usdlattice evaluate` measures the skinned mesh the same way
     from usdlattice.qa.evaluate import evaluate_stages
 

@@ -525,7 +525,8 @@ def _between_keys(job: _Job, done: list, opts: Options, say: _Say) -> bool:
         if between is None:
             continue
         d.report["metrics"]["between_keys_penetration_m"] = between
-        note = between_keys_note(between, d.report["penetration_m"]["after"]["max"])
+        skin = d.report.get("body", {}).get("kind") == "skin"
+        note = between_keys_note(between, d.report["body_penetration_m"]["after"]["max"], skin)
         if note:
             d.report["notes"].append(note)
             say.warn(f"{m.skeleton}: {note}")

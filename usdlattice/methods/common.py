@@ -62,6 +62,9 @@ class Deformation:
     iterations: int = 1
     notes: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
+    #: Wall time of this run (s), all its stages (its ``timings`` overlap: the skin's
+    #: measures run inside the constraints').
+    run_s: float = 0.0
     #: Deepest clearance deficit (m, body radius + margin) before each iteration.
     residuals: list = field(default_factory=list)
     #: ARAP factorisations computed and ARAP solves run.

@@ -672,7 +672,9 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         brisk = consider({"detour": "brisk"})
         if brisk is not None and best_f[0] > 0 and brisk.hold.get("frames"):
             consider({"detour": "brisk", "hold": False}, held=brisk)
-    best.timings["tries"] = time.perf_counter() - t0 - sum(best.timings.values())
+    # the runs tried and not kept, and the faults measured (the kept run's own stages
+    # overlap, so its wall time is taken out, not their sum)
+    best.timings["tries"] = time.perf_counter() - t0 - best.run_s
     best.edits = {"kept": kept, "faults": faults}
     return best
 
@@ -794,7 +796,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     when ``stance="search"`` or ``"window"`` finds no offset.
     """
     tm = {"lattice": 0.0, "constraints": 0.0, "arap": 0.0, "pose": 0.0, "feet": 0.0}
-    t0 = time.perf_counter()
+    t0 = t_run = time.perf_counter()
     hold = HIP_HOLD if hold is None else bool(hold)
     P = motion.positions
     F = motion.n_frames
@@ -882,7 +884,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                            chained=chained, in_body=in_body, solves=[solve], pen_before=pen_before,
                            pen_after=penetration(motion.world, P) if stance == "search" else
                            pen_before.copy(), ground=ground, iterations=0, notes=notes,
-                           timings=tm, body=skin, stance=stance_info)
+                           timings=tm, body=skin, stance=stance_info,
+                           run_s=time.perf_counter() - t_run)
     secs = motion.times / float(motion.tcps)
     v_src, a_src = frame_kinematics(P[:, in_body] if np.any(in_body) else P, secs)
     # the source's fastest joint (m/s) and largest acceleration (m/s^2): the pace the
@@ -1358,7 +1361,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                        residuals=residuals, factorisations=factorisations, arap_solves=solves_n,
                        jobs=pool.jobs, body=skin, window_iterations=[int(w.iterations) for w in windows],
                        low_rank_updates=updates, guard=guard_rep, stance=stance_info,
-                       detour=detour_info, hold=hold_rep if hold else {})
+                       detour=detour_info, hold=hold_rep if hold else {},
+                       run_s=time.perf_counter() - t_run)
 
 
 def _rom_note(limits, world, motion, chains, margin) -> str | None:

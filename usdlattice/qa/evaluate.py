@@ -130,20 +130,21 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
                                          ground, sd.motion.joints,
                                          _recorded(rec, "rom_margin_deg", rom_margin,
                                                    ROM_MARGIN_DEG))
+        # (what the skin leaves out that moves its points more than apply's default margin)
+        for note in _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit,
+                                  frame_eps(P, in_body, sd.motion.up, ground),
+                                  radius * (MARGIN / BODY_RADIUS)):
+            out["warnings"].append(f"{path}: {note}")
         # the whole time codes a renderer draws between keys denser than them, off them
         between = between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel,
                                            sd.motion, obstacles, bones, radius,
                                            frame_eps(P, in_body, sd.motion.up, ground))
         if between is not None:
             m["between_keys_penetration_m"] = between
-            note = between_keys_note(between, m["penetration_m"]["after"]["max"])
+            body = m.get("skin_penetration_m", m["penetration_m"])
+            note = between_keys_note(between, body["after"]["max"], "skin" in between)
             if note:
                 out["warnings"].append(f"{path}: {note}")
-        # (what the skin leaves out that moves its points more than apply's default margin)
-        for note in _measure_skin(m, r_skel, sd, res_W, bones, obst, r_info.meters_per_unit,
-                                  frame_eps(P, in_body, sd.motion.up, ground),
-                                  radius * (MARGIN / BODY_RADIUS)):
-            out["warnings"].append(f"{path}: {note}")
         m.update({"skeleton": path, "frames": sd.motion.n_frames, "body_radius_m": radius})
         out["skeletons"].append(m)
     if out["body_radius_m"] is None:
@@ -158,11 +159,14 @@ def between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel
     and off them, which ``apply`` deforms as they are), source and result sampled there by
     UsdSkel; ``None`` where there are none.
 
+    Where meshes are bound, ``"skin"`` holds the same for the skinned mesh (its deepest
+    point per frame and obstacle, :func:`usdlattice.solve.skin.skin_penetration`).
+
     Returns
     -------
     dict or None
-        ``{"times": W, "before": summary, "after": summary}``
-        (:func:`usdlattice.solve.body.summarize`).
+        ``{"times": W, "before": summary, "after": summary[, "skin": {"before", "after",
+        "vertices"}]}`` (:func:`usdlattice.solve.body.summarize`).
     """
     from usdlattice.solve import broadphase
     from usdlattice.solve.body import frame_penetration, summarize
@@ -172,21 +176,37 @@ def between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel
     wt = read.drawn_between(motion.times, s_info.tcps / fps)
     if not wt.size:
         return None
-    P = _resample(s_stage, s_info, skel_prim, wt)[:, :, 3, :3]
-    R = _resample(r_stage, r_info, r_skel, wt)[:, :, 3, :3]
+    PW = _resample(s_stage, s_info, skel_prim, wt)
+    RW = _resample(r_stage, r_info, r_skel, wt)
+    P, R = PW[:, :, 3, :3], RW[:, :, 3, :3]
     sset = scene.read_sphere_set(s_stage, s_info, wt, obstacles, own=[motion.skeleton])
     reach = broadphase.reach_for(P, motion.up, radius, 0.0)
     obst, _, _ = broadphase.near_obstacles(sset, [P, R], reach, radius, motion.up)
-    return {"times": int(wt.size),
-            "before": summarize(frame_penetration(P, bones, obst, radius), eps),
-            "after": summarize(frame_penetration(R, bones, obst, radius), eps)}
+    out = {"times": int(wt.size),
+           "before": summarize(frame_penetration(P, bones, obst, radius), eps),
+           "after": summarize(frame_penetration(R, bones, obst, radius), eps)}
+    skin = _skin_of(skel_prim, _Motion(motion), s_info.meters_per_unit)
+    if skin is not None:
+        from usdlattice.solve.skin import fit_skin, skin_penetration
+
+        out["skin"] = skin_penetration(fit_skin(skin, motion.world, bones), PW, RW, obst,
+                                       eps=eps)
+    return out
 
 
-def between_keys_note(between: dict, at_frames: float) -> str:
+class _Motion:
+    """What :func:`_skin_of` reads of a skeleton's data (``.motion``)."""
+
+    def __init__(self, motion):
+        self.motion = motion
+
+
+def between_keys_note(between: dict, at_frames: float, skin: bool = False) -> str:
     """A warning where the result is deeper than ``eps`` at the whole time codes between
     its keys (:func:`between_keys_penetration`) and deeper there than at its frames
-    (``at_frames``, m); else an empty string."""
-    after = between["after"]
+    (``at_frames``, m); else an empty string. ``skin``: the skinned mesh's measure (where
+    it is the body), else the capsules'."""
+    after = between["skin"]["after"] if skin and "skin" in between else between["after"]
     if after["frames"] == 0 or after["max"] <= at_frames:
         return ""
     return (f"at {after['frames']} of the {between['times']} whole time codes a renderer "
@@ -250,6 +270,10 @@ def format_table(result: dict) -> str:
             bk = s["between_keys_penetration_m"]
             lines.append(f"  {'between keys max (m)':<28}{bk['before']['max']:>12.4f}"
                          f"{bk['after']['max']:>12.4f}  ({bk['times']} whole time codes)")
+            if "skin" in bk:
+                sk = bk["skin"]
+                lines.append(f"  {'  skin, between keys (m)':<28}{sk['before']['max']:>12.4f}"
+                             f"{sk['after']['max']:>12.4f}")
         lines += [
             f"  {'foot slip max (m)':<28}{'':>12}{s['foot_slip_m']['max']:>12.4f}",
             f"  {'plant shift max (m)':<28}{'':>12}{s['plant_shift_m']['max']:>12.4f}",
