@@ -185,7 +185,7 @@ def between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel
     out = {"times": int(wt.size),
            "before": summarize(frame_penetration(P, bones, obst, radius), eps),
            "after": summarize(frame_penetration(R, bones, obst, radius), eps)}
-    skin = _skin_of(skel_prim, _Motion(motion), s_info.meters_per_unit)
+    skin = _skin_of(skel_prim, motion.joints, s_info.meters_per_unit)
     if skin is not None:
         from usdlattice.solve.skin import fit_skin, skin_penetration
 
@@ -193,12 +193,6 @@ def between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel
                                        eps=eps)
     return out
 
-
-class _Motion:
-    """What :func:`_skin_of` reads of a skeleton's data (``.motion``)."""
-
-    def __init__(self, motion):
-        self.motion = motion
 
 
 def between_keys_note(between: dict, at_frames: float, skin: bool = False) -> str:
@@ -233,11 +227,12 @@ def _measure_skin(m, skel_prim, sd, res_W, bones, obst, meters_per_unit, eps, ma
     return []
 
 
-def _skin_of(skel_prim, sd, meters_per_unit):
-    """The meshes bound to the Skeleton, when they have faces to draw (else None)."""
+def _skin_of(skel_prim, joints, meters_per_unit):
+    """The meshes bound to the Skeleton (``joints``: its joint paths), when they have faces
+    to draw (else None)."""
     from usdlattice.usd.skin import read_skin
 
-    skin = read_skin(skel_prim, sd.motion.joints, meters_per_unit)
+    skin = read_skin(skel_prim, joints, meters_per_unit)
     return skin if skin is not None and len(skin.faces) else None
 
 
@@ -358,7 +353,7 @@ def render_stage(path: str, out: str, frames=None, skeleton=None, body_radius: f
     _, in_body = joint_classes(source_P, sd.motion.parents, source_W)
     from usdlattice.solve.body import frame_penetration
 
-    skin = _skin_of(skel_prim, sd, info.meters_per_unit)
+    skin = _skin_of(skel_prim, sd.motion.joints, info.meters_per_unit)
     if skin is not None:    # the skinned mesh is the body: its depth, drawn per vertex
         from usdlattice.solve.skin import fit_skin
 
