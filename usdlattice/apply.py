@@ -506,9 +506,7 @@ def _between_keys(job: _Job, done: list, opts: Options, say: _Say) -> bool:
     there than at the keys. Returns whether any skeleton was measured."""
     from usdlattice.usd import read
 
-    fps = job.info.fps if np.isfinite(job.info.fps) and job.info.fps > 0 else job.info.tcps
-    todo = [d for d in done
-            if read.drawn_between(d.sd.motion.times, job.info.tcps / fps).size]
+    todo = [d for d in done if read.drawn_between(d.sd.motion.times, job.info.frame_step).size]
     if not todo:
         return False
     from usdlattice.qa.evaluate import between_keys_note, between_keys_penetration
@@ -521,7 +519,8 @@ def _between_keys(job: _Job, done: list, opts: Options, say: _Say) -> bool:
         between = between_keys_penetration(
             job.stage, job.info, job.stage.GetPrimAtPath(m.skeleton), r_stage, r_info,
             r_stage.GetPrimAtPath(m.skeleton), m, opts.obstacles, res.bones,
-            d.settings.body_radius, frame_eps(m.positions, res.in_body, m.up, res.ground))
+            d.settings.body_radius, frame_eps(m.positions, res.in_body, m.up, res.ground),
+            body=res.body)
         if between is None:
             continue
         d.report["metrics"]["between_keys_penetration_m"] = between
@@ -690,8 +689,7 @@ def _check_body_sizes(motion, settings, warn, named=None):
     default, its option)."""
     from usdlattice.solve.body import body_extent
 
-    named = named or {}
-
+    named = named or _named_by(None, None)
     P = motion.positions
     if P.size == 0:
         return
@@ -702,7 +700,7 @@ def _check_body_sizes(motion, settings, warn, named=None):
     length = float(ext[a])
     what = "height" if a == motion.up else f"length along {'xyz'[a]}"
     for key, v in (("body_radius", settings.body_radius), ("margin", settings.margin)):
-        flag = named.get(key, "--" + key.replace("_", "-"))
+        flag = named[key]
         if length > 0 and v > K.SIZE_MAX_BODIES * length:
             # a capsule or a clearance many times the character: nothing it can clear
             drop = "leave it out" if flag.startswith("--") else "remove it"
@@ -715,7 +713,7 @@ def _check_body_sizes(motion, settings, warn, named=None):
         return
     if cells < K.CELLS_MIN_REFUSE:
         # a cell a million times the body: the lattice's arithmetic loses the body entirely
-        raise SettingsError(f"{named.get('cell_size', '--cell-size')} {h:g} m is "
+        raise SettingsError(f"{named['cell_size']} {h:g} m is "
                             f"{h / max(length, 1e-300):.3g} times the body {what} "
                             f"({length:.3g} m): nothing of the body bends in a lattice that "
                             f"coarse; use --cell-size {_round_down(length / 15.0):g} (about "

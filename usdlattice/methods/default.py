@@ -101,7 +101,7 @@ from usdlattice.solve.feet import body_height, length_scale
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import matrix_to_quat, refit
 from usdlattice.solve.skin import fit_skin, joint_reach
-from usdlattice.solve.timing import fade_seconds, frame_kinematics, peak_kinematics
+from usdlattice.solve.timing import fade_seconds, frame_kinematics, frame_runs, peak_kinematics
 from usdlattice.solve.timing import smoothstep as _smoothstep
 from usdlattice.types import Motion, Obstacles
 
@@ -411,15 +411,6 @@ def _ramp(secs, edge, step, T):
     return fr, _smoothstep(1.0 - np.abs(secs[fr] - secs[edge]) / T)
 
 
-def _runs(mask: np.ndarray):
-    idx = np.flatnonzero(mask)
-    if idx.size == 0:
-        return []
-    starts = idx[np.r_[True, np.diff(idx) > 1]]
-    ends = idx[np.r_[np.diff(idx) > 1, True]]
-    return [np.arange(s, e + 1) for s, e in zip(starts, ends)]
-
-
 class _Window:
     """One contact episode: its frames, lattice, targets and cached solvers."""
 
@@ -695,7 +686,7 @@ def _window_profile(contact, secs, amount, speed, accel):
     (m) at the performer's pace (:func:`usdlattice.solve.timing.ramp_seconds`, at least
     ``DETOUR_MIN_S``, at most ``RAMP_MAX_S``)."""
     w = np.asarray(contact, bool).astype(float)
-    runs = _runs(contact)
+    runs = frame_runs(contact)
     T = fade_seconds(float(amount), speed, accel, K.DETOUR_MIN_S)
     for r in runs:
         for edge, step in ((r[0], -1), (r[-1], 1)):
@@ -894,7 +885,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     w = temporal_weights(active, gap / scale, secs, np.maximum(mg - gap, 0.0) / scale,
                          v_src / scale, a_src / scale)
     windows = [_Window(fr, P, in_body, settings, up, ground, rj)
-               for run in _runs(w > 0) for fr in split_where_clear(run, active, gap / scale)]
+               for run in frame_runs(w > 0) for fr in split_where_clear(run, active, gap / scale)]
     # the broad phase per window: each window looks only at the spheres near its frames
     reach = broadphase.reach_for(P, up, rmax, mg)
     near = np.zeros(P.shape[:2])
@@ -942,12 +933,13 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         prof = _window_profile(contact_w, secs, aside, v_max, a_max)
         follow = prof[:, None] * window_shift
         # the step's course within the clip: aside already at its start, or still at its end
-        early, late = bool(prof[0] > 1e-3), bool(prof[-1] > 1e-3)
-        when = ("while the moving obstacles pass, and back" if not (early or late) else
-                "while the moving obstacles are at it, and stays aside to the end of the clip"
-                if late and not early else
-                "from the start of the clip until the moving obstacles have passed"
-                if early and not late else "for as long as the moving obstacles are at it")
+        when = {(False, False): "while the moving obstacles pass, and back",
+                (False, True): "while the moving obstacles are at it, and stays aside to the "
+                               "end of the clip",
+                (True, False): "from the start of the clip until the moving obstacles have "
+                               "passed",
+                (True, True): "for as long as the moving obstacles are at it",
+                }[bool(prof[0] > 1e-3), bool(prof[-1] > 1e-3)]
         detour = "apply"    # from here on carried as a detour is (plants, keep_plants)
         detour_info = {"eligible": True, "shift_m": aside, "window": True}
         edit_note = len(notes)
@@ -1417,7 +1409,7 @@ def _moved_plant_notes(dvec, follow, chains, plants, motion, idle, least):
     """
     notes = []
     for c, (_, _, a) in enumerate(chains):
-        for run in _runs(plants[:, c]):
+        for run in frame_runs(plants[:, c]):
             far = run[idle[run]]
             if far.size == 0:
                 continue
@@ -1508,7 +1500,7 @@ def _limit(limits, world, moved, secs):
         sel[max(s - reach, 0):e + reach + 1] = True
     out = world.copy()
     # each stretch of touched frames on its own: the low-pass must not run across a gap
-    for fr in _runs(sel):
+    for fr in frame_runs(sel):
         out[fr] = limits.take(fr).smooth_apply(world[fr], secs[fr])
     return out
 
@@ -1525,7 +1517,7 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None):
             continue
         goal = motion.world[:, a, 3, :3] + offs[:, c]
         dev = np.linalg.norm(world[:, a, 3, :3] - goal, axis=-1)
-        for run in _runs(full):
+        for run in frame_runs(full):
             T = fade_seconds(float(dev[run].max()), speed, accel, PLANT_BLEND_S)
             for edge, step in ((run[0], -1), (run[-1], 1)):
                 fr, b = _ramp(secs, edge, step, T)
@@ -1599,12 +1591,12 @@ def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound
     """
     F, C = plants.shape
     P0 = motion.world[:, :, 3, :3]
-    runs = [_runs(plants[:, c]) for c in range(C)]
+    runs = [frame_runs(plants[:, c]) for c in range(C)]
     feet = [[j for j in subtree(motion.parents, a) if plant[:, j].any()] for (_, _, a) in chains]
 
     def slides(c, run):     # any planted joint of the foot, as plant_slide measures it
         return any(spread(world[run[r], j, 3, :3] - P0[run[r], j]) > bound
-                   for j in feet[c] for r in _runs(plant[run, j]))
+                   for j in feet[c] for r in frame_runs(plant[run, j]))
 
     held = {(c, run[0]) for c in range(C) for run in runs[c] if slides(c, run)}
     out = world
@@ -1726,7 +1718,7 @@ def _plant_turn(push, P, chains, plants, beta, turn, pivot, follow):
         Qa = P[:, a] + push[:, a]
         # the deformation's own push of the ankle, in the source's frame
         d = np.einsum("fji,fj->fi", turn, Qa - follow - pivot) + pivot - P[:, a]
-        for run in _runs(plants[:, c]):
+        for run in frame_runs(plants[:, c]):
             i = len(run) // 2           # the plant's middle frame
             m = run[i]
             X = P[run, a] + d[run] - pivot[m]

@@ -153,14 +153,16 @@ def evaluate_stages(source: str, result: str, skeletons=None, obstacles=None,
 
 
 def between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel, motion,
-                             obstacles, bones, radius, eps):
+                             obstacles, bones, radius, eps, body=None):
     """The capsules' penetration at the whole time codes a renderer draws between the
     frames (:func:`usdlattice.usd.read.drawn_between`: keys denser than whole time codes
     and off them, which ``apply`` deforms as they are), source and result sampled there by
     UsdSkel; ``None`` where there are none.
 
     Where meshes are bound, ``"skin"`` holds the same for the skinned mesh (its deepest
-    point per frame and obstacle, :func:`usdlattice.solve.skin.skin_penetration`).
+    point per frame and obstacle, :func:`usdlattice.solve.skin.skin_penetration`);
+    ``body``: that mesh fitted to ``bones`` (a :class:`usdlattice.solve.skin.SkinBody`)
+    when already known, else it is read and fitted here.
 
     Returns
     -------
@@ -172,8 +174,7 @@ def between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel
     from usdlattice.solve.body import frame_penetration, summarize
     from usdlattice.usd import read, scene
 
-    fps = s_info.fps if np.isfinite(s_info.fps) and s_info.fps > 0 else s_info.tcps
-    wt = read.drawn_between(motion.times, s_info.tcps / fps)
+    wt = read.drawn_between(motion.times, s_info.frame_step)
     if not wt.size:
         return None
     PW = _resample(s_stage, s_info, skel_prim, wt)
@@ -185,14 +186,17 @@ def between_keys_penetration(s_stage, s_info, skel_prim, r_stage, r_info, r_skel
     out = {"times": int(wt.size),
            "before": summarize(frame_penetration(P, bones, obst, radius), eps),
            "after": summarize(frame_penetration(R, bones, obst, radius), eps)}
-    skin = _skin_of(skel_prim, motion.joints, s_info.meters_per_unit)
-    if skin is not None:
-        from usdlattice.solve.skin import fit_skin, skin_penetration
+    if body is None:
+        skin = _skin_of(skel_prim, motion.joints, s_info.meters_per_unit)
+        if skin is not None:
+            from usdlattice.solve.skin import fit_skin
 
-        out["skin"] = skin_penetration(fit_skin(skin, motion.world, bones), PW, RW, obst,
-                                       eps=eps)
+            body = fit_skin(skin, motion.world, bones)
+    if body is not None:
+        from usdlattice.solve.skin import skin_penetration
+
+        out["skin"] = skin_penetration(body, PW, RW, obst, eps=eps)
     return out
-
 
 
 def between_keys_note(between: dict, at_frames: float, skin: bool = False) -> str:

@@ -10,6 +10,7 @@ import numpy as np
 
 from usdlattice.constants import PEN_FRAME_EPS
 from usdlattice.solve.body import sphere_gaps
+from usdlattice.solve.timing import frame_runs
 
 from .style import ELEVATION_DEG, LABELS_MAX
 
@@ -114,19 +115,10 @@ def deepest_contact(qa):
     return A + t * AB
 
 
-def _runs(mask) -> list:
-    """``(first, last)`` frame of each run of True in ``mask``, in time order."""
-    idx = np.flatnonzero(np.asarray(mask, bool))
-    if not idx.size:
-        return []
-    cut = np.flatnonzero(np.diff(idx) > 1)
-    return [(int(r[0]), int(r[-1])) for r in np.split(idx, cut + 1)]
-
-
 def contacts(qa) -> int:
     """How many contacts the source has: runs of frames deeper than
     :data:`~usdlattice.constants.PEN_FRAME_EPS`."""
-    return len(_runs(np.asarray(qa.pen_before, float) > PEN_FRAME_EPS))
+    return len(frame_runs(np.asarray(qa.pen_before, float) > PEN_FRAME_EPS))
 
 
 def key_frames(qa) -> list:
@@ -162,8 +154,8 @@ def key_frames(qa) -> list:
     picks = []
     deep = int(np.argmax(pen))
     if pen[deep] > PEN_FRAME_EPS:
-        runs = _runs(pen > PEN_FRAME_EPS)
-        f0, f1 = next((a, b) for a, b in runs if a <= deep <= b)
+        runs = frame_runs(pen > PEN_FRAME_EPS)
+        f0, f1 = next((int(r[0]), int(r[-1])) for r in runs if r[0] <= deep <= r[-1])
         of = "deepest contact's " if len(runs) > 1 else "contact "
         start = "in contact from the first frame" if f0 == 0 else of + "start"
         end = "in contact to the last frame" if f1 == F - 1 else of + "end"

@@ -112,6 +112,17 @@ def frame_kinematics(P: np.ndarray, secs: np.ndarray) -> tuple:
     return speed, accel
 
 
+def frame_runs(mask) -> list:
+    """The runs of consecutive True frames of ``mask`` ``(F,) bool``, in time order, each
+    as its frame indices ``(n,) int`` (a contact, a plant, a window)."""
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return []
+    starts = idx[np.r_[True, np.diff(idx) > 1]]
+    ends = idx[np.r_[np.diff(idx) > 1, True]]
+    return [np.arange(s, e + 1) for s, e in zip(starts, ends)]
+
+
 def ramp_seconds(displacement: float, speed: float, accel: float, fracs=None) -> float:
     """Shortest smoothstep ramp (s) that carries ``displacement`` (m) adding no more than
     ``RAMP_SPEED_FRAC * speed`` (m/s) and ``RAMP_ACCEL_FRAC * accel`` (m/s^2).
@@ -157,5 +168,5 @@ def fade_seconds(displacement: float, speed: float, accel: float, shortest: floa
     return min(max(ramp_seconds(displacement, speed, accel, fracs), shortest), longest)
 
 
-__all__ = ["joint_kinematics", "peak_kinematics", "frame_kinematics", "ramp_seconds",
+__all__ = ["joint_kinematics", "peak_kinematics", "frame_kinematics", "frame_runs", "ramp_seconds",
            "fade_seconds", "smoothstep"]

@@ -32,6 +32,12 @@ class StageInfo:
     default_prim: str
     layer_ids: list = field(default_factory=list)
 
+    @property
+    def frame_step(self) -> float:
+        """Time codes per frame: ``tcps / fps`` (``fps`` unauthored or unusable: one)."""
+        fps = self.fps if np.isfinite(self.fps) and self.fps > 0 else self.tcps
+        return self.tcps / fps
+
 
 @dataclass
 class AnimSource:
@@ -640,10 +646,9 @@ def read_skeleton(stage, info: StageInfo, skel_prim, anim_prim, progress=None,
                              "its values are defaults); key it over the shot's frames to "
                              "deform it")
     keys = np.array(sorted(set(times)), dtype=np.float64)
-    fps = info.fps if np.isfinite(info.fps) and info.fps > 0 else info.tcps
     # the frames a renderer draws over the keys (UsdSkel interpolates between keys) are
     # read, deformed and written
-    times = frame_times(keys, info.tcps / fps)
+    times = frame_times(keys, info.frame_step)
     F, A = len(times), len(anim_joints)
 
     mpu = info.meters_per_unit
