@@ -228,6 +228,51 @@ def test_many_spheres_name_only_the_nearest(qa):
     assert labelled_obstacles(qa, f) == [0]
 
 
+def test_top_view_shows_a_detour(qa, tmp_path, headless):
+    """A result that moves the pelvis aside (a path detour) gets a view from above: the
+    views across the travel look along that move and cannot show it. The drawn paths are
+    the pelvis' own, in the ground plane, across the travel; a result that keeps the
+    pelvis within a body radius has no such view."""
+    from dataclasses import replace
+
+    from matplotlib.figure import Figure
+
+    from usdlattice.qa.layout import path_move, shows_top_view, view_basis
+    from usdlattice.qa.plot import draw_top_view
+    from usdlattice.qa.render import contact_sheet
+
+    F = len(qa.times)
+    aside = 0.4 * np.sin(np.linspace(0.0, np.pi, F)) ** 2      # (F,) m, across the travel
+    res = qa.source.copy()
+    res[:, :, 2] -= aside[:, None]
+    detour = replace(qa, result=res)
+    hips, move = path_move(detour)
+    assert hips == 0
+    np.testing.assert_allclose(move, aside, atol=1e-12)
+    assert shows_top_view(detour)
+    still = qa.source.copy()
+    still[:, :, 2] -= 0.9 * qa.body_radius          # moved, but within a body radius
+    assert not shows_top_view(replace(qa, result=still))
+    fig = Figure(figsize=(4, 3))
+    ax = fig.add_axes([0.1, 0.1, 0.8, 0.8])
+    assert draw_top_view(ax, detour, view_basis(detour), marks=[0, F // 2]) == \
+        pytest.approx(aside.max(), abs=1e-12)
+    lines = {ln.get_label().split()[0]: np.asarray(ln.get_xydata()) for ln in ax.lines
+             if ln.get_label().startswith(("source", "result"))}
+    # along the travel (+X) and across it: the result's path is the source's moved by the
+    # detour, all of it on one side
+    np.testing.assert_allclose(lines["source"][:, 0], qa.source[:, 0, 0], atol=1e-12)
+    gap = lines["result"][:, 1] - lines["source"][:, 1]
+    np.testing.assert_allclose(np.abs(gap), aside, atol=1e-12)
+    assert np.all(np.sign(gap[aside > 1e-9]) == np.sign(gap[F // 2]))
+    lo, hi = ax.get_ylim()
+    assert lo <= min(lines["result"][:, 1].min(), lines["source"][:, 1].min()) and \
+        hi >= max(lines["result"][:, 1].max(), lines["source"][:, 1].max())
+    out = tmp_path / "detour.png"
+    contact_sheet(detour, out)
+    assert_not_blank(read_png(out))
+
+
 def test_view_faces_travel(qa):
     from usdlattice.qa.layout import view_basis
 

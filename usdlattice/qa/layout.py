@@ -12,7 +12,7 @@ from usdlattice.constants import PEN_FRAME_EPS
 from usdlattice.solve.body import sphere_gaps
 from usdlattice.solve.timing import frame_runs
 
-from .style import ELEVATION_DEG, LABELS_MAX
+from .style import ELEVATION_DEG, LABELS_MAX, TOP_VIEW_MIN_RADII
 
 def segment_distance(P, A, B):
     """Distance from points to segments, broadcasting, ``(...) float``
@@ -256,6 +256,42 @@ def view_basis(qa):
     up = np.cross(T, fwd)
     up /= np.linalg.norm(up)
     return T, up, fwd
+
+
+def path_move(qa):
+    """The pelvis and how far the result moves it in the ground plane, per frame.
+
+    Parameters
+    ----------
+    qa : QAData
+
+    Returns
+    -------
+    hips : int
+        The pelvis (:func:`usdlattice.solve.path.hips_joint` of the body's joints).
+    move : (F,) float
+        Horizontal distance between the result's pelvis and the source's (m).
+    """
+    from usdlattice.solve.path import hips_joint
+
+    J = np.asarray(qa.source).shape[1]
+    in_body = np.zeros(J, bool)
+    b = np.asarray(qa.bones, np.int64).reshape(-1, 2)
+    in_body[b.ravel()] = True
+    hips = hips_joint(np.asarray(qa.parents, np.int64), in_body)
+    d = np.asarray(qa.result, float)[:, hips] - np.asarray(qa.source, float)[:, hips]
+    d[:, qa.up] = 0.0
+    return hips, np.linalg.norm(d, axis=-1)
+
+
+def shows_top_view(qa) -> bool:
+    """Whether the sheet adds a view from above: the result moves the pelvis in the ground
+    plane by more than :data:`~usdlattice.qa.style.TOP_VIEW_MIN_RADII` body radii (a path
+    detour, a stance stepped aside), which the views across the travel cannot show."""
+    F = len(qa.times)
+    if F == 0 or np.asarray(qa.source).size == 0:
+        return False
+    return float(path_move(qa)[1].max()) > TOP_VIEW_MIN_RADII * float(qa.body_radius)
 
 
 def motion_box(qa):

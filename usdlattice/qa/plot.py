@@ -212,3 +212,118 @@ def penetration_plot(qa, path, size=(1200, 520)) -> None:
             fig.savefig(path, dpi=100, metadata={"Software": None})
         except OSError as e:
             raise OutputError(f"cannot write {path}: {e}") from e
+
+
+def draw_top_view(ax, qa, basis, marks=None, fontsize=10):
+    """Draw the motion from above on a matplotlib Axes: the pelvis' path in the source and
+    the result, and the obstacles near the body, in the ground plane.
+
+    A path detour or a stance stepped aside moves the body sideways, along the line of
+    sight of the sheet's views across the travel, where it cannot be seen; from above
+    it can. The horizontal axis is the travel (the body panels' screen right), the
+    vertical one the body panels' viewing direction (away from their camera, up).
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+    qa : QAData
+    basis : tuple of (3,) float
+        ``(right, up, forward)`` of the body panels (:func:`usdlattice.qa.layout.view_basis`).
+    marks : sequence of int, optional
+        Frame indices to number on both paths (the sheet's columns).
+    fontsize : float
+
+    Returns
+    -------
+    move : float
+        The largest horizontal move of the pelvis (m).
+    """
+    from .layout import path_move
+    from .style import RESULT_COLOR, SOURCE_COLOR, SPHERE_COLOR
+
+    U = np.zeros(3)
+    U[qa.up] = 1.0
+    T = np.asarray(basis[0], float)
+    T = T - (T @ U) * U
+    T /= max(np.linalg.norm(T), 1e-12)
+    D = np.cross(U, T)
+
+    def xy(X):
+        X = np.asarray(X, float)
+        return np.stack([X @ T, X @ D], axis=-1)
+
+    hips, move = path_move(qa)
+    src, res = xy(np.asarray(qa.source)[:, hips]), xy(np.asarray(qa.result)[:, hips])
+    # framed on the frames the result moves, and as many again around them
+    moved = np.flatnonzero(move > 0.02 * move.max()) if move.size and move.max() > 0 else \
+        np.arange(len(move))
+    n = int(moved[-1] - moved[0] + 1) if moved.size else 0
+    win = slice(max(int(moved[0]) - n // 2, 0), int(moved[-1]) + n // 2 + 1) if n else slice(None)
+    pts = [src[win], res[win]]
+    # the obstacles that come near the body: each at the frame it is nearest the source
+    S = qa.radii.shape[1] if np.ndim(qa.radii) == 2 else 0
+    groups = qa.obstacle_groups()
+    near = [bool(r) for r in active_intervals(qa)] if S else []
+    if S:
+        from usdlattice.solve.body import sphere_gaps
+
+        gap = sphere_gaps(qa.source, qa.bones, qa.centers, qa.radii, qa.body_radius)
+        gap = gap.min(axis=1) if gap.shape[1] else np.full((len(qa.times), S), np.inf)
+    labelled = set()
+    for s in range(S):
+        if not near[s]:
+            continue
+        f = int(np.argmin(gap[:, s]))
+        if not win.start <= f < (win.stop if win.stop is not None else len(move)):
+            continue        # near the body only outside the frames framed
+        vis = np.asarray(qa.radii[:, s]) > 0
+        C = xy(np.asarray(qa.centers)[vis, s])
+        r = float(qa.radii[f, s])
+        c = xy(np.asarray(qa.centers)[f, s])
+        if len(C) > 1 and np.ptp(C, axis=0).max() > 0.5 * r:     # it moves: its track
+            ax.plot(C[:, 0], C[:, 1], color=SPHERE_COLOR, lw=0.8, alpha=0.6, zorder=1)
+        ax.add_patch(_circle(c, r, SPHERE_COLOR))
+        pts.append(np.array([c - r, c + r]))
+        g = int(groups[s])
+        if g not in labelled and len(labelled) < 12:
+            labelled.add(g)
+            ax.text(c[0] + 0.72 * r, c[1] + 0.72 * r, f"S{g}", fontsize=fontsize,
+                    weight="bold", color="#1d4e89", ha="left", va="bottom", zorder=6,
+                    clip_on=True)
+    ax.plot(src[:, 0], src[:, 1], color=SOURCE_COLOR, lw=1.6, ls="--", zorder=3,
+            label="source")
+    ax.plot(res[:, 0], res[:, 1], color=RESULT_COLOR, lw=2.0, zorder=4,
+            label=f"result (≤ {100 * float(move.max()):.1f} cm aside)")
+    for k, f in enumerate(marks or ()):
+        for P, col in ((src, SOURCE_COLOR), (res, RESULT_COLOR)):
+            ax.plot(P[f, 0], P[f, 1], "o", ms=4, color=col, zorder=5)
+        ax.text(res[f, 0], res[f, 1], f" {k + 1}", fontsize=fontsize, weight="bold",
+                color="#343a40", ha="left", va="bottom", zorder=6, clip_on=True)
+    allp = np.concatenate(pts)
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    pad = 0.08 * float(max(np.ptp(allp, axis=0).max(), 4 * qa.body_radius))
+    lo, hi = lo - pad, hi + pad
+    # one meter is as long across as along: the limits widen to the panel's own shape
+    bw, bh = ax.get_position().width * ax.figure.get_figwidth(), \
+        ax.get_position().height * ax.figure.get_figheight()
+    half = 0.5 * (hi - lo)
+    half = np.maximum(half, np.array([half[1] * bw / bh, half[0] * bh / bw]))
+    mid = 0.5 * (hi + lo)
+    ax.set_xlim(mid[0] - half[0], mid[0] + half[0])
+    ax.set_ylim(mid[1] - half[1], mid[1] + half[1])
+    ax.tick_params(labelsize=fontsize - 1)
+    ax.set_xlabel("along the travel (m)", fontsize=fontsize)
+    ax.set_ylabel("across (m)", fontsize=fontsize)
+    ax.grid(True, color="#e9ecef", lw=0.8, zorder=0)
+    ax.set_axisbelow(True)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, frameon=False,
+              fontsize=fontsize, handlelength=1.4, borderaxespad=0.1, columnspacing=0.8,
+              handletextpad=0.4)
+    return float(move.max()) if move.size else 0.0
+
+
+def _circle(c, r, color):
+    from matplotlib.patches import Circle
+
+    return Circle((float(c[0]), float(c[1])), r, facecolor=color, alpha=0.25,
+                  edgecolor=color, lw=1.0, zorder=2)

@@ -36,7 +36,7 @@ from usdlattice.errors import OutputError
 from .draw import (BodyActors, LatticeSlice, add_ground, ground_plane, in_layer, lattice_actors,
                    load_pyvista, new_plotter, segment_lines)
 from .layout import (Camera, contacts, deepest_contact, frames_from_times, key_frames,
-                     labelled_obstacles, motion_box)
+                     labelled_obstacles, motion_box, shows_top_view)
 from .style import (CONSTRAINT_COLOR, DEPTH_MAX, LINK_COLOR, PINNED_COLOR, REST_COLOR, depth_cmap,
                     displacement_cmap, scale_max, seconds)
 
@@ -234,10 +234,15 @@ def contact_sheet(qa, path, frames=None, size=(1800, 1000)) -> list:
     lat_cam = cam
     if sl is not None:      # framing the lattice and the motion
         lat_cam = Camera(qa, np.minimum(lo, sl.box[0]), np.maximum(hi, sl.box[1]), sl.basis)
-    # the lattice panel takes the width its picture needs (38..62 %), the plot the rest
-    lat_w = int(np.clip(r3h * lat_cam.half_w / lat_cam.half_h, 0.38 * grid_w, 0.62 * grid_w))
-    plot_w = grid_w - lat_w - 2 * gap
-    lat_x = x0 + plot_w + 2 * gap
+    # the lattice panel takes the width its picture needs (38..62 %), the plot the rest;
+    # where the pelvis moves aside (a path detour), a view from above between them
+    top = shows_top_view(qa)
+    top_w = int(np.clip(1.3 * r3h, 0.2 * grid_w, 0.3 * grid_w)) if top else 0
+    lat_w = int(np.clip(r3h * lat_cam.half_w / lat_cam.half_h, 0.38 * grid_w,
+                        (0.45 if top else 0.62) * grid_w))
+    plot_w = grid_w - lat_w - top_w - (4 if top else 2) * gap
+    top_x = x0 + plot_w + 2 * gap
+    lat_x = top_x + (top_w + 2 * gap if top else 0)
 
     # ---- 3D panels
     pv = load_pyvista()
@@ -282,7 +287,7 @@ def contact_sheet(qa, path, frames=None, size=(1800, 1000)) -> list:
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
-    from .plot import draw_penetration
+    from .plot import draw_penetration, draw_top_view
 
     def box(x, y, w, h):
         return [x / W, 1.0 - (y + h) / H, w / W, h / H]
@@ -335,6 +340,13 @@ def contact_sheet(qa, path, frames=None, size=(1800, 1000)) -> list:
         draw_penetration(ax, qa, marks=[f for f, _ in picks], legend_fontsize=10, compact=True)
         fig.text((x0 + plot_w / 2) / W, 1 - head3 / H, "penetration depth over time",
                  ha="center", va="top", fontsize=13, weight="bold")
+        if top:     # from above: the pelvis' path, source and result, and the obstacles
+            axt = fig.add_axes(box(top_x + 52, y3, top_w - 52, r3h - 34))
+            draw_top_view(axt, qa, (cam.right, cam.up, cam.fwd),
+                                  marks=[f for f, _ in picks], fontsize=10)
+            head = "from above: the pelvis' path"
+            fig.text((top_x + top_w / 2) / W, 1 - head3 / H, head, ha="center", va="top",
+                     fontsize=_fit(13, head, top_w, 0.62), weight="bold")
         # lattice
         axl = fig.add_axes(box(lat_x, y3, lat_w, r3h))
         axl.set_xticks([])

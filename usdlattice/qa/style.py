@@ -24,6 +24,10 @@ ELEVATION_DEG = 12.0
 #: Most obstacles a panel names (``S<i>``); with more, the ones nearest the body.
 LABELS_MAX = 4
 
+#: The contact sheet adds a view from above where the result moves the pelvis in the
+#: ground plane by more than this many body radii (layout.shows_top_view).
+TOP_VIEW_MIN_RADII = 1.0
+
 
 BACKGROUND = "#ffffff"
 
