@@ -199,6 +199,8 @@ def row_of(name, sk, k=1.0) -> dict:
            "rom_deg": pl["rom_excess_deg"]["max"], "hips_drop_cm": 100 * pl["hips_drop_m"],
            "bone_rel": me["bone_length_change"]["max_relative"], "iterations": sk["iterations"],
            "notes": len(sk["notes"]), "frames": sk["frames"],
+           "heading_deg": pl.get("heading_change_deg", {}).get("max"),
+           "kept": sk.get("edits", {}).get("kept", "as_it_stands"),
            "seconds": float(sum(sk["timings_s"].values()))}
     for key in LENGTH_KEYS:
         row[key] /= k
@@ -238,6 +240,20 @@ def cost(rows) -> str:
             f"{np.percentile(t, 90):.1f} s, slowest {t.max():.1f} s ({slow['case']}, "
             f"{slow['frames']} frames, {slow['iterations']} iterations); per 100 frames: "
             f"median {np.median(per):.2f} s, slowest {per.max():.2f} s")
+
+
+def turns(rows) -> str:
+    """One line: how far the travelling cases' results turn the pelvis' heading
+    (the report's ``heading_change_deg``; no bound of issue 14), median and largest; rows
+    without it give an empty string."""
+    t = [(r["heading_deg"], r["case"]) for r in rows if r.get("heading_deg") is not None]
+    if not t:
+        return ""
+    a = np.array([x for x, _ in t])
+    big = max(t)
+    return (f"heading change of the {len(t)} travelling cases (pelvis, +-0.1 s): median "
+            f"{np.median(a):.0f} deg, over 30 deg in {int((a > 30).sum())}, over 45 deg in "
+            f"{int((a > 45).sum())}, largest {big[0]:.0f} deg ({big[1]})")
 
 
 #: Short labels of the bounds in the per-case comparison.
@@ -290,8 +306,8 @@ def main(argv=None) -> int:
     print("| case | pen. max before → after (cm) | foot slide (cm) | idle (mm) | idle pose (mm) "
           "| mean accel. × "
           "| peak accel. × | fastest × | hinge rev. frames | twist max (°) | ROM excess (°) "
-          "| hips drop (cm) | iterations | seconds | notes |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| hips drop (cm) | turn (°) | kept | iterations | seconds | notes |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         gen = cases(a.motions, n, a.seed, mm)
@@ -299,21 +315,24 @@ def main(argv=None) -> int:
             stage = write_spheres_shot(tmp / f"case{i}.usda", mp, *sized(info, spheres, a.size))
             sk = run(stage, tmp)
             if sk is None:
-                print(f"| {name} | error | | | | | | | | | | | | | |")
+                print(f"| {name} | error | | | | | | | | | | | | | | | |")
                 continue
             r = row_of(name, sk, a.size)
             rows.append(r)
+            turn = "—" if r["heading_deg"] is None else f"{r['heading_deg']:.0f}"
             print(f"| {name} | {r['pen_before_cm']:.1f} → {r['pen_after_cm']:.1f} "
                   f"| {r['slip_cm']:.2f} | {r['idle_mm']:.2f} | {r['idle_pose_mm']:.2f} "
                   f"| {r['accel']:.2f} "
                   f"| {r['peak_accel']:.2f} | {r['peak_speed']:.2f} | {r['hinge_frames']} "
                   f"| {r['twist_deg']:.0f} | {r['rom_deg']:.0f} | {r['hips_drop_cm']:.1f} "
-                  f"| {r['iterations']} | {r['seconds']:.1f} "
+                  f"| {turn} "
+                  f"| {r['kept']} | {r['iterations']} | {r['seconds']:.1f} "
                   f"| {'best effort' if r['notes'] else ''} |", flush=True)
     print()
     print("\n".join(summary(rows)))
     print()
     print(cost(rows))
+    print(turns(rows))
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0

@@ -195,3 +195,38 @@ def test_limits_clamp_keeps_both_the_range_and_the_twist(monkeypatch):
     monkeypatch.setattr(LM, "CLAMP_ROUNDS", 1)
     rom, twist = measured(lim.apply(res))
     assert rom > 1.0 and twist <= K.TWIST_LIMIT_DEG
+
+
+def test_heading_change_is_how_sharply_the_path_turns():
+    """A walk 1.5 m along +z at 1.5 m/s (90 frames at 90 fps) stepped 0.4 m aside along x
+    by a smoothstep: the heading turns by the angle whose tangent is the sideways speed
+    over the walking speed, so a step aside twice as fast turns more; an unchanged walk
+    turns by nothing, and a character standing in place has no heading (None)."""
+    from usdlattice.qa.plausibility import heading_change
+
+    F = 90
+    secs = np.arange(F) / 90.0
+    P = np.zeros((F, len(PARENTS), 3))
+    P[:, :, 1] = 1.0
+    P[:, :, 2] = 1.5 * secs[:, None]
+    in_body = np.ones(len(PARENTS), bool)
+
+    def aside(T):
+        t = np.clip((secs - 0.5 + T / 2) / T, 0, 1)
+        R = P.copy()
+        R[:, :, 0] += (0.4 * t * t * (3 - 2 * t))[:, None]
+        return R
+
+    ang, f = heading_change(P, P, PARENTS, in_body, 1, secs)
+    assert ang == pytest.approx(0.0, abs=1e-9)
+    slow, f_slow = heading_change(P, aside(0.6), PARENTS, in_body, 1, secs)
+    fast, _ = heading_change(P, aside(0.3), PARENTS, in_body, 1, secs)
+    # the smoothstep's largest slope is 1.5 n / T; the +-0.1 s average takes a little off
+    assert np.degrees(np.arctan(1.5 * 0.4 / 0.6 / 1.5)) * 0.9 < slow <= \
+        np.degrees(np.arctan(1.5 * 0.4 / 0.6 / 1.5)) + 1e-6
+    assert fast > slow + 10.0
+    assert abs(secs[f_slow] - 0.5) < 0.05          # in the middle of the step aside
+    still = np.repeat(P[:1], F, axis=0)
+    assert heading_change(still, still + 0.01, PARENTS, in_body, 1, secs) == (None, None)
+    m = _measure(_world(KNEE), _world(KNEE))
+    assert set(m["heading_change_deg"]) == {"max", "frame"}

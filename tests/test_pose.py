@@ -261,3 +261,27 @@ def test_hip_hold_leaves_a_reachable_pose_alone():
     W_src, W = _leg_moving_hip(11, shift)
     # 5 cm aside the leg still reaches within 2 % more stretch than the source's
     assert not hip_hold(W, W_src, [(0, 1, 2)], np.ones((11, 1)), up=1, slack=0.02).any()
+
+
+def test_a_plant_under_a_fading_detour_starts_from_its_mean_push():
+    """A detour fading in over a plant: the hip moves 0 -> 0.2 m sideways while the foot is
+    down, and the push at the ankle with it. From its largest push the plant goes to
+    0.2 m, under the hip's last frame; with ``mean`` it starts from the mean push (0.1 m)
+    and stays there, since the hip reaches it on every frame, so the swing into it has
+    half as far to carry."""
+    from usdlattice.solve.ik import plant_offsets
+
+    F = 11
+    W_src, _ = _leg(F)
+    ramp = np.linspace(0.0, 0.2, F)
+    W = W_src.copy()
+    W[:, 0, 3, 2] += ramp                        # the hip, carried aside by the detour
+    plants = np.ones((F, 1), bool)
+    push = np.zeros((F, 3, 3))
+    push[:, :, 2] = ramp[:, None]               # the whole body moves with it
+    largest = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, 1)[:, 0]
+    mean = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, 1, mean=True)[:, 0]
+    np.testing.assert_allclose(largest, np.tile([0.0, 0.0, 0.2], (F, 1)), atol=1e-9)
+    np.testing.assert_allclose(mean, np.tile([0.0, 0.0, 0.1], (F, 1)), atol=1e-9)
+    reach = np.maximum(np.linalg.norm(W_src[:, 0, 3, :3], axis=1), 0.995)
+    assert np.all(np.linalg.norm(W[:, 0, 3, :3] - mean, axis=1) <= reach + 1e-6)

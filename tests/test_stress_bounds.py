@@ -228,11 +228,13 @@ def test_a_detour_plant_goes_where_the_hip_is_least_out_of_reach(tmp_path, monke
     """With PLANT_MINIMAX off, a plant of the Blender walk's detour that no place lets the
     hip reach on every frame stays where the source put it, and the foot slides over 2 cm
     (2.9 cm) at the heel strike the hip cannot reach (the plant lock after the guard,
-    LOCK_PLANTS, off too: it holds that plant, to 0.4 cm)."""
+    LOCK_PLANTS, off too: it holds that plant, to 0.4 cm; and MEAN_PLANTS, whose plants
+    from their mean push the hip reaches)."""
     from usdlattice.methods import default as D
     monkeypatch.setattr(D, "PLANT_MINIMAX", False)
     monkeypatch.setattr(D, "LOCK_PLANTS", False)
     monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the rule on the gentle detour
+    monkeypatch.setattr(D, "MEAN_PLANTS", False)     # ... with its plants' largest push
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["slip_cm"] > 2.0, row["slip_cm"]
@@ -716,7 +718,9 @@ def test_a_brisk_detour_moves_fewer_far_frames(tmp_path, monkeypatch):
     near and moved the frames 0.25 m from the ball by 29 mm on average; the brisk detour
     (``default.BRISK_DETOUR``, fades as fast as the speed and acceleration bounds allow)
     is kept and the case meets every bound, with the pace bounds and no defect never
-    allowed."""
+    allowed. (With the brisk detour off, the gentle one with its plants from their mean
+    push, ``MEAN_PLANTS``, gets to 9.4 mm; it is off here too, to show the gentle detour
+    as it was.)"""
     from usdlattice.methods import default
 
     case = ("usdskel/blender_walk.usda", "blender_walk_ball_on_path@78")
@@ -727,7 +731,32 @@ def test_a_brisk_detour_moves_fewer_far_frames(tmp_path, monkeypatch):
     never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
     assert not never, never
     monkeypatch.setattr(default, "BRISK_DETOUR", False)
+    monkeypatch.setattr(default, "MEAN_PLANTS", False)  # the gentle detour as it was
     (tmp_path / "off").mkdir()
     sk_off, off = _case(tmp_path / "off", *case, seed=3)
     assert sk_off["edits"]["kept"].startswith("path_detour"), sk_off["edits"]
     assert off["idle_mm"] > 5.0 and off["idle_mm"] > 3 * row["idle_mm"], (off, row)
+
+
+def test_plants_in_the_middle_of_a_fade_move_fewer_far_frames(tmp_path, monkeypatch):
+    """``stress.py --seed 14``: a still sphere at the Blender walk's right hand, stepped
+    around by a brisk detour of 50 cm. Its moved plants took the detour's largest shift
+    over each plant, so a plant the fade crosses went where the hip is at its end, and
+    the swing into it, 0.25 m and more from the sphere, carried 16-18 cm: idle 5.6 mm.
+    Tried once more with each plant starting from its mean push (``default.MEAN_PLANTS``)
+    the case keeps that run and meets every bound, no defect never allowed; with the try
+    off, idle is over 5 mm."""
+    from usdlattice.methods import default
+
+    case = ("usdskel/blender_walk.usda", "blender_walk_hand_r@56_d10_still")
+    sk, row = _case(tmp_path, *case, seed=14)
+    assert sk["edits"]["kept"].endswith("_mean_plants"), sk["edits"]
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    assert not never, never
+    monkeypatch.setattr(default, "MEAN_PLANTS", False)
+    (tmp_path / "off").mkdir()
+    sk_off, off = _case(tmp_path / "off", *case, seed=14)
+    assert not sk_off["edits"]["kept"].endswith("_mean_plants"), sk_off["edits"]
+    assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)

@@ -187,6 +187,11 @@ DEPOP_SIGMAS_S = (0.03, 0.06, 0.12, 0.25)
 #: +-DETOUR_HEADING_S; a detour fades in and out over at least DETOUR_MIN_S.
 DETOUR_TRAVEL = 0.5
 DETOUR_HEADING_S = 0.25
+#: The report's heading change (qa/plausibility.py) compares the pelvis' horizontal
+#: velocity averaged over +-HEADING_CHANGE_S, on the frames where the source's pelvis goes
+#: at least HEADING_SPEED_FRAC of its median speed (a turn on the spot has no heading).
+HEADING_CHANGE_S = 0.1
+HEADING_SPEED_FRAC = 0.5
 DETOUR_MIN_S = 0.5
 #: ... that shortest fade for a shift of at least DETOUR_MIN_SHIFT (m, scaled); a smaller
 #: shift fades over a shorter one, in proportion, down to DETOUR_MIN_FRAC of it (a

@@ -67,7 +67,9 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
     may also step aside only while they pass, and back (a dodge: the stance's offset
     faded in before the contact and out after, :func:`_window_profile`, its plants moved
     as a detour's are), so that frames far from them stay where they were;
-    where the kept one held its hips back (item 4), the same with the hips free is tried.
+    where the kept one held its hips back (item 4), the same with the hips free is tried;
+    then a brisk detour, and the best detour or dodge with its moved plants from their
+    mean push rather than their largest (``MEAN_PLANTS``).
     Penetration left at the trunk of a travelling character counts twice
     (``TRUNK_PEN_FAULTS``).
 
@@ -261,6 +263,10 @@ SPEED_FAULTS = True
 #: On a path detour, a plant no place of which the hip reaches on every frame goes where
 #: the hip is least out of reach at its worst frame (solve/ik.py plant_offsets minimax).
 PLANT_MINIMAX = True
+#: Where the best detour or step aside still misses a bound, it is tried once more with
+#: each moved plant starting from its mean push rather than its largest
+#: (ik.plant_offsets ``mean``), and kept by the faults rule.
+MEAN_PLANTS = True
 #: Two plants of a foot whose offsets differ by more than the performer's fastest joint
 #: covers in the gap between them take one offset (ik.plant_offsets).
 PLANT_JUMP = True
@@ -531,7 +537,10 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     the hips free, and is kept if it has fewer faults and, where the held run clears,
     clears too. Where a detour applies and the best still misses a bound, a brisk detour
     (fading as fast as the speed and acceleration bounds allow: ``BRISK_DETOUR``) is tried
-    the same way, with its hips held and then free.
+    the same way, with its hips held and then free. Where the best is then a detour or a
+    step aside that still misses a bound, it runs once more with each moved plant
+    starting from its mean push (``MEAN_PLANTS``), kept likewise unless a foot then
+    slides beyond its bound or farther than in the best.
 
     Parameters
     ----------
@@ -597,7 +606,9 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     ``stance`` and ``detour`` checks allow; then, where the best of those held its hips
     within reach of the plants, the same edit with the hips free; then, where a detour
     applies and the best still misses a bound, a brisk detour (``BRISK_DETOUR``), and it
-    with the hips free (see :func:`deform_default`)."""
+    with the hips free; then, where the best is a detour or a step aside that still misses
+    a bound, it with its plants from their mean push (``MEAN_PLANTS``; see
+    :func:`deform_default`)."""
     tries = []
     if res.stance.get("eligible"):
         if STANCE_WINDOW and res.stance.get("moving"):
@@ -613,7 +624,9 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     # do not fold), a detour too (one whose plants took it back toward the source did not
     # step around either)
     trunk = bool(res.detour.get("eligible"))
-    best_f = plausibility_faults(motion, res, obstacles, settings, trunk=trunk)
+    best_r = []     # the best run's measures over their bounds (plausibility_faults)
+    best_f = plausibility_faults(motion, res, obstacles, settings, trunk=trunk,
+                                 ratios_out=best_r)
     faults = {"as_it_stands": int(best_f[0])}
     P = motion.positions
     body = _body(res)
@@ -622,15 +635,17 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     def consider(kw, held=None):
         """Run the edit ``kw`` and keep it when it beats the best so far; ``held``: the
         run whose hips were held, for a run with them free (default: the best so far)."""
-        nonlocal best, best_f, best_kw, kept
+        nonlocal best, best_f, best_kw, kept, best_r
         alt = _deform(motion, obstacles, settings, anim_to_skel, progress, **kw)
         if alt is None:     # the stance found no offset
             return None
-        f = plausibility_faults(motion, alt, obstacles, settings, trunk=trunk)
+        rat = []
+        f = plausibility_faults(motion, alt, obstacles, settings, trunk=trunk, ratios_out=rat)
         name = ("stance_window" if kw.get("stance") == "window" else
                 "stance_moved" if "stance" in kw else "path_detour_brisk"
                 if kw.get("detour") == "brisk" else "path_detour" if "detour" in kw
-                else "as_it_stands") + ("_hips_free" if "hold" in kw else "")
+                else "as_it_stands") + ("_hips_free" if "hold" in kw else "") + \
+            ("_mean_plants" if kw.get("mean_plants") else "")
         faults[name] = int(f[0])
         ref = best if held is None else held
         if "hold" in kw and _deepest(ref) <= K.GOOD_PENETRATION * scale < _deepest(alt):
@@ -647,8 +662,13 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # does not win on its other faults (seed 7's Bandai walk with a sphere
             # sweeping after it: 28.3 cm left and a 3.9 cm slide, against 14.7 cm)
             return alt
+        if kw.get("mean_plants") and rat[1] > max(best_r[1], 1.0):
+            # plants placed nearer the source to move fewer far frames: not at the cost of
+            # a foot sliding beyond its bound, or farther than it did (seed 14's Bandai walk
+            # with a sphere at its knee: 17.3 mm of idle traded for a 2.2 cm slide)
+            return alt
         if f < best_f:
-            best, best_f, best_kw, kept = alt, f, kw, name
+            best, best_f, best_kw, kept, best_r = alt, f, kw, name, rat
         return alt
 
     for kw in tries:
@@ -663,6 +683,12 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         brisk = consider({"detour": "brisk"})
         if brisk is not None and best_f[0] > 0 and brisk.hold.get("frames"):
             consider({"detour": "brisk", "hold": False}, held=brisk)
+    if MEAN_PLANTS and best_f[0] > 0 and ("detour" in best_kw or
+                                          best_kw.get("stance") == "window"):
+        # the best detour or step aside with its moved plants where the hip is in the
+        # middle of each rather than at its end: the swings into them, often over frames
+        # far from the obstacles, carry less
+        consider(dict(best_kw, mean_plants=True))
     # the runs tried and not kept, and the faults measured (the kept run's own stages
     # overlap, so its wall time is taken out, not their sum)
     best.timings["tries"] = time.perf_counter() - t0 - best.run_s
@@ -719,7 +745,7 @@ def _deepest(res: Deformation) -> float:
 
 
 def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, settings,
-                        trunk: bool = False):
+                        trunk: bool = False, ratios_out: list | None = None):
     """How far a result is from one a TD would keep: ``(faults, depth)``, the number of
     issue 14's bounds it misses (penetration and foot slide over 1 cm, idle displacement
     over 5 mm, all scaled with the character; mean acceleration over ``ACCEL_RATIO_MAX``;
@@ -732,7 +758,9 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
     ``trunk`` (an obstacle a path detour applies to), penetration over its
     bound counts ``TRUNK_PEN_FAULTS`` times, and once more where it is over
     ``UNAVOIDED_FRAC`` of the source's deepest (the result does not avoid at all); with ``BIG_SLIDE_FAULTS``, a slide over
-    ``BIG_SLIDE_RATIO`` times its bound counts twice."""
+    ``BIG_SLIDE_RATIO`` times its bound counts twice. ``ratios_out``, a list, receives each
+    measure over its bound (penetration, slide, idle, mean acceleration, then with
+    ``SPEED_FAULTS`` the fastest joint and the peak acceleration, then the hips' drop)."""
     P, R = motion.positions, res.world[:, :, 3, :3]
     up = motion.up
     body = _body(res)
@@ -756,6 +784,8 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
         ratios += [speed / K.PEAK_SPEED_RATIO_MAX, peak / K.PEAK_ACCEL_RATIO_MAX]
     hips = drop / max(K.HIPS_DROP_FRAC * height, 1e-12)
     ratios.append(hips)
+    if ratios_out is not None:
+        ratios_out[:] = ratios
     missed = [r for r in ratios if r > 1.0]
     # folding under an obstacle instead of stepping around it is the fault a TD sees
     # first (issue 14): the hips' drop counts twice
@@ -774,7 +804,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
 
 
 def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, progress=None,
-            stance=None, detour=None, hold=None) -> Deformation:
+            stance=None, detour=None, hold=None, mean_plants=False) -> Deformation:
     """One run of the default method; ``stance``: ``None`` (as it stands), ``"check"`` (as
     it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
     :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one) or
@@ -783,8 +813,11 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     ``None``, ``"check"`` (recording whether there is a path detour to take) or ``"apply"``
     (the path bent by :func:`usdlattice.solve.path.trunk_detour`); ``hold``: whether the
     hips are held within reach of planted feet (:func:`usdlattice.solve.ik.hip_hold`;
-    default ``HIP_HOLD``). Parameters and result as :func:`deform_default`'s; ``None``
-    when ``stance="search"`` or ``"window"`` finds no offset.
+    default ``HIP_HOLD``); ``mean_plants``: on a detour or a stance stepped aside, each
+    moved plant starts from its mean push rather than its largest
+    (:func:`usdlattice.solve.ik.plant_offsets` ``mean``). Parameters and result as
+    :func:`deform_default`'s; ``None`` when ``stance="search"`` or ``"window"`` finds no
+    offset.
     """
     tm = {"lattice": 0.0, "constraints": 0.0, "arap": 0.0, "pose": 0.0, "feet": 0.0}
     t0 = t_run = time.perf_counter()
@@ -1100,7 +1133,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                     return plant_offsets(world_, motion.world, push_, chains, plants, up, beta,
                                          short, cap=push_cap,
                                          min_shift=K.PLANT_SHIFT_MIN * scale,
-                                         minimax=PLANT_MINIMAX and detour == "apply", **jump)
+                                         minimax=PLANT_MINIMAX and detour == "apply",
+                                         mean=mean_plants and detour == "apply", **jump)
 
                 push0, spin, sweep = Q - P, None, None
                 if turn is not None:    # each plant turns and moves with the path as a whole

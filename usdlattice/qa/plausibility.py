@@ -12,7 +12,11 @@ and by ``scripts/stress.py``. Every measure compares the result with its own sou
   own per-axis range widened by the margin (joints below the root only);
 - **peak acceleration / peak speed ratio**: the result's largest one-frame joint
   acceleration and fastest joint over the source's;
-- **hips drop**: the largest drop of the hips below their source height (m).
+- **hips drop**: the largest drop of the hips below their source height (m);
+- **heading change**: for a character that travels, the largest angle between the
+  result's and the source's pelvis heading in the ground plane (their horizontal
+  velocities averaged over ``HEADING_CHANGE_S``): how sharply a path detour turns. No
+  bound of issue 14 measures it; a TD sees it.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ import numpy as np
 from usdlattice import constants as K
 from usdlattice.solve.feet import length_scale
 from usdlattice.solve.limits import Limits, local_rotations
-from usdlattice.solve.path import hips_drop, hips_joint
+from usdlattice.solve.path import hips_drop, hips_joint, travels
 from usdlattice.solve.pose import matrix_to_quat
 from usdlattice.solve.timing import joint_kinematics
 
@@ -53,7 +57,8 @@ def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, 
         ``hinge_reversals`` ({joint: frames}), ``hinges`` (names), ``twist_change_deg``
         (max, and ``by_joint`` above 1 degree), ``rom_excess_deg`` (max, ``by_joint``),
         ``peak_acceleration_ratio``, ``peak_speed_ratio``, ``hips_drop_m``, ``hips``,
-        and ``frames`` ({"hinge", "twist", "pop"}: frame indices to mark).
+        ``heading_change_deg`` (:func:`heading_change`: ``max`` and the ``frame`` it is at,
+        ``None`` where the character does not travel), and ``frames`` ({"hinge", "twist", "pop"}: frame indices to mark).
     """
     F, J = W_src.shape[:2]
     names = [str(n).split("/")[-1] for n in (names or [f"joint{j}" for j in range(J)])]
@@ -84,12 +89,12 @@ def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, 
     # pops and haste, on the body joints
     body = np.asarray(in_body, bool) if np.any(in_body) else np.ones(J, bool)
     Ps, Pr = W_src[:, body, 3, :3], W_res[:, body, 3, :3]
+    # the floors scale with the character, as the method's (a 12 cm toy, a giant)
+    scale = length_scale(Ps, up, float(ground) if not hasattr(ground, "height") else
+                         float(ground.height(Ps.reshape(-1, 3)).min()))
     if F >= 3:
         vs, as_ = joint_kinematics(Ps, secs)
         vr, ar = joint_kinematics(Pr, secs)
-        # the floor scales with the character, as the method's (a 12 cm toy, a giant)
-        scale = length_scale(Ps, up, float(ground) if not hasattr(ground, "height") else
-                             float(ground.height(Ps.reshape(-1, 3)).min()))
         a_ref = max(float(as_.max()), K.ACCEL_FLOOR * scale)
         out["peak_acceleration_ratio"] = float(ar.max() / a_ref)
         out["peak_speed_ratio"] = float(vr.max() / max(float(vs.max()), 1e-9))
@@ -102,10 +107,62 @@ def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, 
     hj, out["hips_drop_m"] = hips_drop(W_src[:, :, 3, :3], W_res[:, :, 3, :3], parents,
                                        in_body, up)
     out["hips"] = names[hj]
+    ang, f = heading_change(W_src[:, :, 3, :3], W_res[:, :, 3, :3], parents, in_body, up, secs,
+                            scale)
+    out["heading_change_deg"] = {"max": ang, "frame": f}
     out["frames"] = {"hinge": np.flatnonzero(rev_any).tolist(),
                      "twist": np.flatnonzero(tw.max(axis=1) > K.TWIST_LIMIT_DEG).tolist(),
                      "pop": np.flatnonzero(pop).tolist()}
     return out
+
+
+def heading_change(P_src, P_res, parents, in_body, up, secs, scale=1.0):
+    """The largest change of a travelling character's heading, and where.
+
+    Parameters
+    ----------
+    P_src, P_res : (F,J,3) float
+        Joint positions (m).
+    parents : (J,) int
+    in_body : (J,) bool
+    up : int
+    secs : (F,) float
+    scale : float
+        The character's size over ``REFERENCE_HEIGHT`` (whether it travels).
+
+    Returns
+    -------
+    angle : float or None
+        Degrees between the pelvis' horizontal velocities of the result and the source,
+        each averaged over +-``HEADING_CHANGE_S``, at the frame where it is largest, among
+        the frames where the source's goes at least ``HEADING_SPEED_FRAC`` of its median
+        speed; ``None`` where the character does not travel
+        (:func:`usdlattice.solve.path.travels`).
+    frame : int or None
+    """
+    in_body = np.asarray(in_body, bool)
+    F = P_src.shape[0]
+    if F < 3 or not travels(P_src, parents, in_body, up, scale):
+        return None, None
+    h = hips_joint(np.asarray(parents), in_body)
+    k = max(int(round(K.HEADING_CHANGE_S / max(float(np.median(np.diff(secs))), 1e-9))), 1)
+
+    def heading(P):
+        flat = P[:, h].copy()
+        flat[:, up] = 0.0
+        v = np.gradient(flat, secs, axis=0)
+        c = np.concatenate([np.zeros((1, 3)), np.cumsum(v, axis=0)])
+        lo, hi = np.maximum(np.arange(F) - k, 0), np.minimum(np.arange(F) + k + 1, F)
+        return (c[hi] - c[lo]) / (hi - lo)[:, None]
+
+    vs, vr = heading(P_src), heading(P_res)
+    sp = np.linalg.norm(vs, axis=-1)
+    ok = sp >= K.HEADING_SPEED_FRAC * float(np.median(sp))
+    upv = np.eye(3)[up]
+    ang = np.degrees(np.abs(np.arctan2(np.cross(vs, vr) @ upv, np.einsum("fi,fi->f", vs, vr))))
+    ang = np.where(ok, ang, 0.0)
+    f = int(np.argmax(ang))
+    return float(ang[f]), f
 
 
 def bounds_met(m: dict, acceleration_ratio: float, body_height: float) -> dict:
@@ -118,4 +175,4 @@ def bounds_met(m: dict, acceleration_ratio: float, body_height: float) -> dict:
             "hips": m["hips_drop_m"] <= K.HIPS_DROP_FRAC * body_height}
 
 
-__all__ = ["plausibility", "hips_joint", "bounds_met"]
+__all__ = ["plausibility", "hips_joint", "bounds_met", "heading_change"]

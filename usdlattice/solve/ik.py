@@ -157,7 +157,8 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                   plants: np.ndarray, up: int, beta: np.ndarray | None = None,
                   shortfall: np.ndarray | None = None, cap: float | None = None,
                   min_shift: float = PLANT_SHIFT_MIN, secs: np.ndarray | None = None,
-                  jump_speed: float | None = None, minimax: bool = False) -> np.ndarray:
+                  jump_speed: float | None = None, minimax: bool = False,
+                  mean: bool = False) -> np.ndarray:
     """Where each foot plant goes: one horizontal offset per plant, never a slide.
 
     A planted foot is put back where the source planted it (:func:`foot_ik`),
@@ -208,6 +209,11 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
         Where no place lets the hip reach the foot on every frame of a plant, the plant
         goes to the place that leaves the hip least out of reach at its worst frame (when
         that beats the push alone) instead of taking the push alone.
+    mean : bool, optional
+        A plant starts from its mean push instead of its largest: on a path detour, a
+        plant the detour's fade crosses then goes where the hip is in the middle of it
+        rather than at its end, and the swing into it, often far from the obstacles,
+        carries less (``default.MEAN_PLANTS``).
 
     Returns
     -------
@@ -234,7 +240,10 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
             pa = push[run, a].copy()
             pa[:, up] = 0.0
             n = np.linalg.norm(pa, axis=-1)
-            o = pa[int(np.argmax(n))].copy() if n.max() > min_shift else np.zeros(3)
+            if n.max() <= min_shift:
+                o = np.zeros(3)
+            else:
+                o = pa.mean(axis=0) if mean else pa[int(np.argmax(n))].copy()
             if cap is not None and np.linalg.norm(o) > cap:
                 o *= cap / np.linalg.norm(o)
             H = W[run, h, 3, :3]
