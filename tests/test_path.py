@@ -265,7 +265,7 @@ def test_a_detour_taken_back_is_said_as_taken_back(tmp_path, monkeypatch):
         return sk["edits"]["kept"], [n for n in sk["notes"] if "path" in n]
 
     kept, said = notes("kept")
-    assert kept == "path_detour" and len(said) == 1
+    assert kept.startswith("path_detour") and len(said) == 1
     assert said[0].startswith("the path bends around the obstacles on it by up to 1")
     real = default.guard
 

@@ -662,7 +662,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # does not win on its other faults (seed 7's Bandai walk with a sphere
             # sweeping after it: 28.3 cm left and a 3.9 cm slide, against 14.7 cm)
             return alt
-        if kw.get("mean_plants") and rat[1] > max(best_r[1], 1.0):
+        if kw.get("mean_plants") and rat and best_r and rat[1] > max(best_r[1], 1.0):
             # plants placed nearer the source to move fewer far frames: not at the cost of
             # a foot sliding beyond its bound, or farther than it did (seed 14's Bandai walk
             # with a sphere at its knee: 17.3 mm of idle traded for a 2.2 cm slide)
