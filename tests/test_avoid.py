@@ -409,3 +409,27 @@ def test_a_bone_that_only_stretches_is_body(tmp_path):
                  "--quiet"]) == 0
     pen = json.loads(rep.read_text())["skeletons"][0]["penetration_m"]
     assert pen["before"]["max"] > 0.05 and pen["after"]["max"] <= 0.01, pen
+
+
+def test_brisk_fades_are_shorter_and_within_their_own_shares():
+    """The same deep contact with the brisk pace (``fracs``: the shares
+    ``BRISK_SPEED_FRAC``, ``BRISK_ACCEL_FRAC`` of ``default.BRISK_FADES``): the ramps are
+    shorter than at the default pace and add at most those shares (discretisation aside),
+    more than the default's."""
+    F = 400
+    secs = np.arange(F) / 30.0
+    active = np.zeros(F, bool)
+    active[190:210] = True
+    gap = np.full(F, 1.0)
+    gap[185:215] = 0.0
+    speed, accel, d = 4.0, 40.0, 0.6
+    fr = (K.BRISK_SPEED_FRAC, K.BRISK_ACCEL_FRAC)
+    gentle = temporal_weights(active, gap, secs, np.where(active, d, 0.0), speed, accel)
+    brisk = temporal_weights(active, gap, secs, np.where(active, d, 0.0), speed, accel,
+                             fracs=fr)
+    assert np.all(brisk[active] == 1.0)
+    assert np.count_nonzero(brisk > 0) < np.count_nonzero(gentle > 0)
+    v = np.diff(d * brisk) * 30.0
+    a = np.diff(v) * 30.0
+    assert np.abs(v).max() / speed <= fr[0] * 1.1 and np.abs(a).max() / accel <= fr[1] * 1.2
+    assert np.abs(a).max() > np.abs(np.diff(np.diff(d * gentle) * 30.0) * 30.0).max()

@@ -217,7 +217,9 @@ def test_swing_feet_are_not_flung_beyond_a_detour(tmp_path, monkeypatch):
     cm; 22 cm before PLANT_MINIMAX; 2.3 cm short of them with it on)."""
     from usdlattice.methods import default as D
     monkeypatch.setattr(D, "CARRY_EXCESS", False)
-    monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the rule on the gentle detour
+    monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the rule on the gentle detour,
+    monkeypatch.setattr(D, "MEAN_PLANTS", False)     # with its plants' largest push
+    monkeypatch.setattr(D, "BRISK_FADES", False)     # and its own fades
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     with pytest.raises(AssertionError, match="beyond the hips"):
@@ -719,8 +721,8 @@ def test_a_brisk_detour_moves_fewer_far_frames(tmp_path, monkeypatch):
     (``default.BRISK_DETOUR``, fades as fast as the speed and acceleration bounds allow)
     is kept and the case meets every bound, with the pace bounds and no defect never
     allowed. (With the brisk detour off, the gentle one with its plants from their mean
-    push, ``MEAN_PLANTS``, gets to 9.4 mm; it is off here too, to show the gentle detour
-    as it was.)"""
+    push, ``MEAN_PLANTS``, gets to 9.4 mm, and with every fade brisk, ``BRISK_FADES``, to
+    4.9 mm; both are off here too, to show the gentle detour as it was.)"""
     from usdlattice.methods import default
 
     case = ("usdskel/blender_walk.usda", "blender_walk_ball_on_path@78")
@@ -732,6 +734,7 @@ def test_a_brisk_detour_moves_fewer_far_frames(tmp_path, monkeypatch):
     assert not never, never
     monkeypatch.setattr(default, "BRISK_DETOUR", False)
     monkeypatch.setattr(default, "MEAN_PLANTS", False)  # the gentle detour as it was
+    monkeypatch.setattr(default, "BRISK_FADES", False)
     (tmp_path / "off").mkdir()
     sk_off, off = _case(tmp_path / "off", *case, seed=3)
     assert sk_off["edits"]["kept"].startswith("path_detour"), sk_off["edits"]
@@ -759,4 +762,27 @@ def test_plants_in_the_middle_of_a_fade_move_fewer_far_frames(tmp_path, monkeypa
     (tmp_path / "off").mkdir()
     sk_off, off = _case(tmp_path / "off", *case, seed=14)
     assert not sk_off["edits"]["kept"].endswith("_mean_plants"), sk_off["edits"]
+    assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
+
+
+def test_a_detour_with_every_fade_brisk_meets_every_bound(tmp_path, monkeypatch):
+    """``stress.py --seed 14``: a ball at chest height on the Bandai walk's path. Its best
+    detour, with the plants from their mean push, still moved the frames far from the
+    ball by 8.5 mm on average. Tried once more with every fade at the brisk pace
+    (``default.BRISK_FADES``: the deformation's, the detour's, the plants' blends and the
+    guard's) the case keeps that run and meets every bound, no defect never allowed; with
+    the try off, idle is over 5 mm."""
+    from usdlattice.methods import default
+
+    case = ("motions/bandai_walk.usda", "bandai_walk_ball_on_path@102")
+    sk, row = _case(tmp_path, *case, seed=14)
+    assert sk["edits"]["kept"].endswith("_brisk_fades"), sk["edits"]
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    assert not never, never
+    monkeypatch.setattr(default, "BRISK_FADES", False)
+    (tmp_path / "off").mkdir()
+    sk_off, off = _case(tmp_path / "off", *case, seed=14)
+    assert not sk_off["edits"]["kept"].endswith("_brisk_fades"), sk_off["edits"]
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)

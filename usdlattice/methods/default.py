@@ -267,6 +267,11 @@ PLANT_MINIMAX = True
 #: each moved plant starting from its mean push rather than its largest
 #: (ik.plant_offsets ``mean``), and kept by the faults rule.
 MEAN_PLANTS = True
+#: Where the best run is a detour or a step aside that still misses a bound after every
+#: other try, it is tried once more with every fade at the brisk pace (``BRISK_SPEED_FRAC``,
+#: ``BRISK_ACCEL_FRAC``; the deformation's, the detour's or dodge's, the plants' blends,
+#: the guard's), kept by the faults rule unless a foot slides farther.
+BRISK_FADES = True
 #: Two plants of a foot whose offsets differ by more than the performer's fastest joint
 #: covers in the gap between them take one offset (ik.plant_offsets).
 PLANT_JUMP = True
@@ -334,7 +339,8 @@ def _along(P, bones, centers):
 
 
 def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
-                     depth: np.ndarray | None = None, speed=0.0, accel=0.0) -> np.ndarray:
+                     depth: np.ndarray | None = None, speed=0.0, accel=0.0,
+                     fracs=None) -> np.ndarray:
     """Per-frame blend weight of the deformation.
 
     1 on active frames; outside them a smoothstep ramp whose length is the time
@@ -358,6 +364,9 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
         The source's fastest joint (m/s) and largest joint acceleration (m/s^2), same
         units: per frame (:func:`usdlattice.solve.timing.frame_kinematics`), the largest
         within ``RAMP_MAX_S`` of a run counts for its ramps.
+    fracs : (2,) float, optional
+        The shares of them a ramp may add (default ``RAMP_SPEED_FRAC``,
+        ``RAMP_ACCEL_FRAC``; ``BRISK_FADES`` gives the brisk ones).
 
     Returns
     -------
@@ -376,7 +385,7 @@ def temporal_weights(active: np.ndarray, gap: np.ndarray, secs: np.ndarray,
         around = (secs >= secs[s] - K.RAMP_MAX_S) & (secs <= secs[e] + K.RAMP_MAX_S)
         v_ref = float(np.max(np.broadcast_to(speed, (F,))[around]))
         a_ref = float(np.max(np.broadcast_to(accel, (F,))[around]))
-        need = fade_seconds(carry, v_ref, a_ref)
+        need = fade_seconds(carry, v_ref, a_ref, fracs=fracs)
         for edge, step in ((s, -1), (e, 1)):
             # ramp length: until the gap exceeds IDLE_DISTANCE, within RAMP_S
             j = edge
@@ -645,7 +654,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
                 "stance_moved" if "stance" in kw else "path_detour_brisk"
                 if kw.get("detour") == "brisk" else "path_detour" if "detour" in kw
                 else "as_it_stands") + ("_hips_free" if "hold" in kw else "") + \
-            ("_mean_plants" if kw.get("mean_plants") else "")
+            ("_mean_plants" if kw.get("mean_plants") else "") + \
+            ("_brisk_fades" if kw.get("brisk_fades") else "")
         faults[name] = int(f[0])
         ref = best if held is None else held
         if "hold" in kw and _deepest(ref) <= K.GOOD_PENETRATION * scale < _deepest(alt):
@@ -662,10 +672,12 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # does not win on its other faults (seed 7's Bandai walk with a sphere
             # sweeping after it: 28.3 cm left and a 3.9 cm slide, against 14.7 cm)
             return alt
-        if kw.get("mean_plants") and rat and best_r and rat[1] > max(best_r[1], 1.0):
-            # plants placed nearer the source to move fewer far frames: not at the cost of
-            # a foot sliding beyond its bound, or farther than it did (seed 14's Bandai walk
-            # with a sphere at its knee: 17.3 mm of idle traded for a 2.2 cm slide)
+        if (kw.get("mean_plants") or kw.get("brisk_fades")) and rat and best_r and \
+                rat[1] > max(best_r[1], 1.0):
+            # the last tries (plants nearer the source, brisk fades) are there to move fewer
+            # far frames: not at the cost of a foot sliding beyond its bound, or farther
+            # than it did (seed 14's Bandai walk with a sphere at its knee: 17.3 mm of idle
+            # traded for a 2.2 cm slide)
             return alt
         if f < best_f:
             best, best_f, best_kw, kept, best_r = alt, f, kw, name, rat
@@ -683,17 +695,30 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         brisk = consider({"detour": "brisk"})
         if brisk is not None and best_f[0] > 0 and brisk.hold.get("frames"):
             consider({"detour": "brisk", "hold": False}, held=brisk)
-    if MEAN_PLANTS and best_f[0] > 0 and ("detour" in best_kw or
-                                          best_kw.get("stance") == "window"):
+    if MEAN_PLANTS and best_f[0] > 0 and _aside(best_kw):
         # the best detour or step aside with its moved plants where the hip is in the
         # middle of each rather than at its end: the swings into them, often over frames
         # far from the obstacles, carry less
         consider(dict(best_kw, mean_plants=True))
+    if BRISK_FADES and best_f[0] > 0 and _aside(best_kw):
+        # last, the best detour or step aside with every fade as fast as the bounds allow
+        # (the deformation's, the plants' blends, the guard's and keep_plants' too, and
+        # its detour brisk). Not on a body deformed as it stands: there the bounds let a
+        # fast fade shove the whole body back and forth (seed 21's CMU walk with a sweep
+        # at its hand from the first frame: every bound met, the pelvis going backwards,
+        # its heading turned by 176 degrees)
+        consider(dict(best_kw, brisk_fades=True))
     # the runs tried and not kept, and the faults measured (the kept run's own stages
     # overlap, so its wall time is taken out, not their sum)
     best.timings["tries"] = time.perf_counter() - t0 - best.run_s
     best.edits = {"kept": kept, "faults": faults}
     return best
+
+
+def _aside(kw) -> bool:
+    """Whether the run of ``_deform`` keywords ``kw`` moves the body aside over part of the
+    clip: a path detour or a stance stepped aside while obstacles pass."""
+    return "detour" in kw or kw.get("stance") == "window"
 
 
 def _moves(centers, radii, reach) -> bool:
@@ -706,14 +731,15 @@ def _moves(centers, radii, reach) -> bool:
     return False
 
 
-def _window_profile(contact, secs, amount, speed, accel):
+def _window_profile(contact, secs, amount, speed, accel, fracs=None,
+                    shortest=K.DETOUR_MIN_S):
     """``(F,)`` weights in [0, 1]: 1 on the contact frames and between contacts closer
     than two ramps, faded in before and out after over the ramp that carries ``amount``
     (m) at the performer's pace (:func:`usdlattice.solve.timing.ramp_seconds`, at least
     ``DETOUR_MIN_S``, at most ``RAMP_MAX_S``)."""
     w = np.asarray(contact, bool).astype(float)
     runs = frame_runs(contact)
-    T = fade_seconds(float(amount), speed, accel, K.DETOUR_MIN_S)
+    T = fade_seconds(float(amount), speed, accel, shortest, fracs=fracs)
     for r in runs:
         for edge, step in ((r[0], -1), (r[-1], 1)):
             fr, b = _ramp(secs, edge, step, T)
@@ -804,7 +830,8 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
 
 
 def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, progress=None,
-            stance=None, detour=None, hold=None, mean_plants=False) -> Deformation:
+            stance=None, detour=None, hold=None, mean_plants=False,
+            brisk_fades=False) -> Deformation:
     """One run of the default method; ``stance``: ``None`` (as it stands), ``"check"`` (as
     it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
     :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one) or
@@ -815,13 +842,19 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     hips are held within reach of planted feet (:func:`usdlattice.solve.ik.hip_hold`;
     default ``HIP_HOLD``); ``mean_plants``: on a detour or a stance stepped aside, each
     moved plant starts from its mean push rather than its largest
-    (:func:`usdlattice.solve.ik.plant_offsets` ``mean``). Parameters and result as
+    (:func:`usdlattice.solve.ik.plant_offsets` ``mean``); ``brisk_fades``: every fade (the
+    deformation's, a detour's or dodge's, the plants' blends, the guard's and
+    ``keep_plants``') adds up to ``BRISK_SPEED_FRAC`` and ``BRISK_ACCEL_FRAC`` of the
+    performer's pace, over at least ``BRISK_DETOUR_MIN_S`` for a detour or a dodge
+    (``BRISK_FADES``). Parameters and result as
     :func:`deform_default`'s; ``None`` when ``stance="search"`` or ``"window"`` finds no
     offset.
     """
     tm = {"lattice": 0.0, "constraints": 0.0, "arap": 0.0, "pose": 0.0, "feet": 0.0}
     t0 = t_run = time.perf_counter()
     hold = HIP_HOLD if hold is None else bool(hold)
+    # the shares of the performer's pace a fade may add (None: RAMP_SPEED_FRAC, ...)
+    pace = (K.BRISK_SPEED_FRAC, K.BRISK_ACCEL_FRAC) if brisk_fades else None
     P = motion.positions
     F = motion.n_frames
     up = motion.up
@@ -916,7 +949,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     # detour, the re-plants, the guard and keep_plants keep
     v_max, a_max = float(v_src.max()), float(a_src.max())
     w = temporal_weights(active, gap / scale, secs, np.maximum(mg - gap, 0.0) / scale,
-                         v_src / scale, a_src / scale)
+                         v_src / scale, a_src / scale, fracs=pace)
     windows = [_Window(fr, P, in_body, settings, up, ground, rj)
                for run in frame_runs(w > 0) for fr in split_where_clear(run, active, gap / scale)]
     # the broad phase per window: each window looks only at the spheres near its frames
@@ -963,7 +996,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     turn = pivot = None         # the detour's turn of the body (F,3,3) about the pelvis
     if stance == "window":
         aside = float(np.linalg.norm(window_shift))
-        prof = _window_profile(contact_w, secs, aside, v_max, a_max)
+        prof = _window_profile(contact_w, secs, aside, v_max, a_max, fracs=pace,
+                               shortest=K.BRISK_DETOUR_MIN_S if brisk_fades else K.DETOUR_MIN_S)
         follow = prof[:, None] * window_shift
         # the step's course within the clip: aside already at its start, or still at its end
         when = {(False, False): "while the moving obstacles pass, and back",
@@ -986,7 +1020,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         # an obstacle at the trunk or in the legs' way of a travelling character: step
         # around it (solve/path.py); "check" only records whether there is a detour to take
         follow, _ = trunk_detour(P, motion.parents, in_body, up, centers, radii, rj, mg, secs,
-                                 scale, v_max, a_max, brisk=detour == "brisk")
+                                 scale, v_max, a_max,
+                                 brisk=detour == "brisk" or (brisk_fades and detour == "apply"))
         if detour == "brisk":
             detour = "apply"    # from here on a detour like any other
         detour_info = {"eligible": bool(np.any(follow)),
@@ -1224,7 +1259,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         if (depopped or relimit) and chains and last_ik is not None:
             # the plants go back where the IK put them (the low-pass must not slide them),
             # blended in and out over as long as what the low-pass moved them needs
-            world = _replant(world, motion, chains, last_ik, secs, v_max, a_max, spin)
+            world = _replant(world, motion, chains, last_ik, secs, v_max, a_max, spin, pace)
         cur = world[:, :, 3, :3]
         tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
     held_by = None
@@ -1234,15 +1269,15 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         world, held_by = guard(motion.world, world, secs, motion.parents, motion.skel_world,
                                limits, in_body, speed=v_max,
                                accel=a_max, a_floor=K.ACCEL_FLOOR * scale,
-                               plants=(chains, plants) if chains else None)
+                               plants=(chains, plants) if chains else None, fracs=pace)
         if REGUARD and held_by.frames.any() and chains and last_ik is not None:
             # the plants the guard moved the feet off: the leg IK once more, and the guard
             # on what that IK changes (toward the guarded pose)
-            ik_world = _replant(world, motion, chains, last_ik, secs, v_max, a_max, spin)
+            ik_world = _replant(world, motion, chains, last_ik, secs, v_max, a_max, spin, pace)
             world, held2 = guard(motion.world, ik_world, secs, motion.parents,
                                  motion.skel_world, limits, in_body, speed=v_max,
                                  accel=a_max, a_floor=K.ACCEL_FLOOR * scale,
-                                 base=world, plants=(chains, plants))
+                                 base=world, plants=(chains, plants), fracs=pace)
             held_by.frames |= held2.frames
             held_by.rom = max(held_by.rom, held2.rom)   # the IK's own, taken back
             for j, n in held2.joints.items():
@@ -1264,7 +1299,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                   (DETOUR_SLIDE_FACTOR if detoured else 1.0),
                                   speed=v_max, accel=a_max, body=in_body,
                                   a_floor=K.ACCEL_FLOOR * scale,
-                                  up=None if turn is None else up)
+                                  up=None if turn is None else up, fracs=pace)
         if slid.any():
             if held_by is None:
                 held_by = Held(frames=np.zeros(F, bool))
@@ -1279,12 +1314,12 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         # guarded as the re-plants are; kept where it slides less and clears as much
         t0 = time.perf_counter()
         locked, n_locked = _lock_plants(world, motion, chains, plants, plant, secs, v_max,
-                                        a_max, K.GOOD_SLIDE * scale)
+                                        a_max, K.GOOD_SLIDE * scale, pace)
         if n_locked:
             locked, _ = guard(motion.world, locked, secs, motion.parents,
                               motion.skel_world, limits, in_body, speed=v_max,
                               accel=a_max, a_floor=K.ACCEL_FLOOR * scale, base=world,
-                              plants=(chains, plants))
+                              plants=(chains, plants), fracs=pace)
             L = locked[:, :, 3, :3]
             before_s, after_s = plant_slide(cur - P, plant), plant_slide(L - P, plant)
             pen_after, pen1 = penetration(world, cur), penetration(locked, L)
@@ -1539,7 +1574,7 @@ def _limit(limits, world, moved, secs):
     return out
 
 
-def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None):
+def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None, fracs=None):
     """The leg IK once more on the plants of the last iteration, each plant's blend as
     long as carrying the foot's distance from its plant needs at the performer's pace
     (:func:`usdlattice.solve.timing.ramp_seconds`; at least ``PLANT_BLEND_S``)."""
@@ -1552,7 +1587,7 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None):
         goal = motion.world[:, a, 3, :3] + offs[:, c]
         dev = np.linalg.norm(world[:, a, 3, :3] - goal, axis=-1)
         for run in frame_runs(full):
-            T = fade_seconds(float(dev[run].max()), speed, accel, PLANT_BLEND_S)
+            T = fade_seconds(float(dev[run].max()), speed, accel, PLANT_BLEND_S, fracs=fracs)
             for edge, step in ((run[0], -1), (run[-1], 1)):
                 fr, b = _ramp(secs, edge, step, T)
                 up = b > beta2[fr, c]
@@ -1586,7 +1621,8 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None):
                    carry=carry, turn=beta2, spin=spin)
 
 
-def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound):
+def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound,
+                 fracs=None):
     """Plants that still slide (a joint of the foot drifts more than ``bound`` within
     it), held at one place: the ankle at the middle of its drift's extent, the foot in
     its source orientation (so the toes stay put too), by the leg IK
@@ -1668,7 +1704,8 @@ def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound
                     if crs else ():
                 if turn[edge, c]:
                     fr, b = _ramp(secs, edge, step, fade_seconds(float(np.linalg.norm(e)),
-                                                                 speed, accel, PLANT_BLEND_S))
+                                                                 speed, accel, PLANT_BLEND_S,
+                                                                 fracs=fracs))
                     carry[fr, c] = b[:, None] * e
                     turn[fr, c] = b
         if not beta.any():

@@ -201,7 +201,7 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
           speed_ratio: float = K.PEAK_SPEED_RATIO_MAX,
           a_floor: float = K.ACCEL_FLOOR, speed: float = 0.0, accel: float = 0.0,
           levels=K.GUARD_LEVELS, sigmas=K.DEPOP_SIGMAS_S, rounds: int = K.GUARD_ROUNDS,
-          base: np.ndarray | None = None, plants=None):
+          base: np.ndarray | None = None, plants=None, fracs=None):
     """The result scaled back toward its source wherever it keeps a broken pose.
 
     Parameters
@@ -227,6 +227,9 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
     speed, accel : float
         The source's fastest joint (m/s) and largest acceleration (m/s^2): the pace the
         fades keep (:func:`usdlattice.solve.timing.ramp_seconds`).
+    fracs : (2,) float, optional
+        The shares of ``speed`` and ``accel`` a fade may add (default ``RAMP_SPEED_FRAC``,
+        ``RAMP_ACCEL_FRAC``; ``ramp_seconds``).
     levels : sequence of float
         Scales tried, largest first, ending at 0 (the source).
     sigmas : sequence of float
@@ -339,7 +342,8 @@ def guard(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.ndarra
         r = 1.0 - cut
         for legup, run in runs:     # a planted leg is taken back by one scale per plant
             r[np.ix_(run, legup)] = r[np.ix_(run, legup)].max(axis=0)
-        Tj = {j: 0.5 * fade_seconds(float((r[:, j] * mag[:, j]).max()), speed, accel, dt)
+        Tj = {j: 0.5 * fade_seconds(float((r[:, j] * mag[:, j]).max()), speed, accel, dt,
+                                    fracs=fracs)
               for j in np.flatnonzero(r.max(axis=0) > 0)}
         R = np.zeros_like(r)
         for j, T in Tj.items():
@@ -366,7 +370,7 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
                 skel_world: np.ndarray, plant: np.ndarray, *, slide: float, broken: float,
                 speed: float = 0.0, accel: float = 0.0, rounds: int = K.KEEP_PLANT_ROUNDS,
                 body: np.ndarray | None = None, a_floor: float = K.ACCEL_FLOOR,
-                pop_ratio: float = K.GUARD_POP_RATIO, up: int | None = None):
+                pop_ratio: float = K.GUARD_POP_RATIO, up: int | None = None, fracs=None):
     """The result scaled back toward its source wherever a planted foot slides.
 
     A foot that slides more than ``broken`` within one of the source's plants is a motion
@@ -393,6 +397,8 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
         The slide (m) a plant is brought down to, and the slide beyond which it is.
     speed, accel : float
         The source's fastest joint (m/s) and largest acceleration (m/s^2).
+    fracs : (2,) float, optional
+        As :func:`guard`'s.
     rounds : int
     body : (J,) bool, optional
         Joints whose accelerations count (default all).
@@ -443,7 +449,7 @@ def keep_plants(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
             # the slide shrinks with the pose's scale (1 - R): bring it down to `slide`
             keep = 0.0 if last else (1.0 - float(R[run].max())) * slide / s
             r[run] = np.maximum(r[run], 1.0 - keep)
-        T = max(ramp_seconds(float((r * mag).max()), speed, accel), dt)
+        T = max(ramp_seconds(float((r * mag).max()), speed, accel, fracs), dt)
         for grow in range(K.KEEP_PLANT_FADE_GROWTH + 1):
             # the fade scales a changing displacement: where that pops more than the
             # result did (or than pop_ratio of the source), the fade is made longer
