@@ -69,7 +69,8 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
     as a detour's are), so that frames far from them stay where they were;
     where the kept one held its hips back (item 4), the same with the hips free is tried;
     then a brisk detour, and the best detour or dodge with its moved plants from their
-    mean push rather than their largest (``MEAN_PLANTS``).
+    mean push rather than their largest (``MEAN_PLANTS``), then with every fade brisk
+    (``BRISK_FADES``).
     Penetration left at the trunk of a travelling character counts twice
     (``TRUNK_PEN_FAULTS``).
 
@@ -103,7 +104,8 @@ from usdlattice.solve.feet import body_height, length_scale
 from usdlattice.solve.lowrank import MorePinned
 from usdlattice.solve.pose import matrix_to_quat, refit
 from usdlattice.solve.skin import fit_skin, joint_reach
-from usdlattice.solve.timing import fade_seconds, frame_kinematics, frame_runs, peak_kinematics
+from usdlattice.solve.timing import (fade_pace, fade_seconds, frame_kinematics, frame_runs,
+                                     peak_kinematics)
 from usdlattice.solve.timing import smoothstep as _smoothstep
 from usdlattice.types import Motion, Obstacles
 
@@ -548,8 +550,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     (fading as fast as the speed and acceleration bounds allow: ``BRISK_DETOUR``) is tried
     the same way, with its hips held and then free. Where the best is then a detour or a
     step aside that still misses a bound, it runs once more with each moved plant
-    starting from its mean push (``MEAN_PLANTS``), kept likewise unless a foot then
-    slides beyond its bound or farther than in the best.
+    starting from its mean push (``MEAN_PLANTS``), then with every fade brisk
+    (``BRISK_FADES``), each kept likewise unless a foot then slides beyond its bound or
+    farther than in the best.
 
     Parameters
     ----------
@@ -616,7 +619,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     within reach of the plants, the same edit with the hips free; then, where a detour
     applies and the best still misses a bound, a brisk detour (``BRISK_DETOUR``), and it
     with the hips free; then, where the best is a detour or a step aside that still misses
-    a bound, it with its plants from their mean push (``MEAN_PLANTS``; see
+    a bound, it with its plants from their mean push (``MEAN_PLANTS``), then with every
+    fade brisk (``BRISK_FADES``; see
     :func:`deform_default`)."""
     tries = []
     if res.stance.get("eligible"):
@@ -853,8 +857,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     tm = {"lattice": 0.0, "constraints": 0.0, "arap": 0.0, "pose": 0.0, "feet": 0.0}
     t0 = t_run = time.perf_counter()
     hold = HIP_HOLD if hold is None else bool(hold)
-    # the shares of the performer's pace a fade may add (None: RAMP_SPEED_FRAC, ...)
-    pace = (K.BRISK_SPEED_FRAC, K.BRISK_ACCEL_FRAC) if brisk_fades else None
+    # the shares of the performer's pace a fade may add, and a dodge's shortest fade
+    pace, pace_min_s = fade_pace(brisk_fades)
     P = motion.positions
     F = motion.n_frames
     up = motion.up
@@ -997,7 +1001,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     if stance == "window":
         aside = float(np.linalg.norm(window_shift))
         prof = _window_profile(contact_w, secs, aside, v_max, a_max, fracs=pace,
-                               shortest=K.BRISK_DETOUR_MIN_S if brisk_fades else K.DETOUR_MIN_S)
+                               shortest=pace_min_s)
         follow = prof[:, None] * window_shift
         # the step's course within the clip: aside already at its start, or still at its end
         when = {(False, False): "while the moving obstacles pass, and back",

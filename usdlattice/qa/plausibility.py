@@ -25,7 +25,7 @@ import numpy as np
 from usdlattice import constants as K
 from usdlattice.solve.feet import length_scale
 from usdlattice.solve.limits import Limits, local_rotations
-from usdlattice.solve.path import hips_drop, hips_joint, travels
+from usdlattice.solve.path import heading, hips_drop, hips_joint, travels
 from usdlattice.solve.pose import matrix_to_quat
 from usdlattice.solve.timing import joint_kinematics
 
@@ -145,17 +145,7 @@ def heading_change(P_src, P_res, parents, in_body, up, secs, scale=1.0):
     if F < 3 or not travels(P_src, parents, in_body, up, scale):
         return None, None
     h = hips_joint(np.asarray(parents), in_body)
-    k = max(int(round(K.HEADING_CHANGE_S / max(float(np.median(np.diff(secs))), 1e-9))), 1)
-
-    def heading(P):
-        flat = P[:, h].copy()
-        flat[:, up] = 0.0
-        v = np.gradient(flat, secs, axis=0)
-        c = np.concatenate([np.zeros((1, 3)), np.cumsum(v, axis=0)])
-        lo, hi = np.maximum(np.arange(F) - k, 0), np.minimum(np.arange(F) + k + 1, F)
-        return (c[hi] - c[lo]) / (hi - lo)[:, None]
-
-    vs, vr = heading(P_src), heading(P_res)
+    vs, vr = (heading(P, h, up, secs, K.HEADING_CHANGE_S) for P in (P_src, P_res))
     sp = np.linalg.norm(vs, axis=-1)
     ok = sp >= K.HEADING_SPEED_FRAC * float(np.median(sp))
     upv = np.eye(3)[up]

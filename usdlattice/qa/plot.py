@@ -255,15 +255,15 @@ def draw_top_view(ax, qa, basis, marks=None, fontsize=10):
     hips, move = path_move(qa)
     src, res = xy(np.asarray(qa.source)[:, hips]), xy(np.asarray(qa.result)[:, hips])
     # framed on the frames the result moves, and as many again around them
-    moved = np.flatnonzero(move > 0.02 * move.max()) if move.size and move.max() > 0 else \
+    moved = np.flatnonzero(move > 0.02 * move.max()) if move.max() > 0 else \
         np.arange(len(move))
-    n = int(moved[-1] - moved[0] + 1) if moved.size else 0
-    win = slice(max(int(moved[0]) - n // 2, 0), int(moved[-1]) + n // 2 + 1) if n else slice(None)
-    pts = [src[win], res[win]]
-    # the obstacles that come near the body: each at the frame it is nearest the source
+    n = int(moved[-1] - moved[0] + 1)
+    f0, f1 = max(int(moved[0]) - n // 2, 0), int(moved[-1]) + n // 2 + 1
+    pts = [src[f0:f1], res[f0:f1]]
+    # the obstacles that come near the body (as the plot's shading: within IDLE_DISTANCE
+    # of the source, active_intervals): each at the frame it is nearest the source
     S = qa.radii.shape[1] if np.ndim(qa.radii) == 2 else 0
     groups = qa.obstacle_groups()
-    near = [bool(r) for r in active_intervals(qa)] if S else []
     if S:
         from usdlattice.solve.body import sphere_gaps
 
@@ -271,11 +271,9 @@ def draw_top_view(ax, qa, basis, marks=None, fontsize=10):
         gap = gap.min(axis=1) if gap.shape[1] else np.full((len(qa.times), S), np.inf)
     labelled = set()
     for s in range(S):
-        if not near[s]:
-            continue
         f = int(np.argmin(gap[:, s]))
-        if not win.start <= f < (win.stop if win.stop is not None else len(move)):
-            continue        # near the body only outside the frames framed
+        if not gap[f, s] < IDLE_DISTANCE or not f0 <= f < f1:
+            continue        # never near the body, or only outside the frames framed
         vis = np.asarray(qa.radii[:, s]) > 0
         C = xy(np.asarray(qa.centers)[vis, s])
         r = float(qa.radii[f, s])

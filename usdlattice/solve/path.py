@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice import constants as K
-from .timing import fade_seconds, smoothstep
+from .timing import fade_pace, fade_seconds, smoothstep
 
 
 #: An obstacle the legs of a travelling character meet bends its path too (issue 14: a
@@ -107,19 +107,20 @@ def trunk_joints(P: np.ndarray, parents: np.ndarray, in_body: np.ndarray, up: in
     return out
 
 
-def _heading_mean(x: np.ndarray, secs: np.ndarray) -> np.ndarray:
-    """``x`` (F,...) averaged over +-``DETOUR_HEADING_S`` around each frame: how a
-    heading, and what a detour adds to it, are smoothed."""
+def _heading_mean(x: np.ndarray, secs: np.ndarray, half_s: float = K.DETOUR_HEADING_S):
+    """``x`` (F,...) averaged over +-``half_s`` around each frame: how a heading, and what
+    a detour adds to it, are smoothed."""
     F = len(x)
-    k = max(int(round(K.DETOUR_HEADING_S / max(float(np.median(np.diff(secs))), 1e-9))), 1)
+    k = max(int(round(half_s / max(float(np.median(np.diff(secs))), 1e-9))), 1)
     return np.array([x[max(f - k, 0):f + k + 1].mean(axis=0) for f in range(F)])
 
 
-def _heading(P, hips, up, secs) -> np.ndarray:
-    """The heading: the pelvis' smoothed horizontal velocity, ``(F,3)`` (m/s)."""
+def heading(P, hips, up, secs, half_s: float = K.DETOUR_HEADING_S) -> np.ndarray:
+    """The heading: the pelvis' (joint ``hips``) horizontal velocity averaged over
+    +-``half_s``, ``(F,3)`` (m/s), from positions ``P`` (F,J,3)."""
     flat = P[:, hips].copy()
     flat[:, up] = 0.0
-    return _heading_mean(np.gradient(flat, secs, axis=0), secs)
+    return _heading_mean(np.gradient(flat, secs, axis=0), secs, half_s)
 
 
 def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, scale,
@@ -170,7 +171,7 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
         return shift, trunk
     hips = hips_joint(parents, np.asarray(in_body, bool))
     # heading: the pelvis' smoothed horizontal velocity; across it, in the ground plane
-    head = _heading(P, hips, up, secs)
+    head = heading(P, hips, up, secs)
     upv = np.eye(3)[up]
     side = np.cross(upv, head)
     ns = np.linalg.norm(side, axis=-1, keepdims=True)
@@ -234,10 +235,10 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     v_travel = float(np.median(np.linalg.norm(head, axis=-1)))
     turn_rate = np.tan(np.radians(K.DETOUR_TURN_MAX_DEG)) * v_travel
 
-    fracs = (K.BRISK_SPEED_FRAC, K.BRISK_ACCEL_FRAC) if brisk else None
+    fracs, min_s = fade_pace(brisk)
 
     def ramp(n):
-        shortest = K.BRISK_DETOUR_MIN_S if brisk else K.DETOUR_MIN_S
+        shortest = min_s
         if DETOUR_MIN_SCALES:
             shortest *= float(np.clip(float(n) / (K.DETOUR_MIN_SHIFT * scale),
                                       K.DETOUR_MIN_FRAC, 1.0))
@@ -339,7 +340,7 @@ def detour_turn(P, parents, in_body, up, shift, secs) -> np.ndarray:
     if F < 3 or not np.any(shift):
         return np.zeros(F)
     hips = hips_joint(parents, np.asarray(in_body, bool))
-    v = _heading(P, hips, up, secs)
+    v = heading(P, hips, up, secs)
     w = v + _heading_mean(np.gradient(shift, secs, axis=0), secs)
     upv = np.eye(3)[up]
     ang = np.arctan2(np.cross(v, w) @ upv, np.einsum("fi,fi->f", v, w))
@@ -365,4 +366,4 @@ def turn_matrices(angle: np.ndarray, up: int) -> np.ndarray:
     return R
 
 
-__all__ = ["trunk_detour", "detour_turn", "turn_matrices", "trunk_joints", "hips_joint"]
+__all__ = ["trunk_detour", "detour_turn", "turn_matrices", "trunk_joints", "hips_joint", "heading"]

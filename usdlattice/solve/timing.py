@@ -148,6 +148,17 @@ def ramp_seconds(displacement: float, speed: float, accel: float, fracs=None) ->
     return t
 
 
+def fade_pace(brisk: bool = False):
+    """The pace of a fade: the shares of the performer's fastest speed and largest
+    acceleration it may add (``fracs`` of :func:`ramp_seconds`; ``None``: ``RAMP_SPEED_FRAC``
+    and ``RAMP_ACCEL_FRAC``) and a detour's or a dodge's shortest fade (s,
+    ``DETOUR_MIN_S``); ``brisk``: as fast as the bounds allow (``BRISK_SPEED_FRAC``,
+    ``BRISK_ACCEL_FRAC``, ``BRISK_DETOUR_MIN_S``)."""
+    if brisk:
+        return (K.BRISK_SPEED_FRAC, K.BRISK_ACCEL_FRAC), K.BRISK_DETOUR_MIN_S
+    return None, K.DETOUR_MIN_S
+
+
 def fade_seconds(displacement: float, speed: float, accel: float, shortest: float = 0.0,
                  longest: float = K.RAMP_MAX_S, fracs=None) -> float:
     """How long a fade lasts that carries ``displacement`` (m) at the performer's pace:
@@ -169,4 +180,4 @@ def fade_seconds(displacement: float, speed: float, accel: float, shortest: floa
 
 
 __all__ = ["joint_kinematics", "peak_kinematics", "frame_kinematics", "frame_runs", "ramp_seconds",
-           "fade_seconds", "smoothstep"]
+           "fade_pace", "fade_seconds", "smoothstep"]
