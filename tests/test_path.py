@@ -149,6 +149,42 @@ def test_swing_foot_carries_the_offset_between_plants():
     assert not np.any(swing_offsets(np.zeros_like(off), plants, SECS))
 
 
+def test_long_swing_carries_the_offset_next_to_the_moved_plant():
+    """A foot lifted for two seconds after a plant moved 20 cm: with a pace, it carries
+    the offset back over LONG_SWING_RAMPS fades right after that plant and follows its
+    source path for the rest of the gap; without one, it drifts across the whole gap.
+    Before a moved plant the carry comes late, just before it."""
+    from usdlattice.solve import ik
+
+    plants = np.zeros((F, 1), bool)
+    plants[5:20] = plants[80:88] = True          # a 2 s gap (frames 20-80)
+    off = np.zeros((F, 1, 3))
+    off[5:20, 0] = [0.2, 0, 0]
+    fade_s = 0.25
+    span = ik.LONG_SWING_RAMPS * fade_s
+    assert span < SECS[80] - SECS[19]
+    slow = swing_offsets(off, plants, SECS)
+    fast = swing_offsets(off, plants, SECS, pace=lambda d: fade_s)
+    back = 19 + int(np.ceil(span * 30))          # the carry's end
+    assert np.all(fast[back + 1:80, 0] == 0.0)
+    assert np.all(np.diff(fast[20:back + 1, 0, 0]) <= 1e-12)   # falls monotonically
+    assert slow[50, 0, 0] > 0.05                 # the old carry still drifts mid-gap
+    # the moved plant later: the foot holds its source path until the carry starts
+    off2 = np.zeros((F, 1, 3))
+    off2[80:88, 0] = [0.2, 0, 0]
+    late = swing_offsets(off2, plants, SECS, pace=lambda d: fade_s)
+    start = 80 - int(np.ceil(span * 30))
+    assert np.all(late[20:start, 0] == 0.0)
+    assert late[79, 0, 0] > 0.19
+    # a short gap is carried across all of it, as without a pace
+    plants3 = np.zeros((F, 1), bool)
+    plants3[10:30] = plants3[35:60] = True        # a gap shorter than one fade
+    off3 = np.zeros((F, 1, 3))
+    off3[35:60, 0] = [0.2, 0, 0]
+    assert np.array_equal(swing_offsets(off3, plants3, SECS, pace=lambda d: fade_s),
+                          swing_offsets(off3, plants3, SECS))
+
+
 def test_two_balls_close_in_time_are_passed_on_one_side(monkeypatch):
     """Two balls on the chest's path 0.67 s apart, one a little to +x (alone: passed on
     -x), the other a little to -x (alone: passed on +x). Their fades overlap: each on its

@@ -473,6 +473,8 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     monkeypatch.setattr(D, "LOCK_PLANTS", False)     # which holds that slide (0.5 cm)
     import usdlattice.solve.guard as G
     monkeypatch.setattr(G, "ROM_GUARD", False)       # which takes back the hips it moves
+    from usdlattice.solve import ik
+    monkeypatch.setattr(ik, "LONG_SWING_RAMPS", 0.0)  # with which it slides 0.75 cm
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert any(n.startswith("the path bends around") for n in sk["notes"])
@@ -748,9 +750,12 @@ def test_plants_in_the_middle_of_a_fade_move_fewer_far_frames(tmp_path, monkeypa
     the swing into it, 0.25 m and more from the sphere, carried 16-18 cm: idle 5.6 mm.
     Tried once more with each plant starting from its mean push (``default.MEAN_PLANTS``)
     the case keeps that run and meets every bound, no defect never allowed; with the try
-    off, idle is over 5 mm."""
+    off, idle is over 5 mm. Shown on the swings as they were before ``LONG_SWING_RAMPS``,
+    with which the brisk detour alone meets every bound."""
     from usdlattice.methods import default
+    from usdlattice.solve import ik
 
+    monkeypatch.setattr(ik, "LONG_SWING_RAMPS", 0.0)
     case = ("usdskel/blender_walk.usda", "blender_walk_hand_r@56_d10_still")
     sk, row = _case(tmp_path, *case, seed=14)
     assert sk["edits"]["kept"].endswith("_mean_plants"), sk["edits"]
@@ -771,9 +776,12 @@ def test_a_detour_with_every_fade_brisk_meets_every_bound(tmp_path, monkeypatch)
     ball by 8.5 mm on average. Tried once more with every fade at the brisk pace
     (``default.BRISK_FADES``: the deformation's, the detour's, the plants' blends and the
     guard's) the case keeps that run and meets every bound, no defect never allowed; with
-    the try off, idle is over 5 mm."""
+    the try off, idle is over 5 mm. Shown on the swings as they were before
+    ``LONG_SWING_RAMPS``, with which the brisk detour alone meets every bound."""
     from usdlattice.methods import default
+    from usdlattice.solve import ik
 
+    monkeypatch.setattr(ik, "LONG_SWING_RAMPS", 0.0)
     case = ("motions/bandai_walk.usda", "bandai_walk_ball_on_path@102")
     sk, row = _case(tmp_path, *case, seed=14)
     assert sk["edits"]["kept"].endswith("_brisk_fades"), sk["edits"]
@@ -785,4 +793,27 @@ def test_a_detour_with_every_fade_brisk_meets_every_bound(tmp_path, monkeypatch)
     (tmp_path / "off").mkdir()
     sk_off, off = _case(tmp_path / "off", *case, seed=14)
     assert not sk_off["edits"]["kept"].endswith("_brisk_fades"), sk_off["edits"]
+    assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
+
+
+def test_a_long_swing_carries_its_plant_s_offset_back_at_once(tmp_path, monkeypatch):
+    """``stress.py --seed 42``: a still sphere at the CMU walk's right knee, stepped around
+    by a 31 cm detour. Its left foot's plant under the detour moved 23 cm as a whole, and
+    the foot's next plant comes 0.78 s later: the swing foot carried that
+    offset across the whole gap, on frames 0.25 m and more from the sphere, idle 8.3 mm.
+    With a long swing's carry lasting one fade at the performer's pace next to the moved
+    plant (``LONG_SWING_RAMPS``) the case meets every bound, no defect never allowed;
+    with the rule off, idle is over 5 mm."""
+    from usdlattice.solve import ik
+
+    case = ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@95_d6_still")
+    sk, row = _case(tmp_path, *case, seed=42)
+    assert sk["edits"]["kept"].startswith("path_detour"), sk["edits"]
+    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    assert not failed, failed
+    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    assert not never, never
+    monkeypatch.setattr(ik, "LONG_SWING_RAMPS", 0.0)
+    (tmp_path / "off").mkdir()
+    sk_off, off = _case(tmp_path / "off", *case, seed=42)
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)

@@ -58,6 +58,10 @@ ENCLOSURE_HEIGHTS = 3.0
 UNTOUCHED_EPS = 1e-7
 #: Foot plant detection: height above ground, as a fraction of body height.
 PLANT_HEIGHT_FRAC = 0.06
+#: A swing between two plants longer than this many fades of the change it carries
+#: carries it over that many only, next to the plant moved farther (swing_offsets with a
+#: pace; 0: across the whole swing).
+LONG_SWING_RAMPS = 1.0
 #: Foot plant detection: speed, in body heights per second.
 PLANT_SPEED_FRAC = 0.35
 #: Floor of the source's mean joint acceleration in the acceleration ratio (m/s^2, scaled).

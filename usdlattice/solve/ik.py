@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from usdlattice.constants import (FOOT_TWIST_DEG, HIP_SLACK, LEG_RESERVE, PLANT_PROJECTIONS, PLANT_SHIFT_MIN,
-                                  ZERO_BONE)
+from usdlattice.constants import (FOOT_TWIST_DEG, HIP_SLACK, LEG_RESERVE, LONG_SWING_RAMPS,
+                                  PLANT_PROJECTIONS, PLANT_SHIFT_MIN, ZERO_BONE)
 from .limits import _unit, quat_exp, quat_mul, twist_angle
 from .pose import matrix_to_quat, polar, quat_to_matrix, swing
 from .timing import smoothstep
@@ -448,11 +448,39 @@ def _keep_foot_twist(Ws: np.ndarray, Wsrc: np.ndarray, parents: np.ndarray, k: i
     rotate_subtree(Ws, subtree(parents, a), R, Ws[:, a, 3, :3].copy())
 
 
-def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray) -> np.ndarray:
+def _long_swing_knot(t0: float, t1: float, a: np.ndarray, b: np.ndarray, pace):
+    """Where a swing from offset ``a`` (its plant ends at ``t0``) to ``b`` (the next plant
+    starts at ``t1``) holds one of them: where the gap is longer than ``LONG_SWING_RAMPS``
+    fades of the change (``pace(|b - a|)`` seconds each), the carry lasts that long, next
+    to the plant whose offset is larger, and the other offset (the nearer the source) holds
+    over the rest of the gap.
+
+    Returns
+    -------
+    (float, (3,) float) or None
+        The knot (time, offset) that ends or starts the held stretch; ``None`` where the
+        carry spans the whole gap.
+    """
+    if LONG_SWING_RAMPS <= 0:
+        return None
+    span = LONG_SWING_RAMPS * pace(float(np.linalg.norm(b - a)))
+    if t1 - t0 <= span:
+        return None
+    return (t0 + span, b) if np.linalg.norm(a) >= np.linalg.norm(b) else (t1 - span, a)
+
+
+def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
+                  pace=None) -> np.ndarray:
     """Where the swing foot carries each moved plant's offset: from one plant's offset to
     the next one's over the swing between them (a smoothstep in time), and in and out over
     one swing's length before the first and after the last plant. Without it a moved
     plant's foot jumps to its new place over the short blend around the plant: a pop.
+
+    With ``pace``, a gap between two plants longer than ``LONG_SWING_RAMPS`` times the
+    fade that carries the change at the performer's pace (a foot lifted longer than a
+    step) carries it over that many fades only, next to the plant moved farther:
+    the foot follows its source path, unmoved, over the rest of the gap (frames often far
+    from the obstacles) instead of drifting across all of it.
 
     Parameters
     ----------
@@ -460,6 +488,9 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray) -> 
         Plant offsets (:func:`plant_offsets`; constant within each plant).
     plants : (F,C) bool
     secs : (F,) float
+    pace : callable(float) -> float, optional
+        Seconds a fade carrying a displacement (m) lasts
+        (:func:`usdlattice.solve.timing.fade_seconds` at the run's pace).
 
     Returns
     -------
@@ -480,7 +511,13 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray) -> 
         # (time, offset) knots: each plant's ends, and zero one swing before/after
         kt = [secs[starts[0]] - swing_s]
         ko = [np.zeros(3)]
-        for s, e in zip(starts, ends):
+        for i, (s, e) in enumerate(zip(starts, ends)):
+            if i and pace is not None:
+                knot = _long_swing_knot(secs[ends[i - 1]], secs[s], offsets[ends[i - 1], c],
+                                       offsets[s, c], pace)
+                if knot is not None:
+                    kt.append(knot[0])
+                    ko.append(knot[1])
             kt += [secs[s], secs[e]]
             ko += [offsets[s, c], offsets[e, c]]
         kt.append(secs[ends[-1]] + swing_s)
