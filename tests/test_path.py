@@ -149,11 +149,12 @@ def test_swing_foot_carries_the_offset_between_plants():
     assert not np.any(swing_offsets(np.zeros_like(off), plants, SECS))
 
 
-def test_long_swing_carries_the_offset_next_to_the_moved_plant():
+def test_long_swing_carries_the_offset_next_to_the_moved_plant(monkeypatch):
     """A foot lifted for two seconds after a plant moved 20 cm: with a pace, it carries
     the offset back over LONG_SWING_RAMPS fades right after that plant and follows its
     source path for the rest of the gap; without one, it drifts across the whole gap.
-    Before a moved plant the carry comes late, just before it."""
+    Before a moved plant the carry comes late, just before it; after a foot's last plant
+    it fades out within one fade as well."""
     from usdlattice.solve import ik
 
     plants = np.zeros((F, 1), bool)
@@ -176,6 +177,18 @@ def test_long_swing_carries_the_offset_next_to_the_moved_plant():
     start = 80 - int(np.ceil(span * 30))
     assert np.all(late[20:start, 0] == 0.0)
     assert late[79, 0, 0] > 0.19
+    # and after the last plant it fades out within one fade too (LONG_SWING_EDGES), where
+    # it took one swing (the median gap, 1 s here)
+    plants4 = np.zeros((F, 1), bool)
+    plants4[5:20] = plants4[50:58] = True
+    off4 = np.zeros((F, 1, 3))
+    off4[50:58, 0] = [0.2, 0, 0]
+    end = 57 + int(np.ceil(span * 30))
+    edge = swing_offsets(off4, plants4, SECS, pace=lambda d: fade_s)
+    assert np.all(edge[end + 1:, 0] == 0.0) and edge[58, 0, 0] > 0.1
+    assert swing_offsets(off4, plants4, SECS)[end + 1, 0, 0] > 0.1
+    monkeypatch.setattr(ik, "LONG_SWING_EDGES", False)
+    assert swing_offsets(off4, plants4, SECS, pace=lambda d: fade_s)[end + 1, 0, 0] > 0.1
     # a short gap is carried across all of it, as without a pace
     plants3 = np.zeros((F, 1), bool)
     plants3[10:30] = plants3[35:60] = True        # a gap shorter than one fade

@@ -508,8 +508,16 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
         ends = idx[np.r_[np.diff(idx) > 1, True]]
         gaps = secs[starts[1:]] - secs[ends[:-1]]
         swing_s = float(np.median(gaps)) if gaps.size else 0.4
+        first_s = last_s = swing_s
+        if pace is not None and LONG_SWING_EDGES and LONG_SWING_RAMPS > 0:
+            # before the first plant and after the last, as long as a long swing's carry
+            # at most: one fade of the plant's offset at the pace
+            first_s = min(swing_s, LONG_SWING_RAMPS * pace(float(np.linalg.norm(
+                offsets[starts[0], c]))))
+            last_s = min(swing_s, LONG_SWING_RAMPS * pace(float(np.linalg.norm(
+                offsets[ends[-1], c]))))
         # (time, offset) knots: each plant's ends, and zero one swing before/after
-        kt = [secs[starts[0]] - swing_s]
+        kt = [secs[starts[0]] - first_s]
         ko = [np.zeros(3)]
         for i, (s, e) in enumerate(zip(starts, ends)):
             if i and pace is not None:
@@ -520,7 +528,7 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
                     ko.append(knot[1])
             kt += [secs[s], secs[e]]
             ko += [offsets[s, c], offsets[e, c]]
-        kt.append(secs[ends[-1]] + swing_s)
+        kt.append(secs[ends[-1]] + last_s)
         ko.append(np.zeros(3))
         kt, ko = np.array(kt), np.array(ko)
         k = np.clip(np.searchsorted(kt, secs, side="right") - 1, 0, len(kt) - 2)
@@ -531,6 +539,10 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
         out[:, c] = o
     return out
 
+
+#: With a pace, the carry before a foot's first plant and after its last lasts one long
+#: swing's carry at most (swing_offsets).
+LONG_SWING_EDGES = True
 
 #: Below this bend (degrees) a knee's own bend plane is not trusted: the source's is used.
 POLE_BEND_DEG = 10.0
