@@ -480,7 +480,9 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
     fade that carries the change at the performer's pace (a foot lifted longer than a
     step) carries it over that many fades only, next to the plant moved farther:
     the foot follows its source path, unmoved, over the rest of the gap (frames often far
-    from the obstacles) instead of drifting across all of it.
+    from the obstacles) instead of drifting across all of it. The carries in before the
+    first plant and out after the last then last that long at most too, not a whole
+    swing (``LONG_SWING_EDGES``).
 
     Parameters
     ----------
