@@ -35,23 +35,35 @@ def test_temporal_weights_are_one_on_contact_zero_far_and_ramp_smoothly():
     assert np.abs(np.diff(w)).max() <= 1.5 / (0.2 * 30) + 1e-9
 
 
-def test_ramps_grow_with_the_displacement_they_carry():
+def _deep_contact():
+    """A 20-frame contact in the middle of 400 frames at 30 fps, touching 5 frames either
+    side: ``secs``, ``active``, ``gap``."""
     F = 400
     secs = np.arange(F) / 30.0
     active = np.zeros(F, bool)
     active[190:210] = True
     gap = np.full(F, 1.0)
     gap[185:215] = 0.0
+    return secs, active, gap
+
+
+def _added(d, w):
+    """What a fade ``w`` (30 fps) adds to a joint it carries by ``d`` (m): its largest
+    speed and acceleration (m/s, m/s^2)."""
+    v = np.diff(d * w) * 30.0
+    return np.abs(v).max(), np.abs(np.diff(v) * 30.0).max()
+
+
+def test_ramps_grow_with_the_displacement_they_carry():
+    secs, active, gap = _deep_contact()
     speed, accel = 4.0, 40.0   # the performer's fastest joint (m/s), largest accel. (m/s^2)
     spans, added = [], []
     for d in (0.02, 0.1, 0.3, 0.6):
         w = temporal_weights(active, gap, secs, np.where(active, d, 0.0), speed, accel)
         assert np.all(w[active] == 1.0)
         spans.append(int(np.count_nonzero(w > 0)))
-        # what the fade adds to a joint carried by d: speed and acceleration (m/s, m/s^2)
-        v = np.diff(d * w) * 30.0
-        a = np.diff(v) * 30.0
-        added.append((np.abs(v).max() / speed, np.abs(a).max() / accel))
+        v, a = _added(d, w)
+        added.append((v / speed, a / accel))
     assert spans == sorted(spans) and spans[-1] > spans[0]
     # shallow: the gap sets the ramp (0.2-0.5 s), as without a depth
     assert np.array_equal(temporal_weights(active, gap, secs, np.where(active, 0.02, 0.0),
@@ -416,12 +428,7 @@ def test_brisk_fades_are_shorter_and_within_their_own_shares():
     ``BRISK_SPEED_FRAC``, ``BRISK_ACCEL_FRAC`` of ``default.BRISK_FADES``): the ramps are
     shorter than at the default pace and add at most those shares (discretisation aside),
     more than the default's."""
-    F = 400
-    secs = np.arange(F) / 30.0
-    active = np.zeros(F, bool)
-    active[190:210] = True
-    gap = np.full(F, 1.0)
-    gap[185:215] = 0.0
+    secs, active, gap = _deep_contact()
     speed, accel, d = 4.0, 40.0, 0.6
     fr = (K.BRISK_SPEED_FRAC, K.BRISK_ACCEL_FRAC)
     gentle = temporal_weights(active, gap, secs, np.where(active, d, 0.0), speed, accel)
@@ -429,7 +436,6 @@ def test_brisk_fades_are_shorter_and_within_their_own_shares():
                              fracs=fr)
     assert np.all(brisk[active] == 1.0)
     assert np.count_nonzero(brisk > 0) < np.count_nonzero(gentle > 0)
-    v = np.diff(d * brisk) * 30.0
-    a = np.diff(v) * 30.0
-    assert np.abs(v).max() / speed <= fr[0] * 1.1 and np.abs(a).max() / accel <= fr[1] * 1.2
-    assert np.abs(a).max() > np.abs(np.diff(np.diff(d * gentle) * 30.0) * 30.0).max()
+    v, a = _added(d, brisk)
+    assert v / speed <= fr[0] * 1.1 and a / accel <= fr[1] * 1.2
+    assert a > _added(d, gentle)[1]

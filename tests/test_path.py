@@ -165,7 +165,7 @@ def test_long_swing_carries_the_offset_next_to_the_moved_plant(monkeypatch):
     span = ik.LONG_SWING_RAMPS * fade_s
     assert span < SECS[80] - SECS[19]
     slow = swing_offsets(off, plants, SECS)
-    fast = swing_offsets(off, plants, SECS, pace=lambda d: fade_s)
+    fast = swing_offsets(off, plants, SECS, fade=lambda d: fade_s)
     back = 19 + int(np.ceil(span * 30))          # the carry's end
     assert np.all(fast[back + 1:80, 0] == 0.0)
     assert np.all(np.diff(fast[20:back + 1, 0, 0]) <= 1e-12)   # falls monotonically
@@ -173,7 +173,7 @@ def test_long_swing_carries_the_offset_next_to_the_moved_plant(monkeypatch):
     # the moved plant later: the foot holds its source path until the carry starts
     off2 = np.zeros((F, 1, 3))
     off2[80:88, 0] = [0.2, 0, 0]
-    late = swing_offsets(off2, plants, SECS, pace=lambda d: fade_s)
+    late = swing_offsets(off2, plants, SECS, fade=lambda d: fade_s)
     start = 80 - int(np.ceil(span * 30))
     assert np.all(late[20:start, 0] == 0.0)
     assert late[79, 0, 0] > 0.19
@@ -184,17 +184,17 @@ def test_long_swing_carries_the_offset_next_to_the_moved_plant(monkeypatch):
     off4 = np.zeros((F, 1, 3))
     off4[50:58, 0] = [0.2, 0, 0]
     end = 57 + int(np.ceil(span * 30))
-    edge = swing_offsets(off4, plants4, SECS, pace=lambda d: fade_s)
+    edge = swing_offsets(off4, plants4, SECS, fade=lambda d: fade_s)
     assert np.all(edge[end + 1:, 0] == 0.0) and edge[58, 0, 0] > 0.1
     assert swing_offsets(off4, plants4, SECS)[end + 1, 0, 0] > 0.1
     monkeypatch.setattr(ik, "LONG_SWING_EDGES", False)
-    assert swing_offsets(off4, plants4, SECS, pace=lambda d: fade_s)[end + 1, 0, 0] > 0.1
+    assert swing_offsets(off4, plants4, SECS, fade=lambda d: fade_s)[end + 1, 0, 0] > 0.1
     # a short gap is carried across all of it, as without a pace
     plants3 = np.zeros((F, 1), bool)
     plants3[10:30] = plants3[35:60] = True        # a gap shorter than one fade
     off3 = np.zeros((F, 1, 3))
     off3[35:60, 0] = [0.2, 0, 0]
-    assert np.array_equal(swing_offsets(off3, plants3, SECS, pace=lambda d: fade_s),
+    assert np.array_equal(swing_offsets(off3, plants3, SECS, fade=lambda d: fade_s),
                           swing_offsets(off3, plants3, SECS))
 
 

@@ -59,6 +59,12 @@ def _height(note):
     return float(note.split("% of the ")[1].split(" cm")[0]) / 100
 
 
+def _over(row, table):
+    """The row's measures beyond their limits in ``table`` (``stress.BOUNDS`` or
+    ``stress.NEVER``), by label."""
+    return {label: row[key] for label, (key, lim) in table.items() if row[key] > lim}
+
+
 def _case(tmp_path, motion, name, seed=14):
     found = [c for c in stress.cases([str(DATA / motion)], seed=seed) if c[2] == name]
     assert found, f"stress.py no longer generates {name}"
@@ -74,9 +80,9 @@ def _case(tmp_path, motion, name, seed=14):
 def test_stress_case_meets_every_bound(tmp_path, motion, name):
     sk, row = _case(tmp_path, motion, name)
     assert row["pen_before_cm"] > 1.0          # the case does penetrate in the source
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
-    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    never = _over(row, stress.NEVER)
     assert not never, never
     # nothing left to say but, for a character standing in an obstacle, that it stepped away,
     # for one walking into it, that its path bent around it and which plants moved with it,
@@ -93,7 +99,7 @@ def test_stress_case_meets_every_bound(tmp_path, motion, name):
 @pytest.mark.parametrize("motion,name", HARD, ids=[c[1] for c in HARD])
 def test_hard_case_is_never_broken_and_says_what_remains(tmp_path, motion, name):
     sk, row = _case(tmp_path, motion, name)
-    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    never = _over(row, stress.NEVER)
     assert not never, never
     # the bounds on the pose itself hold too: no reversed hinge, twist within 30 degrees,
     # no one-frame acceleration above 1.5x the source's largest
@@ -204,7 +210,7 @@ def test_a_walk_into_a_ball_steps_around_it_rather_than_ducking(tmp_path):
     ed = sk["edits"]
     assert ed["kept"].startswith("path_detour"), ed
     assert ed["faults"]["as_it_stands"] > ed["faults"][ed["kept"]] == min(ed["faults"].values())
-    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    never = _over(row, stress.NEVER)
     assert not never, never
     # the swing feet go with the body, not beyond it: before CARRY_EXCESS a swing foot was
     # carried a plant's whole offset on top of the body's shift, 22 cm beyond the hips
@@ -409,7 +415,7 @@ def test_the_hips_stay_up_and_the_body_bends_above_them(tmp_path, monkeypatch):
 
     case = ("usdskel/blender_walk.usda", "blender_walk_hand@84_d6_sweep")
     sk, row = _case(tmp_path, *case, seed=7)
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
     monkeypatch.setattr(D, "HIPS_CAP", False)
     # on the deformation as it stands (since PLANT_MINIMAX, uncapped, the path detour wins)
@@ -432,7 +438,7 @@ def test_a_ball_at_the_knees_on_the_path_is_stepped_around(tmp_path, monkeypatch
 
     case = ("motions/bandai_walk.usda", "bandai_walk_knee@102_d8_still")
     sk, row = _case(tmp_path, *case, seed=7)
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     monkeypatch.setattr(path, "LEG_DETOUR", False)
@@ -492,7 +498,7 @@ def test_a_still_sphere_beside_a_standing_kick_moves_its_stance(tmp_path, monkey
 
     case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_knee_r@318_d10_still")
     sk, row = _case(tmp_path, *case, seed=7)
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
     assert any(n.startswith("the whole stance moved") for n in sk["notes"])
     monkeypatch.setattr(K, "STANCE_CONTACT_FRAC", 0.5)
@@ -513,7 +519,7 @@ def test_a_standing_kick_steps_aside_while_a_sphere_sweeps_past_and_back(tmp_pat
     case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_head@118_d9_sweep")
     sk, row = _case(tmp_path, *case, seed=7)
     assert any(n.startswith("the whole stance steps aside") for n in sk["notes"])
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert set(failed) <= {"idle ≤ 5 mm"}, failed
     assert row["idle_mm"] < 50.0, row["idle_mm"]
     monkeypatch.setattr(D, "STANCE_WINDOW", False)
@@ -539,7 +545,7 @@ def test_a_walk_between_two_sweeping_spheres_passes_both_on_one_side(tmp_path, m
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["pen_after_cm"] <= 1.0 < row["pen_before_cm"], row["pen_after_cm"]
     assert row["slip_cm"] <= 1.0 and row["hips_drop_cm"] <= 10.0, row
-    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(path, "DETOUR_ONE_SIDE", False)
     (tmp_path / "off").mkdir()
@@ -561,7 +567,7 @@ def test_a_small_sidestep_fades_over_a_shorter_time(tmp_path, monkeypatch):
     case = ("usdskel/blender_walk.usda", "blender_walk_knee@173_d7_still")
     sk, row = _case(tmp_path, *case, seed=7)
     assert any(n.startswith("the path bends around") for n in sk["notes"])
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
     monkeypatch.setattr(path, "DETOUR_MIN_SCALES", False)
     (tmp_path / "off").mkdir()
@@ -609,7 +615,7 @@ def test_a_foot_the_guard_left_sliding_is_held_and_the_case_meets_every_bound(tm
     monkeypatch.setattr(D, "BRISK_DETOUR", False)  # and no brisk detour, which steps around
     name = "bandai_walk_head@83_d10_still"
     sk, row = _case(tmp_path / "on", "motions/bandai_walk.usda", name, seed=21)
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
     assert sk["guard"].get("plants_locked", 0) >= 1
     monkeypatch.setattr(D, "LOCK_PLANTS", False)
@@ -645,7 +651,7 @@ def test_a_joint_out_of_its_range_of_motion_is_said(tmp_path):
                     seed=3)
     by = sk["metrics"]["plausibility"]["rom_excess_deg"]["by_joint"]
     assert 5.0 < row["rom_deg"] <= K.ROM_GUARD_DEG, row
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
     notes = [n for n in sk["notes"] if n.startswith("the range of motion is left")]
     assert len(notes) == 1, sk["notes"]
@@ -669,7 +675,7 @@ def test_a_joint_far_out_of_its_range_of_motion_is_taken_back(tmp_path, monkeypa
     name = "bandai_punch_left_knee@138_d9_sweep"
     sk, row = _case(tmp_path / "on", "motions/bandai_punch_left.usda", name)
     assert row["rom_deg"] <= K.ROM_GUARD_DEG and row["pen_after_cm"] <= 1.0, row
-    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(G, "ROM_GUARD", False)
     sk0, row0 = _case(tmp_path / "off", "motions/bandai_punch_left.usda", name)
@@ -706,7 +712,7 @@ def test_the_low_pass_of_pops_leaves_no_joint_out_of_range(tmp_path, monkeypatch
     (tmp_path / "on").mkdir()
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "on", "motions/bandai_punch_left.usda", name, seed=3)
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
     assert row["rom_deg"] <= K.ROM_NOTE_DEG, row["rom_deg"]
     monkeypatch.setattr(D, "DEPOP_LIMIT", False)
@@ -730,9 +736,9 @@ def test_a_brisk_detour_moves_fewer_far_frames(tmp_path, monkeypatch):
     case = ("usdskel/blender_walk.usda", "blender_walk_ball_on_path@78")
     sk, row = _case(tmp_path, *case, seed=3)
     assert sk["edits"]["kept"].startswith("path_detour_brisk"), sk["edits"]
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
-    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(default, "BRISK_DETOUR", False)
     monkeypatch.setattr(default, "MEAN_PLANTS", False)  # the gentle detour as it was
@@ -759,9 +765,9 @@ def test_plants_in_the_middle_of_a_fade_move_fewer_far_frames(tmp_path, monkeypa
     case = ("usdskel/blender_walk.usda", "blender_walk_hand_r@56_d10_still")
     sk, row = _case(tmp_path, *case, seed=14)
     assert sk["edits"]["kept"].endswith("_mean_plants"), sk["edits"]
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
-    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(default, "MEAN_PLANTS", False)
     (tmp_path / "off").mkdir()
@@ -785,9 +791,9 @@ def test_a_detour_with_every_fade_brisk_meets_every_bound(tmp_path, monkeypatch)
     case = ("motions/bandai_walk.usda", "bandai_walk_ball_on_path@102")
     sk, row = _case(tmp_path, *case, seed=14)
     assert sk["edits"]["kept"].endswith("_brisk_fades"), sk["edits"]
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
-    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(default, "BRISK_FADES", False)
     (tmp_path / "off").mkdir()
@@ -809,9 +815,9 @@ def test_a_long_swing_carries_its_plant_s_offset_back_at_once(tmp_path, monkeypa
     case = ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@95_d6_still")
     sk, row = _case(tmp_path, *case, seed=42)
     assert sk["edits"]["kept"].startswith("path_detour"), sk["edits"]
-    failed = {label: row[key] for label, (key, lim) in stress.BOUNDS.items() if row[key] > lim}
+    failed = _over(row, stress.BOUNDS)
     assert not failed, failed
-    never = {label: row[key] for label, (key, lim) in stress.NEVER.items() if row[key] > lim}
+    never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(ik, "LONG_SWING_RAMPS", 0.0)
     (tmp_path / "off").mkdir()

@@ -1228,7 +1228,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                         mv = turn_mv + follow[:, None, :]
                         mv[..., up] = 0.0
                         exc = np.where(np.any(offs != 0, axis=2, keepdims=True), offs - mv, 0.0)
-                    carry = swing_offsets(exc, plants, secs, pace=lambda d: fade_seconds(
+                    carry = swing_offsets(exc, plants, secs, fade=lambda d: fade_seconds(
                         d, v_max, a_max, PLANT_BLEND_S, fracs=pace))
                 world = foot_ik(world, motion.world, motion.parents, chains, beta * moved, offs,
                                 carry=carry, spin=spin)

@@ -448,12 +448,17 @@ def _keep_foot_twist(Ws: np.ndarray, Wsrc: np.ndarray, parents: np.ndarray, k: i
     rotate_subtree(Ws, subtree(parents, a), R, Ws[:, a, 3, :3].copy())
 
 
-def _long_swing_knot(t0: float, t1: float, a: np.ndarray, b: np.ndarray, pace):
+#: With a fade, the carry before a foot's first plant and after its last lasts one long
+#: swing's carry at most (swing_offsets).
+LONG_SWING_EDGES = True
+
+
+def _long_swing_knot(t0: float, t1: float, a: np.ndarray, b: np.ndarray, span):
     """Where a swing from offset ``a`` (its plant ends at ``t0``) to ``b`` (the next plant
-    starts at ``t1``) holds one of them: where the gap is longer than ``LONG_SWING_RAMPS``
-    fades of the change (``pace(|b - a|)`` seconds each), the carry lasts that long, next
-    to the plant whose offset is larger, and the other offset (the nearer the source) holds
-    over the rest of the gap.
+    starts at ``t1``) holds one of them: where the gap is longer than the carry of the
+    change (``span(b - a)`` seconds), the carry lasts that long, next to the plant whose
+    offset is larger, and the other offset (the nearer the source) holds over the rest of
+    the gap.
 
     Returns
     -------
@@ -461,22 +466,20 @@ def _long_swing_knot(t0: float, t1: float, a: np.ndarray, b: np.ndarray, pace):
         The knot (time, offset) that ends or starts the held stretch; ``None`` where the
         carry spans the whole gap.
     """
-    if LONG_SWING_RAMPS <= 0:
+    T = span(b - a)
+    if t1 - t0 <= T:
         return None
-    span = LONG_SWING_RAMPS * pace(float(np.linalg.norm(b - a)))
-    if t1 - t0 <= span:
-        return None
-    return (t0 + span, b) if np.linalg.norm(a) >= np.linalg.norm(b) else (t1 - span, a)
+    return (t0 + T, b) if np.linalg.norm(a) >= np.linalg.norm(b) else (t1 - T, a)
 
 
 def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
-                  pace=None) -> np.ndarray:
+                  fade=None) -> np.ndarray:
     """Where the swing foot carries each moved plant's offset: from one plant's offset to
     the next one's over the swing between them (a smoothstep in time), and in and out over
     one swing's length before the first and after the last plant. Without it a moved
     plant's foot jumps to its new place over the short blend around the plant: a pop.
 
-    With ``pace``, a gap between two plants longer than ``LONG_SWING_RAMPS`` times the
+    With ``fade``, a gap between two plants longer than ``LONG_SWING_RAMPS`` times the
     fade that carries the change at the performer's pace (a foot lifted longer than a
     step) carries it over that many fades only, next to the plant moved farther:
     the foot follows its source path, unmoved, over the rest of the gap (frames often far
@@ -490,7 +493,7 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
         Plant offsets (:func:`plant_offsets`; constant within each plant).
     plants : (F,C) bool
     secs : (F,) float
-    pace : callable(float) -> float, optional
+    fade : callable(float) -> float, optional
         Seconds a fade carrying a displacement (m) lasts
         (:func:`usdlattice.solve.timing.fade_seconds` at the run's pace).
 
@@ -502,6 +505,9 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
     """
     F, C = plants.shape
     out = np.zeros((F, C, 3))
+    # how long a long swing carries an offset change (s): LONG_SWING_RAMPS fades of it
+    span = (lambda d: LONG_SWING_RAMPS * fade(float(np.linalg.norm(d)))) \
+        if fade is not None and LONG_SWING_RAMPS > 0 else None
     for c in range(C):
         idx = np.flatnonzero(plants[:, c])
         if idx.size == 0 or not np.any(offsets[idx, c]):
@@ -511,20 +517,18 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
         gaps = secs[starts[1:]] - secs[ends[:-1]]
         swing_s = float(np.median(gaps)) if gaps.size else 0.4
         first_s = last_s = swing_s
-        if pace is not None and LONG_SWING_EDGES and LONG_SWING_RAMPS > 0:
+        if span is not None and LONG_SWING_EDGES:
             # before the first plant and after the last, as long as a long swing's carry
             # at most: one fade of the plant's offset at the pace
-            first_s = min(swing_s, LONG_SWING_RAMPS * pace(float(np.linalg.norm(
-                offsets[starts[0], c]))))
-            last_s = min(swing_s, LONG_SWING_RAMPS * pace(float(np.linalg.norm(
-                offsets[ends[-1], c]))))
+            first_s = min(swing_s, span(offsets[starts[0], c]))
+            last_s = min(swing_s, span(offsets[ends[-1], c]))
         # (time, offset) knots: each plant's ends, and zero one swing before/after
         kt = [secs[starts[0]] - first_s]
         ko = [np.zeros(3)]
         for i, (s, e) in enumerate(zip(starts, ends)):
-            if i and pace is not None:
+            if i and span is not None:
                 knot = _long_swing_knot(secs[ends[i - 1]], secs[s], offsets[ends[i - 1], c],
-                                       offsets[s, c], pace)
+                                       offsets[s, c], span)
                 if knot is not None:
                     kt.append(knot[0])
                     ko.append(knot[1])
@@ -541,10 +545,6 @@ def swing_offsets(offsets: np.ndarray, plants: np.ndarray, secs: np.ndarray,
         out[:, c] = o
     return out
 
-
-#: With a pace, the carry before a foot's first plant and after its last lasts one long
-#: swing's carry at most (swing_offsets).
-LONG_SWING_EDGES = True
 
 #: Below this bend (degrees) a knee's own bend plane is not trusted: the source's is used.
 POLE_BEND_DEG = 10.0
