@@ -226,6 +226,7 @@ def test_swing_feet_are_not_flung_beyond_a_detour(tmp_path, monkeypatch):
     monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the rule on the gentle detour,
     monkeypatch.setattr(D, "MEAN_PLANTS", False)     # with its plants' largest push
     monkeypatch.setattr(D, "BRISK_FADES", False)     # and its own fades
+    monkeypatch.setattr(D, "BRISKER", False)
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     with pytest.raises(AssertionError, match="beyond the hips"):
@@ -243,6 +244,7 @@ def test_a_detour_plant_goes_where_the_hip_is_least_out_of_reach(tmp_path, monke
     monkeypatch.setattr(D, "LOCK_PLANTS", False)
     monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the rule on the gentle detour
     monkeypatch.setattr(D, "MEAN_PLANTS", False)     # ... with its plants' largest push
+    monkeypatch.setattr(D, "BRISKER", False)
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     assert any(n.startswith("the path bends around") for n in sk["notes"])
     assert row["slip_cm"] > 2.0, row["slip_cm"]
@@ -259,6 +261,7 @@ def test_a_turned_detour_turns_the_body_no_more_than_a_walk(tmp_path, monkeypatc
     monkeypatch.setattr(path, "DETOUR_TURN", True)
     monkeypatch.setattr(path, "DETOUR_HEADING_RAMP", True)
     monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the turn on the gentle detour
+    monkeypatch.setattr(D, "BRISKER", False)
     sk, row = _case(tmp_path, "usdskel/blender_walk.usda", "blender_walk_ball_on_path@116")
     note = [n for n in sk["notes"] if n.startswith("the path bends around")]
     assert note and row["pen_after_cm"] <= 1.0 and row["slip_cm"] <= 1.0, row
@@ -470,6 +473,7 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     assert row["pen_after_cm"] < 10.0 < row["pen_before_cm"], row["pen_after_cm"]
     monkeypatch.setattr(path, "DETOUR_ONE_SIDE", False)
     monkeypatch.setattr(D, "BRISK_DETOUR", False)    # the rule on the gentle detour
+    monkeypatch.setattr(D, "BRISKER", False)
     (tmp_path / "was").mkdir()
     sk, row = _case(tmp_path / "was", *case, seed=7)
     assert not any(n.startswith("the path bends around") for n in sk["notes"])
@@ -564,6 +568,7 @@ def test_a_small_sidestep_fades_over_a_shorter_time(tmp_path, monkeypatch):
     from usdlattice.solve import path
 
     monkeypatch.setattr(D, "BRISK_DETOUR", False)
+    monkeypatch.setattr(D, "BRISKER", False)
     case = ("usdskel/blender_walk.usda", "blender_walk_knee@173_d7_still")
     sk, row = _case(tmp_path, *case, seed=7)
     assert any(n.startswith("the path bends around") for n in sk["notes"])
@@ -593,6 +598,7 @@ def test_a_big_slide_does_not_win_on_one_fault_fewer(tmp_path, monkeypatch):
     monkeypatch.setattr(D, "BIG_SLIDE_FAULTS", False)
     monkeypatch.setattr(D, "LOCK_PLANTS", False)     # which holds the freed run's (0.7 cm)
     monkeypatch.setattr(D, "BRISK_DETOUR", False)    # which steps around the slide
+    monkeypatch.setattr(D, "BRISKER", False)
     (tmp_path / "off").mkdir()
     _, off = _case(tmp_path / "off", *case, seed=7)
     assert off["slip_cm"] > 4.0, off["slip_cm"]
@@ -613,6 +619,7 @@ def test_a_foot_the_guard_left_sliding_is_held_and_the_case_meets_every_bound(tm
     monkeypatch.setattr(D, "DEPOP_LIMIT", False)
     monkeypatch.setattr(G, "ROM_GUARD", False)     # the pose as it was, too
     monkeypatch.setattr(D, "BRISK_DETOUR", False)  # and no brisk detour, which steps around
+    monkeypatch.setattr(D, "BRISKER", False)
     name = "bandai_walk_head@83_d10_still"
     sk, row = _case(tmp_path / "on", "motions/bandai_walk.usda", name, seed=21)
     failed = _over(row, stress.BOUNDS)
@@ -743,6 +750,7 @@ def test_a_brisk_detour_moves_fewer_far_frames(tmp_path, monkeypatch):
     monkeypatch.setattr(default, "BRISK_DETOUR", False)
     monkeypatch.setattr(default, "MEAN_PLANTS", False)  # the gentle detour as it was
     monkeypatch.setattr(default, "BRISK_FADES", False)
+    monkeypatch.setattr(default, "BRISKER", False)
     (tmp_path / "off").mkdir()
     sk_off, off = _case(tmp_path / "off", *case, seed=3)
     assert sk_off["edits"]["kept"].startswith("path_detour"), sk_off["edits"]
@@ -770,6 +778,7 @@ def test_plants_in_the_middle_of_a_fade_move_fewer_far_frames(tmp_path, monkeypa
     never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(default, "MEAN_PLANTS", False)
+    monkeypatch.setattr(default, "BRISKER", False)
     (tmp_path / "off").mkdir()
     sk_off, off = _case(tmp_path / "off", *case, seed=14)
     assert not sk_off["edits"]["kept"].endswith("_mean_plants"), sk_off["edits"]
@@ -796,6 +805,7 @@ def test_a_detour_with_every_fade_brisk_meets_every_bound(tmp_path, monkeypatch)
     never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(default, "BRISK_FADES", False)
+    monkeypatch.setattr(default, "BRISKER", False)
     (tmp_path / "off").mkdir()
     sk_off, off = _case(tmp_path / "off", *case, seed=14)
     assert not sk_off["edits"]["kept"].endswith("_brisk_fades"), sk_off["edits"]
@@ -810,6 +820,7 @@ def test_a_long_swing_carries_its_plant_s_offset_back_at_once(tmp_path, monkeypa
     With a long swing's carry lasting one fade at the performer's pace next to the moved
     plant (``LONG_SWING_RAMPS``) the case meets every bound, no defect never allowed;
     with the rule off, idle is over 5 mm."""
+    from usdlattice.methods import default
     from usdlattice.solve import ik
 
     case = ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@95_d6_still")
@@ -820,6 +831,30 @@ def test_a_long_swing_carries_its_plant_s_offset_back_at_once(tmp_path, monkeypa
     never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(ik, "LONG_SWING_RAMPS", 0.0)
+    monkeypatch.setattr(default, "BRISKER", False)
+    (tmp_path / "off").mkdir()
+    sk_off, off = _case(tmp_path / "off", *case, seed=42)
+    assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
+
+
+def test_a_brisker_detour_meets_every_bound(tmp_path, monkeypatch):
+    """``stress.py --seed 42``: the Blender walk into a ball on its path. Every other try
+    leaves idle over 5 mm: the best, a brisk detour with its plants from their mean push
+    and every fade brisk, gives 5.1 mm (its left foot's plant under the detour moved 16 cm
+    as a whole, 8 of its frames 0.25 m and more from the ball). Its fades adding up
+    to ``BRISKER_ACCEL_FRAC`` of the performer's largest acceleration instead of
+    ``BRISK_ACCEL_FRAC`` (``BRISKER``, the last try) meets every bound, no defect never
+    allowed; with the try off, idle is over 5 mm."""
+    from usdlattice.methods import default
+
+    case = ("usdskel/blender_walk.usda", "blender_walk_ball_on_path@95")
+    sk, row = _case(tmp_path, *case, seed=42)
+    assert sk["edits"]["kept"].endswith("_brisker"), sk["edits"]
+    failed = _over(row, stress.BOUNDS)
+    assert not failed, failed
+    never = _over(row, stress.NEVER)
+    assert not never, never
+    monkeypatch.setattr(default, "BRISKER", False)
     (tmp_path / "off").mkdir()
     sk_off, off = _case(tmp_path / "off", *case, seed=42)
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)

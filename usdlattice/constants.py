@@ -125,6 +125,10 @@ RAMP_MAX_S = 1.5
 BRISK_SPEED_FRAC = 0.5
 BRISK_ACCEL_FRAC = 0.5
 BRISK_DETOUR_MIN_S = 0.25
+#: ... and the last try's, brisker still (methods/default.py BRISKER): the acceleration
+#: a fade adds may reach this share of the source's largest. Beyond the share that keeps
+#: every sum within PEAK_ACCEL_RATIO_MAX, the measured bounds decide.
+BRISKER_ACCEL_FRAC = 0.75
 #: Limits are clamped this far (degrees) inside their bound (twist).
 LIMIT_SLACK_DEG = 1.0
 #: The leg IK turns a planted foot back to its source orientation, but its ankle's twist

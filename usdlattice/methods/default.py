@@ -70,7 +70,8 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
     where the kept one held its hips back (item 4), the same with the hips free is tried;
     then a brisk detour, and the best detour or dodge with its moved plants from their
     mean push rather than their largest (``MEAN_PLANTS``), then with every fade brisk
-    (``BRISK_FADES``).
+    (``BRISK_FADES``); last, where a detour applies, the best detour with its fades
+    brisker still (``BRISKER``).
     Penetration left at the trunk of a travelling character counts twice
     (``TRUNK_PEN_FAULTS``).
 
@@ -274,6 +275,11 @@ MEAN_PLANTS = True
 #: ``BRISK_ACCEL_FRAC``; the deformation's, the detour's or dodge's, the plants' blends,
 #: the guard's), kept by the faults rule unless a foot slides farther.
 BRISK_FADES = True
+#: Where a detour applies and the best run still misses a bound after every other try,
+#: the best detour once more with its brisk fades adding up to BRISKER_ACCEL_FRAC of the
+#: performer's largest acceleration (BRISK_ACCEL_FRAC's share keeps within the bound by
+#: construction; this one is judged by the measured bounds), kept by the faults rule.
+BRISKER = True
 #: Two plants of a foot whose offsets differ by more than the performer's fastest joint
 #: covers in the gap between them take one offset (ik.plant_offsets).
 PLANT_JUMP = True
@@ -552,7 +558,10 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     step aside that still misses a bound, it runs once more with each moved plant
     starting from its mean push (``MEAN_PLANTS``), then with every fade brisk
     (``BRISK_FADES``), each kept likewise unless a foot then slides beyond its bound or
-    farther than in the best.
+    farther than in the best. Last, where a detour applies and a bound is still missed,
+    the best detour (a brisk one where the best is not a detour) with its fades adding up
+    to ``BRISKER_ACCEL_FRAC`` of the performer's largest acceleration (``BRISKER``),
+    kept likewise.
 
     Parameters
     ----------
@@ -620,7 +629,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     applies and the best still misses a bound, a brisk detour (``BRISK_DETOUR``), and it
     with the hips free; then, where the best is a detour or a step aside that still misses
     a bound, it with its plants from their mean push (``MEAN_PLANTS``), then with every
-    fade brisk (``BRISK_FADES``; see
+    fade brisk (``BRISK_FADES``); last, where a detour applies and a bound is still
+    missed, the best detour with its fades brisker still (``BRISKER``; see
     :func:`deform_default`)."""
     tries = []
     if res.stance.get("eligible"):
@@ -659,7 +669,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
                 if kw.get("detour") == "brisk" else "path_detour" if "detour" in kw
                 else "as_it_stands") + ("_hips_free" if "hold" in kw else "") + \
             ("_mean_plants" if kw.get("mean_plants") else "") + \
-            ("_brisk_fades" if kw.get("brisk_fades") else "")
+            ("_brisk_fades" if kw.get("brisk_fades") else "") + \
+            ("_brisker" if kw.get("brisker") else "")
         faults[name] = int(f[0])
         ref = best if held is None else held
         if "hold" in kw and _deepest(ref) <= K.GOOD_PENETRATION * scale < _deepest(alt):
@@ -676,9 +687,9 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # does not win on its other faults (seed 7's Bandai walk with a sphere
             # sweeping after it: 28.3 cm left and a 3.9 cm slide, against 14.7 cm)
             return alt
-        if (kw.get("mean_plants") or kw.get("brisk_fades")) and rat and best_r and \
-                rat[1] > max(best_r[1], 1.0):
-            # the last tries (plants nearer the source, brisk fades) are there to move fewer
+        last = kw.get("mean_plants") or kw.get("brisk_fades") or kw.get("brisker")
+        if last and rat and best_r and rat[1] > max(best_r[1], 1.0):
+            # the last tries (plants nearer the source, brisk and brisker fades) move fewer
             # far frames: not at the cost of a foot sliding beyond its bound, or farther
             # than it did (seed 14's Bandai walk with a sphere at its knee: 17.3 mm of idle
             # traded for a 2.2 cm slide)
@@ -712,6 +723,11 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         # at its hand from the first frame: every bound met, the pelvis going backwards,
         # its heading turned by 176 degrees)
         consider(dict(best_kw, brisk_fades=True))
+    if BRISKER and res.detour.get("eligible") and best_f[0] > 0:
+        # last, where a detour applies and every try still misses a bound: the best
+        # detour (or a brisk one) with its fades brisker still, the measured bounds
+        # judging what the brisk pace's share no longer guarantees
+        consider(dict(best_kw if "detour" in best_kw else {}, detour="brisk", brisker=True))
     # the runs tried and not kept, and the faults measured (the kept run's own stages
     # overlap, so its wall time is taken out, not their sum)
     best.timings["tries"] = time.perf_counter() - t0 - best.run_s
@@ -835,7 +851,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
 
 def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, progress=None,
             stance=None, detour=None, hold=None, mean_plants=False,
-            brisk_fades=False) -> Deformation:
+            brisk_fades=False, brisker=False) -> Deformation:
     """One run of the default method; ``stance``: ``None`` (as it stands), ``"check"`` (as
     it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
     :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one) or
@@ -850,7 +866,9 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     deformation's, a detour's or dodge's, the plants' blends, the guard's and
     ``keep_plants``') adds up to ``BRISK_SPEED_FRAC`` and ``BRISK_ACCEL_FRAC`` of the
     performer's pace, over at least ``BRISK_DETOUR_MIN_S`` for a detour or a dodge
-    (``BRISK_FADES``). Parameters and result as
+    (``BRISK_FADES``); ``brisker``: a brisk detour's fades, and with ``brisk_fades``
+    every fade, add up to ``BRISKER_ACCEL_FRAC`` of the performer's largest acceleration
+    instead (``BRISKER``). Parameters and result as
     :func:`deform_default`'s; ``None`` when ``stance="search"`` or ``"window"`` finds no
     offset.
     """
@@ -858,7 +876,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     t0 = t_run = time.perf_counter()
     hold = HIP_HOLD if hold is None else bool(hold)
     # the shares of the performer's pace a fade may add, and a dodge's shortest fade
-    pace, pace_min_s = fade_pace(brisk_fades)
+    pace, pace_min_s = fade_pace(brisk_fades, brisker)
     P = motion.positions
     F = motion.n_frames
     up = motion.up
@@ -1025,7 +1043,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         # around it (solve/path.py); "check" only records whether there is a detour to take
         follow, _ = trunk_detour(P, motion.parents, in_body, up, centers, radii, rj, mg, secs,
                                  scale, v_max, a_max,
-                                 brisk=detour == "brisk" or (brisk_fades and detour == "apply"))
+                                 brisk=detour == "brisk" or (brisk_fades and detour == "apply"),
+                                 brisker=brisker)
         if detour == "brisk":
             detour = "apply"    # from here on a detour like any other
         detour_info = {"eligible": bool(np.any(follow)),

@@ -124,7 +124,7 @@ def heading(P, hips, up, secs, half_s: float = K.DETOUR_HEADING_S) -> np.ndarray
 
 
 def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, scale,
-                 speed, accel, brisk=False):
+                 speed, accel, brisk=False, brisker=False):
     """Sideways shift of the whole body, per frame, that takes the upper body (the
     pelvis and all above it) clear of the obstacles that meet the trunk of a travelling
     character, and with ``LEG_DETOUR`` the legs too, clear of those that meet the trunk
@@ -154,7 +154,8 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     brisk : bool
         Fade as fast as the bounds allow instead: ``BRISK_SPEED_FRAC`` and
         ``BRISK_ACCEL_FRAC`` of ``speed`` and ``accel``, at least ``BRISK_DETOUR_MIN_S``
-        (the detour starts later and ends sooner, moving fewer far frames).
+        (the detour starts later and ends sooner, moving fewer far frames);
+        ``brisker`` with it: the acceleration's share ``BRISKER_ACCEL_FRAC``.
 
     Returns
     -------
@@ -235,7 +236,7 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     v_travel = float(np.median(np.linalg.norm(head, axis=-1)))
     turn_rate = np.tan(np.radians(K.DETOUR_TURN_MAX_DEG)) * v_travel
 
-    fracs, min_s = fade_pace(brisk)
+    fracs, min_s = fade_pace(brisk, brisker)
 
     def ramp(n):
         shortest = min_s

@@ -148,14 +148,16 @@ def ramp_seconds(displacement: float, speed: float, accel: float, fracs=None) ->
     return t
 
 
-def fade_pace(brisk: bool = False):
+def fade_pace(brisk: bool = False, brisker: bool = False):
     """The pace of a fade: the shares of the performer's fastest speed and largest
     acceleration it may add (``fracs`` of :func:`ramp_seconds`; ``None``: ``RAMP_SPEED_FRAC``
     and ``RAMP_ACCEL_FRAC``) and a detour's or a dodge's shortest fade (s,
     ``DETOUR_MIN_S``); ``brisk``: as fast as the bounds allow (``BRISK_SPEED_FRAC``,
-    ``BRISK_ACCEL_FRAC``, ``BRISK_DETOUR_MIN_S``)."""
+    ``BRISK_ACCEL_FRAC``, ``BRISK_DETOUR_MIN_S``); ``brisker`` with it: the acceleration's
+    share ``BRISKER_ACCEL_FRAC`` instead (the last try of the default method's ``BRISKER``)."""
     if brisk:
-        return (K.BRISK_SPEED_FRAC, K.BRISK_ACCEL_FRAC), K.BRISK_DETOUR_MIN_S
+        return (K.BRISK_SPEED_FRAC, K.BRISKER_ACCEL_FRAC if brisker else K.BRISK_ACCEL_FRAC), \
+            K.BRISK_DETOUR_MIN_S
     return None, K.DETOUR_MIN_S
 
 
