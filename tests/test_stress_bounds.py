@@ -309,6 +309,7 @@ def test_held_hips_keep_a_stance_foot_planted(tmp_path, monkeypatch):
     # the deformation as it stands (since the limits' clamp keeps both the range of motion
     # and the twist, limits.CLAMP_ROUNDS, the path detour wins there: it steps around)
     monkeypatch.setattr(D, "PATH_DETOUR", False)
+    monkeypatch.setattr(D, "TARGET_CAP", 0.0)   # nor the capped run, which leaves 10 cm
     sk, row = _case(tmp_path / "held", "motions/bandai_walk.usda", "bandai_walk_elbow@121_d5_still")
     assert sk["hips_held"]["frames"] > 0 and sk["hips_held"]["max_m"] > 0.05
     # (the limits hold the arm back from the last 3.3 of its 29.5 cm there)
@@ -394,6 +395,7 @@ def test_a_foot_that_would_slide_takes_the_pose_back_instead(tmp_path, monkeypat
     from usdlattice.methods import default as D
 
     monkeypatch.setattr(K, "STANCE_CONTACT_FRAC", 0.5)
+    monkeypatch.setattr(D, "TARGET_CAP", 0.0)   # the deformation, not the capped last try
     case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_elbow@131_d9_sweep")
     sk, row = _case(tmp_path, *case, seed=7)
     assert row["slip_cm"] <= 3.0, row["slip_cm"]
@@ -691,13 +693,17 @@ def test_a_joint_far_out_of_its_range_of_motion_is_taken_back(tmp_path, monkeypa
     assert max(by, key=by.get) == "Foot_R", by
 
 
-def test_a_result_busier_than_its_performer_says_so(tmp_path):
+def test_a_result_busier_than_its_performer_says_so(tmp_path, monkeypatch):
     """Seed 21's CesiumMan with a sphere sweeping past its right knee: cleared, every
     bound met but the mean acceleration (1.28x the source's, over 1.25x). The notes give
     the ratio the report measures and where the pose moves; the cases that meet every
     bound (above) say nothing of it. (Seed 42's kick with a sweep past its chest was the
     case, 1.26x, until the limits' clamp kept both the range of motion and the twist,
-    limits.CLAMP_ROUNDS: it now meets every bound.)"""
+    limits.CLAMP_ROUNDS: it now meets every bound; and this one does with the capped try,
+    default.TARGET_CAP, off here.)"""
+    from usdlattice.methods import default
+
+    monkeypatch.setattr(default, "TARGET_CAP", 0.0)
     sk, row = _case(tmp_path, "usdskel/CesiumMan.usdz", "CesiumMan_knee_r@36_d5_sweep", seed=21)
     assert row["accel"] > 1.25 and row["pen_after_cm"] <= 1.0, row
     notes = [n for n in sk["notes"] if n.startswith("the motion is busier")]
@@ -858,3 +864,43 @@ def test_a_brisker_detour_meets_every_bound(tmp_path, monkeypatch):
     (tmp_path / "off").mkdir()
     sk_off, off = _case(tmp_path / "off", *case, seed=42)
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
+
+
+def test_a_run_with_its_lattice_targets_capped_meets_every_bound(tmp_path, monkeypatch):
+    """``stress.py --seed 21``: a sphere sweeping past CesiumMan's right knee. Every try
+    leaves the mean acceleration over 1.25x (1.29x). The best run once more with no lattice
+    target's accumulated displacement beyond ``TARGET_CAP`` (1.5) times its window's
+    deepest source penetration (the iterations no longer wind the targets up), the last
+    try, meets every bound, no defect never allowed; with the try off, the mean
+    acceleration is over 1.25x."""
+    from usdlattice.methods import default
+
+    case = ("usdskel/CesiumMan.usdz", "CesiumMan_knee_r@36_d5_sweep")
+    sk, row = _case(tmp_path, *case, seed=21)
+    assert sk["edits"]["kept"].endswith("_capped"), sk["edits"]
+    failed = _over(row, stress.BOUNDS)
+    assert not failed, failed
+    never = _over(row, stress.NEVER)
+    assert not never, never
+    monkeypatch.setattr(default, "TARGET_CAP", 0.0)
+    (tmp_path / "off").mkdir()
+    sk_off, off = _case(tmp_path / "off", *case, seed=21)
+    assert off["accel"] > 1.25 >= row["accel"], (off, row)
+
+
+def test_a_capped_run_that_turns_the_walk_round_is_not_kept(tmp_path, monkeypatch):
+    """``stress.py --seed 21``: a sphere sweeping past the CMU walk's hand. Its capped run
+    clears it and meets every bound by shoving the pelvis round: its heading turns by over
+    90 degrees (174). It is not kept (``HEADING_ROUND_DEG``): the result is the run as it
+    stands, its heading within 30 degrees of the source's; with the check off, the capped
+    run wins."""
+    case = ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_hand@66_d10_sweep")
+    sk, row = _case(tmp_path, *case, seed=21)
+    assert "as_it_stands_capped" in sk["edits"]["faults"], sk["edits"]
+    assert not sk["edits"]["kept"].endswith("_capped"), sk["edits"]
+    assert row["heading_deg"] < 30.0, row
+    monkeypatch.setattr(K, "HEADING_ROUND_DEG", 180.0)
+    (tmp_path / "off").mkdir()
+    sk_off, off = _case(tmp_path / "off", *case, seed=21)
+    assert sk_off["edits"]["kept"].endswith("_capped"), sk_off["edits"]
+    assert off["heading_deg"] > 90.0, off

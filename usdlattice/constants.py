@@ -129,6 +129,10 @@ BRISK_DETOUR_MIN_S = 0.25
 #: a fade adds may reach this share of the source's largest. Beyond the share that keeps
 #: every sum within PEAK_ACCEL_RATIO_MAX, the measured bounds decide.
 BRISKER_ACCEL_FRAC = 0.75
+#: A travelling character whose result's heading turns off the source's by more than this
+#: (degrees; the report's heading change) is going sideways or backwards, not walking on:
+#: the default method's capped try (methods/default.py TARGET_CAP) is not kept there.
+HEADING_ROUND_DEG = 90.0
 #: Limits are clamped this far (degrees) inside their bound (twist).
 LIMIT_SLACK_DEG = 1.0
 #: The leg IK turns a planted foot back to its source orientation, but its ankle's twist

@@ -93,7 +93,8 @@ from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint
 from usdlattice.solve.constraints import Targets
 from usdlattice.solve.guard import Held, guard, keep_plants
 from usdlattice.solve import path as solve_path
-from usdlattice.solve.path import detour_turn, hips_drop, hips_joint, trunk_detour, turn_matrices
+from usdlattice.solve.path import (detour_turn, heading_change, hips_drop, hips_joint,
+                                   trunk_detour, turn_matrices)
 from usdlattice.solve.stance import stance_shift
 from usdlattice.solve.ik import (ancestors, foot_ik, hip_hold, leg_chains, nearest_planted,
                                  plant_offsets, subtree, swing_offsets)
@@ -162,6 +163,14 @@ FOLLOW_GAIN = 0.5
 
 #: Local/global ARAP steps of a warm-started re-solve (the first solve uses ARAP_ITERATIONS).
 WARM_ITERATIONS = 2
+#: Where the best run still misses a bound after every other try, it once more with no
+#: lattice target's accumulated displacement beyond this many times its window's deepest
+#: source penetration (0: not tried): where the hips' hold, the limits or the guard keep
+#: taking back what the lattice pushes, the iterations wind its targets up (seed 42's
+#: Blender walk with a sphere sweeping past its hand: the hips pushed 2.7 m at the last
+#: iteration). Kept by the faults rule, unless it turns the heading round
+#: (``HEADING_ROUND_DEG``, _turns_round).
+TARGET_CAP = 1.5
 #: Residual corrections go to vertices that already carry targets when they can.
 REUSE = True
 #: Over-relaxation of the residual corrections (iterations after the first).
@@ -489,10 +498,16 @@ class _Window:
     def commit(self):
         changed = bool(self._pending)
         self.dirty = self.dirty or changed
+        cap = getattr(self, "cap", 0.0)
         for c, vecs in self._pending.items():
             vecs = np.asarray(vecs)
             best = vecs[np.argmax(np.linalg.norm(vecs, axis=1))]
-            self.disp[c] = self.disp.get(c, np.zeros(3)) + best
+            d = self.disp.get(c, np.zeros(3)) + best
+            if cap > 0.0:
+                n = float(np.linalg.norm(d))
+                if n > cap:
+                    d = d * (cap / n)
+            self.disp[c] = d
         self._pending = {}
         return changed
 
@@ -670,7 +685,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
                 else "as_it_stands") + ("_hips_free" if "hold" in kw else "") + \
             ("_mean_plants" if kw.get("mean_plants") else "") + \
             ("_brisk_fades" if kw.get("brisk_fades") else "") + \
-            ("_brisker" if kw.get("brisker") else "")
+            ("_brisker" if kw.get("brisker") else "") + \
+            ("_capped" if kw.get("target_cap") else "")
         faults[name] = int(f[0])
         ref = best if held is None else held
         if "hold" in kw and _deepest(ref) <= K.GOOD_PENETRATION * scale < _deepest(alt):
@@ -687,7 +703,13 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # does not win on its other faults (seed 7's Bandai walk with a sphere
             # sweeping after it: 28.3 cm left and a 3.9 cm slide, against 14.7 cm)
             return alt
-        last = kw.get("mean_plants") or kw.get("brisk_fades") or kw.get("brisker")
+        if kw.get("target_cap") and _turns_round(motion, alt, best, scale):
+            # a capped run can clear by shoving the pelvis round (seed 21's CMU walk with
+            # a sphere sweeping at its hand: every bound met, its heading turned by 174
+            # degrees): not kept
+            return alt
+        last = kw.get("mean_plants") or kw.get("brisk_fades") or kw.get("brisker") or \
+            kw.get("target_cap")
         if last and rat and best_r and rat[1] > max(best_r[1], 1.0):
             # the last tries (plants nearer the source, brisk and brisker fades) move fewer
             # far frames: not at the cost of a foot sliding beyond its bound, or farther
@@ -728,11 +750,28 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         # detour (or a brisk one) with its fades brisker still, the measured bounds
         # judging what the brisk pace's share no longer guarantees
         consider(dict(best_kw if "detour" in best_kw else {}, detour="brisk", brisker=True))
+    if TARGET_CAP > 0 and best_f[0] > 0:
+        consider(dict(best_kw, target_cap=TARGET_CAP))
     # the runs tried and not kept, and the faults measured (the kept run's own stages
     # overlap, so its wall time is taken out, not their sum)
     best.timings["tries"] = time.perf_counter() - t0 - best.run_s
     best.edits = {"kept": kept, "faults": faults}
     return best
+
+
+def _turns_round(motion: Motion, alt: Deformation, best: Deformation, scale: float) -> bool:
+    """Whether ``alt`` turns a travelling character's heading off the source's by more
+    than ``HEADING_ROUND_DEG``, and farther than ``best`` does
+    (:func:`usdlattice.solve.path.heading_change`)."""
+    P = motion.positions
+    secs = motion.times / float(motion.tcps)
+
+    def turn(res):
+        a, _ = heading_change(P, res.world[:, :, 3, :3], motion.parents, _body(res),
+                              motion.up, secs, scale)
+        return 0.0 if a is None else a
+    a = turn(alt)
+    return a > K.HEADING_ROUND_DEG and a > turn(best)
 
 
 def _aside(kw) -> bool:
@@ -851,7 +890,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
 
 def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, progress=None,
             stance=None, detour=None, hold=None, mean_plants=False,
-            brisk_fades=False, brisker=False) -> Deformation:
+            brisk_fades=False, brisker=False, target_cap=0.0) -> Deformation:
     """One run of the default method; ``stance``: ``None`` (as it stands), ``"check"`` (as
     it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
     :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one) or
@@ -1095,6 +1134,11 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                 else:  # the skinned points decide the depth
                     dw = skin.penetration(world[fr], centers[fr][:, ids], radii[fr][:, ids], mg)
                 per_window.append(dw)
+                if it == 0 and target_cap > 0 and dw[0].size:
+                    # no target moves farther than this many times the window's deepest
+                    # source penetration (margin included): beyond, what the hips' hold
+                    # or the limits keep taking back only winds the targets up
+                    win.cap = target_cap * float(dw[0].max())
                 if dw[0].size:
                     deficit = max(deficit, float(dw[0].max()))
                     clear = clear and float(dw[0].max()) - mg <= 0.0

@@ -25,7 +25,7 @@ import numpy as np
 from usdlattice import constants as K
 from usdlattice.solve.feet import length_scale
 from usdlattice.solve.limits import Limits, local_rotations
-from usdlattice.solve.path import heading, hips_drop, hips_joint, travels
+from usdlattice.solve.path import heading_change, hips_drop, hips_joint
 from usdlattice.solve.pose import matrix_to_quat
 from usdlattice.solve.timing import joint_kinematics
 
@@ -114,45 +114,6 @@ def plausibility(W_src, W_res, skel_world, parents, chained, in_body, secs, up, 
                      "twist": np.flatnonzero(tw.max(axis=1) > K.TWIST_LIMIT_DEG).tolist(),
                      "pop": np.flatnonzero(pop).tolist()}
     return out
-
-
-def heading_change(P_src, P_res, parents, in_body, up, secs, scale=1.0):
-    """The largest change of a travelling character's heading, and where.
-
-    Parameters
-    ----------
-    P_src, P_res : (F,J,3) float
-        Joint positions (m).
-    parents : (J,) int
-    in_body : (J,) bool
-    up : int
-    secs : (F,) float
-    scale : float
-        The character's size over ``REFERENCE_HEIGHT`` (whether it travels).
-
-    Returns
-    -------
-    angle : float or None
-        Degrees between the pelvis' horizontal velocities of the result and the source,
-        each averaged over +-``HEADING_CHANGE_S``, at the frame where it is largest, among
-        the frames where the source's goes at least ``HEADING_SPEED_FRAC`` of its median
-        speed; ``None`` where the character does not travel
-        (:func:`usdlattice.solve.path.travels`).
-    frame : int or None
-    """
-    in_body = np.asarray(in_body, bool)
-    F = P_src.shape[0]
-    if F < 3 or not travels(P_src, parents, in_body, up, scale):
-        return None, None
-    h = hips_joint(np.asarray(parents), in_body)
-    vs, vr = (heading(P, h, up, secs, K.HEADING_CHANGE_S) for P in (P_src, P_res))
-    sp = np.linalg.norm(vs, axis=-1)
-    ok = sp >= K.HEADING_SPEED_FRAC * float(np.median(sp))
-    upv = np.eye(3)[up]
-    ang = np.degrees(np.abs(np.arctan2(np.cross(vs, vr) @ upv, np.einsum("fi,fi->f", vs, vr))))
-    ang = np.where(ok, ang, 0.0)
-    f = int(np.argmax(ang))
-    return float(ang[f]), f
 
 
 def bounds_met(m: dict, acceleration_ratio: float, body_height: float) -> dict:

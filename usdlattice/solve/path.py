@@ -315,6 +315,45 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
     return np.zeros((F, 3)), trunk
 
 
+def heading_change(P_src, P_res, parents, in_body, up, secs, scale=1.0):
+    """The largest change of a travelling character's heading, and where.
+
+    Parameters
+    ----------
+    P_src, P_res : (F,J,3) float
+        Joint positions (m).
+    parents : (J,) int
+    in_body : (J,) bool
+    up : int
+    secs : (F,) float
+    scale : float
+        The character's size over ``REFERENCE_HEIGHT`` (whether it travels).
+
+    Returns
+    -------
+    angle : float or None
+        Degrees between the pelvis' horizontal velocities of the result and the source,
+        each averaged over +-``HEADING_CHANGE_S``, at the frame where it is largest, among
+        the frames where the source's goes at least ``HEADING_SPEED_FRAC`` of its median
+        speed; ``None`` where the character does not travel
+        (:func:`usdlattice.solve.path.travels`).
+    frame : int or None
+    """
+    in_body = np.asarray(in_body, bool)
+    F = P_src.shape[0]
+    if F < 3 or not travels(P_src, parents, in_body, up, scale):
+        return None, None
+    h = hips_joint(np.asarray(parents), in_body)
+    vs, vr = (heading(P, h, up, secs, K.HEADING_CHANGE_S) for P in (P_src, P_res))
+    sp = np.linalg.norm(vs, axis=-1)
+    ok = sp >= K.HEADING_SPEED_FRAC * float(np.median(sp))
+    upv = np.eye(3)[up]
+    ang = np.degrees(np.abs(np.arctan2(np.cross(vs, vr) @ upv, np.einsum("fi,fi->f", vs, vr))))
+    ang = np.where(ok, ang, 0.0)
+    f = int(np.argmax(ang))
+    return float(ang[f]), f
+
+
 def detour_turn(P, parents, in_body, up, shift, secs) -> np.ndarray:
     """How far the body turns with a bent path: the angle, about ``up``, from the
     source's heading to the detoured path's (the pelvis' smoothed horizontal velocity,
@@ -367,4 +406,5 @@ def turn_matrices(angle: np.ndarray, up: int) -> np.ndarray:
     return R
 
 
-__all__ = ["trunk_detour", "detour_turn", "turn_matrices", "trunk_joints", "hips_joint", "heading"]
+__all__ = ["trunk_detour", "detour_turn", "turn_matrices", "trunk_joints", "hips_joint", "heading",
+           "heading_change"]
