@@ -163,7 +163,8 @@ FOLLOW_GAIN = 0.5
 
 #: Local/global ARAP steps of a warm-started re-solve (the first solve uses ARAP_ITERATIONS).
 WARM_ITERATIONS = 2
-#: Where the best run still misses a bound after every other try, it once more with no
+#: Where the best run still has a fault after every other try (a bound missed, or frames
+#: the guard took back: plausibility_faults), it once more with no
 #: lattice target's accumulated displacement beyond this many times its window's deepest
 #: source penetration (0: not tried): where the hips' hold, the limits or the guard keep
 #: taking back what the lattice pushes, the iterations wind its targets up (seed 42's
@@ -284,8 +285,8 @@ MEAN_PLANTS = True
 #: ``BRISK_ACCEL_FRAC``; the deformation's, the detour's or dodge's, the plants' blends,
 #: the guard's), kept by the faults rule unless a foot slides farther.
 BRISK_FADES = True
-#: Where a detour applies and the best run still misses a bound after every other try,
-#: the best detour once more with its brisk fades adding up to BRISKER_ACCEL_FRAC of the
+#: Where a detour applies and the best run still has a fault after every other try (a
+#: bound missed, or frames the guard took back), the best detour once more with its brisk fades adding up to BRISKER_ACCEL_FRAC of the
 #: performer's largest acceleration (BRISK_ACCEL_FRAC's share keeps within the bound by
 #: construction; this one is judged by the measured bounds), kept by the faults rule.
 BRISKER = True
@@ -751,6 +752,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         # judging what the brisk pace's share no longer guarantees
         consider(dict(best_kw if "detour" in best_kw else {}, detour="brisk", brisker=True))
     if TARGET_CAP > 0 and best_f[0] > 0:
+        # last, where a fault remains: the best run with its lattice targets capped (the
+        # iterations no longer wind up what the hips' hold or the guard take back)
         consider(dict(best_kw, target_cap=TARGET_CAP))
     # the runs tried and not kept, and the faults measured (the kept run's own stages
     # overlap, so its wall time is taken out, not their sum)
