@@ -71,7 +71,8 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
     then a brisk detour, and the best detour or dodge with its moved plants from their
     mean push rather than their largest (``MEAN_PLANTS``), then with every fade brisk
     (``BRISK_FADES``); last, where a detour applies, the best detour with its fades
-    brisker still (``BRISKER``).
+    brisker still (``BRISKER``), and the best run with its lattice targets capped
+    (``TARGET_CAP``).
     Penetration left at the trunk of a travelling character counts twice
     (``TRUNK_PEN_FAULTS``).
 
@@ -286,9 +287,10 @@ MEAN_PLANTS = True
 #: the guard's), kept by the faults rule unless a foot slides farther.
 BRISK_FADES = True
 #: Where a detour applies and the best run still has a fault after every other try (a
-#: bound missed, or frames the guard took back), the best detour once more with its brisk fades adding up to BRISKER_ACCEL_FRAC of the
-#: performer's largest acceleration (BRISK_ACCEL_FRAC's share keeps within the bound by
-#: construction; this one is judged by the measured bounds), kept by the faults rule.
+#: bound missed, or frames the guard took back), the best detour once more with its brisk
+#: fades adding up to BRISKER_ACCEL_FRAC of the performer's largest acceleration
+#: (BRISK_ACCEL_FRAC's share keeps within the bound by construction; this one is judged
+#: by the measured bounds), kept by the faults rule.
 BRISKER = True
 #: Two plants of a foot whose offsets differ by more than the performer's fastest joint
 #: covers in the gap between them take one offset (ik.plant_offsets).
@@ -472,6 +474,7 @@ class _Window:
         self.iterations = 0     # iterations that gave this window new targets
         self.spheres = np.zeros(0, np.int64)  # the spheres near its frames (broad phase)
         self.updates = 0        # low-rank updates of the cached factor (new pins)
+        self.cap = 0.0          # largest accumulated target displacement (0: none; TARGET_CAP)
 
     def set_anchors(self, pts):
         """Pin (at rest) the cells holding these rest-space points, unless targeted."""
@@ -499,7 +502,7 @@ class _Window:
     def commit(self):
         changed = bool(self._pending)
         self.dirty = self.dirty or changed
-        cap = getattr(self, "cap", 0.0)
+        cap = self.cap
         for c, vecs in self._pending.items():
             vecs = np.asarray(vecs)
             best = vecs[np.argmax(np.linalg.norm(vecs, axis=1))]
@@ -574,10 +577,12 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     step aside that still misses a bound, it runs once more with each moved plant
     starting from its mean push (``MEAN_PLANTS``), then with every fade brisk
     (``BRISK_FADES``), each kept likewise unless a foot then slides beyond its bound or
-    farther than in the best. Last, where a detour applies and a bound is still missed,
-    the best detour (a brisk one where the best is not a detour) with its fades adding up
-    to ``BRISKER_ACCEL_FRAC`` of the performer's largest acceleration (``BRISKER``),
-    kept likewise.
+    farther than in the best. Last, where a fault remains (a bound missed, or frames the
+    guard took back): where a detour applies, the best detour (a brisk one where the best
+    is not a detour) with its fades adding up to ``BRISKER_ACCEL_FRAC`` of the performer's
+    largest acceleration (``BRISKER``), then the best run with no lattice target beyond
+    ``TARGET_CAP`` times its window's deepest source penetration, each kept likewise (the
+    capped run not where it turns the heading round: ``HEADING_ROUND_DEG``).
 
     Parameters
     ----------
@@ -645,9 +650,9 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     applies and the best still misses a bound, a brisk detour (``BRISK_DETOUR``), and it
     with the hips free; then, where the best is a detour or a step aside that still misses
     a bound, it with its plants from their mean push (``MEAN_PLANTS``), then with every
-    fade brisk (``BRISK_FADES``); last, where a detour applies and a bound is still
-    missed, the best detour with its fades brisker still (``BRISKER``; see
-    :func:`deform_default`)."""
+    fade brisk (``BRISK_FADES``); last, where a fault remains, the best detour with its
+    fades brisker still where a detour applies (``BRISKER``), then the best run with its
+    lattice targets capped (``TARGET_CAP``; see :func:`deform_default`)."""
     tries = []
     if res.stance.get("eligible"):
         if STANCE_WINDOW and res.stance.get("moving"):
@@ -712,10 +717,10 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         last = kw.get("mean_plants") or kw.get("brisk_fades") or kw.get("brisker") or \
             kw.get("target_cap")
         if last and rat and best_r and rat[1] > max(best_r[1], 1.0):
-            # the last tries (plants nearer the source, brisk and brisker fades) move fewer
-            # far frames: not at the cost of a foot sliding beyond its bound, or farther
-            # than it did (seed 14's Bandai walk with a sphere at its knee: 17.3 mm of idle
-            # traded for a 2.2 cm slide)
+            # the last tries (plants nearer the source, brisk and brisker fades, capped
+            # targets) move fewer far frames: not at the cost of a foot sliding beyond its
+            # bound, or farther than it did (seed 14's Bandai walk with a sphere at its
+            # knee: 17.3 mm of idle traded for a 2.2 cm slide)
             return alt
         if f < best_f:
             best, best_f, best_kw, kept, best_r = alt, f, kw, name, rat
@@ -747,7 +752,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         # its heading turned by 176 degrees)
         consider(dict(best_kw, brisk_fades=True))
     if BRISKER and res.detour.get("eligible") and best_f[0] > 0:
-        # last, where a detour applies and every try still misses a bound: the best
+        # last, where a detour applies and a fault remains after every try: the best
         # detour (or a brisk one) with its fades brisker still, the measured bounds
         # judging what the brisk pace's share no longer guarantees
         consider(dict(best_kw if "detour" in best_kw else {}, detour="brisk", brisker=True))
