@@ -65,6 +65,20 @@ def _over(row, table):
     return {label: row[key] for label, (key, lim) in table.items() if row[key] > lim}
 
 
+def _meets_every_bound(row):
+    """Assert the row meets every bound of issue 14 and has no defect never allowed."""
+    failed = _over(row, stress.BOUNDS)
+    assert not failed, failed
+    never = _over(row, stress.NEVER)
+    assert not never, never
+
+
+def _off(tmp_path, case, seed):
+    """The case ``(motion, name)`` run again in ``tmp_path/off`` (a rule switched off)."""
+    (tmp_path / "off").mkdir()
+    return _case(tmp_path / "off", *case, seed=seed)
+
+
 def _case(tmp_path, motion, name, seed=14):
     found = [c for c in stress.cases([str(DATA / motion)], seed=seed) if c[2] == name]
     assert found, f"stress.py no longer generates {name}"
@@ -80,10 +94,7 @@ def _case(tmp_path, motion, name, seed=14):
 def test_stress_case_meets_every_bound(tmp_path, motion, name):
     sk, row = _case(tmp_path, motion, name)
     assert row["pen_before_cm"] > 1.0          # the case does penetrate in the source
-    failed = _over(row, stress.BOUNDS)
-    assert not failed, failed
-    never = _over(row, stress.NEVER)
-    assert not never, never
+    _meets_every_bound(row)
     # nothing left to say but, for a character standing in an obstacle, that it stepped away,
     # for one walking into it, that its path bent around it and which plants moved with it,
     # and (issue 14's item 1, not one of its bounds) where joints leave the range of motion
@@ -749,16 +760,12 @@ def test_a_brisk_detour_moves_fewer_far_frames(tmp_path, monkeypatch):
     case = ("usdskel/blender_walk.usda", "blender_walk_ball_on_path@78")
     sk, row = _case(tmp_path, *case, seed=3)
     assert sk["edits"]["kept"].startswith("path_detour_brisk"), sk["edits"]
-    failed = _over(row, stress.BOUNDS)
-    assert not failed, failed
-    never = _over(row, stress.NEVER)
-    assert not never, never
+    _meets_every_bound(row)
     monkeypatch.setattr(default, "BRISK_DETOUR", False)
     monkeypatch.setattr(default, "MEAN_PLANTS", False)  # the gentle detour as it was
     monkeypatch.setattr(default, "BRISK_FADES", False)
     monkeypatch.setattr(default, "BRISKER", False)
-    (tmp_path / "off").mkdir()
-    sk_off, off = _case(tmp_path / "off", *case, seed=3)
+    sk_off, off = _off(tmp_path, case, 3)
     assert sk_off["edits"]["kept"].startswith("path_detour"), sk_off["edits"]
     assert off["idle_mm"] > 5.0 and off["idle_mm"] > 3 * row["idle_mm"], (off, row)
 
@@ -779,14 +786,10 @@ def test_plants_in_the_middle_of_a_fade_move_fewer_far_frames(tmp_path, monkeypa
     case = ("usdskel/blender_walk.usda", "blender_walk_hand_r@56_d10_still")
     sk, row = _case(tmp_path, *case, seed=14)
     assert sk["edits"]["kept"].endswith("_mean_plants"), sk["edits"]
-    failed = _over(row, stress.BOUNDS)
-    assert not failed, failed
-    never = _over(row, stress.NEVER)
-    assert not never, never
+    _meets_every_bound(row)
     monkeypatch.setattr(default, "MEAN_PLANTS", False)
     monkeypatch.setattr(default, "BRISKER", False)
-    (tmp_path / "off").mkdir()
-    sk_off, off = _case(tmp_path / "off", *case, seed=14)
+    sk_off, off = _off(tmp_path, case, 14)
     assert not sk_off["edits"]["kept"].endswith("_mean_plants"), sk_off["edits"]
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
 
@@ -806,14 +809,10 @@ def test_a_detour_with_every_fade_brisk_meets_every_bound(tmp_path, monkeypatch)
     case = ("motions/bandai_walk.usda", "bandai_walk_ball_on_path@102")
     sk, row = _case(tmp_path, *case, seed=14)
     assert sk["edits"]["kept"].endswith("_brisk_fades"), sk["edits"]
-    failed = _over(row, stress.BOUNDS)
-    assert not failed, failed
-    never = _over(row, stress.NEVER)
-    assert not never, never
+    _meets_every_bound(row)
     monkeypatch.setattr(default, "BRISK_FADES", False)
     monkeypatch.setattr(default, "BRISKER", False)
-    (tmp_path / "off").mkdir()
-    sk_off, off = _case(tmp_path / "off", *case, seed=14)
+    sk_off, off = _off(tmp_path, case, 14)
     assert not sk_off["edits"]["kept"].endswith("_brisk_fades"), sk_off["edits"]
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
 
@@ -832,14 +831,10 @@ def test_a_long_swing_carries_its_plant_s_offset_back_at_once(tmp_path, monkeypa
     case = ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_knee_r@95_d6_still")
     sk, row = _case(tmp_path, *case, seed=42)
     assert sk["edits"]["kept"].startswith("path_detour"), sk["edits"]
-    failed = _over(row, stress.BOUNDS)
-    assert not failed, failed
-    never = _over(row, stress.NEVER)
-    assert not never, never
+    _meets_every_bound(row)
     monkeypatch.setattr(ik, "LONG_SWING_RAMPS", 0.0)
     monkeypatch.setattr(default, "BRISKER", False)
-    (tmp_path / "off").mkdir()
-    sk_off, off = _case(tmp_path / "off", *case, seed=42)
+    sk_off, off = _off(tmp_path, case, 42)
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
 
 
@@ -856,13 +851,9 @@ def test_a_brisker_detour_meets_every_bound(tmp_path, monkeypatch):
     case = ("usdskel/blender_walk.usda", "blender_walk_ball_on_path@95")
     sk, row = _case(tmp_path, *case, seed=42)
     assert sk["edits"]["kept"].endswith("_brisker"), sk["edits"]
-    failed = _over(row, stress.BOUNDS)
-    assert not failed, failed
-    never = _over(row, stress.NEVER)
-    assert not never, never
+    _meets_every_bound(row)
     monkeypatch.setattr(default, "BRISKER", False)
-    (tmp_path / "off").mkdir()
-    sk_off, off = _case(tmp_path / "off", *case, seed=42)
+    sk_off, off = _off(tmp_path, case, 42)
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
 
 
@@ -878,13 +869,9 @@ def test_a_run_with_its_lattice_targets_capped_meets_every_bound(tmp_path, monke
     case = ("usdskel/CesiumMan.usdz", "CesiumMan_knee_r@36_d5_sweep")
     sk, row = _case(tmp_path, *case, seed=21)
     assert sk["edits"]["kept"].endswith("_capped"), sk["edits"]
-    failed = _over(row, stress.BOUNDS)
-    assert not failed, failed
-    never = _over(row, stress.NEVER)
-    assert not never, never
+    _meets_every_bound(row)
     monkeypatch.setattr(default, "TARGET_CAP", 0.0)
-    (tmp_path / "off").mkdir()
-    sk_off, off = _case(tmp_path / "off", *case, seed=21)
+    sk_off, off = _off(tmp_path, case, 21)
     assert off["accel"] > 1.25 >= row["accel"], (off, row)
 
 
@@ -900,7 +887,6 @@ def test_a_capped_run_that_turns_the_walk_round_is_not_kept(tmp_path, monkeypatc
     assert not sk["edits"]["kept"].endswith("_capped"), sk["edits"]
     assert row["heading_deg"] < 30.0, row
     monkeypatch.setattr(K, "HEADING_ROUND_DEG", 180.0)
-    (tmp_path / "off").mkdir()
-    sk_off, off = _case(tmp_path / "off", *case, seed=21)
+    sk_off, off = _off(tmp_path, case, 21)
     assert sk_off["edits"]["kept"].endswith("_capped"), sk_off["edits"]
     assert off["heading_deg"] > 90.0, off
