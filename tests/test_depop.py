@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from usdlattice.solve.offsets import apply_offsets, local_offsets
-from usdlattice.solve.depop import _accel, smooth_pops
+from usdlattice.solve.depop import _accel, settle, smooth_pops
 from usdlattice.solve.ik import foot_ik
 
 from test_plausibility import NAMES, PARENTS, _measure, _world
@@ -57,6 +57,35 @@ def test_a_pop_is_low_passed_and_frames_away_from_it_are_kept():
     # no pop: returned as is
     same, n = smooth_pops(W0, W0, SECS, PARENTS, EYE, body)
     assert same is W0 and n == 0
+
+
+def test_settle_takes_the_jitter_out_of_a_change_and_leaves_far_frames_alone():
+    W0 = _src()
+    # the result: the knee bent 10 degrees more on frames 12-27, with a 1.5 degree
+    # shiver from one sample to the next on top (as the iterations and the leg IK leave)
+    bend = _bend()
+    extra = np.zeros(F)
+    extra[12:28] = 10.0 + 1.5 * (-1.0) ** np.arange(16)
+    W1 = _world(bend + extra)
+    foot = NAMES.index("end")
+
+    def change(W):           # the foot's displacement from the source (F,3)
+        return W[:, foot, 3, :3] - W0[:, foot, 3, :3]
+
+    def shiver(W):           # its largest second difference, mid change (m)
+        return np.linalg.norm(np.diff(change(W)[14:26], 2, axis=0), axis=-1).max()
+
+    out = settle(W0, W1, PARENTS, EYE, samples=1.0)
+    assert shiver(W1) > 0.01                          # it does shiver (a cm per sample)
+    assert shiver(out) < 0.2 * shiver(W1)
+    # what the change carries stays: the foot's mean displacement over the change
+    m1, m0 = np.linalg.norm(change(W1)[14:26].mean(0)), np.linalg.norm(change(out)[14:26].mean(0))
+    assert abs(m0 - m1) < 0.05 * m1
+    # frames the result left as they were stay so, bit for bit (next to the change
+    # too), and an unchanged result is returned as it is
+    assert np.array_equal(out[:12], W0[:12]) and np.array_equal(out[28:], W0[28:])
+    assert not np.array_equal(out[12:28], W1[12:28])
+    assert settle(W0, W0, PARENTS, EYE) is W0
 
 
 def test_leg_ik_keeps_the_knee_on_its_side_when_the_goal_crosses_the_leg():

@@ -232,6 +232,45 @@ def test_two_balls_close_in_time_are_passed_on_one_side(monkeypatch):
     assert np.abs(np.diff(x0)).max() < 0.1               # crossing at the pace
 
 
+def test_a_detour_stays_aside_between_two_balls_with_no_far_frame_between(monkeypatch):
+    """``DETOUR_NEAR_GAPS``: two balls on the chest's path 2 s apart, both a little to +x
+    (a performer whose fastest joint goes 10 m/s: fades of half a second): the path bends
+    round the first, comes back and bends round the second. Where every
+    frame between them is near the obstacles (``near``), it stays aside between them
+    instead (at the detour of the contacts' inner edges); one far frame in the gap, or the rule off,
+    brings the dip back. The upper body clears both either way."""
+    from usdlattice.solve import path
+
+    P = _walk()
+    f1, f2 = 15, 75
+    C = np.repeat(np.stack([P[f1, 2] + [0.03, 0, 0], P[f2, 2] + [0.03, 0, 0]])[None], F, 0)
+    R = np.full((F, 2), 0.2)
+    body = np.ones(len(PARENTS), bool)
+
+    def run(near=None):
+        s, _ = trunk_detour(P, PARENTS, body, 1, C, R, 0.08, 0.01, SECS, 1.0, 10.0, 60.0,
+                            near=near)
+        return s[:, 0]
+
+    x = run()
+    mid = slice(40, 50)
+    assert x[f1] < -0.1 and x[f2] < -0.1 and np.abs(x[mid]).min() < 1e-9   # dips to 0
+    near = np.ones(F, bool)
+    xs = run(near)
+    assert np.all(xs[f1:f2 + 1] < -0.3)                   # aside all the way between
+    assert np.abs(np.diff(xs)).max() < 0.05
+    upper = [0, 1, 2, 3, 10, 11]
+    for sh in (x, xs):
+        Ps = P.copy()
+        Ps[..., 0] += sh[:, None]
+        gap = np.linalg.norm(Ps[:, upper, None] - C[:, None], axis=-1) - R[:, None] - 0.08
+        assert gap.min() > -1e-6
+    near[(f1 + f2) // 2] = False
+    assert np.abs(run(near)[mid]).min() < 1e-9
+    monkeypatch.setattr(path, "DETOUR_NEAR_GAPS", False)
+    assert np.abs(run(np.ones(F, bool))[mid]).min() < 1e-9
+
+
 def test_a_small_detour_fades_over_a_shorter_time(monkeypatch):
     """A ball grazing the trunk's side needs a shift of a few cm: it fades in and out over
     a share of ``DETOUR_MIN_S`` in proportion to the shift (at least ``DETOUR_MIN_FRAC``

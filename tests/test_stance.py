@@ -161,6 +161,36 @@ def test_a_dodge_steps_aside_for_the_contact_only_and_longer_for_a_longer_step()
     assert not _window_profile(np.zeros(600, bool), secs, 0.3, 2.0, 40.0).any()
 
 
+def test_a_dodge_stays_aside_between_contacts_with_no_far_frame_between(monkeypatch):
+    """``WINDOW_NEAR_GAPS``: two contacts three ramps apart step aside and back twice,
+    unless every frame between them is near the obstacles (``near``): then the stance
+    stays aside between them (there is no far frame to leave alone). One far frame in the
+    gap brings the dip back, and so does the rule off."""
+    from usdlattice.methods import default as D
+    from usdlattice.solve.timing import ramp_seconds
+
+    secs = np.arange(600) / 60.0
+    T = max(ramp_seconds(0.3, 2.0, 40.0), K.DETOUR_MIN_S)
+    gap = int(3 * T * 60)
+    contact = np.zeros(600, bool)
+    contact[200:230] = True
+    contact[230 + gap:260 + gap] = True
+    between = slice(230, 230 + gap)
+    near = np.zeros(600, bool)
+    near[190:270 + gap] = True
+    dips = D._window_profile(contact, secs, 0.3, 2.0, 40.0)
+    assert dips[between].min() == 0.0                     # back to the source between
+    stays = D._window_profile(contact, secs, 0.3, 2.0, 40.0, near=near)
+    assert np.all(stays[200:260 + gap] == 1.0)
+    assert np.array_equal(stays[:200], dips[:200]) and np.array_equal(stays[260 + gap:],
+                                                                      dips[260 + gap:])
+    near[230 + gap // 2] = False                          # one far frame in the gap
+    assert D._window_profile(contact, secs, 0.3, 2.0, 40.0, near=near)[between].min() == 0.0
+    near[230 + gap // 2] = True
+    monkeypatch.setattr(D, "WINDOW_NEAR_GAPS", False)
+    assert D._window_profile(contact, secs, 0.3, 2.0, 40.0, near=near)[between].min() == 0.0
+
+
 def test_only_obstacles_that_travel_farther_than_the_body_is_wide_may_be_dodged():
     """``_moves``: a still ball, or one that drifts less than the reach given, does not
     move; one that sweeps past does, and frames it is absent (radius 0) do not count."""

@@ -477,6 +477,8 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     is shown with each contact passed on its own side (DETOUR_ONE_SIDE off), and with
     BIG_SLIDE_FAULTS off (its 3.9 cm slide, over three times the bound, counting twice
     would keep that detour out on its faults alone)."""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default as D
     from usdlattice.solve import path
 
@@ -531,6 +533,8 @@ def test_a_standing_kick_steps_aside_while_a_sphere_sweeps_past_and_back(tmp_pat
     the whole clip, the stance stood 25.8 cm aside on every frame (idle 258 mm) for a
     sphere that passes in a moment. The stance now steps aside only while it passes, and
     back (``STANCE_WINDOW``): idle 26.7 mm, every other bound met, the sphere cleared."""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default as D
 
     case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_head@118_d9_sweep")
@@ -577,6 +581,8 @@ def test_a_small_sidestep_fades_over_a_shorter_time(tmp_path, monkeypatch):
     in proportion to the shift (``path.DETOUR_MIN_SCALES``), the case meets every bound.
     (Shown on the gentle detour: the brisk one, ``BRISK_DETOUR``, tried where the gentle
     one misses a bound, fades faster still and meets it with the rule off too.)"""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default as D
     from usdlattice.solve import path
 
@@ -712,6 +718,8 @@ def test_a_result_busier_than_its_performer_says_so(tmp_path, monkeypatch):
     case, 1.26x, until the limits' clamp kept both the range of motion and the twist,
     limits.CLAMP_ROUNDS: it now meets every bound; and this one does with the capped try,
     default.TARGET_CAP, off here.)"""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default
 
     monkeypatch.setattr(default, "TARGET_CAP", 0.0)
@@ -730,6 +738,8 @@ def test_the_low_pass_of_pops_leaves_no_joint_out_of_range(tmp_path, monkeypatch
     blended the upper arm's rotations, each within the limits, into one 12.4 degrees out
     of the clip's range of motion (+30). The limits once more after it (DEPOP_LIMIT)
     keep it within 1 degree, and every bound is still met."""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default as D
 
     name = "bandai_punch_left_elbow@197_d5_sweep"
@@ -802,6 +812,8 @@ def test_a_detour_with_every_fade_brisk_meets_every_bound(tmp_path, monkeypatch)
     guard's) the case keeps that run and meets every bound, no defect never allowed; with
     the try off, idle is over 5 mm. Shown on the swings as they were before
     ``LONG_SWING_RAMPS``, with which the brisk detour alone meets every bound."""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default
     from usdlattice.solve import ik
 
@@ -825,6 +837,8 @@ def test_a_long_swing_carries_its_plant_s_offset_back_at_once(tmp_path, monkeypa
     With a long swing's carry lasting one fade at the performer's pace next to the moved
     plant (``LONG_SWING_RAMPS``) the case meets every bound, no defect never allowed;
     with the rule off, idle is over 5 mm."""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default
     from usdlattice.solve import ik
 
@@ -846,6 +860,8 @@ def test_a_brisker_detour_meets_every_bound(tmp_path, monkeypatch):
     to ``BRISKER_ACCEL_FRAC`` of the performer's largest acceleration instead of
     ``BRISK_ACCEL_FRAC`` (``BRISKER``, the last try) meets every bound, no defect never
     allowed; with the try off, idle is over 5 mm."""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default
 
     case = ("usdskel/blender_walk.usda", "blender_walk_ball_on_path@95")
@@ -864,6 +880,8 @@ def test_a_run_with_its_lattice_targets_capped_meets_every_bound(tmp_path, monke
     deepest source penetration (the iterations no longer wind the targets up), the last
     try, meets every bound, no defect never allowed; with the try off, the mean
     acceleration is over 1.25x."""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default
 
     case = ("usdskel/CesiumMan.usdz", "CesiumMan_knee_r@36_d5_sweep")
@@ -881,6 +899,8 @@ def test_a_capped_run_that_turns_the_walk_round_is_not_kept(tmp_path, monkeypatc
     90 degrees (174). It is not kept (``HEADING_ROUND_DEG``): the result is the run as it
     stands, its heading within 30 degrees of the source's; with the check off, the capped
     run wins."""
+    from usdlattice.methods import default as _D
+    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     case = ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_hand@66_d10_sweep")
     sk, row = _case(tmp_path, *case, seed=21)
     assert "as_it_stands_capped" in sk["edits"]["faults"], sk["edits"]

@@ -194,6 +194,12 @@ BROADPHASE_MOTION_FRAC = 0.5
 #: source's largest are low-passed away (solve/depop.py), with these widths in turn (s).
 DEPOP_RATIO = 1.4
 DEPOP_SIGMAS_S = (0.03, 0.06, 0.12, 0.25)
+#: The result's whole change from the source is low-passed over this many samples (a
+#: Gaussian's sigma) before the guard (solve/depop.py settle): samples, not seconds, for
+#: the jitter it takes out is the iterations' and the leg IK's, sample to sample.
+SETTLE_SAMPLES = 1.0
+#: ... and a change smaller than this (radians, m) is none: the frame keeps it as it is.
+SETTLE_EPS = 1e-9
 #: Path detour (solve/path.py): a character travels when its pelvis ends this far (m,
 #: scaled) from where it started; its heading is the pelvis' velocity averaged over
 #: +-DETOUR_HEADING_S; a detour fades in and out over at least DETOUR_MIN_S.

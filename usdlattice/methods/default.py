@@ -50,7 +50,12 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
    acceleration exceeds ``DEPOP_RATIO`` times the source's largest, the result's local
    offsets from the source are low-passed, after every iteration and at the end; the
    swing feet carry moved plants (:func:`usdlattice.solve.ik.swing_offsets`) and the
-   plants are put back with blends as long as the pace needs (:func:`_replant`).
+   plants are put back with blends as long as the pace needs (:func:`_replant`). Then
+   the whole change is low-passed over ``SETTLE_SAMPLES`` samples
+   (:func:`usdlattice.solve.depop.settle`, ``SETTLE``), the limits enforced once more
+   and the planted ankles put back by the leg IK (:func:`_settled`): the jitter the
+   iterations and the leg IK leave from one sample to the next; kept where it clears as
+   much.
 9. **The guard** (:mod:`usdlattice.solve.guard`), the last stage: where the result
    still bends a hinge the other way than its source, twists a joint over
    ``TWIST_LIMIT_DEG`` or pops over ``GUARD_POP_RATIO``, its change from the source is
@@ -66,7 +71,9 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
     where the obstacles a standing character meets move (``STANCE_WINDOW``), the stance
     may also step aside only while they pass, and back (a dodge: the stance's offset
     faded in before the contact and out after, :func:`_window_profile`, its plants moved
-    as a detour's are), so that frames far from them stay where they were;
+    as a detour's are), so that frames far from them stay where they were; between two
+    contacts with no far frame between them, a dodge stays aside (``WINDOW_NEAR_GAPS``),
+    as a detour does (``path.DETOUR_NEAR_GAPS``);
     where the kept one held its hips back (item 4), the same with the hips free is tried;
     then a brisk detour, and the best detour or dodge with its moved plants from their
     mean push rather than their largest (``MEAN_PLANTS``), then with every fade brisk
@@ -88,7 +95,7 @@ import numpy as np
 from usdlattice import constants as K
 from usdlattice.solve import broadphase
 from usdlattice.solve.arap import precompute_lattice
-from usdlattice.solve.depop import smooth_pops
+from usdlattice.solve.depop import settle, smooth_pops
 from usdlattice.solve.body import (capsule_penetration, frame_penetration, joint_classes,
                                    min_sphere_gap, rigid_bones, sphere_gaps)
 from usdlattice.solve.constraints import Targets
@@ -204,6 +211,22 @@ STANCE_SHIFT = True
 #: seed 7's spinning kick stood 25.8 cm aside on every frame for a sphere that passes its
 #: head (idle 258 mm; stepping aside for the pass, 26.7 mm).
 STANCE_WINDOW = True
+#: A step aside stays aside between two contacts when no frame between them is far from
+#: the obstacles (farther than IDLE_DISTANCE): there is no far frame to leave alone, and
+#: stepping back and out again adds two fades (seed 11's spinning kick with a sphere
+#: sweeping past its right hand stepped 37.5 cm aside and back three times in 2.4 s, all
+#: of it near the sphere: mean acceleration 1.28x).
+WINDOW_NEAR_GAPS = True
+#: Before the guard, every joint's change of local transform is low-passed over
+#: ``SETTLE_SAMPLES`` samples (solve/depop.py settle), within the limits once more
+#: (``SETTLE_LIMIT``) and with the planted ankles put back by the leg IK (_settled); kept
+#: where it clears as much. The iterations and the leg IK leave a sample-to-sample jitter
+#: in the change that adds to the mean acceleration and sets off the guard's pops (seed
+#: 14's three-sphere CMU walk at 120 fps: a mean acceleration of 1.26x, 1.20x once
+#: low-passed). Low-passed within the loop instead (the next iteration pushing the
+#: low-passed pose), five cases more met every bound of the stress run and five fewer.
+SETTLE = True
+SETTLE_LIMIT = True
 #: The last stage scales broken joints and pops back toward the source (solve/guard.py).
 GUARD = True
 #: Where the guard moved feet off their plants, the leg IK once more, guarded in turn.
@@ -799,11 +822,13 @@ def _moves(centers, radii, reach) -> bool:
 
 
 def _window_profile(contact, secs, amount, speed, accel, fracs=None,
-                    shortest=K.DETOUR_MIN_S):
+                    shortest=K.DETOUR_MIN_S, near=None):
     """``(F,)`` weights in [0, 1]: 1 on the contact frames and between contacts closer
     than two ramps, faded in before and out after over the ramp that carries ``amount``
     (m) at the performer's pace (:func:`usdlattice.solve.timing.ramp_seconds`, at least
-    ``DETOUR_MIN_S``, at most ``RAMP_MAX_S``)."""
+    ``DETOUR_MIN_S``, at most ``RAMP_MAX_S``). ``near``, ``(F,) bool``: the frames the
+    body is near the obstacles (within ``IDLE_DISTANCE``); with ``WINDOW_NEAR_GAPS``, a
+    gap between contacts whose every frame is near stays stepped aside too."""
     w = np.asarray(contact, bool).astype(float)
     runs = frame_runs(contact)
     T = fade_seconds(float(amount), speed, accel, shortest, fracs=fracs)
@@ -811,9 +836,11 @@ def _window_profile(contact, secs, amount, speed, accel, fracs=None,
         for edge, step in ((r[0], -1), (r[-1], 1)):
             fr, b = _ramp(secs, edge, step, T)
             w[fr] = np.maximum(w[fr], b)
-    # a gap shorter than two ramps stays stepped aside
+    # a gap shorter than two ramps stays stepped aside, and (WINDOW_NEAR_GAPS) one with no
+    # frame far from the obstacles
     for r0, r1 in zip(runs[:-1], runs[1:]):
-        if secs[r1[0]] - secs[r0[-1]] < 2 * T:
+        if secs[r1[0]] - secs[r0[-1]] < 2 * T or (
+                WINDOW_NEAR_GAPS and near is not None and np.all(near[r0[-1]:r1[0] + 1])):
             w[r0[-1]:r1[0] + 1] = 1.0
     return w
 
@@ -1066,7 +1093,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     if stance == "window":
         aside = float(np.linalg.norm(window_shift))
         prof = _window_profile(contact_w, secs, aside, v_max, a_max, fracs=pace,
-                               shortest=pace_min_s)
+                               shortest=pace_min_s, near=gap < K.IDLE_DISTANCE * scale)
         follow = prof[:, None] * window_shift
         # the step's course within the clip: aside already at its start, or still at its end
         when = {(False, False): "while the moving obstacles pass, and back",
@@ -1091,7 +1118,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         follow, _ = trunk_detour(P, motion.parents, in_body, up, centers, radii, rj, mg, secs,
                                  scale, v_max, a_max,
                                  brisk=detour == "brisk" or (brisk_fades and detour == "apply"),
-                                 brisker=brisker)
+                                 brisker=brisker, near=gap < K.IDLE_DISTANCE * scale)
         if detour == "brisk":
             detour = "apply"    # from here on a detour like any other
         detour_info = {"eligible": bool(np.any(follow)),
@@ -1124,6 +1151,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     push_cap = float(radii.max()) + rmax + mg if radii.size else rmax + mg
     # workers fork here, each with a copy of the windows (see usdlattice.methods.workers)
     last_ik = None
+    spin = None         # the plants' turn with a turned detour (set by the leg IK stage)
     turn_mv = None      # what the detour's turn moves the ankles by (CARRY_EXCESS)
     pool = WindowPool(windows, settings.jobs)
     best = None     # (deficit, iteration, world, Q, last_ik, held, held_hips) (KEEP_BEST)
@@ -1337,6 +1365,25 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             # blended in and out over as long as what the low-pass moved them needs
             world = _replant(world, motion, chains, last_ik, secs, v_max, a_max, spin, pace)
         cur = world[:, :, 3, :3]
+        tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
+    if SETTLE and iterations:
+        t0 = time.perf_counter()
+        settled = _settled(world, motion, limits, chains, plants, spin, secs)
+        # kept where it clears as much (low-passed, a push that just cleared can fall
+        # short again: the shared spinning kick's, by 2.6 cm) and does not turn a walk
+        # round (seed 21's CMU walk with a sweep at its hand from its first frame, every
+        # bound met low-passed, its pelvis going backwards: heading 175 degrees off)
+        pen0, pen1 = penetration(world, cur), penetration(settled, settled[:, :, 3, :3])
+
+        def turned(W_):
+            a, _ = heading_change(P, W_[:, :, 3, :3], motion.parents, in_body, up, secs,
+                                  scale)
+            return 0.0 if a is None else a
+        if (pen1.max() if pen1.size else 0.0) <= \
+                (pen0.max() if pen0.size else 0.0) + K.LOCK_PEN_SLACK * scale and \
+                not turned(settled) > max(turned(world), K.HEADING_ROUND_DEG):
+            world = settled
+            cur = world[:, :, 3, :3]
         tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0
     held_by = None
     if GUARD and iterations:
@@ -1695,6 +1742,70 @@ def _replant(world, motion, chains, last_ik, secs, speed, accel, spin=None, frac
             carry[fr, c] = b[:, None] * err[edge]
     return foot_ik(world, motion.world, motion.parents, chains, full.astype(float), offs,
                    carry=carry, turn=beta2, spin=spin)
+
+
+def _settled(world, motion, limits, chains, plants, spin, secs):
+    """``world`` low-passed (:func:`usdlattice.solve.depop.settle`), within the limits once
+    more where it moved (``SETTLE_LIMIT``), its planted ankles back where they were
+    (:func:`_keep_ankles`); a frame ``world`` left as the source had it stays so."""
+    settled = settle(motion.world, world, motion.parents, motion.skel_world)
+    if LIMITS and SETTLE_LIMIT:
+        # the low-pass blends rotations each within the limits into ones that need not
+        # be: the limits once more, where the pose moved (as after the pops' low-pass)
+        settled = _limit(limits, settled, np.any(settled != motion.world, axis=(2, 3)), secs)
+    if chains:
+        # the hips' and the legs' changes, each low-passed, need not keep a planted foot
+        # where the leg IK held it under moved hips: the planted ankles go back where they
+        # were, by the leg IK, blended out over the low-pass's reach
+        settled = _keep_ankles(settled, world, motion, chains, plants, spin)
+    # a frame the result left as it was (SETTLE_EPS) stays so, bit for bit
+    same = np.abs(world - motion.world).max(axis=(1, 2, 3)) <= K.SETTLE_EPS
+    settled[same] = world[same]
+    return settled
+
+
+def _keep_ankles(world, before, motion, chains, plants, spin=None):
+    """``world`` with each planted ankle back where ``before`` had it, by the leg IK
+    (:func:`usdlattice.solve.ik.foot_ik`): fully on the planted frames, blended out by a
+    smoothstep over the ``SETTLE_SAMPLES`` low-pass's reach (3 sigma) on either side.
+
+    Parameters
+    ----------
+    world, before : (F,J,4,4) float
+        The low-passed result and the result before it.
+    motion : Motion
+    chains : list of (hip, knee, ankle)
+    plants : (F,C) bool
+    spin : (F,C,3,3) float, optional
+        The plants' turn with a turned detour (:func:`usdlattice.solve.ik.foot_ik`).
+
+    Returns
+    -------
+    (F,J,4,4) float
+    """
+    F, C = plants.shape
+    r = max(int(3 * K.SETTLE_SAMPLES + 0.5), 1)
+    beta = np.zeros((F, C))
+    offs = np.zeros((F, C, 3))
+    P0 = motion.world[:, :, 3, :3]
+    for c, (_, _, a) in enumerate(chains):
+        d = before[:, a, 3, :3] - P0[:, a]
+        drift = np.any(world[:, a, 3, :3] != before[:, a, 3, :3], axis=-1)
+        for run in frame_runs(plants[:, c] & drift):
+            beta[run, c] = 1.0
+            offs[run, c] = d[run]
+            for edge, step in ((run[0], -1), (run[-1], 1)):
+                for i in range(1, r + 1):
+                    f = edge + step * i
+                    if not 0 <= f < F:
+                        break
+                    bf = float(_smoothstep(1.0 - i / (r + 1)))
+                    if bf > beta[f, c]:
+                        beta[f, c] = bf
+                        offs[f, c] = d[f]
+    if not beta.any():
+        return world
+    return foot_ik(world, motion.world, motion.parents, chains, beta, offs, spin=spin)
 
 
 def _lock_plants(world, motion, chains, plants, plant, secs, speed, accel, bound,

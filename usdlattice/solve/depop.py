@@ -11,6 +11,9 @@ over the frames around it (the detour starts earlier and ends later, as a perfor
 would); frames farther than the widest window's reach from every pop keep their offsets
 exactly.
 
+:func:`settle` low-passes the whole change, every frame and joint, over a sample or so:
+the jitter the iterations and the leg IK leave from one sample to the next.
+
 NumPy only; row-vector world matrices (F,J,4,4).
 """
 from __future__ import annotations
@@ -112,4 +115,36 @@ def smooth_pops(W_src: np.ndarray, W: np.ndarray, secs: np.ndarray, parents: np.
     return out, int(touched.sum())
 
 
-__all__ = ["smooth_pops", "around"]
+def settle(W_src: np.ndarray, W: np.ndarray, parents: np.ndarray, skel_world: np.ndarray,
+           samples: float = K.SETTLE_SAMPLES) -> np.ndarray:
+    """``W`` with every joint's change of local transform from ``W_src`` low-passed in time
+    (a Gaussian of ``samples`` samples, truncated at 3 sigma, the ends held): the change
+    loses its sample-to-sample jitter, and a joint the result left unchanged at a frame
+    stays unchanged there, bit for bit.
+
+    Parameters
+    ----------
+    W_src, W : (F,J,4,4) float
+        Source and result world matrices (row-vector); ``W`` keeps ``W_src``'s local
+        scales.
+    parents : (J,) int
+    skel_world : (F,4,4) float
+    samples : float
+        The Gaussian's sigma, in samples (0: ``W`` itself).
+
+    Returns
+    -------
+    (F,J,4,4) float
+    """
+    if samples <= 0 or W.shape[0] < 3 or np.array_equal(W, W_src):
+        return W
+    rot, trans = local_offsets(W_src, W, parents, skel_world)
+    # a frame and joint the result left as it was (to far below any float's precision:
+    # SETTLE_EPS) keeps it, bit for bit
+    moved = (np.abs(rot).max(axis=-1) > K.SETTLE_EPS) | (np.abs(trans).max(axis=-1) > K.SETTLE_EPS)
+    moved = moved[..., None]
+    return apply_offsets(W_src, np.where(moved, _gauss(rot, samples), 0.0),
+                         np.where(moved, _gauss(trans, samples), 0.0), parents, skel_world)
+
+
+__all__ = ["smooth_pops", "around", "settle"]

@@ -47,6 +47,10 @@ DETOUR_ONE_SIDE = True
 #: ``DETOUR_MIN_FRAC`` of it: a plant the fade crosses has that much less to take up (a
 #: 10 cm sidestep round a knee had faded over half a second, moving far frames).
 DETOUR_MIN_SCALES = True
+#: Between two contacts on one side, the path stays aside where no frame between them is
+#: far from the obstacles (``near``): there is no far frame to leave alone, and coming
+#: back and going out again adds two fades.
+DETOUR_NEAR_GAPS = True
 
 
 def hips_joint(parents: np.ndarray, in_body: np.ndarray) -> int:
@@ -124,7 +128,7 @@ def heading(P, hips, up, secs, half_s: float = K.DETOUR_HEADING_S) -> np.ndarray
 
 
 def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, scale,
-                 speed, accel, brisk=False, brisker=False):
+                 speed, accel, brisk=False, brisker=False, near=None):
     """Sideways shift of the whole body, per frame, that takes the upper body (the
     pelvis and all above it) clear of the obstacles that meet the trunk of a travelling
     character, and with ``LEG_DETOUR`` the legs too, clear of those that meet the trunk
@@ -156,6 +160,10 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
         ``BRISK_ACCEL_FRAC`` of ``speed`` and ``accel``, at least ``BRISK_DETOUR_MIN_S``
         (the detour starts later and ends sooner, moving fewer far frames);
         ``brisker`` with it: the acceleration's share ``BRISKER_ACCEL_FRAC``.
+    near : (F,) bool, optional
+        The frames the body is near the obstacles (within ``IDLE_DISTANCE``): with
+        ``DETOUR_NEAR_GAPS``, between two contacts on one side whose every frame between
+        is near, the path stays aside.
 
     Returns
     -------
@@ -261,8 +269,16 @@ def trunk_detour(P, parents, in_body, up, centers, radii, reach, margin, secs, s
             better = w > amount
             amount[better] = w[better]
             signed[better] = sg[f]
-        x = amount * signed
         nz = np.flatnonzero(need > 0)
+        if DETOUR_NEAR_GAPS and near is not None:
+            # a dip between two needs on one side, every frame of it near: stays aside
+            for e, b in zip(nz[:-1], nz[1:]):
+                if b > e + 1 and sg[e] == sg[b] and np.all(near[e:b + 1]):
+                    lo = min(amount[e], amount[b])
+                    dip = amount[e + 1:b] < lo
+                    amount[e + 1:b][dip] = lo
+                    signed[e + 1:b][dip] = sg[e]
+        x = amount * signed
         for e, b in zip(nz[:-1], nz[1:]):
             if sg[e] == sg[b] or np.any(amount[e:b + 1] == 0.0):
                 continue    # one side, or the fades part before the other side's begins
