@@ -477,9 +477,8 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     is shown with each contact passed on its own side (DETOUR_ONE_SIDE off), and with
     BIG_SLIDE_FAULTS off (its 3.9 cm slide, over three times the bound, counting twice
     would keep that detour out on its faults alone)."""
-    from usdlattice.methods import default as _D
-    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default as D
+    monkeypatch.setattr(D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.solve import path
 
     case = ("motions/bandai_walk.usda", "bandai_walk_hand_r@65_d7_sweep")
@@ -533,9 +532,8 @@ def test_a_standing_kick_steps_aside_while_a_sphere_sweeps_past_and_back(tmp_pat
     the whole clip, the stance stood 25.8 cm aside on every frame (idle 258 mm) for a
     sphere that passes in a moment. The stance now steps aside only while it passes, and
     back (``STANCE_WINDOW``): idle 26.7 mm, every other bound met, the sphere cleared."""
-    from usdlattice.methods import default as _D
-    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default as D
+    monkeypatch.setattr(D, "SETTLE", False)   # shown on the run before the low-pass
 
     case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_head@118_d9_sweep")
     sk, row = _case(tmp_path, *case, seed=7)
@@ -581,9 +579,8 @@ def test_a_small_sidestep_fades_over_a_shorter_time(tmp_path, monkeypatch):
     in proportion to the shift (``path.DETOUR_MIN_SCALES``), the case meets every bound.
     (Shown on the gentle detour: the brisk one, ``BRISK_DETOUR``, tried where the gentle
     one misses a bound, fades faster still and meets it with the rule off too.)"""
-    from usdlattice.methods import default as _D
-    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default as D
+    monkeypatch.setattr(D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.solve import path
 
     monkeypatch.setattr(D, "BRISK_DETOUR", False)
@@ -738,9 +735,8 @@ def test_the_low_pass_of_pops_leaves_no_joint_out_of_range(tmp_path, monkeypatch
     blended the upper arm's rotations, each within the limits, into one 12.4 degrees out
     of the clip's range of motion (+30). The limits once more after it (DEPOP_LIMIT)
     keep it within 1 degree, and every bound is still met."""
-    from usdlattice.methods import default as _D
-    monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
     from usdlattice.methods import default as D
+    monkeypatch.setattr(D, "SETTLE", False)   # shown on the run before the low-pass
 
     name = "bandai_punch_left_elbow@197_d5_sweep"
     (tmp_path / "on").mkdir()

@@ -732,7 +732,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # does not win on its other faults (seed 7's Bandai walk with a sphere
             # sweeping after it: 28.3 cm left and a 3.9 cm slide, against 14.7 cm)
             return alt
-        if kw.get("target_cap") and _turns_round(motion, alt, best, scale):
+        if kw.get("target_cap") and _turns_round(motion, alt.world, best.world, _body(alt),
+                                                   scale):
             # a capped run can clear by shoving the pelvis round (seed 21's CMU walk with
             # a sphere sweeping at its hand: every bound met, its heading turned by 174
             # degrees): not kept
@@ -790,19 +791,19 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     return best
 
 
-def _turns_round(motion: Motion, alt: Deformation, best: Deformation, scale: float) -> bool:
-    """Whether ``alt`` turns a travelling character's heading off the source's by more
-    than ``HEADING_ROUND_DEG``, and farther than ``best`` does
-    (:func:`usdlattice.solve.path.heading_change`)."""
+def _turns_round(motion: Motion, W_alt: np.ndarray, W_best: np.ndarray, body: np.ndarray,
+                 scale: float) -> bool:
+    """Whether the result ``W_alt`` (F,J,4,4) turns a travelling character's heading off
+    the source's by more than ``HEADING_ROUND_DEG``, and farther than ``W_best`` does
+    (:func:`usdlattice.solve.path.heading_change`, on the ``body`` joints)."""
     P = motion.positions
     secs = motion.times / float(motion.tcps)
 
-    def turn(res):
-        a, _ = heading_change(P, res.world[:, :, 3, :3], motion.parents, _body(res),
-                              motion.up, secs, scale)
+    def turn(W):
+        a, _ = heading_change(P, W[:, :, 3, :3], motion.parents, body, motion.up, secs, scale)
         return 0.0 if a is None else a
-    a = turn(alt)
-    return a > K.HEADING_ROUND_DEG and a > turn(best)
+    a = turn(W_alt)
+    return a > K.HEADING_ROUND_DEG and a > turn(W_best)
 
 
 def _aside(kw) -> bool:
@@ -1374,14 +1375,9 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         # round (seed 21's CMU walk with a sweep at its hand from its first frame, every
         # bound met low-passed, its pelvis going backwards: heading 175 degrees off)
         pen0, pen1 = penetration(world, cur), penetration(settled, settled[:, :, 3, :3])
-
-        def turned(W_):
-            a, _ = heading_change(P, W_[:, :, 3, :3], motion.parents, in_body, up, secs,
-                                  scale)
-            return 0.0 if a is None else a
         if (pen1.max() if pen1.size else 0.0) <= \
                 (pen0.max() if pen0.size else 0.0) + K.LOCK_PEN_SLACK * scale and \
-                not turned(settled) > max(turned(world), K.HEADING_ROUND_DEG):
+                not _turns_round(motion, settled, world, in_body, scale):
             world = settled
             cur = world[:, :, 3, :3]
         tm["depop"] = tm.get("depop", 0.0) + time.perf_counter() - t0

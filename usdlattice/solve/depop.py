@@ -141,8 +141,8 @@ def settle(W_src: np.ndarray, W: np.ndarray, parents: np.ndarray, skel_world: np
     rot, trans = local_offsets(W_src, W, parents, skel_world)
     # a frame and joint the result left as it was (to far below any float's precision:
     # SETTLE_EPS) keeps it, bit for bit
-    moved = (np.abs(rot).max(axis=-1) > K.SETTLE_EPS) | (np.abs(trans).max(axis=-1) > K.SETTLE_EPS)
-    moved = moved[..., None]
+    moved = ((np.abs(rot).max(axis=-1) > K.SETTLE_EPS) |
+             (np.abs(trans).max(axis=-1) > K.SETTLE_EPS))[..., None]
     return apply_offsets(W_src, np.where(moved, _gauss(rot, samples), 0.0),
                          np.where(moved, _gauss(trans, samples), 0.0), parents, skel_world)
 
