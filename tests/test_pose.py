@@ -263,6 +263,55 @@ def test_hip_hold_leaves_a_reachable_pose_alone():
     assert not hip_hold(W, W_src, [(0, 1, 2)], np.ones((11, 1)), up=1, slack=0.02).any()
 
 
+def test_hip_hold_lets_the_hips_down_before_holding_them_back():
+    """A hip carried 0.3 m sideways over a foot planted 0.95 m below it (legs 0.5 + 0.5
+    m): out of reach at its height, it is held back in the ground plane. With ``drop``
+    (4 % of the 1 m leg) it first comes down, the knee bending: where 4 cm lower reaches
+    the plant it only comes down, elsewhere 4 cm down and held back for the rest, less
+    far than without; never deeper than the allowance. Without ``drop`` the hips keep
+    their height (the test above)."""
+    from usdlattice.solve.ik import hip_hold
+
+    F = 11
+    shift = np.zeros((F, 3))
+    shift[:, 2] = np.linspace(0.0, 0.4, F)
+    W_src, W = _leg_moving_hip(F, shift)
+    beta = np.ones((F, 1))
+    flat = hip_hold(W, W_src, [(0, 1, 2)], beta, up=1, slack=0.02)
+    low = hip_hold(W, W_src, [(0, 1, 2)], beta, up=1, slack=0.02, drop=0.04)
+    ext = np.linalg.norm(W_src[:, 0, 3, :3] - W_src[:, 2, 3, :3], axis=1)
+    reach = np.maximum(np.minimum(ext + 0.02, 0.995), ext)
+    dist = np.linalg.norm(W[:, 0, 3, :3] + low - W_src[:, 2, 3, :3], axis=1)
+    assert np.all(dist <= reach + 1e-6)                   # every frame reaches its plant
+    assert np.all(low[:, 1] >= -0.04 - 1e-12)             # no deeper than the allowance
+    held = np.abs(flat[:, 2]) > 1e-9
+    assert held.sum() >= 4
+    assert np.all(low[held, 1] < 0.0)                      # it came down where held
+    # held back in the ground plane by less (none at all where coming down reached)
+    assert np.all(np.abs(low[held, 2]) < np.abs(flat[held, 2]))
+    assert np.abs(low[:, 2]).max() < np.abs(flat[:, 2]).max() - 0.02
+    only_down = held & (np.abs(low[:, 2]) < 1e-12)
+    assert only_down.any() and np.all(low[only_down, 1] > -0.04)
+    assert not low[~held].any()                           # reachable frames untouched
+
+
+def test_a_plant_stays_where_the_hip_let_down_reaches_it():
+    """The hip 0.3 m aside of its plant (the _leg pose): at its height the plant moves
+    toward it; where the hip may come down 4 % of the leg, less far, and by no more than
+    the hip lacks at that lower height."""
+    from usdlattice.solve.ik import plant_offsets
+
+    W_src, W = _leg(sideways=0.3)
+    plants = np.ones((11, 1), bool)
+    push = np.zeros((11, 3, 3))
+    flat = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, up=1)[0, 0]
+    low = plant_offsets(W, W_src, push, [(0, 1, 2)], plants, up=1, drop=0.04)[0, 0]
+    assert flat[2] > 0.05 and 0.0 <= low[2] < flat[2] - 0.02
+    reach = np.maximum(np.linalg.norm(W_src[:, 0, 3, :3], axis=1), 0.995)
+    H = W[:, 0, 3, :3] - [0.0, 0.04, 0.0]
+    assert np.all(np.linalg.norm(H - low, axis=1) <= reach + 1e-6)
+
+
 def test_a_plant_under_a_fading_detour_starts_from_its_mean_push():
     """A detour fading in over a plant: the hip moves 0 -> 0.2 m sideways while the foot is
     down, and the push at the ankle with it. From its largest push the plant goes to

@@ -906,3 +906,26 @@ def test_a_capped_run_that_turns_the_walk_round_is_not_kept(tmp_path, monkeypatc
     sk_off, off = _off(tmp_path, case, 21)
     assert sk_off["edits"]["kept"].endswith("_capped"), sk_off["edits"]
     assert off["heading_deg"] > 90.0, off
+
+
+def test_a_standing_character_lets_its_hips_down_rather_than_move_its_plant(tmp_path,
+                                                                             monkeypatch):
+    """``stress.py --seed 7``: a sphere sweeping past the left-handed punch's hips. The
+    right foot is down for the whole clip; pushed aside, the hips left its reach, so its
+    one plant moved 7.1 cm as a whole and every far frame with it (idle 9.7 mm, the one
+    bound missed). The last try lets the held hips down to reach it, the knees bending
+    (``HOLD_DROP``): the plant stays where the source put it, no plant-move note, every
+    bound met, the hips within their 10 cm, every joint within the range of motion (the
+    hip was 5.8 degrees beyond it). With the try off, the idle bound is missed again."""
+    from usdlattice.methods import default as D
+
+    case = ("motions/bandai_punch_left.usda", "bandai_punch_left_hips@159_d12_sweep")
+    sk, row = _case(tmp_path, *case, seed=7)
+    _meets_every_bound(row)
+    assert sk["edits"]["kept"].endswith("_hips_let_down"), sk["edits"]
+    assert row["rom_deg"] <= 1.0, row
+    assert not [n for n in sk["notes"] if "Foot_R plant" in n], sk["notes"]
+    monkeypatch.setattr(D, "HOLD_DROP", False)
+    sk0, off = _off(tmp_path, case, seed=7)
+    assert off["idle_mm"] > 5.0 and off["idle_mm"] > 5 * row["idle_mm"], (off, row)
+    assert any("Foot_R plant" in n and "moves by" in n for n in sk0["notes"]), sk0["notes"]

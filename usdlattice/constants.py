@@ -73,6 +73,9 @@ LEG_RESERVE = 0.005
 #: How much farther than the source a planted leg may be stretched at the same frame,
 #: as a fraction of its length, before the hips are held back (ik.hip_hold).
 HIP_SLACK = 0.02
+#: How far the default method's last try lets the held hips down to reach a planted foot
+#: (the knees bend), as a fraction of the leg's length (methods/default.py HOLD_DROP).
+HOLD_DROP_FRAC = 0.04
 #: Distance (m, scaled) from the hips beyond which the body takes none of their hold;
 #: nearer joints take a share falling linearly to it.
 HOLD_REACH = 0.6

@@ -79,7 +79,9 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
     mean push rather than their largest (``MEAN_PLANTS``), then with every fade brisk
     (``BRISK_FADES``); last, where a detour applies, the best detour with its fades
     brisker still (``BRISKER``), and the best run with its lattice targets capped
-    (``TARGET_CAP``).
+    (``TARGET_CAP``), then with its hips let down to reach the planted feet, the knees
+    bending, before a plant moves (``HOLD_DROP``; on a detour or a dodge with every fade
+    brisk too).
     Penetration left at the trunk of a travelling character counts twice
     (``TRUNK_PEN_FAULTS``).
 
@@ -180,6 +182,15 @@ WARM_ITERATIONS = 2
 #: iteration). Kept by the faults rule, unless it turns the heading round
 #: (``HEADING_ROUND_DEG``, _turns_round).
 TARGET_CAP = 1.5
+#: Last of all, where a fault remains: the best run once more with the hips held (the
+#: hold on) and let down to reach a planted foot, the knees bending, by up to
+#: ``constants.HOLD_DROP_FRAC`` of the leg's length before a plant moves or the hips are
+#: held back in the ground plane (solve/ik.py plant_offsets and hip_hold ``drop``). A
+#: standing character's plant lasts the whole clip: moved as a whole to stay in reach of
+#: hips pushed aside, it moves every far frame (seed 7's left-handed punch with a sphere
+#: sweeping past its hips: its right foot's one plant moved 7.1 cm, idle 9.7 mm; the hips
+#: let down, idle 0.45 mm).
+HOLD_DROP = True
 #: Residual corrections go to vertices that already carry targets when they can.
 REUSE = True
 #: Over-relaxation of the residual corrections (iterations after the first).
@@ -605,7 +616,10 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     is not a detour) with its fades adding up to ``BRISKER_ACCEL_FRAC`` of the performer's
     largest acceleration (``BRISKER``), then the best run with no lattice target beyond
     ``TARGET_CAP`` times its window's deepest source penetration, each kept likewise (the
-    capped run not where it turns the heading round: ``HEADING_ROUND_DEG``).
+    capped run not where it turns the heading round: ``HEADING_ROUND_DEG``), then the best
+    run with its hips held and let down to reach the planted feet, the knees bending,
+    before a plant moves (``HOLD_DROP``), and on a detour or a step aside that with every
+    fade brisk too, each kept likewise.
 
     Parameters
     ----------
@@ -675,7 +689,9 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     a bound, it with its plants from their mean push (``MEAN_PLANTS``), then with every
     fade brisk (``BRISK_FADES``); last, where a fault remains, the best detour with its
     fades brisker still where a detour applies (``BRISKER``), then the best run with its
-    lattice targets capped (``TARGET_CAP``; see :func:`deform_default`)."""
+    lattice targets capped (``TARGET_CAP``; see :func:`deform_default`), then the best
+    run with its hips let down to reach the plants (``HOLD_DROP``), and on a detour or a
+    step aside that too with every fade brisk."""
     tries = []
     if res.stance.get("eligible"):
         if STANCE_WINDOW and res.stance.get("moving"):
@@ -715,7 +731,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             ("_mean_plants" if kw.get("mean_plants") else "") + \
             ("_brisk_fades" if kw.get("brisk_fades") else "") + \
             ("_brisker" if kw.get("brisker") else "") + \
-            ("_capped" if kw.get("target_cap") else "")
+            ("_capped" if kw.get("target_cap") else "") + \
+            ("_hips_let_down" if kw.get("drop") else "")
         faults[name] = int(f[0])
         ref = best if held is None else held
         if "hold" in kw and _deepest(ref) <= K.GOOD_PENETRATION * scale < _deepest(alt):
@@ -739,7 +756,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # degrees): not kept
             return alt
         last = kw.get("mean_plants") or kw.get("brisk_fades") or kw.get("brisker") or \
-            kw.get("target_cap")
+            kw.get("target_cap") or kw.get("drop")
         if last and rat and best_r and rat[1] > max(best_r[1], 1.0):
             # the last tries (plants nearer the source, brisk and brisker fades, capped
             # targets) move fewer far frames: not at the cost of a foot sliding beyond its
@@ -784,6 +801,14 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         # last, where a fault remains: the best run with its lattice targets capped (the
         # iterations no longer wind up what the hips' hold or the guard take back)
         consider(dict(best_kw, target_cap=TARGET_CAP))
+    if HOLD_DROP and res.hold and best_f[0] > 0:
+        # last, where a fault remains: the best run with its hips held and let down to
+        # reach the plants (the knees bend) before a plant moves
+        consider(dict({k: v for k, v in best_kw.items() if k != "hold"}, drop=True))
+        if best_f[0] > 0 and _aside(best_kw) and not best_kw.get("brisk_fades"):
+            # and on a detour or a step aside, with every fade brisk too
+            consider(dict({k: v for k, v in best_kw.items() if k not in ("hold", "drop")},
+                          drop=True, brisk_fades=True))
     # the runs tried and not kept, and the faults measured (the kept run's own stages
     # overlap, so its wall time is taken out, not their sum)
     best.timings["tries"] = time.perf_counter() - t0 - best.run_s
@@ -926,7 +951,7 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
 
 def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, progress=None,
             stance=None, detour=None, hold=None, mean_plants=False,
-            brisk_fades=False, brisker=False, target_cap=0.0) -> Deformation:
+            brisk_fades=False, brisker=False, target_cap=0.0, drop=False) -> Deformation:
     """One run of the default method; ``stance``: ``None`` (as it stands), ``"check"`` (as
     it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
     :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one) or
@@ -943,7 +968,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     performer's pace, over at least ``BRISK_DETOUR_MIN_S`` for a detour or a dodge
     (``BRISK_FADES``); ``brisker``: a brisk detour's fades, and with ``brisk_fades``
     every fade, add up to ``BRISKER_ACCEL_FRAC`` of the performer's largest acceleration
-    instead (``BRISKER``). Parameters and result as
+    instead (``BRISKER``); ``drop``: the hips held may come down to reach the plants
+    (``HOLD_DROP``). Parameters and result as
     :func:`deform_default`'s; ``None`` when ``stance="search"`` or ``"window"`` finds no
     offset.
     """
@@ -1273,7 +1299,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                                          short, cap=push_cap,
                                          min_shift=K.PLANT_SHIFT_MIN * scale,
                                          minimax=PLANT_MINIMAX and detour == "apply",
-                                         mean=mean_plants and detour == "apply", **jump)
+                                         mean=mean_plants and detour == "apply",
+                                         drop=K.HOLD_DROP_FRAC if drop else 0.0, **jump)
 
                 push0, spin, sweep = Q - P, None, None
                 if turn is not None:    # each plant turns and moves with the path as a whole
@@ -1288,7 +1315,8 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                 if hold:
                     # hips carried out of their planted legs' reach come back (the body
                     # above them bends instead): refit once more, and the plants again
-                    dh = hip_hold(world, motion.world, chains, beta, up, offs)
+                    dh = hip_hold(world, motion.world, chains, beta, up, offs,
+                                  drop=K.HOLD_DROP_FRAC if drop else 0.0)
                     if np.abs(dh).max() > K.HOLD_MIN * scale:
                         dh = smooth_in_time(dh[:, None, :], secs)[:, 0, :]
                         nh = np.linalg.norm(dh, axis=-1)
@@ -1519,7 +1547,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                      f"{pen_after[f].max() * 100:.1f} cm of penetration is left where that "
                      f"held the body back (time {motion.times[f]:g})")
     if iterations:
-        note = _rom_note(limits, world, motion, chains, settings.rom_margin)
+        note = _rom_note(_rom_excess(limits, world, motion), motion, chains, settings.rom_margin)
         if note:
             notes.append(note)
     solves = []
@@ -1545,14 +1573,20 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                        run_s=time.perf_counter() - t_run)
 
 
-def _rom_note(limits, world, motion, chains, margin) -> str | None:
-    """The note of a result whose joints leave the clip's own range of motion widened by
-    ``margin`` (degrees; :meth:`usdlattice.solve.limits.Limits.rom_excess`) by more than
-    ``ROM_NOTE_DEG``: the joints (up to three, worst first), by how much, when, and what
-    holds them there; ``None`` within it."""
+def _rom_excess(limits, world, motion) -> np.ndarray:
+    """Each limited joint's excess over the clip's own widened range of motion, degrees,
+    ``(F,J)`` (:meth:`usdlattice.solve.limits.Limits.rom_excess`; 0 on other joints)."""
     _, R = local_rotations(world, motion.skel_world, motion.parents)
     ex = np.degrees(limits.rom_excess(matrix_to_quat(R)))
     ex[:, ~limits.limited] = 0.0
+    return ex
+
+
+def _rom_note(ex, motion, chains, margin) -> str | None:
+    """The note of a result whose joints leave the clip's own range of motion widened by
+    ``margin`` (degrees), ``ex`` (:func:`_rom_excess`), by more than ``ROM_NOTE_DEG``: the
+    joints (up to three, worst first), by how much, when, and what holds them there;
+    ``None`` within it."""
     worst = ex.max(axis=0) if ex.size else np.zeros(0)
     js = [int(j) for j in np.argsort(-worst, kind="stable") if worst[j] > K.ROM_NOTE_DEG][:3]
     if not js:

@@ -158,7 +158,7 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
                   shortfall: np.ndarray | None = None, cap: float | None = None,
                   min_shift: float = PLANT_SHIFT_MIN, secs: np.ndarray | None = None,
                   jump_speed: float | None = None, minimax: bool = False,
-                  mean: bool = False) -> np.ndarray:
+                  mean: bool = False, drop: float = 0.0) -> np.ndarray:
     """Where each foot plant goes: one horizontal offset per plant, never a slide.
 
     A planted foot is put back where the source planted it (:func:`foot_ik`),
@@ -214,6 +214,10 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
         plant the detour's fade crosses then goes where the hip is in the middle of it
         rather than at its end, and the swing into it, often far from the obstacles,
         carries less (``default.MEAN_PLANTS``).
+    drop : float, optional
+        How far the hips may drop to reach a plant, as a fraction of the leg's length
+        (:func:`hip_hold` with the same ``drop`` lowers them): a plant lengthens toward
+        its hip only where the hip, that much lower, still does not reach it.
 
     Returns
     -------
@@ -252,6 +256,8 @@ def plant_offsets(W: np.ndarray, W_src: np.ndarray, push: np.ndarray, chains,
             # height between them; the offset goes to the intersection of the discs
             # (the worst frame is satisfied, repeatedly: alternating projections)
             dz = H[:, up] - A_src[:, up]
+            if drop > 0:
+                dz = np.maximum(dz - drop * (l1 + l2), 0.0)
             r = np.sqrt(np.maximum(reach_all[run] ** 2 - dz ** 2, 0.0))
             c_h = H - A_src
             c_h[:, up] = 0.0
@@ -323,7 +329,7 @@ def nearest_planted(idx: np.ndarray, frames: np.ndarray) -> np.ndarray:
 
 def hip_hold(W: np.ndarray, W_src: np.ndarray, chains, beta: np.ndarray, up: int,
              offsets: np.ndarray | None = None, slack: float = HIP_SLACK,
-             rounds: int = 4) -> np.ndarray:
+             rounds: int = 4, drop: float = 0.0) -> np.ndarray:
     """How far the hips must move so that every planted leg reaches its plant.
 
     A planted foot slides where the deformation carries its hip farther from the plant
@@ -353,6 +359,10 @@ def hip_hold(W: np.ndarray, W_src: np.ndarray, chains, beta: np.ndarray, up: int
         leg's length.
     rounds : int
         Projections when both legs are planted.
+    drop : float, optional
+        How far the hips may drop (the knees bend), as a fraction of the leg's length,
+        before they move in the ground plane: a hip out of reach first comes down, by
+        at most that much over every leg, then moves toward the plant for what is left.
 
     Returns
     -------
@@ -377,10 +387,11 @@ def hip_hold(W: np.ndarray, W_src: np.ndarray, chains, beta: np.ndarray, up: int
         ext = np.linalg.norm(W_src[:, a, 3, :3] - W_src[:, h, 3, :3], axis=-1)
         reach = np.maximum(np.minimum(ext + slack * L, (1.0 - LEG_RESERVE) * L), ext)
         goal = W_src[:, a, 3, :3] if offsets is None else W_src[:, a, 3, :3] + offsets[:, c]
-        legs.append((b, W[:, h, 3, :3] - goal, reach))
+        legs.append((b, W[:, h, 3, :3] - goal, reach, drop * float(L.mean())))
+    dmax = max((lg[3] for lg in legs), default=0.0)
     for _ in range(max(int(rounds), 1)):
         worst = 0.0
-        for b, g0, reach in legs:
+        for b, g0, reach, _ in legs:
             g = g0 + delta
             d = np.linalg.norm(g, axis=-1)
             over = np.where(b > 0, d - reach, 0.0)
@@ -397,10 +408,30 @@ def hip_hold(W: np.ndarray, W_src: np.ndarray, chains, beta: np.ndarray, up: int
             rh = np.sqrt(np.maximum(reach[m] ** 2 - dz ** 2, 0.0))
             dh = np.linalg.norm(gh, axis=-1)
             fix = -(np.maximum(dh - rh, 0.0) / np.maximum(dh, 1e-12))[:, None] * gh
+            if dmax > 0:
+                # the hips come down first (the knees bend), by what is left of the
+                # allowance at this frame, then move toward the plant for the rest
+                left = np.maximum(dmax + delta[m, up], 0.0)
+                dz2 = np.sqrt(np.maximum(reach[m] ** 2 - dh ** 2, 0.0))
+                need = np.where(dh < reach[m], dz - dz2, np.inf)
+                out_h = (dh > rh) & (dz > 0)
+                low = out_h & (need <= left)
+                fix[low] = 0.0
+                fix[low, up] = -need[low]
+                rest = out_h & ~low
+                if np.any(rest):
+                    dl = np.minimum(left[rest], dz[rest])
+                    rh2 = np.sqrt(np.maximum(reach[m][rest] ** 2 - (dz[rest] - dl) ** 2, 0.0))
+                    fx = -(np.maximum(dh[rest] - rh2, 0.0) /
+                           np.maximum(dh[rest], 1e-12))[:, None] * gh[rest]
+                    fx[:, up] = -dl
+                    fix[rest] = fx
             high = np.abs(dz) > reach[m]
             if np.any(high):
                 fix[high] = -(over[m][high] / np.maximum(d[m][high], 1e-12))[:, None] * gm[high]
             delta[m] += b[m][:, None] * fix
+        if dmax > 0:    # over every leg and round, no deeper than the allowance
+            delta[:, up] = np.maximum(delta[:, up], -dmax)
         n = np.linalg.norm(delta, axis=-1)
         delta *= np.minimum(1.0, bound / np.maximum(n, 1e-12))[:, None]
         if worst < 1e-6:
