@@ -378,6 +378,7 @@ def hip_hold(W: np.ndarray, W_src: np.ndarray, chains, beta: np.ndarray, up: int
     if offsets is not None:
         bound = bound + np.linalg.norm(offsets, axis=-1).max(axis=1)
     legs = []
+    dmax = 0.0
     for c, (h, k, a) in enumerate(chains):
         b = beta[:, c]
         if not np.any(b > 0):
@@ -387,11 +388,11 @@ def hip_hold(W: np.ndarray, W_src: np.ndarray, chains, beta: np.ndarray, up: int
         ext = np.linalg.norm(W_src[:, a, 3, :3] - W_src[:, h, 3, :3], axis=-1)
         reach = np.maximum(np.minimum(ext + slack * L, (1.0 - LEG_RESERVE) * L), ext)
         goal = W_src[:, a, 3, :3] if offsets is None else W_src[:, a, 3, :3] + offsets[:, c]
-        legs.append((b, W[:, h, 3, :3] - goal, reach, drop * float(L.mean())))
-    dmax = max((lg[3] for lg in legs), default=0.0)
+        legs.append((b, W[:, h, 3, :3] - goal, reach))
+        dmax = max(dmax, drop * float(L.mean()))    # the allowance: the longest leg's
     for _ in range(max(int(rounds), 1)):
         worst = 0.0
-        for b, g0, reach, _ in legs:
+        for b, g0, reach in legs:
             g = g0 + delta
             d = np.linalg.norm(g, axis=-1)
             over = np.where(b > 0, d - reach, 0.0)
