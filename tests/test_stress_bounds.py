@@ -407,6 +407,7 @@ def test_a_foot_that_would_slide_takes_the_pose_back_instead(tmp_path, monkeypat
 
     monkeypatch.setattr(K, "STANCE_CONTACT_FRAC", 0.5)
     monkeypatch.setattr(D, "TARGET_CAP", 0.0)   # the deformation, not the capped last try
+    monkeypatch.setattr(D, "HOLD_DROP", False)  # nor the hips let down, the very last
     case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_elbow@131_d9_sweep")
     sk, row = _case(tmp_path, *case, seed=7)
     assert row["slip_cm"] <= 3.0, row["slip_cm"]
@@ -591,6 +592,7 @@ def test_a_small_sidestep_fades_over_a_shorter_time(tmp_path, monkeypatch):
     failed = _over(row, stress.BOUNDS)
     assert not failed, failed
     monkeypatch.setattr(path, "DETOUR_MIN_SCALES", False)
+    monkeypatch.setattr(D, "HOLD_DROP", False)       # the hips let down: within, 4.1 mm
     (tmp_path / "off").mkdir()
     _, off = _case(tmp_path / "off", *case, seed=7)
     assert off["idle_mm"] > 5.0 and off["idle_mm"] > row["idle_mm"] + 1.0, \
@@ -615,6 +617,7 @@ def test_a_big_slide_does_not_win_on_one_fault_fewer(tmp_path, monkeypatch):
     monkeypatch.setattr(D, "LOCK_PLANTS", False)     # which holds the freed run's (0.7 cm)
     monkeypatch.setattr(D, "BRISK_DETOUR", False)    # which steps around the slide
     monkeypatch.setattr(D, "BRISKER", False)
+    monkeypatch.setattr(D, "HOLD_DROP", False)       # the hips let down: 0.96 cm
     (tmp_path / "off").mkdir()
     _, off = _case(tmp_path / "off", *case, seed=7)
     assert off["slip_cm"] > 4.0, off["slip_cm"]
@@ -771,6 +774,7 @@ def test_a_brisk_detour_moves_fewer_far_frames(tmp_path, monkeypatch):
     monkeypatch.setattr(default, "MEAN_PLANTS", False)  # the gentle detour as it was
     monkeypatch.setattr(default, "BRISK_FADES", False)
     monkeypatch.setattr(default, "BRISKER", False)
+    monkeypatch.setattr(default, "HOLD_DROP", False)
     sk_off, off = _off(tmp_path, case, 3)
     assert sk_off["edits"]["kept"].startswith("path_detour"), sk_off["edits"]
     assert off["idle_mm"] > 5.0 and off["idle_mm"] > 3 * row["idle_mm"], (off, row)
@@ -820,6 +824,7 @@ def test_a_detour_with_every_fade_brisk_meets_every_bound(tmp_path, monkeypatch)
     _meets_every_bound(row)
     monkeypatch.setattr(default, "BRISK_FADES", False)
     monkeypatch.setattr(default, "BRISKER", False)
+    monkeypatch.setattr(default, "HOLD_DROP", False)
     sk_off, off = _off(tmp_path, case, 14)
     assert not sk_off["edits"]["kept"].endswith("_brisk_fades"), sk_off["edits"]
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
@@ -844,6 +849,7 @@ def test_a_long_swing_carries_its_plant_s_offset_back_at_once(tmp_path, monkeypa
     _meets_every_bound(row)
     monkeypatch.setattr(ik, "LONG_SWING_RAMPS", 0.0)
     monkeypatch.setattr(default, "BRISKER", False)
+    monkeypatch.setattr(default, "HOLD_DROP", False)
     sk_off, off = _off(tmp_path, case, 42)
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
 
@@ -865,6 +871,7 @@ def test_a_brisker_detour_meets_every_bound(tmp_path, monkeypatch):
     assert sk["edits"]["kept"].endswith("_brisker"), sk["edits"]
     _meets_every_bound(row)
     monkeypatch.setattr(default, "BRISKER", False)
+    monkeypatch.setattr(default, "HOLD_DROP", False)
     sk_off, off = _off(tmp_path, case, 42)
     assert off["idle_mm"] > 5.0 > row["idle_mm"], (off, row)
 
@@ -929,3 +936,24 @@ def test_a_standing_character_lets_its_hips_down_rather_than_move_its_plant(tmp_
     sk0, off = _off(tmp_path, case, seed=7)
     assert off["idle_mm"] > 5.0 and off["idle_mm"] > 5 * row["idle_mm"], (off, row)
     assert any("Foot_R plant" in n and "moves by" in n for n in sk0["notes"]), sk0["notes"]
+
+
+def test_a_hip_out_of_its_range_of_motion_lets_the_hips_down(tmp_path, monkeypatch):
+    """``stress.py --seed 3``: a still sphere at the Bandai walk's hand. The case meets every
+    bound, but under a body that moved the leg IK holds the planted feet with the hips
+    5.2 degrees beyond the clip's range of motion (+30 degrees). Where the joint farthest
+    out is a leg's hip, the let-down is tried with no bound missed too (``HOLD_DROP_ROM``):
+    kept, every bound met and every joint within 1 degree of the range, the hips within
+    their 10 cm; with it off, the hip is over 5 degrees out again."""
+    from usdlattice.methods import default as D
+
+    case = ("motions/bandai_walk.usda", "bandai_walk_hand@37_d9_still")
+    sk, row = _case(tmp_path, *case, seed=3)
+    _meets_every_bound(row)
+    assert sk["edits"]["kept"].endswith("_hips_let_down"), sk["edits"]
+    assert row["rom_deg"] <= 1.0, row
+    monkeypatch.setattr(D, "HOLD_DROP_ROM", False)
+    sk0, off = _off(tmp_path, case, seed=3)
+    assert off["rom_deg"] > 5.0, off
+    by = sk0["metrics"]["plausibility"]["rom_excess_deg"]["by_joint"]
+    assert max(by, key=by.get).startswith("UpperLeg"), by

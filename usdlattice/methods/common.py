@@ -93,6 +93,10 @@ class Deformation:
     #: each run's count of issue 14's bounds missed (``plausibility_faults``); empty
     #: where none was tried.
     edits: dict = field(default_factory=dict)
+    #: How far the result leaves the clip's own widened range of motion: ``deg``, the
+    #: largest excess of a limited joint (degrees), and ``hip``, whether that joint is a
+    #: leg's hip (the default method's measure; empty where it does not limit).
+    rom: dict = field(default_factory=dict)
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

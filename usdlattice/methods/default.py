@@ -81,7 +81,7 @@ What it changes relative to the paper's single pass (:func:`usdlattice.methods.p
     brisker still (``BRISKER``), and the best run with its lattice targets capped
     (``TARGET_CAP``), then with its hips let down to reach the planted feet, the knees
     bending, before a plant moves (``HOLD_DROP``; on a detour or a dodge with every fade
-    brisk too).
+    brisk too; also where only a hip is out of the range of motion, ``HOLD_DROP_ROM``).
     Penetration left at the trunk of a travelling character counts twice
     (``TRUNK_PEN_FAULTS``).
 
@@ -191,6 +191,10 @@ TARGET_CAP = 1.5
 #: sweeping past its hips: its right foot's one plant moved 7.1 cm, idle 9.7 mm; the hips
 #: let down, idle 0.45 mm).
 HOLD_DROP = True
+#: The let-down is also tried where no bound is missed but the joint farthest out of the
+#: range of motion is a leg's hip (a leg stretched under hips that moved), and kept where
+#: it leaves the range by ``ROM_NOTE_DEG`` less with no bound missed.
+HOLD_DROP_ROM = True
 #: Residual corrections go to vertices that already carry targets when they can.
 REUSE = True
 #: Over-relaxation of the residual corrections (iterations after the first).
@@ -619,7 +623,9 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     capped run not where it turns the heading round: ``HEADING_ROUND_DEG``), then the best
     run with its hips held and let down to reach the planted feet, the knees bending,
     before a plant moves (``HOLD_DROP``), and on a detour or a step aside that with every
-    fade brisk too, each kept likewise.
+    fade brisk too, each kept likewise; the first of those also where no bound is missed
+    but a leg's hip is the joint farthest out of the clip's range of motion, kept there
+    where it leaves the range by ``ROM_NOTE_DEG`` less (``HOLD_DROP_ROM``).
 
     Parameters
     ----------
@@ -690,8 +696,9 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     fade brisk (``BRISK_FADES``); last, where a fault remains, the best detour with its
     fades brisker still where a detour applies (``BRISKER``), then the best run with its
     lattice targets capped (``TARGET_CAP``; see :func:`deform_default`), then the best
-    run with its hips let down to reach the plants (``HOLD_DROP``), and on a detour or a
-    step aside that too with every fade brisk."""
+    run with its hips let down to reach the plants (``HOLD_DROP``; also where no bound is
+    missed but a hip is the joint farthest out of the range of motion, ``HOLD_DROP_ROM``),
+    and on a detour or a step aside that too with every fade brisk."""
     tries = []
     if res.stance.get("eligible"):
         if STANCE_WINDOW and res.stance.get("moving"):
@@ -699,7 +706,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         tries.append({"stance": "search"})
     if res.detour.get("eligible"):
         tries.append({"detour": "apply"})
-    if not (tries or res.hold.get("frames")):
+    if not (tries or res.hold.get("frames") or (HOLD_DROP_ROM and _hip_out(res))):
         return res
     best, best_kw, kept = res, {}, "as_it_stands"
     # an obstacle a detour applies to (at the trunk or in the legs' way of a travelling
@@ -715,9 +722,11 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     body = _body(res)
     scale = length_scale(P[:, body], motion.up, res.ground)
 
-    def consider(kw, held=None):
+    def consider(kw, held=None, rom=False):
         """Run the edit ``kw`` and keep it when it beats the best so far; ``held``: the
-        run whose hips were held, for a run with them free (default: the best so far)."""
+        run whose hips were held, for a run with them free (default: the best so far);
+        ``rom``: also when neither misses a bound and it leaves the clip's range of
+        motion by ``ROM_NOTE_DEG`` less."""
         nonlocal best, best_f, best_kw, kept, best_r
         alt = _deform(motion, obstacles, settings, anim_to_skel, progress, **kw)
         if alt is None:     # the stance found no offset
@@ -763,7 +772,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             # bound, or farther than it did (seed 14's Bandai walk with a sphere at its
             # knee: 17.3 mm of idle traded for a 2.2 cm slide)
             return alt
-        if f < best_f:
+        if f < best_f or (rom and f[0] == 0 == best_f[0] and alt.rom.get("deg", 0.0) <
+                           best.rom.get("deg", 0.0) - K.ROM_NOTE_DEG):
             best, best_f, best_kw, kept, best_r = alt, f, kw, name, rat
         return alt
 
@@ -801,10 +811,12 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         # last, where a fault remains: the best run with its lattice targets capped (the
         # iterations no longer wind up what the hips' hold or the guard take back)
         consider(dict(best_kw, target_cap=TARGET_CAP))
-    if HOLD_DROP and res.hold and best_f[0] > 0:
-        # last, where a fault remains: the best run with its hips held and let down to
-        # reach the plants (the knees bend) before a plant moves
-        consider(dict({k: v for k, v in best_kw.items() if k != "hold"}, drop=True))
+    if HOLD_DROP and res.hold and (best_f[0] > 0 or (HOLD_DROP_ROM and _hip_out(best))):
+        # last, where a fault remains or a leg's hip leaves the range of motion: the best
+        # run with its hips held and let down to reach the plants (the knees bend) before
+        # a plant moves or the legs stretch under them
+        consider(dict({k: v for k, v in best_kw.items() if k != "hold"}, drop=True),
+                 rom=HOLD_DROP_ROM)
         if best_f[0] > 0 and _aside(best_kw) and not best_kw.get("brisk_fades"):
             # and on a detour or a step aside, with every fade brisk too
             consider(dict({k: v for k, v in best_kw.items() if k not in ("hold", "drop")},
@@ -814,6 +826,12 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     best.timings["tries"] = time.perf_counter() - t0 - best.run_s
     best.edits = {"kept": kept, "faults": faults}
     return best
+
+
+def _hip_out(res: Deformation) -> bool:
+    """Whether the joint of ``res`` farthest out of the clip's range of motion is a leg's
+    hip, by over ``ROM_NOTE_DEG`` (``HOLD_DROP_ROM``)."""
+    return bool(res.rom.get("hip")) and res.rom.get("deg", 0.0) > K.ROM_NOTE_DEG
 
 
 def _turns_round(motion: Motion, W_alt: np.ndarray, W_best: np.ndarray, body: np.ndarray,
@@ -1546,8 +1564,13 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                      f"{held_hips.max() * 100:.1f} cm) so that no planted foot slides; "
                      f"{pen_after[f].max() * 100:.1f} cm of penetration is left where that "
                      f"held the body back (time {motion.times[f]:g})")
+    rom = {}
     if iterations:
-        note = _rom_note(_rom_excess(limits, world, motion), motion, chains, settings.rom_margin)
+        ex = _rom_excess(limits, world, motion)
+        if ex.size:
+            worst = int(np.argmax(ex.max(axis=0)))
+            rom = {"deg": float(ex.max()), "hip": worst in {h for h, _, _ in chains}}
+        note = _rom_note(ex, motion, chains, settings.rom_margin)
         if note:
             notes.append(note)
     solves = []
@@ -1570,7 +1593,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                        jobs=pool.jobs, body=skin, window_iterations=[int(w.iterations) for w in windows],
                        low_rank_updates=updates, guard=guard_rep, stance=stance_info,
                        detour=detour_info, hold=hold_rep if hold else {},
-                       run_s=time.perf_counter() - t_run)
+                       rom=rom, run_s=time.perf_counter() - t_run)
 
 
 def _rom_excess(limits, world, motion) -> np.ndarray:
