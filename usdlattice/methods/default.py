@@ -908,6 +908,14 @@ def _deepest(res: Deformation) -> float:
     return float(res.pen_after.max()) if res.pen_after.size else 0.0
 
 
+def _clears_as_much(pen_new: np.ndarray, pen_old: np.ndarray, scale: float) -> bool:
+    """Whether the penetration ``pen_new`` is no deeper at its deepest than ``pen_old``,
+    but for ``LOCK_PEN_SLACK`` (scaled): the test of a stage kept only where it clears as
+    much (the plant lock, the last low-pass)."""
+    return (pen_new.max() if pen_new.size else 0.0) <= \
+        (pen_old.max() if pen_old.size else 0.0) + K.LOCK_PEN_SLACK * scale
+
+
 def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, settings,
                         trunk: bool = False, ratios_out: list | None = None):
     """How far a result is from one a TD would keep: ``(faults, depth)``, the number of
@@ -1421,8 +1429,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
         # round (seed 21's CMU walk with a sweep at its hand from its first frame, every
         # bound met low-passed, its pelvis going backwards: heading 175 degrees off)
         pen0, pen1 = penetration(world, cur), penetration(settled, settled[:, :, 3, :3])
-        if (pen1.max() if pen1.size else 0.0) <= \
-                (pen0.max() if pen0.size else 0.0) + K.LOCK_PEN_SLACK * scale and \
+        if _clears_as_much(pen1, pen0, scale) and \
                 not _turns_round(motion, settled, world, in_body, scale):
             world = settled
             cur = world[:, :, 3, :3]
@@ -1488,9 +1495,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
             L = locked[:, :, 3, :3]
             before_s, after_s = plant_slide(cur - P, plant), plant_slide(L - P, plant)
             pen_after, pen1 = penetration(world, cur), penetration(locked, L)
-            if after_s.max() < before_s.max() and \
-                    (pen1.max() if pen1.size else 0.0) <= \
-                    (pen_after.max() if pen_after.size else 0.0) + K.LOCK_PEN_SLACK * scale \
+            if after_s.max() < before_s.max() and _clears_as_much(pen1, pen_after, scale) \
                     and not _paced_worse(P[:, in_body], cur[:, in_body], L[:, in_body], secs,
                                          K.ACCEL_FLOOR * scale):
                 world, cur, pen_after = locked, L, pen1
