@@ -439,3 +439,44 @@ def test_brisk_fades_are_shorter_and_within_their_own_shares():
     v, a = _added(d, brisk)
     assert v / speed <= fr[0] * 1.1 and a / accel <= fr[1] * 1.2
     assert a > _added(d, gentle)[1]
+
+
+def test_a_point_in_a_sweeping_sphere_is_pushed_across_its_motion_out_of_its_tube():
+    """A sphere (r 0.2 m) moving along +x at 1.5 m/s comes at a point 5 cm to its side, a
+    little ahead of its centre: pushed along the line from the centre (the still sphere's
+    way out), the point would go mostly ahead of the sphere, which keeps coming. The sweep
+    push (``SWEEP_PUSH``) goes across the motion (+z), by what puts the point on the
+    sphere's surface that way: farther than the radial depth; level with the centre, it is
+    the tube's radius less the point's distance from its axis, more still. A still sphere,
+    one the point moves with, and one coming straight at it keep the radial way out."""
+    from usdlattice.methods.default import _sweep_push
+
+    F, R = 3, 0.2
+    c = np.array([0.0, 1.0, 0.0])
+    x = np.array([0.12, 1.0, 0.05])          # ahead of the centre (+x) and 5 cm aside (+z)
+    w = x - c
+    nn = float(np.linalg.norm(w))
+    depth = R - nn
+    radial = w / nn
+    cvel = np.zeros((F, 1, 3))
+    cvel[:, 0, 0] = 1.5
+    jvel = np.zeros((F, 2, 3))
+    n, amount = _sweep_push(w, nn, depth, radial, (cvel, jvel), 1, 0, 0, 1, 0.5, 0.2)
+    assert abs(radial[0]) > 0.9                       # the radial way out is ahead
+    np.testing.assert_allclose(n, [0.0, 0.0, 1.0], atol=1e-12)
+    assert amount > depth                             # across the tube is farther ...
+    moved = w + amount * n
+    assert abs(np.hypot(moved[1], moved[2]) - np.sqrt(R * R - moved[0] ** 2)) < 1e-12
+    # level with the centre (along 0), it takes the point out of the sphere's tube
+    level = np.array([0.0, 0.0, 0.05])
+    n0, a0 = _sweep_push(level, 0.05, R - 0.05, level / 0.05, (cvel, jvel), 1, 0, 0, 1, 0.5, 0.2)
+    np.testing.assert_allclose(n0, [0.0, 0.0, 1.0], atol=1e-12)
+    assert a0 == pytest.approx(R - 0.05) and amount < a0
+    still = (np.zeros((F, 1, 3)), jvel)
+    assert _sweep_push(w, nn, depth, radial, still, 1, 0, 0, 1, 0.5, 0.2) == (radial, depth)
+    along = (cvel, np.broadcast_to(cvel[:, :1], (F, 2, 3)).copy())   # the point moves with it
+    assert _sweep_push(w, nn, depth, radial, along, 1, 0, 0, 1, 0.5, 0.2) == (radial, depth)
+    head_on = np.array([0.12, 0.0, 0.0])
+    r2 = head_on / 0.12
+    assert _sweep_push(head_on, 0.12, R - 0.12, r2, (cvel, jvel), 1, 0, 0, 1, 0.5, 0.2) == \
+        (r2, R - 0.12)

@@ -408,6 +408,7 @@ def test_a_foot_that_would_slide_takes_the_pose_back_instead(tmp_path, monkeypat
     monkeypatch.setattr(K, "STANCE_CONTACT_FRAC", 0.5)
     monkeypatch.setattr(D, "TARGET_CAP", 0.0)   # the deformation, not the capped last try
     monkeypatch.setattr(D, "HOLD_DROP", False)  # nor the hips let down, the very last
+    monkeypatch.setattr(D, "SWEEP_PUSH", False)  # nor the push across the sweep
     case = ("motions/bandai_kick_spin.usda", "bandai_kick_spin_elbow@131_d9_sweep")
     sk, row = _case(tmp_path, *case, seed=7)
     assert row["slip_cm"] <= 3.0, row["slip_cm"]
@@ -500,6 +501,7 @@ def test_a_detour_that_clears_less_is_not_kept(tmp_path, monkeypatch):
     monkeypatch.setattr(G, "ROM_GUARD", False)       # which takes back the hips it moves
     from usdlattice.solve import ik
     monkeypatch.setattr(ik, "LONG_SWING_RAMPS", 0.0)  # with which it slides 0.75 cm
+    monkeypatch.setattr(D, "SWEEP_PUSH", False)       # with which it slides 1.8 cm
     (tmp_path / "off").mkdir()
     sk, row = _case(tmp_path / "off", *case, seed=7)
     assert any(n.startswith("the path bends around") for n in sk["notes"])
@@ -568,6 +570,8 @@ def test_a_walk_between_two_sweeping_spheres_passes_both_on_one_side(tmp_path, m
     never = _over(row, stress.NEVER)
     assert not never, never
     monkeypatch.setattr(path, "DETOUR_ONE_SIDE", False)
+    from usdlattice.methods import default as D
+    monkeypatch.setattr(D, "SWEEP_PUSH", False)   # which takes it under 10 cm (9.6)
     (tmp_path / "off").mkdir()
     sk, off = _case(tmp_path / "off", *case)
     assert off["pen_after_cm"] > 10.0, off["pen_after_cm"]
@@ -720,6 +724,8 @@ def test_a_result_busier_than_its_performer_says_so(tmp_path, monkeypatch):
     default.TARGET_CAP, off here.)"""
     from usdlattice.methods import default as _D
     monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
+    monkeypatch.setattr(_D, "SKIN_CARRY", False)   # and before the fades carry the skin's depth
+    monkeypatch.setattr(_D, "SWEEP_PUSH", False)   # and the push across the sweep (both meet it)
     from usdlattice.methods import default
 
     monkeypatch.setattr(default, "TARGET_CAP", 0.0)
@@ -885,6 +891,8 @@ def test_a_run_with_its_lattice_targets_capped_meets_every_bound(tmp_path, monke
     acceleration is over 1.25x."""
     from usdlattice.methods import default as _D
     monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
+    monkeypatch.setattr(_D, "SKIN_CARRY", False)   # and before the fades carry the skin's depth
+    monkeypatch.setattr(_D, "SWEEP_PUSH", False)   # and the push across the sweep (both meet it)
     from usdlattice.methods import default
 
     case = ("usdskel/CesiumMan.usdz", "CesiumMan_knee_r@36_d5_sweep")
@@ -904,6 +912,7 @@ def test_a_capped_run_that_turns_the_walk_round_is_not_kept(tmp_path, monkeypatc
     run wins."""
     from usdlattice.methods import default as _D
     monkeypatch.setattr(_D, "SETTLE", False)   # shown on the run before the low-pass
+    monkeypatch.setattr(_D, "SWEEP_PUSH", False)   # which meets every bound another way
     case = ("motions/cmu_02_01_walk.usda", "cmu_02_01_walk_hand@66_d10_sweep")
     sk, row = _case(tmp_path, *case, seed=21)
     assert "as_it_stands_capped" in sk["edits"]["faults"], sk["edits"]
@@ -957,3 +966,24 @@ def test_a_hip_out_of_its_range_of_motion_lets_the_hips_down(tmp_path, monkeypat
     assert off["rom_deg"] > 5.0, off
     by = sk0["metrics"]["plausibility"]["rom_excess_deg"]["by_joint"]
     assert max(by, key=by.get).startswith("UpperLeg"), by
+
+
+def test_a_hand_is_pushed_out_across_a_sweeping_sphere(tmp_path, monkeypatch):
+    """``stress.py --seed 11``: a sphere sweeping at 1-2 m/s past the left-handed punch's
+    right hand. Pushed out along the line from the sphere's centre, the hand is shoved
+    ahead of a sphere that keeps coming: every try leaves frames far from the sphere moved
+    (idle 71.5 mm, the one bound missed). Pushed out across the sphere's motion
+    (``SWEEP_PUSH``, tried first where the run as it stands has a fault and an obstacle
+    moves), it meets every bound with no defect never allowed; with the try off, the idle
+    bound is missed by more than five times."""
+    from usdlattice.methods import default as D
+
+    case = ("motions/bandai_punch_left.usda", "bandai_punch_left_hand_r@186_d4_sweep")
+    sk, row = _case(tmp_path, *case, seed=11)
+    assert row["pen_before_cm"] > 1.0
+    _meets_every_bound(row)
+    assert sk["edits"]["kept"].endswith("_across_sweeps"), sk["edits"]
+    monkeypatch.setattr(D, "SWEEP_PUSH", False)
+    sk0, off = _off(tmp_path, case, seed=11)
+    assert "across" not in sk0["edits"]["kept"], sk0["edits"]
+    assert off["idle_mm"] > 5 * 5.0, off

@@ -279,3 +279,10 @@ GOOD_IDLE = 0.005
 COVER_CELL_FRAC = 0.1
 COVER_MAX_SPHERES = 125
 COVER_CAPSULE_STEP = 0.5
+
+#: A sphere moving faster than this (m/s, scaled) sweeps: a body point in it is pushed out
+#: across its motion relative to the point, not along the line from its centre
+#: (methods/default.py SWEEP_PUSH) ...
+SWEEP_SPEED = 0.2
+#: ... unless it comes at the point within this share of its radius of straight on.
+SWEEP_AXIS_FRAC = 0.05

@@ -97,6 +97,9 @@ class Deformation:
     #: largest excess of a limited joint (degrees), and ``hip``, whether that joint is a
     #: leg's hip (the default method's measure; empty where it does not limit).
     rom: dict = field(default_factory=dict)
+    #: Whether an obstacle moves faster than ``constants.SWEEP_SPEED`` (scaled): one the
+    #: default method may push the body out of across its motion (``SWEEP_PUSH``).
+    sweeps: bool = False
 
 
 def animated_mask(motion: Motion, anim_to_skel: np.ndarray | None) -> np.ndarray:

@@ -324,6 +324,20 @@ MEAN_PLANTS = True
 #: ``BRISK_ACCEL_FRAC``; the deformation's, the detour's or dodge's, the plants' blends,
 #: the guard's), kept by the faults rule unless a foot slides farther.
 BRISK_FADES = True
+#: Where an obstacle the body meets moves (a sphere sweeping past, faster than
+#: ``constants.SWEEP_SPEED``) and the run as it stands has a fault: it once more with the
+#: body pushed out of a moving sphere across the sphere's motion relative to the body
+#: point (_sweep_push), not along the line from its centre, which shoves a limb ahead of
+#: a sphere that keeps coming. Where that has fewer faults, every edit tried after it
+#: (stance, detour and the last tries) pushes so too. Pushing so in every run lost two
+#: cases of the stress run that met every bound (seed 14's and seed 3's three-sphere CMU
+#: walks: a mean acceleration of 1.31x, an idle displacement of 22.1 mm), so it is a try.
+SWEEP_PUSH = True
+#: Where the skin is the body, a fade's length carries the skin's own depth in the
+#: obstacles (plus the margin), not the overlap of the capsules that hold each bone's skin
+#: (a broad phase, wider than the skin): on CesiumMan with a sphere sweeping past its
+#: head, that overlap is 52 cm where the skin is 15.5 cm deep, and the fade lasted 1.5 s.
+SKIN_CARRY = True
 #: Where a detour applies and the best run still has a fault after every other try (a
 #: bound missed, or frames the guard took back), the best detour once more with its brisk
 #: fades adding up to BRISKER_ACCEL_FRAC of the performer's largest acceleration
@@ -657,6 +671,52 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     return res
 
 
+def _sweep_push(w, nn, depth, n, sweep, f, sph, a_j, b_j, par, slow):
+    """The way out of a moving sphere and how far (``SWEEP_PUSH``): across the sphere's
+    motion relative to the body point, by what puts the point on the sphere's surface that
+    way (``sqrt(R^2 - w_par^2) - |w_perp|``, ``R`` the gap's full radius: level with the
+    centre, out of the tube the sphere sweeps), rather than along the line from its centre,
+    which shoves the point ahead of a sphere that keeps coming. ``(n, depth)`` as given
+    where the sphere is slow against the point or comes straight at it.
+
+    Parameters
+    ----------
+    w : (3,) float
+        The point less the sphere's centre; ``nn`` its length.
+    depth : float
+        How deep the point is (the margin included).
+    n : (3,) float
+        The radial way out.
+    sweep : tuple
+        ``(cvel (F,S,3), jvel (F,J,3))``: the spheres' and the source joints' velocities.
+    f, sph, a_j, b_j : int
+    par : float
+        Where the point is along the bone ``a_j`` -> ``b_j``.
+    slow : float
+        m/s: a relative speed under this is no sweep.
+
+    Returns
+    -------
+    n : (3,) float
+    depth : float
+    """
+    cvel, jvel = sweep
+    if np.linalg.norm(cvel[f, sph]) <= slow:
+        return n, depth
+    v = cvel[f, sph] - (jvel[f, a_j] + par * (jvel[f, b_j] - jvel[f, a_j]))
+    vn = float(np.linalg.norm(v))
+    if vn <= slow:
+        return n, depth
+    v = v / vn
+    along = float(w @ v)
+    perp = w - along * v
+    pn = float(np.linalg.norm(perp))
+    R = nn + depth
+    if pn < K.SWEEP_AXIS_FRAC * R:       # straight at it: no side to choose
+        return n, depth
+    return perp / pn, max(float(np.sqrt(max(R * R - along * along, 0.0))) - pn, 0.0)
+
+
 def _pace_note(motion: Motion, res: Deformation) -> str | None:
     """The note of a result busier than its performer: its body joints' mean acceleration
     over ``ACCEL_RATIO_MAX`` times the source's, with how far and over which times the
@@ -688,7 +748,10 @@ def _hips_drop(motion: Motion, res: Deformation):
 
 def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
     """The first result, or the one with the fewer faults among it and the edits its
-    ``stance`` and ``detour`` checks allow; then, where the best of those held its hips
+    ``stance`` and ``detour`` checks allow (where an obstacle the body meets moves and the
+    first result has a fault, first of all it with the body pushed out across the
+    obstacles' motion, ``SWEEP_PUSH``: where that has fewer faults, every edit after it
+    pushes so too); then, where the best of those held its hips
     within reach of the plants, the same edit with the hips free; then, where a detour
     applies and the best still misses a bound, a brisk detour (``BRISK_DETOUR``), and it
     with the hips free; then, where the best is a detour or a step aside that still misses
@@ -706,7 +769,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         tries.append({"stance": "search"})
     if res.detour.get("eligible"):
         tries.append({"detour": "apply"})
-    if not (tries or res.hold.get("frames") or (HOLD_DROP_ROM and _hip_out(res))):
+    across = SWEEP_PUSH and res.sweeps
+    if not (tries or res.hold.get("frames") or (HOLD_DROP_ROM and _hip_out(res)) or across):
         return res
     best, best_kw, kept = res, {}, "as_it_stands"
     # an obstacle a detour applies to (at the trunk or in the legs' way of a travelling
@@ -741,7 +805,8 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             ("_brisk_fades" if kw.get("brisk_fades") else "") + \
             ("_brisker" if kw.get("brisker") else "") + \
             ("_capped" if kw.get("target_cap") else "") + \
-            ("_hips_let_down" if kw.get("drop") else "")
+            ("_hips_let_down" if kw.get("drop") else "") + \
+            ("_across_sweeps" if kw.get("across") else "")
         faults[name] = int(f[0])
         ref = best if held is None else held
         if "hold" in kw and _deepest(ref) <= K.GOOD_PENETRATION * scale < _deepest(alt):
@@ -777,18 +842,25 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
             best, best_f, best_kw, kept, best_r = alt, f, kw, name, rat
         return alt
 
+    base = {}
+    if across and best_f[0] > 0:
+        # an obstacle the body meets moves: the run as it stands with the body pushed out
+        # across its motion (SWEEP_PUSH); where that has fewer faults, every try after it
+        # pushes so too
+        consider({"across": True})
+        base = {"across": True} if best_kw.get("across") else {}
     for kw in tries:
         if best_f[0] == 0:
             break
-        consider(kw)
+        consider(dict(kw, **base))
     if best_f[0] > 0 and best.hold.get("frames"):
         # the best so far, with the hips free to leave the plants
         consider(dict(best_kw, hold=False))
     if BRISK_DETOUR and res.detour.get("eligible") and best_f[0] > 0:
         # a detour that fades as fast as the bounds allow, and it with the hips free
-        brisk = consider({"detour": "brisk"})
+        brisk = consider(dict({"detour": "brisk"}, **base))
         if brisk is not None and best_f[0] > 0 and brisk.hold.get("frames"):
-            consider({"detour": "brisk", "hold": False}, held=brisk)
+            consider(dict({"detour": "brisk", "hold": False}, **base), held=brisk)
     if MEAN_PLANTS and best_f[0] > 0 and _aside(best_kw):
         # the best detour or step aside with its moved plants where the hip is in the
         # middle of each rather than at its end: the swings into them, often over frames
@@ -806,7 +878,7 @@ def _pick(motion, obstacles, settings, anim_to_skel, progress, res, t0):
         # last, where a detour applies and a fault remains after every try: the best
         # detour (or a brisk one) with its fades brisker still, the measured bounds
         # judging what the brisk pace's share no longer guarantees
-        consider(dict(best_kw if "detour" in best_kw else {}, detour="brisk", brisker=True))
+        consider(dict(best_kw if "detour" in best_kw else base, detour="brisk", brisker=True))
     if TARGET_CAP > 0 and best_f[0] > 0:
         # last, where a fault remains: the best run with its lattice targets capped (the
         # iterations no longer wind up what the hips' hold or the guard take back)
@@ -977,7 +1049,8 @@ def plausibility_faults(motion: Motion, res: Deformation, obstacles: Obstacles, 
 
 def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, progress=None,
             stance=None, detour=None, hold=None, mean_plants=False,
-            brisk_fades=False, brisker=False, target_cap=0.0, drop=False) -> Deformation:
+            brisk_fades=False, brisker=False, target_cap=0.0, drop=False,
+            across=False) -> Deformation:
     """One run of the default method; ``stance``: ``None`` (as it stands), ``"check"`` (as
     it stands, recording whether the stance may move) or ``"search"`` (the stance moved by
     :func:`usdlattice.solve.stance.stance_shift`'s offset, when it finds one) or
@@ -1097,7 +1170,11 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     # the source's fastest joint (m/s) and largest acceleration (m/s^2): the pace the
     # detour, the re-plants, the guard and keep_plants keep
     v_max, a_max = float(v_src.max()), float(a_src.max())
-    w = temporal_weights(active, gap / scale, secs, np.maximum(mg - gap, 0.0) / scale,
+    carry = np.maximum(mg - gap, 0.0)
+    if SKIN_CARRY and skin is not None and centers.shape[1]:
+        dsk = skin.penetration(motion.world, centers, radii, mg)[0]
+        carry = np.minimum(carry, dsk.reshape(F, -1).max(axis=1))
+    w = temporal_weights(active, gap / scale, secs, carry / scale,
                          v_src / scale, a_src / scale, fracs=pace)
     windows = [_Window(fr, P, in_body, settings, up, ground, rj)
                for run in frame_runs(w > 0) for fr in split_where_clear(run, active, gap / scale)]
@@ -1210,6 +1287,11 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
     best = None     # (deficit, iteration, world, Q, last_ik, held, held_hips) (KEEP_BEST)
     # plants whose offsets a foot could not carry across the gap between them (PLANT_JUMP)
     jump = {"secs": secs, "jump_speed": v_max} if PLANT_JUMP else {}
+    # the obstacles' velocities, where one moves: across them, the way out of one (SWEEP_PUSH)
+    cvel = np.gradient(centers, secs, axis=0) if F > 1 and centers.shape[1] else None
+    sweeps = cvel is not None and bool(np.any(np.linalg.norm(cvel, axis=-1) >
+                                              K.SWEEP_SPEED * scale))
+    sweep = (cvel, np.gradient(P, secs, axis=0)) if across and sweeps else None
     with pool:
         for it in range(max_it + 1):
             t0 = time.perf_counter()
@@ -1265,7 +1347,11 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                         n = np.eye(3)[up]
                     else:
                         n = n / nn
-                    delta = (GAIN if it > 0 else 1.0) * sub_depth[f_local, b, s] * n
+                    amount = sub_depth[f_local, b, s]
+                    if sweep is not None:
+                        n, amount = _sweep_push(x - c, nn, amount, n, sweep, f, win.spheres[s],
+                                                a_j, b_j, par, K.SWEEP_SPEED * scale)
+                    delta = (GAIN if it > 0 else 1.0) * amount * n
                     if turn is not None:    # the lattice is the source's: turn it back
                         delta = turn[f].T @ delta
                     # rest-space points whose cells are moved: the closest point and the bone's joints
@@ -1598,7 +1684,7 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                        jobs=pool.jobs, body=skin, window_iterations=[int(w.iterations) for w in windows],
                        low_rank_updates=updates, guard=guard_rep, stance=stance_info,
                        detour=detour_info, hold=hold_rep if hold else {},
-                       rom=rom, run_s=time.perf_counter() - t_run)
+                       rom=rom, sweeps=sweeps, run_s=time.perf_counter() - t_run)
 
 
 def _rom_excess(limits, world, motion) -> np.ndarray:
