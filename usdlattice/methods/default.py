@@ -336,7 +336,7 @@ SWEEP_PUSH = True
 #: Where the skin is the body, a fade's length carries the skin's own depth in the
 #: obstacles (plus the margin), not the overlap of the capsules that hold each bone's skin
 #: (a broad phase, wider than the skin): on CesiumMan with a sphere sweeping past its
-#: head, that overlap is 52 cm where the skin is 15.5 cm deep, and the fade lasted 1.5 s.
+#: head, that overlap is 46 cm where the skin is 16.4 cm deep, the margin included.
 SKIN_CARRY = True
 #: Where a detour applies and the best run still has a fault after every other try (a
 #: bound missed, or frames the guard took back), the best detour once more with its brisk
