@@ -451,17 +451,16 @@ def test_a_point_in_a_sweeping_sphere_is_pushed_across_its_motion_out_of_its_tub
     one the point moves with, and one coming straight at it keep the radial way out."""
     from usdlattice.methods.default import _sweep_push
 
-    F, R = 3, 0.2
+    R = 0.2
     c = np.array([0.0, 1.0, 0.0])
     x = np.array([0.12, 1.0, 0.05])          # ahead of the centre (+x) and 5 cm aside (+z)
     w = x - c
     nn = float(np.linalg.norm(w))
     depth = R - nn
     radial = w / nn
-    cvel = np.zeros((F, 1, 3))
-    cvel[:, 0, 0] = 1.5
-    jvel = np.zeros((F, 2, 3))
-    n, amount = _sweep_push(w, nn, depth, radial, (cvel, jvel), 1, 0, 0, 1, 0.5, 0.2)
+    sweep = np.array([1.5, 0.0, 0.0])         # the sphere's velocity; the point's is 0
+    still = np.zeros(3)
+    n, amount = _sweep_push(w, nn, depth, radial, sweep, still, 0.2)
     assert abs(radial[0]) > 0.9                       # the radial way out is ahead
     np.testing.assert_allclose(n, [0.0, 0.0, 1.0], atol=1e-12)
     assert amount > depth                             # across the tube is farther ...
@@ -469,14 +468,13 @@ def test_a_point_in_a_sweeping_sphere_is_pushed_across_its_motion_out_of_its_tub
     assert abs(np.hypot(moved[1], moved[2]) - np.sqrt(R * R - moved[0] ** 2)) < 1e-12
     # level with the centre (along 0), it takes the point out of the sphere's tube
     level = np.array([0.0, 0.0, 0.05])
-    n0, a0 = _sweep_push(level, 0.05, R - 0.05, level / 0.05, (cvel, jvel), 1, 0, 0, 1, 0.5, 0.2)
+    n0, a0 = _sweep_push(level, 0.05, R - 0.05, level / 0.05, sweep, still, 0.2)
     np.testing.assert_allclose(n0, [0.0, 0.0, 1.0], atol=1e-12)
     assert a0 == pytest.approx(R - 0.05) and amount < a0
-    still = (np.zeros((F, 1, 3)), jvel)
-    assert _sweep_push(w, nn, depth, radial, still, 1, 0, 0, 1, 0.5, 0.2) == (radial, depth)
-    along = (cvel, np.broadcast_to(cvel[:, :1], (F, 2, 3)).copy())   # the point moves with it
-    assert _sweep_push(w, nn, depth, radial, along, 1, 0, 0, 1, 0.5, 0.2) == (radial, depth)
+    assert _sweep_push(w, nn, depth, radial, still, still, 0.2) == (radial, depth)
+    # the point moves with the sphere
+    assert _sweep_push(w, nn, depth, radial, sweep, sweep, 0.2) == (radial, depth)
     head_on = np.array([0.12, 0.0, 0.0])
     r2 = head_on / 0.12
-    assert _sweep_push(head_on, 0.12, R - 0.12, r2, (cvel, jvel), 1, 0, 0, 1, 0.5, 0.2) == \
+    assert _sweep_push(head_on, 0.12, R - 0.12, r2, sweep, still, 0.2) == \
         (r2, R - 0.12)

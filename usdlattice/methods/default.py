@@ -671,7 +671,7 @@ def deform_default(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=
     return res
 
 
-def _sweep_push(w, nn, depth, n, sweep, f, sph, a_j, b_j, par, slow):
+def _sweep_push(w, nn, depth, n, v_sphere, v_point, slow):
     """The way out of a moving sphere and how far (``SWEEP_PUSH``): across the sphere's
     motion relative to the body point, by what puts the point on the sphere's surface that
     way (``sqrt(R^2 - w_par^2) - |w_perp|``, ``R`` the gap's full radius: level with the
@@ -687,11 +687,8 @@ def _sweep_push(w, nn, depth, n, sweep, f, sph, a_j, b_j, par, slow):
         How deep the point is (the margin included).
     n : (3,) float
         The radial way out.
-    sweep : tuple
-        ``(cvel (F,S,3), jvel (F,J,3))``: the spheres' and the source joints' velocities.
-    f, sph, a_j, b_j : int
-    par : float
-        Where the point is along the bone ``a_j`` -> ``b_j``.
+    v_sphere, v_point : (3,) float
+        The sphere's velocity and the point's in the source (m/s).
     slow : float
         m/s: a relative speed under this is no sweep.
 
@@ -700,10 +697,9 @@ def _sweep_push(w, nn, depth, n, sweep, f, sph, a_j, b_j, par, slow):
     n : (3,) float
     depth : float
     """
-    cvel, jvel = sweep
-    if np.linalg.norm(cvel[f, sph]) <= slow:
+    if np.linalg.norm(v_sphere) <= slow:
         return n, depth
-    v = cvel[f, sph] - (jvel[f, a_j] + par * (jvel[f, b_j] - jvel[f, a_j]))
+    v = v_sphere - v_point
     vn = float(np.linalg.norm(v))
     if vn <= slow:
         return n, depth
@@ -1349,8 +1345,11 @@ def _deform(motion: Motion, obstacles: Obstacles, settings, anim_to_skel=None, p
                         n = n / nn
                     amount = sub_depth[f_local, b, s]
                     if sweep is not None:
-                        n, amount = _sweep_push(x - c, nn, amount, n, sweep, f, win.spheres[s],
-                                                a_j, b_j, par, K.SWEEP_SPEED * scale)
+                        cvel, jvel = sweep
+                        n, amount = _sweep_push(
+                            x - c, nn, amount, n, cvel[f, win.spheres[s]],
+                            jvel[f, a_j] + par * (jvel[f, b_j] - jvel[f, a_j]),
+                            K.SWEEP_SPEED * scale)
                     delta = (GAIN if it > 0 else 1.0) * amount * n
                     if turn is not None:    # the lattice is the source's: turn it back
                         delta = turn[f].T @ delta
